@@ -1,0 +1,1 @@
+"""CUDA C sources of the GPU stages, installed as ``pbfcli.kernels`` (read as resources)."""

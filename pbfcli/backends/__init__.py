@@ -1,0 +1,55 @@
+"""Backends behind one stage interface (:class:`~pbfcli.backends.base.Backend`), chosen once.
+
+CuPy is imported only when the GPU backend is asked for or probed (``auto``), so a CPU machine
+does not need it installed.
+"""
+
+from __future__ import annotations
+
+from ..errors import BackendUnavailable
+from ..params import SimParams
+from .base import Backend
+
+BACKEND_NAMES = ("auto", "gpu", "cpu")
+
+
+def gpu_available() -> tuple[bool, str]:
+    """Whether CuPy is importable and sees a CUDA device; with the reason when it does not."""
+    try:
+        import cupy
+    except Exception as exc:  # ImportError, or a broken CUDA install raising at import
+        return False, f"CuPy cannot be imported ({type(exc).__name__}: {exc})".splitlines()[0]
+    try:
+        count = cupy.cuda.runtime.getDeviceCount()
+    except Exception as exc:
+        return False, f"CuPy sees no CUDA device ({exc})".splitlines()[0]
+    if count < 1:
+        return False, "CuPy sees no CUDA device"
+    return True, ""
+
+
+def resolve_backend_name(requested: str) -> tuple[str, str]:
+    """Map auto|gpu|cpu to the backend that will run, and a line saying why."""
+    if requested not in BACKEND_NAMES:
+        raise BackendUnavailable(f"backend = {requested!r}: one of {', '.join(BACKEND_NAMES)}")
+    if requested == "cpu":
+        return "cpu", "cpu backend (NumPy/SciPy), as asked"
+    ok, why = gpu_available()
+    if requested == "gpu":
+        if not ok:
+            raise BackendUnavailable(f"backend = 'gpu': no usable GPU on this machine: {why}")
+        return "gpu", "gpu backend (CUDA through CuPy), as asked"
+    if ok:
+        return "gpu", "auto: took the gpu backend (CuPy sees a CUDA device)"
+    return "cpu", f"auto: took the cpu backend ({why})"
+
+
+def create_backend(name: str, params: SimParams, n_particles: int) -> Backend:
+    """Build the backend called ``name`` ("cpu" or "gpu") for ``n_particles`` particles."""
+    if name == "cpu":
+        from .numpy_backend import NumpyBackend
+        return NumpyBackend(params, n_particles)
+    if name == "gpu":
+        from .cupy_backend import CupyBackend
+        return CupyBackend(params, n_particles)
+    raise BackendUnavailable(f"backend = {name!r}: one of cpu, gpu")

@@ -1,0 +1,117 @@
+"""The stage interface every backend implements.
+
+A backend owns the particle state and its scratch arrays, in its own memory (host for NumPy,
+GPU for CuPy), and exposes the stages of Algorithm 1 (Macklin & Müller 2013) as methods that
+take no arrays: :class:`pbfcli.simulation.Simulation` calls them in order, so the step reads like
+the paper and is the same for every backend. Host transfers happen only in ``set_state``,
+``get_state``, ``read`` and ``frame_density``.
+
+Semantics every backend must match (the parity tests hold them to each other):
+
+* positions are in solver coordinates (``SimParams.origin`` subtracted), dtype ``params.dtype``;
+* ``find_neighbors`` fixes the pair set of the step: pairs with ``|p_i - p_j| <= h`` at the
+  predicted positions. The iterations evaluate the kernels at the current positions but only on
+  those pairs (a pair that moves beyond h contributes 0 because W and grad W vanish there);
+* ``compute_lambda`` uses the unilateral constraint ``C_i = max(rho_i / rho0 - 1, 0)``;
+* ``apply_delta`` is a Jacobi update: every Δp from the same positions, then ``p += Δp`` and
+  collision response (obstacles in scene order, then the domain box, which has the last word);
+* arrays returned to the host are in the original particle order.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Callable
+
+import numpy as np
+
+from ..params import SimParams
+
+#: Names ``Backend.read`` accepts, and what they hold (shape [N, 3] or [N]).
+READABLE = {
+    "position": "x, positions at the start of the step [N, 3]",
+    "velocity": "v [N, 3]",
+    "predicted": "p, predicted / corrected positions [N, 3]",
+    "lambda": "lambda of the last compute_lambda [N]",
+    "density": "rho of the last compute_lambda [N]",
+    "delta": "Δp of the last apply_delta, before collision response [N, 3]",
+}
+
+
+class Backend(ABC):
+    """Particle state plus the stages of one PBF step, on one kind of device."""
+
+    #: "cpu" or "gpu"
+    name: str = ""
+
+    def __init__(self, params: SimParams, n_particles: int):
+        self.params = params
+        self.n = int(n_particles)
+
+    # ------------------------------------------------------------------ description
+    @property
+    @abstractmethod
+    def device(self) -> str:
+        """Human-readable name of the device (CPU model or GPU card)."""
+
+    # ------------------------------------------------------------------ state transfer
+    @abstractmethod
+    def set_state(self, positions: np.ndarray, velocities: np.ndarray) -> None:
+        """Load x and v ([N, 3], solver coordinates) from the host."""
+
+    @abstractmethod
+    def get_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """x and v on the host ([N, 3] each, ``params.dtype``, original particle order)."""
+
+    @abstractmethod
+    def read(self, name: str) -> np.ndarray:
+        """A named array (see :data:`READABLE`) on the host, in original particle order."""
+
+    @abstractmethod
+    def frame_density(self) -> np.ndarray:
+        """rho (E1) at the current positions x, with a neighbour search of its own [N]."""
+
+    # ------------------------------------------------------------------ stages (Algorithm 1)
+    @abstractmethod
+    def predict(self) -> None:
+        """v += dt g; p = x + dt v (lines 1-4)."""
+
+    @abstractmethod
+    def find_neighbors(self) -> None:
+        """Fix the step's neighbour pairs at the predicted positions (lines 5-7)."""
+
+    @abstractmethod
+    def compute_lambda(self) -> None:
+        """rho (E1), C (E2) and lambda (E4) for every particle (lines 9-11)."""
+
+    @abstractmethod
+    def apply_delta(self) -> None:
+        """Δp (E6, with s_corr E5 if enabled), p += Δp, collision response (lines 12-17)."""
+
+    @abstractmethod
+    def update_velocity(self) -> None:
+        """v = (p - x) / dt, then restitution and friction where p touches a wall (line 21)."""
+
+    @abstractmethod
+    def apply_vorticity(self) -> None:
+        """Vorticity confinement (E7) as a velocity change dt f (line 22)."""
+
+    @abstractmethod
+    def apply_viscosity(self) -> None:
+        """XSPH viscosity (E8) (line 22)."""
+
+    @abstractmethod
+    def commit_positions(self) -> None:
+        """x = p (line 23)."""
+
+    # ------------------------------------------------------------------ execution
+    def run_steps(self, count: int, step: Callable[[], None]) -> None:
+        """Run ``step`` (which calls the stages above) ``count`` times.
+
+        A GPU backend may override this to capture the stage launches of ``step`` in a graph.
+        """
+        for _ in range(count):
+            step()
+
+    def synchronize(self) -> None:
+        """Wait for queued device work (no-op on the CPU)."""

@@ -1,0 +1,105 @@
+"""The ``pbf`` command: parse, call the API, print, exit codes. Nothing below imports this."""
+
+from __future__ import annotations
+
+import functools
+import sys
+import traceback
+
+import click
+
+from . import __version__
+from .errors import PbfError
+
+_DEBUG = {"on": False}
+
+
+def _fail(message: str, code: int) -> None:
+    click.echo(f"pbf: error: {message}", err=True)
+    sys.exit(code)
+
+
+def handled(func):
+    """Turn every error into one line on stderr and an exit code (2 input, 1 runtime)."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        try:
+            return func(*args, **kwargs)
+        except PbfError as exc:
+            if _DEBUG["on"]:
+                traceback.print_exc()
+            _fail(str(exc), exc.exit_code)
+        except KeyboardInterrupt:
+            _fail("interrupted; complete frames are kept", 130)
+        except MemoryError:
+            if _DEBUG["on"]:
+                traceback.print_exc()
+            _fail("out of memory; use a larger fluid.spacing or fewer particles", 1)
+        except OSError as exc:
+            if _DEBUG["on"]:
+                traceback.print_exc()
+            _fail(f"{exc.strerror or exc} ({exc.filename or 'I/O'}); complete frames are kept", 1)
+        except Exception as exc:  # a bug: still one line, the traceback behind --debug
+            if _DEBUG["on"]:
+                traceback.print_exc()
+            _fail(f"internal error: {type(exc).__name__}: {exc} (rerun with --debug)", 1)
+
+    return wrapper
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="pbf")
+@click.option("--debug", is_flag=True, help="Show tracebacks of errors.")
+def main(debug: bool) -> None:
+    """pbf: Position Based Fluids simulator (Macklin & Müller 2013)."""
+    _DEBUG["on"] = debug
+
+
+_scene_arg = click.argument("scene", type=click.Path(dir_okay=True, path_type=str))
+_set_opt = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                        help="Override a scene key, e.g. --set fluid.spacing=0.05 (repeatable).")
+
+
+@main.command()
+@_scene_arg
+@click.option("-o", "--output", type=click.Path(path_type=str), help="Trajectory file (.h5).")
+@_set_opt
+@click.option("--backend", type=click.Choice(["auto", "gpu", "cpu"]), default=None,
+              help="Override simulation.backend.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
+@click.option("--explain", is_flag=True, help="Print the resolved scene and stages, then exit.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@handled
+def run(scene, output, overrides, backend, overwrite, explain, quiet):
+    """Simulate SCENE (.toml or .yaml) and stream an HDF5 trajectory."""
+    from .run import explain as explain_scene, format_summary, run_scene
+    from .scene import load_scene
+
+    loaded = load_scene(scene, overrides)
+    if explain:
+        click.echo(explain_scene(loaded, backend))
+        return
+    summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
+                        progress=not quiet)
+    click.echo(summary.backend_reason, err=True)
+    click.echo(format_summary(summary))
+
+
+@main.command()
+@_scene_arg
+@_set_opt
+@handled
+def validate(scene, overrides):
+    """Check SCENE as `pbf run` would, without simulating."""
+    from .emitters import initial_particles
+    from .params import SimParams
+    from .scene import load_scene
+
+    loaded = load_scene(scene, overrides)
+    count = len(initial_particles(loaded, SimParams.from_scene(loaded))[0])
+    click.echo(f"{scene}: valid ({count:,} particles)")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,186 @@
+"""SimParams: everything derived once from a validated scene.
+
+Mass, smoothing radius, kernel normalisations, W(dq), time steps, grid extents and the obstacle
+list in solver coordinates are computed here and nowhere else; backends and kernels receive them.
+
+Solver coordinates: positions are stored relative to ``origin`` (the domain's lower corner), so
+that float32 keeps its resolution for a tank far from the world origin. The domain in solver
+coordinates is ``[0, domain_size]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .scene import Scene
+
+POLY6 = 315.0 / (64.0 * math.pi)  # K1: W = POLY6 / h^9 * (h^2 - r^2)^3
+SPIKY = -45.0 / math.pi  # K2: grad W = SPIKY / h^6 * (h - r)^2 * r/|r|
+JITTER_FRACTION = 0.01  # initial lattice jitter, as a fraction of spacing, when seed != 0
+
+
+@dataclass(frozen=True)
+class Tensile:
+    """s_corr = -k (W(r)/W(dq))^n (E5)."""
+
+    k: float
+    n: int
+    inv_w_dq: float  # 1 / W(|dq|, h), precomputed
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static obstacle in solver coordinates."""
+
+    kind: str  # "sphere" | "box" | "plane"
+    a: tuple[float, float, float]  # sphere centre | box min | plane point
+    b: tuple[float, float, float]  # (radius, 0, 0) | box max | unit normal
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Derived, immutable parameters of one simulation (see module docstring)."""
+
+    precision: str
+    origin: tuple[float, float, float]
+    domain_size: tuple[float, float, float]
+    spacing: float
+    h: float
+    mass: float
+    rest_density: float
+    relaxation: float
+    dt: float  # one solver step: scene dt / substeps
+    substeps: int
+    iterations: int
+    steps_per_frame: int  # solver steps between two written frames
+    n_frames: int  # frames after the initial one
+    gravity: tuple[float, float, float]
+    restitution: float
+    friction: float
+    poly6_coeff: float  # POLY6 / h^9
+    spiky_coeff: float  # SPIKY / h^6
+    tensile: Tensile | None = None
+    vorticity_epsilon: float | None = None
+    xsph: float | None = None
+    obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
+
+    @property
+    def dtype(self) -> np.dtype:
+        return np.dtype(self.precision)
+
+    @property
+    def volume(self) -> float:
+        """SPH particle volume m / rho0, used by E7 and E8 (the paper's unit-mass forms)."""
+        return self.mass / self.rest_density
+
+    @property
+    def contact_tolerance(self) -> float:
+        """Distance within which a particle counts as touching a wall or obstacle."""
+        return 1e-4 * self.h
+
+    @property
+    def grid_dims(self) -> tuple[int, int, int]:
+        """Cells of size h covering the domain (at least one per axis)."""
+        return tuple(max(1, int(math.ceil(s / self.h))) for s in self.domain_size)
+
+    @property
+    def frame_dt(self) -> float:
+        return self.dt * self.steps_per_frame
+
+    def stages(self) -> list[str]:
+        """The stages one step runs, in order (what ``pbf run --explain`` lists)."""
+        out = ["predict", "find_neighbors"]
+        if self.iterations:
+            delta = "apply_delta (E5 s_corr, E6" if self.tensile else "apply_delta (E6"
+            delta += ", walls" + (", obstacles" if self.obstacles else "") + ")"
+            out.append(f"{self.iterations} x [compute_lambda (E1-E4), {delta}]")
+        out.append("update_velocity")
+        if self.vorticity_epsilon is not None:
+            out.append("apply_vorticity (E7)")
+        if self.xsph is not None:
+            out.append("apply_viscosity (E8)")
+        out.append("commit_positions")
+        return out
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> "SimParams":
+        """Derive every parameter of the solver from a validated scene."""
+        g = scene.get
+        spacing = g("fluid.spacing")
+        h = spacing * g("fluid.smoothing_ratio")
+        rest_density = g("fluid.rest_density")
+        origin = np.array(g("domain.min"), dtype=np.float64)
+        size = np.array(g("domain.max"), dtype=np.float64) - origin
+        substeps = g("simulation.substeps")
+        dt = g("simulation.dt")
+        total_dt_steps = g("simulation.steps") or max(1, round(g("simulation.duration") / dt))
+        dt_per_frame = max(1, round(1.0 / (g("output.fps") * dt)))
+        n_frames = math.ceil(total_dt_steps / dt_per_frame)
+        tensile = None
+        if scene.enabled("physics.tensile"):
+            w_dq = poly6(g("physics.tensile.dq") * h, h)
+            tensile = Tensile(g("physics.tensile.k"), g("physics.tensile.n"), 1.0 / w_dq)
+        obstacles = []
+        for obs in g("obstacle") or []:
+            if obs["type"] == "sphere":
+                obstacles.append(Obstacle("sphere", _vec(np.array(obs["center"]) - origin),
+                                          (float(obs["radius"]), 0.0, 0.0)))
+            elif obs["type"] == "box":
+                obstacles.append(Obstacle("box", _vec(np.array(obs["min"]) - origin),
+                                          _vec(np.array(obs["max"]) - origin)))
+            else:
+                n = np.array(obs["normal"], dtype=np.float64)
+                obstacles.append(Obstacle("plane", _vec(np.array(obs["point"]) - origin),
+                                          _vec(n / np.linalg.norm(n))))
+        return cls(
+            precision=g("simulation.precision"),
+            origin=_vec(origin),
+            domain_size=_vec(size),
+            spacing=spacing,
+            h=h,
+            mass=calibrated_mass(spacing, h, rest_density),
+            rest_density=rest_density,
+            relaxation=g("physics.relaxation"),
+            dt=dt / substeps,
+            substeps=substeps,
+            iterations=g("simulation.iterations"),
+            steps_per_frame=dt_per_frame * substeps,
+            n_frames=n_frames,
+            gravity=_vec(g("physics.gravity")),
+            restitution=g("domain.restitution"),
+            friction=g("domain.friction"),
+            poly6_coeff=POLY6 / h**9,
+            spiky_coeff=SPIKY / h**6,
+            tensile=tensile,
+            vorticity_epsilon=g("physics.vorticity.epsilon") if scene.enabled(
+                "physics.vorticity") else None,
+            xsph=g("physics.viscosity.xsph") if scene.enabled("physics.viscosity") else None,
+            obstacles=tuple(obstacles),
+        )
+
+
+def _vec(a) -> tuple[float, float, float]:
+    return tuple(float(x) for x in a)
+
+
+def poly6(r, h):
+    """K1 poly6 kernel W(r, h) of a distance (scalar or array), zero outside h."""
+    r = np.asarray(r, dtype=np.float64)
+    q = np.clip(h * h - r * r, 0.0, None)
+    return POLY6 / h**9 * q**3
+
+
+def lattice_density_sum(spacing: float, h: float) -> float:
+    """Sum of poly6 over an infinite cubic lattice of the given spacing, seen from a lattice point."""
+    reach = int(math.floor(h / spacing))
+    k = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
+    x, y, z = np.meshgrid(k, k, k, indexing="ij")
+    return float(np.sum(poly6(np.sqrt(x * x + y * y + z * z), h)))
+
+
+def calibrated_mass(spacing: float, h: float, rest_density: float) -> float:
+    """Mass for which an interior lattice particle has rho = rho0 exactly (E1 on the lattice)."""
+    return rest_density / lattice_density_sum(spacing, h)

@@ -1,0 +1,531 @@
+"""Scenes: the parameter registry, TOML/YAML loading, ``--set`` overrides and validation.
+
+One registry (:data:`PARAMETERS`, :data:`SECTIONS`) describes every key a scene may hold: its
+type, unit, default, allowed range and meaning. Validation, error messages and the README's
+parameter table are all generated from it (``python -m pbfcli.scene`` prints the table).
+
+A section that is absent is off: ``[physics.vorticity]`` present enables vorticity confinement,
+absent means the term is neither compiled nor launched.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import json
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import yaml
+
+from .errors import InputError, SceneError
+
+REQUIRED = object()  # sentinel default: the key must be given
+
+
+@dataclass(frozen=True)
+class Param:
+    """One scene key: its type, unit, default, allowed range and meaning."""
+
+    key: str  # dotted path; "[]" marks an array of tables, e.g. "fluid.block[].min"
+    kind: str  # float | int | str | bool | vec3 | size2 | fields | float_or_auto
+    default: Any
+    unit: str
+    description: str
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False  # True: value must be > low (not >=)
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+
+    def allowed(self) -> str:
+        """Human description of the values this key accepts."""
+        if self.kind in ("str",) and self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.kind == "fields":
+            return "a list drawn from " + ", ".join(repr(c) for c in self.choices)
+        if self.kind == "vec3":
+            return "a list of 3 finite numbers"
+        if self.kind == "size2":
+            return "a list of 2 integers [width, height], each 16 to 8192"
+        if self.kind == "bool":
+            return "true or false"
+        noun = {"int": "an integer", "float": "a finite number",
+                "float_or_auto": "a finite number or \"auto\""}.get(self.kind, self.kind)
+        parts = []
+        if self.low is not None:
+            parts.append(f"{'>' if self.low_open else '>='} {_fmt(self.low)}")
+        if self.high is not None:
+            parts.append(f"{'<' if self.high_open else '<='} {_fmt(self.high)}")
+        return noun + (" " + " and ".join(parts) if parts else "")
+
+
+@dataclass(frozen=True)
+class Section:
+    key: str
+    array: bool  # an array of tables ([[fluid.block]])
+    description: str
+    enables: str = ""  # the term this section switches on, if any
+
+
+def _fmt(x: float) -> str:
+    return f"{x:g}"
+
+
+SECTIONS: dict[str, Section] = {s.key: s for s in [
+    Section("simulation", False, "time stepping, solver and precision"),
+    Section("fluid", False, "the fluid material and its initial lattice"),
+    Section("fluid.block[]", True, "boxes of fluid on a cubic lattice"),
+    Section("fluid.sphere[]", True, "balls of fluid on a cubic lattice"),
+    Section("physics", False, "gravity and constraint relaxation"),
+    Section("physics.tensile", False, "artificial pressure s_corr (E5)", "tensile"),
+    Section("physics.vorticity", False, "vorticity confinement (E7)", "vorticity"),
+    Section("physics.viscosity", False, "XSPH viscosity (E8)", "viscosity"),
+    Section("domain", False, "the tank: particles stay inside this box"),
+    Section("obstacle[]", True, "static obstacles (signed distance, same response as walls)",
+            "obstacles"),
+    Section("output", False, "the HDF5 trajectory"),
+    Section("render", False, "defaults for `pbf render`"),
+]}
+
+PARAMETERS: dict[str, Param] = {p.key: p for p in [
+    # simulation
+    Param("simulation.duration", "float", 2.0, "s", "simulated time (ignored when steps is given)",
+          0.0, None, low_open=True),
+    Param("simulation.steps", "int", None, "", "number of dt steps to run instead of duration",
+          1, None),
+    Param("simulation.dt", "float", 0.004, "s", "time per step (each split into substeps)",
+          0.0, 1.0, low_open=True),
+    Param("simulation.substeps", "int", 1, "", "solver steps per dt, each of dt/substeps", 1, 1000),
+    Param("simulation.iterations", "int", 4, "", "constraint iterations per solver step", 0, 1000),
+    Param("simulation.precision", "str", "float32", "", "floating-point precision of the state",
+          choices=("float32", "float64")),
+    Param("simulation.backend", "str", "auto", "", "where the stages run; auto takes a GPU if "
+          "CuPy sees one", choices=("auto", "gpu", "cpu")),
+    Param("simulation.seed", "int", 0, "", "seed of the initial lattice jitter (1 % of spacing); "
+          "0 = no jitter", 0, None),
+    # fluid
+    Param("fluid.spacing", "float", 0.02, "m", "initial particle spacing s", 0.0, None,
+          low_open=True),
+    Param("fluid.rest_density", "float", 1000.0, "kg/m^3", "rest density rho0", 0.0, None,
+          low_open=True),
+    Param("fluid.smoothing_ratio", "float", 2.0, "", "smoothing radius h as a multiple of spacing",
+          1.0, 4.0, low_open=True),
+    Param("fluid.block[].min", "vec3", REQUIRED, "m", "lower corner of the box"),
+    Param("fluid.block[].max", "vec3", REQUIRED, "m", "upper corner of the box"),
+    Param("fluid.block[].velocity", "vec3", [0.0, 0.0, 0.0], "m/s", "initial velocity"),
+    Param("fluid.sphere[].center", "vec3", REQUIRED, "m", "centre of the ball"),
+    Param("fluid.sphere[].radius", "float", REQUIRED, "m", "radius of the ball", 0.0, None,
+          low_open=True),
+    Param("fluid.sphere[].velocity", "vec3", [0.0, 0.0, 0.0], "m/s", "initial velocity"),
+    # physics
+    Param("physics.gravity", "vec3", [0.0, -9.81, 0.0], "m/s^2", "gravitational acceleration"),
+    Param("physics.relaxation", "float", 600.0, "1/m^2", "constraint force mixing epsilon of E4 "
+          "(same unit as sum |grad C|^2); larger is softer", 0.0, None, low_open=True),
+    Param("physics.tensile.k", "float", 0.1, "", "strength k of s_corr (E5)", 0.0, 10.0),
+    Param("physics.tensile.n", "int", 4, "", "exponent n of s_corr (E5)", 1, 16),
+    Param("physics.tensile.dq", "float", 0.2, "", "|dq| of s_corr as a fraction of h (E5)",
+          0.0, 1.0, low_open=True, high_open=True),
+    Param("physics.vorticity.epsilon", "float", 0.0005, "m/s", "vorticity confinement strength "
+          "(E7)", 0.0, None),
+    Param("physics.viscosity.xsph", "float", 0.01, "", "XSPH viscosity coefficient c (E8)",
+          0.0, 1.0),
+    # domain
+    Param("domain.min", "vec3", [0.0, 0.0, 0.0], "m", "lower corner of the tank"),
+    Param("domain.max", "vec3", REQUIRED, "m", "upper corner of the tank"),
+    Param("domain.restitution", "float", 0.0, "", "normal velocity kept (reflected) at a wall",
+          0.0, 1.0),
+    Param("domain.friction", "float", 0.0, "", "fraction of tangential velocity removed at a wall",
+          0.0, 1.0),
+    # obstacles
+    Param("obstacle[].type", "str", REQUIRED, "", "shape of the obstacle",
+          choices=("sphere", "box", "plane")),
+    Param("obstacle[].center", "vec3", None, "m", "sphere: centre"),
+    Param("obstacle[].radius", "float", None, "m", "sphere: radius", 0.0, None, low_open=True),
+    Param("obstacle[].min", "vec3", None, "m", "box: lower corner"),
+    Param("obstacle[].max", "vec3", None, "m", "box: upper corner"),
+    Param("obstacle[].point", "vec3", None, "m", "plane: a point on it"),
+    Param("obstacle[].normal", "vec3", None, "", "plane: normal pointing to the fluid side"),
+    # output
+    Param("output.path", "str", None, "", "trajectory file (default: the scene's name + .h5 "
+          "in the current folder); -o overrides"),
+    Param("output.fps", "float", 60.0, "1/s", "frames written per simulated second", 0.0, 10000.0,
+          low_open=True),
+    Param("output.fields", "fields", ["position", "velocity", "density"], "",
+          "point fields written per frame (position is always written)",
+          choices=("position", "velocity", "density")),
+    # render
+    Param("render.color_by", "str", "speed", "", "field that colours the particles",
+          choices=("speed", "density", "none")),
+    Param("render.size", "size2", [1280, 720], "px", "image size [width, height]"),
+    Param("render.camera", "str", "iso", "", "camera placement that frames the domain",
+          choices=("iso", "front", "side", "top")),
+]}
+
+OBSTACLE_KEYS = {"sphere": ("center", "radius"), "box": ("min", "max"), "plane": ("point", "normal")}
+
+
+# --------------------------------------------------------------------------- loading
+
+def read_document(path: str | Path) -> tuple[dict, str, str]:
+    """Read a TOML or YAML scene file: (document, text, format). Errors are one line."""
+    path = Path(path)
+    fmt = _format_of(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"scene file {str(path)!r} does not exist") from None
+    except IsADirectoryError:
+        raise InputError(f"scene file {str(path)!r} is a folder, not a file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"scene file {str(path)!r} cannot be read: {exc}") from None
+    return parse_document(text, fmt, str(path)), text, fmt
+
+
+def _format_of(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
+        return "toml"
+    if suffix in (".yaml", ".yml"):
+        return "yaml"
+    raise InputError(f"scene file {str(path)!r}: suffix {suffix!r} is not allowed; "
+                     "use .toml, .yaml or .yml")
+
+
+def parse_document(text: str, fmt: str, source: str = "<scene>") -> dict:
+    """Parse scene text; malformed input gives one line with its line number."""
+    if fmt == "toml":
+        try:
+            doc = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"{source}: malformed TOML: {exc}") from None
+    else:
+        try:
+            doc = yaml.safe_load(text)
+        except yaml.MarkedYAMLError as exc:
+            mark = exc.problem_mark or exc.context_mark
+            line = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown line"
+            raise InputError(f"{source}: malformed YAML at {line}: {exc.problem or exc}") from None
+        except yaml.YAMLError as exc:
+            raise InputError(f"{source}: malformed YAML: {exc}") from None
+        except RecursionError:
+            raise InputError(f"{source}: malformed YAML: nested too deeply") from None
+        if doc is None:
+            doc = {}
+    if not isinstance(doc, dict):
+        raise InputError(f"{source}: a scene must be a table of sections, not "
+                         f"{type(doc).__name__}")
+    return doc
+
+
+# --------------------------------------------------------------------------- overrides
+
+_INDEX = re.compile(r"^(\w+)\[(\d+)\]$")
+
+
+def _split_key(key: str) -> list[str | int]:
+    parts: list[str | int] = []
+    for part in key.split("."):
+        m = _INDEX.match(part)
+        if m:
+            parts.extend([m.group(1), int(m.group(2))])
+        elif part.isdigit():
+            parts.append(int(part))
+        elif part:
+            parts.append(part)
+        else:
+            raise InputError(f"--set {key!r}: empty key component")
+    return parts
+
+
+def parse_value(text: str) -> Any:
+    """Type a --set value as TOML would (numbers, booleans, lists, quoted strings); else a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(doc: dict, overrides: Iterable[str]) -> dict:
+    """Return a copy of ``doc`` with each ``KEY=VALUE`` applied (``fluid.block.0.max=[1,1,1]``)."""
+    doc = copy.deepcopy(doc)
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise InputError(f"--set {item!r}: expected KEY=VALUE, e.g. fluid.spacing=0.05")
+        parts = _split_key(key)
+        node: Any = doc
+        for i, part in enumerate(parts[:-1]):
+            nxt = parts[i + 1]
+            if isinstance(part, int):
+                if not isinstance(node, list) or part > len(node):
+                    raise InputError(f"--set {key}: index {part} is out of range "
+                                     f"(the list has {len(node) if isinstance(node, list) else 0})")
+                if part == len(node):
+                    node.append({})
+                node = node[part]
+            else:
+                if not isinstance(node, dict):
+                    raise InputError(f"--set {key}: {part!r} is not inside a table")
+                if part not in node:
+                    node[part] = [] if isinstance(nxt, int) else {}
+                node = node[part]
+        last = parts[-1]
+        if isinstance(last, int) or not isinstance(node, dict):
+            raise InputError(f"--set {key}: must name a key, not a list element")
+        node[last] = parse_value(raw.strip())
+    return doc
+
+
+# --------------------------------------------------------------------------- validation
+
+def _display(path: str, indices: list[int]) -> str:
+    out, it = path, iter(indices)
+    while "[]" in out:
+        out = out.replace("[]", f"[{next(it)}]", 1)
+    return out
+
+
+def _suggest(registry_path: str) -> str:
+    parent = registry_path.rsplit(".", 1)[0] if "." in registry_path else ""
+    siblings = [k for k in list(PARAMETERS) + list(SECTIONS)
+                if (k.rsplit(".", 1)[0] if "." in k else "") == parent]
+    close = difflib.get_close_matches(registry_path, siblings, n=1, cutoff=0.6)
+    if close:
+        return f"unknown key; did you mean {close[0].replace('[]', '')!r}?"
+    allowed = sorted({k.rsplit(".", 1)[-1].replace("[]", "") for k in siblings})
+    return "unknown key; allowed here: " + ", ".join(allowed)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_value(p: Param, value: Any, shown: str, source: str) -> Any:
+    def fail(allowed: str | None = None):
+        raise SceneError(shown, value, allowed or p.allowed(), source)
+
+    if p.kind == "float_or_auto" and value == "auto":
+        return "auto"
+    if p.kind in ("float", "float_or_auto"):
+        if not _is_number(value) or not math.isfinite(value):
+            fail()
+        value = float(value)
+    elif p.kind == "int":
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if not isinstance(value, int) or isinstance(value, bool):
+            fail()
+    elif p.kind == "bool":
+        if not isinstance(value, bool):
+            fail()
+        return value
+    elif p.kind == "str":
+        if not isinstance(value, str) or (p.choices and value not in p.choices):
+            fail()
+        return value
+    elif p.kind == "vec3":
+        if (not isinstance(value, list) or len(value) != 3
+                or not all(_is_number(x) and math.isfinite(x) for x in value)):
+            fail()
+        return [float(x) for x in value]
+    elif p.kind == "size2":
+        if (not isinstance(value, list) or len(value) != 2
+                or not all(isinstance(x, int) and not isinstance(x, bool) and 16 <= x <= 8192
+                           for x in value)):
+            fail()
+        return list(value)
+    elif p.kind == "fields":
+        if (not isinstance(value, list) or not all(isinstance(x, str) for x in value)
+                or any(x not in p.choices for x in value)):
+            fail()
+        return list(dict.fromkeys(["position", *value]))
+    if p.low is not None and (value < p.low or (p.low_open and value == p.low)):
+        fail()
+    if p.high is not None and (value > p.high or (p.high_open and value == p.high)):
+        fail()
+    return value
+
+
+def _validate_table(table: Any, path: str, indices: list[int], source: str) -> dict:
+    shown_path = _display(path, indices)
+    if not isinstance(table, dict):
+        raise SceneError(shown_path, table, "must be a table of keys", source)
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        key = str(key)
+        rpath = f"{path}.{key}" if path else key
+        shown = _display(rpath, indices)
+        if rpath + "[]" in SECTIONS:
+            if isinstance(value, dict):  # YAML users may give one table for a list of one
+                value = [value]
+            if not isinstance(value, list):
+                raise SceneError(shown, value, "must be a list of tables", source)
+            out[key] = [_validate_table(item, rpath + "[]", indices + [i], source)
+                        for i, item in enumerate(value)]
+        elif rpath in SECTIONS:
+            out[key] = _validate_table(value, rpath, indices, source)
+        elif rpath in PARAMETERS:
+            out[key] = _check_value(PARAMETERS[rpath], value, shown, source)
+        else:
+            raise SceneError(shown, value, _suggest(rpath), source)
+    for p in PARAMETERS.values():
+        parent, name = p.key.rsplit(".", 1)
+        if parent != path or name in out:
+            continue
+        if p.default is REQUIRED:
+            raise SceneError(_display(p.key, indices), None, "missing; required "
+                             f"({p.description}: {p.allowed()})", source)
+        if p.default is not None:
+            out[name] = copy.deepcopy(p.default)
+    return out
+
+
+def validate_document(doc: dict, source: str = "<scene>") -> dict:
+    """Check every key, type and range; return the resolved document (defaults filled in)."""
+    resolved = _validate_table(doc, "", [], source)
+    for name in ("simulation", "fluid", "physics", "output", "render"):
+        if name not in resolved:
+            resolved[name] = _validate_table({}, name, [], source)
+    if "domain" not in resolved:
+        raise SceneError("domain", None, "missing; required (the tank: [domain] with max = "
+                         "[x, y, z])", source)
+    _check_geometry(resolved, source)
+    return resolved
+
+
+def _check_geometry(doc: dict, source: str) -> None:
+    dom = doc["domain"]
+    lo, hi = dom["min"], dom["max"]
+    for a in range(3):
+        if not hi[a] > lo[a]:
+            raise SceneError("domain.max", hi, f"must exceed domain.min = {lo} on every axis",
+                             source)
+    fluid = doc["fluid"]
+    if not fluid.get("block") and not fluid.get("sphere"):
+        raise SceneError("fluid", None, "no fluid: give at least one [[fluid.block]] or "
+                         "[[fluid.sphere]]", source)
+    for i, block in enumerate(fluid.get("block", [])):
+        bmin, bmax = block["min"], block["max"]
+        for a in range(3):
+            if not bmax[a] > bmin[a]:
+                raise SceneError(f"fluid.block[{i}].max", bmax,
+                                 f"must exceed fluid.block[{i}].min = {bmin} on every axis", source)
+        if any(bmin[a] < lo[a] for a in range(3)) or any(bmax[a] > hi[a] for a in range(3)):
+            key = "min" if any(bmin[a] < lo[a] for a in range(3)) else "max"
+            raise SceneError(f"fluid.block[{i}].{key}", block[key],
+                             f"the block must lie inside the domain {lo} .. {hi}", source)
+    for i, ball in enumerate(fluid.get("sphere", [])):
+        c, r = ball["center"], ball["radius"]
+        if any(c[a] - r < lo[a] or c[a] + r > hi[a] for a in range(3)):
+            raise SceneError(f"fluid.sphere[{i}].center", c,
+                             f"the ball (radius {r:g}) must lie inside the domain {lo} .. {hi}",
+                             source)
+    for i, obs in enumerate(doc.get("obstacle", [])):
+        needed = OBSTACLE_KEYS[obs["type"]]
+        for name in needed:
+            if name not in obs:
+                raise SceneError(f"obstacle[{i}].{name}", None,
+                                 f"missing; a {obs['type']} obstacle needs "
+                                 + " and ".join(needed), source)
+        for name in obs:
+            if name != "type" and name not in needed:
+                raise SceneError(f"obstacle[{i}].{name}", obs[name],
+                                 f"not a key of a {obs['type']} obstacle (it takes "
+                                 + " and ".join(needed) + ")", source)
+        if obs["type"] == "box" and not all(obs["max"][a] > obs["min"][a] for a in range(3)):
+            raise SceneError(f"obstacle[{i}].max", obs["max"],
+                             f"must exceed obstacle[{i}].min on every axis", source)
+        if obs["type"] == "plane" and math.sqrt(sum(x * x for x in obs["normal"])) < 1e-12:
+            raise SceneError(f"obstacle[{i}].normal", obs["normal"], "must be a non-zero vector",
+                             source)
+
+
+# --------------------------------------------------------------------------- the scene object
+
+@dataclass(frozen=True)
+class Scene:
+    """A validated scene: the document as given and as resolved (defaults filled in)."""
+
+    resolved: dict
+    given_text: str = ""
+    given_format: str = "toml"
+    source: str = "<scene>"
+    overrides: tuple[str, ...] = field(default_factory=tuple)
+
+    def get(self, key: str, default: Any = None) -> Any:
+        """Value of a dotted key of the resolved scene (``scene.get("fluid.spacing")``)."""
+        node: Any = self.resolved
+        for part in _split_key(key):
+            try:
+                node = node[part]
+            except (KeyError, IndexError, TypeError):
+                return default
+        return node
+
+    def enabled(self, section: str) -> bool:
+        """Whether an optional section (``physics.vorticity``, ``obstacle``) is present."""
+        value = self.get(section)
+        return bool(value) if isinstance(value, list) else value is not None
+
+    @property
+    def name(self) -> str:
+        return Path(self.source).stem if self.source and not self.source.startswith("<") \
+            else "scene"
+
+    def resolved_json(self) -> str:
+        return json.dumps(self.resolved, sort_keys=True)
+
+
+def load_scene(path: str | Path, overrides: Iterable[str] = ()) -> Scene:
+    """Load, override and validate a scene file (TOML or YAML)."""
+    doc, text, fmt = read_document(path)
+    return scene_from_document(doc, text=text, fmt=fmt, source=str(path), overrides=overrides)
+
+
+def scene_from_document(doc: dict, text: str = "", fmt: str = "toml", source: str = "<scene>",
+                        overrides: Iterable[str] = ()) -> Scene:
+    """Validate an already parsed document (a dict, as from TOML) into a :class:`Scene`."""
+    overrides = tuple(overrides)
+    doc = apply_overrides(doc, overrides)
+    resolved = validate_document(doc, source)
+    if not text:
+        text = json.dumps(doc)
+        fmt = "json"
+    return Scene(resolved=resolved, given_text=text, given_format=fmt, source=source,
+                 overrides=overrides)
+
+
+def loads_scene(text: str, fmt: str = "toml", overrides: Iterable[str] = ()) -> Scene:
+    """Parse and validate scene text (handy in notebooks and tests)."""
+    return scene_from_document(parse_document(text, fmt), text=text, fmt=fmt, overrides=overrides)
+
+
+def parameter_table() -> str:
+    """The scene reference as a Markdown table, generated from the registry."""
+    rows = ["| key | type | default | unit | allowed | meaning |",
+            "| --- | --- | --- | --- | --- | --- |"]
+    for p in PARAMETERS.values():
+        if p.default is REQUIRED:
+            default = "required"
+        elif p.default is None:
+            default = "absent"
+        else:
+            default = f"`{json.dumps(p.default)}`"
+        rows.append(f"| `{p.key.replace('[]', '[i]')}` | {p.kind} | {default} | {p.unit} | "
+                    f"{p.allowed()} | {p.description} |")
+    sections = ["| section | list | meaning |", "| --- | --- | --- |"]
+    for s in SECTIONS.values():
+        sections.append(f"| `[{'[' if s.array else ''}{s.key.replace('[]', '')}"
+                        f"{']' if s.array else ''}]` | {'yes' if s.array else 'no'} | "
+                        f"{s.description}{' (absent = off)' if s.enables else ''} |")
+    return "\n".join(sections) + "\n\n" + "\n".join(rows)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    print(parameter_table())
