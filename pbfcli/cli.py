@@ -92,13 +92,39 @@ def run(scene, output, overrides, backend, overwrite, explain, quiet):
 @handled
 def validate(scene, overrides):
     """Check SCENE as `pbf run` would, without simulating."""
+    from .backends import resolve_backend_name
     from .emitters import initial_particles
     from .params import SimParams
     from .scene import load_scene
 
     loaded = load_scene(scene, overrides)
-    count = len(initial_particles(loaded, SimParams.from_scene(loaded))[0])
+    backend, _ = resolve_backend_name(loaded.get("simulation.backend"))
+    count = len(initial_particles(loaded, SimParams.from_scene(loaded), backend)[0])
     click.echo(f"{scene}: valid ({count:,} particles)")
+
+
+@main.command()
+@click.argument("trajectory", type=click.Path(path_type=str))
+@click.option("-o", "--output", type=click.Path(path_type=str), default=None,
+              help="movie.mp4 (default: beside TRAJECTORY), movie.gif, frame.png (one frame) "
+                   "or a folder/ of numbered PNGs.")
+@click.option("--frames", default=None, metavar="A:B:C",
+              help="Frames to render, a Python slice (e.g. 0:100:2, -10:) or one index.")
+@click.option("--color-by", default=None, metavar="FIELD",
+              help="speed | density | none (default: the scene's render.color_by).")
+@click.option("--size", default=None, metavar="WxH", help="Image size in pixels, e.g. 1280x720.")
+@click.option("--fps", default=None, metavar="N", help="Playback frames per second (default: "
+              "real time).")
+@click.option("--camera", default=None, metavar="VIEW", help="iso | front | side | top.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@handled
+def render(trajectory, output, frames, color_by, size, fps, camera, quiet):
+    """Render TRAJECTORY offscreen to an MP4, a GIF or PNG frames."""
+    from .render import format_result, render as render_trajectory
+
+    result = render_trajectory(trajectory, output, frames=frames, color_by=color_by, size=size,
+                               fps=fps, camera=camera, progress=not quiet)
+    click.echo(format_result(result))
 
 
 if __name__ == "__main__":  # pragma: no cover

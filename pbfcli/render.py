@@ -1,0 +1,898 @@
+"""Offscreen rendering of trajectories to MP4, GIF or PNG frames: the API under ``pbf render``.
+
+One frame at a time: a frame's positions and colour field are read from the trajectory, copied
+into the VTK buffers, rendered offscreen and handed to the writer (ffmpeg for MP4, Pillow for GIF
+and PNG), so memory does not grow with the trajectory's length (a GIF's palette frames excepted:
+Pillow assembles the file at the end, one byte per pixel per frame).
+
+The picture: particles as lit sphere sprites (a point sprite per particle, shaded in a fragment
+shader as a sphere, its size the particle spacing projected at the domain centre), coloured by
+speed (m/s), density (kg/m^3) or a single water blue, with a labelled colour bar; the domain as a
+floor and its twelve edges; obstacles as solid shapes (a plane as its cut through the domain);
+the simulated time in the top left corner; a camera that frames the domain (``iso``, ``front``,
+``side``, ``top``). The colour range is fixed for the whole movie, from a sample of frames.
+
+Offscreen needs OpenGL through EGL (VTK's PyPI wheel; Mesa's llvmpipe on a machine without a
+GPU). Whether it is there is tested once per process in a child process, because VTK crashes
+the process that tries and fails; no OpenGL is one line, an :class:`InputError`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .trajectory import Trajectory
+
+COLOR_FIELDS = ("speed", "density", "none")
+CAMERAS = ("iso", "front", "side", "top")
+FORMATS = ("mp4", "gif", "png")
+_FIELD_SOURCE = {"speed": "velocity", "density": "density"}
+_LABELS = {"speed": "speed (m/s)", "density": "density (kg/m\u00b3)"}
+MAX_SIZE = (7680, 4320)
+MIN_SIZE = 16
+PNG_PATTERN = "frame_{:05d}.png"
+
+# Colours (linear RGB in 0..1): a dark slate studio, a pale floor, water blues.
+BACKGROUND_TOP = (0.22, 0.25, 0.30)
+BACKGROUND_BOTTOM = (0.05, 0.06, 0.08)
+FLOOR = (0.36, 0.38, 0.42)
+EDGES = (0.78, 0.82, 0.88)
+OBSTACLE = (0.80, 0.74, 0.66)
+TEXT = (0.93, 0.95, 0.97)
+WATER = (0.13, 0.46, 0.86)
+# Sequential "water" map for speed: still water deep blue, fast water foaming white.
+SPEED_MAP = ((0.00, (0.03, 0.13, 0.42)), (0.30, (0.07, 0.36, 0.80)),
+             (0.60, (0.20, 0.68, 0.95)), (0.85, (0.62, 0.90, 0.98)),
+             (1.00, (0.97, 0.99, 1.00)))
+# Diverging map for density, white at the rest density: blue below, red above.
+DENSITY_MAP = ((0.00, (0.19, 0.30, 0.75)), (0.25, (0.40, 0.60, 0.95)),
+               (0.50, (0.93, 0.93, 0.93)), (0.75, (0.96, 0.55, 0.42)),
+               (1.00, (0.70, 0.05, 0.15)))
+
+# The particle shader: a point sprite shaded as a sphere, lit by one key light from the upper
+# left and a white highlight; outside the unit disc the fragment is discarded.
+_SPHERE_SPRITE_GLSL = """//VTK::Light::Impl
+  vec2 pbfDisc = gl_PointCoord * 2.0 - 1.0;
+  float pbfR2 = dot(pbfDisc, pbfDisc);
+  if (pbfR2 > 1.0) { discard; }
+  vec3 pbfN = vec3(pbfDisc.x, -pbfDisc.y, sqrt(1.0 - pbfR2));
+  vec3 pbfL = normalize(vec3(-0.45, 0.60, 0.85));
+  float pbfDiffuse = max(dot(pbfN, pbfL), 0.0);
+  float pbfSpec = pow(max(dot(pbfN, normalize(pbfL + vec3(0.0, 0.0, 1.0))), 0.0), 36.0);
+  vec3 pbfBase = ambientColor + diffuseColor;
+  gl_FragData[0] = vec4(pbfBase * (0.42 + 0.62 * pbfDiffuse) + vec3(0.38 * pbfSpec), 1.0);
+"""
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """What a finished render wrote."""
+
+    output: Path
+    format: str                 # "mp4", "gif" or "png" (a folder of PNGs, or one PNG file)
+    frames: tuple[int, ...]     # trajectory frame indices rendered, in order
+    size: tuple[int, int]       # (width, height) of the images written
+    fps: float                  # playback frames per second (MP4, GIF)
+    color_by: str
+    color_range: tuple[float, float] | None
+    wall_time: float
+    files: tuple[Path, ...] = ()  # the PNG files, for a folder of frames
+
+    @property
+    def frames_per_second(self) -> float:
+        """Rendering rate: frames rendered and written per wall-clock second."""
+        return len(self.frames) / max(self.wall_time, 1e-9)
+
+
+# --------------------------------------------------------------------------- argument parsing
+def parse_frames(spec, n_frames: int) -> range:
+    """Frame indices from ``a:b:c`` (Python slice semantics, negatives from the end) or ``k``.
+
+    Unlike a Python slice, an explicit start or stop beyond the trajectory is an error, and so is
+    an empty selection.
+    """
+    if n_frames <= 0:
+        raise InputError("the trajectory has no complete frames")
+    if spec is None or (isinstance(spec, str) and spec.strip() in ("", ":", "::")):
+        return range(n_frames)
+    if isinstance(spec, range):
+        spec = slice(spec.start, spec.stop, spec.step)
+    if isinstance(spec, (int, np.integer)):
+        k = int(spec)
+        if not -n_frames <= k < n_frames:
+            raise InputError(f"--frames {k}: out of range, the trajectory has {n_frames} frames "
+                             f"(0..{n_frames - 1})")
+        return range(k % n_frames, k % n_frames + 1)
+    if isinstance(spec, slice):
+        parts = [spec.start, spec.stop, spec.step]
+        text = ":".join("" if p is None else str(p) for p in parts)
+    else:
+        text = str(spec).strip()
+        pieces = text.split(":")
+        if len(pieces) == 1:
+            try:
+                return parse_frames(int(pieces[0]), n_frames)
+            except ValueError:
+                raise InputError(f"--frames {text!r}: expected a frame number or a:b:c "
+                                 "(Python slice of integers)") from None
+        if len(pieces) > 3:
+            raise InputError(f"--frames {text!r}: expected a:b:c (Python slice of integers)")
+        try:
+            parts = [int(p) if p.strip() else None for p in pieces] + [None] * (3 - len(pieces))
+        except ValueError:
+            raise InputError(f"--frames {text!r}: expected a:b:c (Python slice of integers)") \
+                from None
+    start, stop, step = parts
+    if step == 0:
+        raise InputError(f"--frames {text!r}: the step must not be 0")
+    for name, value in (("start", start), ("stop", stop)):
+        if value is not None and not -n_frames <= value <= n_frames:
+            raise InputError(f"--frames {text!r}: {name} {value} is out of range, the trajectory "
+                             f"has {n_frames} frames (0..{n_frames - 1})")
+    chosen = range(n_frames)[slice(start, stop, step)]
+    if len(chosen) == 0:
+        raise InputError(f"--frames {text!r} selects no frames of the {n_frames} in the trajectory")
+    return chosen
+
+
+def parse_size(size) -> tuple[int, int]:
+    """``(w, h)`` from ``"WxH"`` or a pair, each within 16..7680 x 16..4320."""
+    if isinstance(size, str):
+        text = size.strip().lower().replace("\u00d7", "x")
+        try:
+            w, h = (int(v) for v in text.split("x"))
+        except ValueError:
+            raise InputError(f"--size {size!r}: expected WIDTHxHEIGHT in pixels, e.g. 1280x720") \
+                from None
+    else:
+        try:
+            w, h = (int(v) for v in size)
+        except (TypeError, ValueError):
+            raise InputError(f"size {size!r}: expected [width, height] in pixels") from None
+    if not (MIN_SIZE <= w <= MAX_SIZE[0] and MIN_SIZE <= h <= MAX_SIZE[1]):
+        raise InputError(f"size {w}x{h}: each side from {MIN_SIZE} px, at most "
+                         f"{MAX_SIZE[0]}x{MAX_SIZE[1]}")
+    return w, h
+
+
+def output_format(path: Path) -> str:
+    """"mp4", "gif", "png" (one file) or "frames" (a folder of numbered PNGs) for ``path``."""
+    suffix = path.suffix.lower()
+    if str(path).endswith(("/", os.sep)) or path.is_dir() or suffix == "":
+        return "frames"
+    if suffix in (".mp4", ".gif", ".png"):
+        return suffix[1:]
+    if suffix in (".h5", ".hdf5", ".hdf", ".vtkhdf"):
+        raise InputError(f"output {str(path)!r} looks like a trajectory; give a .mp4, .gif, "
+                         ".png or a folder")
+    raise InputError(f"output {str(path)!r}: unknown kind {suffix!r}; give a .mp4 or .gif file, "
+                     "a .png file (one frame) or a folder for numbered PNG frames")
+
+
+def default_output(trajectory: Path) -> Path:
+    """An MP4 beside the trajectory: ``runs/dam.h5`` -> ``runs/dam.mp4``."""
+    return trajectory.with_suffix(".mp4")
+
+
+def _check_writable(path: Path, kind: str, trajectory: Path) -> None:
+    """Refuse, before any rendering, an output that cannot be written or would clobber input."""
+    try:
+        if path.exists() and trajectory.exists() and path.resolve() == trajectory.resolve():
+            raise InputError(f"output {str(path)!r} is the input trajectory")
+    except OSError:
+        pass
+    folder = path if kind == "frames" else (path.parent if str(path.parent) else Path("."))
+    parent = folder.parent if kind == "frames" else folder
+    if kind == "frames":
+        if folder.exists() and not folder.is_dir():
+            raise InputError(f"output {str(path)!r} exists and is not a folder")
+        if not folder.exists() and not parent.is_dir():
+            raise InputError(f"output {str(path)!r}: folder {str(parent)!r} does not exist")
+    else:
+        if not folder.is_dir():
+            raise InputError(f"output {str(path)!r}: folder {str(folder)!r} does not exist")
+        if path.is_dir():
+            raise InputError(f"output {str(path)!r} is a folder; give a file name or end it with /")
+        if path.exists() and not os.access(path, os.W_OK):
+            raise InputError(f"output {str(path)!r} exists and is not writable")
+    probe_dir = folder if folder.exists() else parent
+    try:  # os.access is no test for root or a read-only file system: try a file for real
+        fd, probe = tempfile.mkstemp(prefix=".pbf-render-", dir=probe_dir)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(f"output {str(path)!r}: folder {str(probe_dir)!r} is not writable "
+                         f"({exc.strerror or exc})") from None
+
+
+# --------------------------------------------------------------------------- OpenGL
+_OPENGL: dict[str, str | None] = {}
+_PROBE = r"""
+import os, sys
+os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (the OpenGL factory)
+from vtkmodules.vtkRenderingCore import vtkRenderWindow, vtkRenderer
+from vtkmodules.vtkCommonCore import vtkUnsignedCharArray
+w = vtkRenderWindow()
+w.SetOffScreenRendering(1)
+w.SetSize(8, 8)
+r = vtkRenderer()
+r.SetBackground(1.0, 0.0, 0.0)
+w.AddRenderer(r)
+if not w.SupportsOpenGL():
+    sys.exit(3)
+w.Render()
+a = vtkUnsignedCharArray()
+w.GetPixelData(0, 0, 7, 7, 0, a, 0)
+if a.GetNumberOfTuples() != 64 or a.GetValue(0) < 200:
+    sys.exit(4)
+print(w.GetClassName())
+"""
+
+
+def _setup_environment() -> None:
+    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+
+
+def check_opengl() -> str:
+    """The VTK render window class that works offscreen here; InputError where none does.
+
+    The probe runs in a child process (a failed EGL context takes its process down with it) and
+    its answer is kept for the rest of this process.
+    """
+    _setup_environment()
+    if "window" in _OPENGL:
+        return _OPENGL["window"]
+    hint = ("install Mesa's EGL (Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) "
+            "or run where a GPU driver provides EGL")
+    try:
+        proc = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True,
+                              timeout=120, env=dict(os.environ))
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise InputError(f"no OpenGL for offscreen rendering: the probe failed ({exc}); "
+                         f"{hint}") from None
+    window = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else ""
+    if proc.returncode != 0 or not window:
+        why = {3: "VTK found no OpenGL", 4: "an offscreen frame came back empty"}.get(
+            proc.returncode, f"VTK could not create an EGL/OpenGL context (exit {proc.returncode})")
+        raise InputError(f"no OpenGL for offscreen rendering: {why}; {hint}")
+    _OPENGL["window"] = window
+    return window
+
+
+# --------------------------------------------------------------------------- colours
+@dataclass(frozen=True)
+class Coloring:
+    """How particles are coloured: a field name, its label with units, a fixed range, a map."""
+
+    name: str                                   # "speed", "density" or "none"
+    label: str = ""
+    range: tuple[float, float] | None = None
+    stops: tuple = ()
+
+    def values(self, traj: Trajectory, k: int) -> np.ndarray | None:
+        """The colour field of frame k [N] (float32), or None for a single colour."""
+        if self.name == "none":
+            return None
+        if self.name == "speed":
+            v = np.asarray(traj.field("velocity", k), dtype=np.float32)
+            return np.sqrt(np.einsum("ij,ij->i", v, v))
+        return np.asarray(traj.field("density", k), dtype=np.float32)
+
+
+def _nice_ceiling(x: float) -> float:
+    """The smallest of 1, 1.5, 2, 2.5, 3, 4, 5, 6, 8, 10 x 10^k that is >= x."""
+    if not np.isfinite(x) or x <= 0:
+        return 1.0
+    e = math.floor(math.log10(x))
+    for m in (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0):
+        if m * 10.0 ** e >= x * (1 - 1e-9):
+            return m * 10.0 ** e
+    return 10.0 ** (e + 1)
+
+
+def choose_coloring(traj: Trajectory, color_by: str, frames: range) -> Coloring:
+    """The colouring for ``color_by`` with a range fixed over the movie (from up to 12 frames)."""
+    if color_by not in COLOR_FIELDS:
+        raise InputError(f"--color-by {color_by!r}: unknown colour field; allowed: "
+                         f"{', '.join(COLOR_FIELDS)}")
+    if color_by == "none":
+        return Coloring("none")
+    source = _FIELD_SOURCE[color_by]
+    if source not in traj.fields:
+        written = ", ".join(traj.fields) or "positions only"
+        raise InputError(f"--color-by {color_by}: the trajectory has no {source} field "
+                         f"(written: {written}; see output.fields); use --color-by none")
+    picks = sorted({frames[int(i)] for i in np.linspace(0, len(frames) - 1, min(12, len(frames)))})
+    coloring = Coloring(color_by, _LABELS[color_by])
+    samples = [coloring.values(traj, k) for k in picks]
+    samples = [s[np.isfinite(s)] for s in samples]
+    samples = [s for s in samples if s.size]
+    if color_by == "speed":
+        top = max((float(np.percentile(s, 99.5)) for s in samples), default=0.0)
+        return Coloring("speed", _LABELS["speed"], (0.0, _nice_ceiling(max(top, 1e-3))),
+                        SPEED_MAP)
+    rho0 = float(traj.scene.get("fluid", {}).get("rest_density", 1000.0))
+    dev = max((float(np.percentile(np.abs(s / rho0 - 1.0), 99.0)) for s in samples), default=0.0)
+    dev = min(max(_nice_ceiling(max(dev, 1e-3)), 0.005), 1.0)
+    return Coloring("density", _LABELS["density"], (rho0 * (1 - dev), rho0 * (1 + dev)),
+                    DENSITY_MAP)
+
+
+def _lookup_table(coloring: Coloring):
+    from vtkmodules.vtkCommonCore import vtkLookupTable
+
+    xs = np.array([s[0] for s in coloring.stops])
+    rgb = np.array([s[1] for s in coloring.stops])
+    t = np.linspace(0.0, 1.0, 256)
+    table = np.stack([np.interp(t, xs, rgb[:, c]) for c in range(3)], axis=1)
+    lut = vtkLookupTable()
+    lut.SetNumberOfTableValues(256)
+    for i, (r, g, b) in enumerate(table):
+        lut.SetTableValue(i, float(r), float(g), float(b), 1.0)
+    lut.SetTableRange(*coloring.range)
+    lut.Build()
+    return lut
+
+
+# --------------------------------------------------------------------------- camera
+@dataclass(frozen=True)
+class View:
+    """The camera: position, focal point, view-up, view angle and window centre."""
+
+    position: tuple[float, float, float]
+    focal_point: tuple[float, float, float]
+    view_up: tuple[float, float, float]
+    view_angle: float
+    window_center: tuple[float, float]
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    n = np.linalg.norm(v)
+    return v / n if n > 0 else v
+
+
+def scene_up(scene: dict) -> np.ndarray:
+    """Up: against gravity, else +y."""
+    g = np.asarray(scene.get("physics", {}).get("gravity", [0.0, -9.81, 0.0]), dtype=np.float64)
+    return _unit(-g) if np.linalg.norm(g) > 0 else np.array([0.0, 1.0, 0.0])
+
+
+def frame_domain(lo, hi, up, camera: str, aspect: float, box=(-0.94, 0.94, -0.92, 0.84),
+                 view_angle: float = 24.0) -> View:
+    """A camera that fits the domain box [lo, hi] into ``box`` (NDC x0, x1, y0, y1).
+
+    ``front`` looks along the narrowest horizontal axis of the domain, ``side`` along the other,
+    ``top`` down against ``up``, ``iso`` from the front, a little from the side and above.
+    """
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    centre, ext = (lo + hi) / 2, np.maximum(hi - lo, 1e-9)
+    up = _unit(up)
+    vertical = int(np.argmax(np.abs(up)))
+    horizontal = [i for i in range(3) if i != vertical]
+    thin = min(horizontal, key=lambda i: ext[i])
+    wide = next(i for i in horizontal if i != thin)
+    axes = np.eye(3)
+    front = _unit(axes[thin] - up * np.dot(axes[thin], up))
+    side = _unit(axes[wide] - up * np.dot(axes[wide], up))
+    direction = {"front": front, "side": side, "top": up,
+                 "iso": _unit(front + 0.55 * side + 0.60 * up)}[camera]
+    view_up = -front if camera == "top" else up
+    view_up = _unit(view_up - direction * np.dot(view_up, direction))
+    right = np.cross(-direction, view_up)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])]) - centre
+    xr, yu, zd = corners @ right, corners @ view_up, corners @ direction
+    tan_v = math.tan(math.radians(view_angle) / 2)
+    tan_h = tan_v * aspect
+    ax, ay = (box[1] - box[0]) / 2, (box[3] - box[2]) / 2
+    dist = float(np.max(np.maximum(zd + np.abs(xr) / (ax * tan_h),
+                                   zd + np.abs(yu) / (ay * tan_v))))
+    dist = max(dist, float(np.max(zd)) + 1e-3 * float(np.linalg.norm(ext)))
+    depth = dist - zd
+    nx, ny = xr / (depth * tan_h), yu / (depth * tan_v)
+    # Fill the box: shrink the view angle to the projected extent, then centre it in the box.
+    scale = max((nx.max() - nx.min()) / (2 * ax), (ny.max() - ny.min()) / (2 * ay))
+    tan_v *= scale
+    angle = 2 * math.degrees(math.atan(tan_v))
+    nx, ny = nx / scale, ny / scale
+    cx = (box[0] + box[1]) / 2 - (nx.max() + nx.min()) / 2
+    cy = (box[2] + box[3]) / 2 - (ny.max() + ny.min()) / 2
+    return View(tuple(centre + direction * dist), tuple(centre), tuple(view_up), angle,
+                (float(cx), float(cy)))
+
+
+# --------------------------------------------------------------------------- the renderer
+@dataclass
+class FrameRenderer:
+    """An offscreen VTK scene of one trajectory: draw(positions, values, time) -> RGB image.
+
+    Build it once, then draw each frame; the particle buffers are reused between frames.
+    """
+
+    scene: dict
+    n_particles: int
+    size: tuple[int, int]
+    camera: str = "iso"
+    coloring: Coloring = field(default_factory=lambda: Coloring("none"))
+    caption: str = ""
+
+    def __post_init__(self):
+        check_opengl()
+        import pyvista as pv
+        from vtkmodules.util.numpy_support import numpy_to_vtk
+        from vtkmodules.vtkCommonCore import vtkPoints
+        from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+        from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper
+
+        w, h = self.size
+        dom = self.scene.get("domain", {})
+        self.lo = np.asarray(dom.get("min", [0, 0, 0]), float)
+        self.hi = np.asarray(dom.get("max", [1, 1, 1]), float)
+        self.up = scene_up(self.scene)
+        colored = self.coloring.name != "none"
+        box = (-0.94, 0.66, -0.90, 0.84) if colored else (-0.94, 0.94, -0.90, 0.84)
+        self.view = frame_domain(self.lo, self.hi, self.up, self.camera, w / h, box=box)
+
+        pl = pv.Plotter(off_screen=True, window_size=(w, h), lighting="light_kit")
+        self.plotter = pl
+        self.window = pl.ren_win
+        self.window.SetMultiSamples(0)  # MSAA costs more than the whole frame on llvmpipe
+        self.renderer = pl.renderer
+        pl.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
+        self.renderer.UseFXAAOn()
+
+        self._add_domain(pv)
+        self._add_obstacles(pv)
+
+        # Particles: one vertex per particle, points and colour values in reused buffers.
+        n = self.n_particles
+        self._points = np.zeros((n, 3), dtype=np.float32)
+        self._values = np.zeros(n, dtype=np.float32)
+        pts = vtkPoints()
+        pts.SetData(numpy_to_vtk(self._points, deep=False))
+        self._vtk_points = pts
+        verts = vtkCellArray()
+        from vtkmodules.util.vtkConstants import VTK_ID_TYPE
+        verts.SetData(numpy_to_vtk(np.arange(n + 1, dtype=np.int64), deep=True,
+                                   array_type=VTK_ID_TYPE),
+                      numpy_to_vtk(np.arange(n, dtype=np.int64), deep=True,
+                                   array_type=VTK_ID_TYPE))
+        poly = vtkPolyData()
+        poly.SetPoints(pts)
+        poly.SetVerts(verts)
+        self._vtk_values = numpy_to_vtk(self._values, deep=False)
+        self._vtk_values.SetName(self.coloring.name)
+        poly.GetPointData().SetScalars(self._vtk_values)
+        self._poly = poly
+        mapper = vtkPolyDataMapper()
+        mapper.SetInputData(poly)
+        actor = vtkActor()
+        actor.SetMapper(mapper)
+        prop = actor.GetProperty()
+        prop.SetPointSize(self.point_size())
+        prop.SetAmbient(0.0)
+        prop.SetDiffuse(1.0)
+        actor.GetShaderProperty().AddFragmentShaderReplacement(
+            "//VTK::Light::Impl", True, _SPHERE_SPRITE_GLSL, False)
+        if colored:
+            lut = _lookup_table(self.coloring)
+            mapper.SetLookupTable(lut)
+            mapper.SetScalarRange(*self.coloring.range)
+            mapper.SetColorModeToMapScalars()
+            mapper.ScalarVisibilityOn()
+            self._add_scalar_bar(lut)
+        else:
+            mapper.ScalarVisibilityOff()
+            prop.SetColor(*WATER)
+        self.renderer.AddActor(actor)
+        self.particles = actor
+        self._add_text()
+
+        cam = self.renderer.GetActiveCamera()
+        cam.SetPosition(*self.view.position)
+        cam.SetFocalPoint(*self.view.focal_point)
+        cam.SetViewUp(*self.view.view_up)
+        cam.SetViewAngle(self.view.view_angle)
+        cam.SetWindowCenter(*(-c for c in self.view.window_center))  # VTK shifts the other way
+        pad = 0.05 * float(np.linalg.norm(self.hi - self.lo))
+        self.renderer.ResetCameraClippingRange(*np.ravel(np.stack([self.lo - pad,
+                                                                     self.hi + pad], axis=1)))
+        from vtkmodules.vtkCommonCore import vtkUnsignedCharArray
+        self._pixels = vtkUnsignedCharArray()
+
+    # ------------------------------------------------------------------ scene pieces
+    def _font(self, fraction: float) -> int:
+        return max(9, int(round(self.size[1] * fraction)))
+
+    def _add_domain(self, pv) -> None:
+        lo, hi = self.lo, self.hi
+        bounds = (lo[0], hi[0], lo[1], hi[1], lo[2], hi[2])
+        edges = pv.Box(bounds=bounds).extract_feature_edges(feature_angle=30, boundary_edges=False,
+                                                            non_manifold_edges=False,
+                                                            manifold_edges=False)
+        self.plotter.add_mesh(edges, color=EDGES, line_width=max(1.0, self.size[1] / 480),
+                              lighting=False, opacity=0.85)
+        # The floor: the face of the box that faces up.
+        vertical = int(np.argmax(np.abs(self.up)))
+        a, b = (i for i in range(3) if i != vertical)
+        level = lo[vertical] if self.up[vertical] > 0 else hi[vertical]
+        quad = np.zeros((4, 3))
+        quad[:, vertical] = level
+        quad[:, a] = [lo[a], hi[a], hi[a], lo[a]]
+        quad[:, b] = [lo[b], lo[b], hi[b], hi[b]]
+        floor = pv.PolyData(quad, faces=[4, 0, 1, 2, 3])
+        self.plotter.add_mesh(floor, color=FLOOR, ambient=0.35, diffuse=0.65, specular=0.0)
+
+    def _add_obstacles(self, pv) -> None:
+        lo, hi = self.lo, self.hi
+        bounds = (lo[0], hi[0], lo[1], hi[1], lo[2], hi[2])
+        for ob in self.scene.get("obstacle", []) or []:
+            kind = ob.get("type")
+            style = dict(color=OBSTACLE, smooth_shading=True, specular=0.3, specular_power=20,
+                         ambient=0.25, diffuse=0.75)
+            if kind == "sphere":
+                mesh = pv.Sphere(radius=float(ob["radius"]), center=ob["center"],
+                                 theta_resolution=64, phi_resolution=48)
+            elif kind == "box":
+                b = np.asarray(ob["min"], float), np.asarray(ob["max"], float)
+                mesh = pv.Box(bounds=(b[0][0], b[1][0], b[0][1], b[1][1], b[0][2], b[1][2]))
+                style["smooth_shading"] = False
+            elif kind == "plane":
+                big = 4.0 * float(np.linalg.norm(hi - lo))
+                plane = pv.Plane(center=ob["point"], direction=ob["normal"], i_size=big,
+                                 j_size=big, i_resolution=1, j_resolution=1)
+                mesh = plane.clip_box(bounds, invert=False).extract_surface()
+                if mesh.n_points == 0:
+                    continue
+                style.update(opacity=0.55, smooth_shading=False)
+            else:
+                continue
+            self.plotter.add_mesh(mesh, **style)
+
+    def _add_scalar_bar(self, lut) -> None:
+        from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
+
+        bar = vtkScalarBarActor()
+        bar.SetLookupTable(lut)
+        bar.SetTitle(self.coloring.label)
+        bar.SetNumberOfLabels(5)
+        lo, hi = self.coloring.range
+        span = hi - lo
+        digits = max(0, min(4, 1 - int(math.floor(math.log10(span / 4))) if span > 0 else 2))
+        bar.SetLabelFormat(f"%.{digits}f")
+        bar.SetOrientationToVertical()
+        bar.SetPosition(0.865, 0.16)
+        bar.SetWidth(0.12)
+        bar.SetHeight(0.66)
+        bar.SetBarRatio(0.22)
+        bar.SetTextPositionToSucceedScalarBar()
+        bar.UnconstrainedFontSizeOn()
+        bar.SetVerticalTitleSeparation(max(4, self._font(0.012)))
+        for prop, frac, bold in ((bar.GetTitleTextProperty(), 0.026, True),
+                                 (bar.GetLabelTextProperty(), 0.022, False)):
+            prop.SetColor(*TEXT)
+            prop.SetFontSize(self._font(frac))
+            prop.SetBold(bold)
+            prop.SetItalic(False)
+            prop.SetShadow(False)
+        bar.GetTitleTextProperty().SetJustificationToLeft()
+        self.renderer.AddViewProp(bar)
+        self.scalar_bar = bar
+
+    def _add_text(self) -> None:
+        from vtkmodules.vtkRenderingCore import vtkTextActor
+
+        w, h = self.size
+        time_text = vtkTextActor()
+        prop = time_text.GetTextProperty()
+        prop.SetFontSize(self._font(0.040))
+        prop.SetColor(*TEXT)
+        prop.SetBold(True)
+        prop.SetVerticalJustificationToTop()
+        time_text.SetDisplayPosition(int(0.025 * h), h - int(0.025 * h))
+        self.renderer.AddViewProp(time_text)
+        self.time_text = time_text
+        if self.caption:
+            cap = vtkTextActor()
+            cap.SetInput(self.caption)
+            p = cap.GetTextProperty()
+            p.SetFontSize(self._font(0.022))
+            p.SetColor(0.70, 0.74, 0.80)
+            cap.SetDisplayPosition(int(0.025 * h), int(0.025 * h))
+            self.renderer.AddViewProp(cap)
+
+    # ------------------------------------------------------------------ geometry
+    def pixels_per_metre(self) -> float:
+        """Screen pixels per metre at the domain centre."""
+        dist = float(np.linalg.norm(np.subtract(self.view.position, self.view.focal_point)))
+        return (self.size[1] / 2) / (dist * math.tan(math.radians(self.view.view_angle) / 2))
+
+    def point_size(self) -> float:
+        """Sprite diameter in pixels: a little over the particle spacing, at the domain centre."""
+        spacing = float(self.scene.get("fluid", {}).get("spacing", 0.02))
+        return float(max(2.0, 1.15 * spacing * self.pixels_per_metre()))
+
+    def world_to_pixel(self, points) -> np.ndarray:
+        """Image coordinates [M, 2] (column, row from the top) of world points [M, 3]."""
+        w, h = self.size
+        cam = self.renderer.GetActiveCamera()
+        m = cam.GetCompositeProjectionTransformMatrix(w / h, -1, 1)
+        mat = np.array([[m.GetElement(i, j) for j in range(4)] for i in range(4)])
+        pts = np.atleast_2d(np.asarray(points, float))
+        hom = np.c_[pts, np.ones(len(pts))] @ mat.T
+        ndc = hom[:, :2] / hom[:, 3:4]
+        return np.c_[(ndc[:, 0] + 1) / 2 * w, (1 - ndc[:, 1]) / 2 * h]
+
+    # ------------------------------------------------------------------ drawing
+    def draw(self, positions, values=None, time_s: float | None = None) -> np.ndarray:
+        """Render one frame; the image as uint8 [height, width, 3], rows from the top."""
+        from vtkmodules.util.numpy_support import vtk_to_numpy
+
+        self._points[...] = positions
+        self._vtk_points.GetData().Modified()
+        self._vtk_points.Modified()
+        if values is not None and self.coloring.name != "none":
+            self._values[...] = values
+            self._vtk_values.Modified()
+        self._poly.Modified()
+        if time_s is not None:
+            self.time_text.SetInput(f"t = {time_s:.3f} s")
+        self.window.Render()
+        w, h = self.size
+        self.window.GetPixelData(0, 0, w - 1, h - 1, 0, self._pixels, 0)
+        img = vtk_to_numpy(self._pixels).reshape(h, w, -1)[::-1, :, :3]
+        return np.ascontiguousarray(img)
+
+    def close(self) -> None:
+        try:
+            self.plotter.close()
+        except Exception:  # closing must never mask the error that got us here
+            pass
+
+
+# --------------------------------------------------------------------------- writers
+class _Mp4Writer:
+    def __init__(self, path: Path, size, fps: float):
+        import imageio_ffmpeg
+
+        self.path, self.size = path, size
+        self.tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+        self._gen = imageio_ffmpeg.write_frames(
+            str(self.tmp), size, fps=float(fps), codec="libx264", quality=None,
+            pix_fmt_in="rgb24", pix_fmt_out="yuv420p", macro_block_size=1,
+            ffmpeg_log_level="error",
+            output_params=["-crf", "20", "-preset", "fast", "-movflags", "+faststart"])
+        self._gen.send(None)
+
+    def write(self, img: np.ndarray) -> None:
+        self._gen.send(img)
+
+    def close(self) -> list[Path]:
+        self._gen.close()
+        os.replace(self.tmp, self.path)
+        return [self.path]
+
+    def abort(self) -> None:
+        try:
+            self._gen.close()
+        except Exception:
+            pass
+        self.tmp.unlink(missing_ok=True)
+
+
+class _GifWriter:
+    def __init__(self, path: Path, size, fps: float):
+        self.path, self.frames = path, []
+        self.duration = max(20, int(round(100.0 / fps)) * 10)  # GIF counts centiseconds
+        self.tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+
+    def write(self, img: np.ndarray) -> None:
+        from PIL import Image
+
+        self.frames.append(Image.fromarray(img).quantize(colors=255,
+                                                         method=Image.Quantize.FASTOCTREE,
+                                                         dither=Image.Dither.NONE))
+
+    def close(self) -> list[Path]:
+        first, rest = self.frames[0], self.frames[1:]
+        first.save(self.tmp, format="GIF", save_all=True, append_images=rest,
+                   duration=self.duration, loop=0, optimize=False, disposal=1)
+        os.replace(self.tmp, self.path)
+        return [self.path]
+
+    def abort(self) -> None:
+        self.frames = []
+        self.tmp.unlink(missing_ok=True)
+
+
+class _PngWriter:
+    """Numbered PNGs in a folder (frame_00000.png, ...), or one .png file for one frame."""
+
+    def __init__(self, path: Path, single: bool):
+        self.path, self.single, self.files = path, single, []
+        if not single:
+            path.mkdir(exist_ok=True)
+            for old in path.glob("frame_*.png"):  # a shorter re-render leaves no stale frames
+                old.unlink()
+
+    def write(self, img: np.ndarray) -> None:
+        from PIL import Image
+
+        target = self.path if self.single else self.path / PNG_PATTERN.format(len(self.files))
+        tmp = target.with_name(f".{target.name}.partial.png")
+        Image.fromarray(img).save(tmp, format="PNG", compress_level=3)
+        os.replace(tmp, target)  # a frame on disk is always complete
+        self.files.append(target)
+
+    def close(self) -> list[Path]:
+        return self.files
+
+    def abort(self) -> None:
+        pass
+
+
+# --------------------------------------------------------------------------- the API
+class _UnlockedTrajectory(Trajectory):
+    """A trajectory opened without HDF5's file lock: a run may still be writing it."""
+
+    def __init__(self, path: Path):
+        import h5py
+
+        self.path = Path(path)
+        try:
+            self.file = h5py.File(self.path, "r", locking=False)
+        except (OSError, ValueError) as exc:
+            first = str(exc).splitlines()[0] if str(exc) else "unreadable"
+            raise InputError(f"{str(path)!r} is held open for writing and cannot be read now "
+                             f"({first})") from None
+        try:
+            self._check()
+        except BaseException:
+            self.file.close()
+            raise
+
+
+def _open(path: Path) -> Trajectory:
+    """Open for reading; a file a live run holds locked is opened without the lock."""
+    try:
+        return Trajectory(path)
+    except InputError as exc:
+        if "unable to lock" in str(exc).lower():
+            return _UnlockedTrajectory(path)
+        if path.is_file() and not _is_hdf5(path):
+            raise InputError(f"{str(path)!r} is not an HDF5 file, so not a pbf trajectory") \
+                from None
+        raise
+
+
+def _is_hdf5(path: Path) -> bool:
+    """The HDF5 signature at offset 0, 512, 1024, ... (a user block may come first)."""
+    signature = b"\x89HDF\r\n\x1a\n"
+    try:
+        with open(path, "rb") as fh:
+            offset = 0
+            while True:
+                fh.seek(offset)
+                head = fh.read(8)
+                if len(head) < 8:
+                    return False
+                if head == signature:
+                    return True
+                offset = 512 if offset == 0 else offset * 2
+    except OSError:
+        return True  # unreadable: let the reader's own message stand
+
+
+def default_fps(traj: Trajectory, frames: range) -> float:
+    """Real-time playback: the trajectory's frames per simulated second over the step taken."""
+    times = traj.times
+    if len(times) >= 2 and times[-1] > times[0]:
+        rate = (len(times) - 1) / float(times[-1] - times[0])
+    else:
+        rate = float(traj.scene.get("output", {}).get("fps", 30.0))
+    return float(min(60.0, max(1.0, round(rate / abs(frames.step), 3))))
+
+
+def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=None,
+           camera=None, progress=False) -> RenderResult:
+    """Render the complete frames of ``trajectory`` (a path) to MP4, GIF or PNG frames.
+
+    Parameters
+    ----------
+    trajectory : path of a pbf trajectory (.h5), complete, still being written, or cut short.
+    output : ``.mp4`` (default: beside the trajectory), ``.gif``, ``.png`` (one frame) or a
+        folder (numbered PNGs ``frame_00000.png`` ...). An existing file of that name is replaced.
+    frames : ``"a:b:c"`` (Python slice of frame indices), an int, a slice or a range; all if None.
+    color_by : ``"speed"`` (m/s), ``"density"`` (kg/m^3) or ``"none"``; the scene's
+        ``render.color_by`` if None.
+    size : ``(width, height)`` or ``"WxH"``; the scene's ``render.size`` if None. An MP4's sides are
+        rounded up to even numbers (H.264 4:2:0).
+    fps : playback frames per second; if None, real time (the trajectory's rate / the step).
+    camera : ``"iso"``, ``"front"``, ``"side"`` or ``"top"``; the scene's ``render.camera`` if None.
+    progress : show a tqdm progress bar on stderr.
+    """
+    start = time.perf_counter()
+    path = Path(trajectory)
+    with _open(path) as traj:
+        if traj.n_frames == 0:
+            raise InputError(f"{str(path)!r} holds no complete frames (status: {traj.status})")
+        scene = traj.scene
+        defaults = scene.get("render", {})
+        chosen = parse_frames(frames, traj.n_frames)
+        color_by = color_by if color_by is not None else defaults.get("color_by", "speed")
+        camera = camera if camera is not None else defaults.get("camera", "iso")
+        if camera not in CAMERAS:
+            raise InputError(f"--camera {camera!r}: allowed: {', '.join(CAMERAS)}")
+        w, h = parse_size(size if size is not None else defaults.get("size", [1280, 720]))
+        if fps is None:
+            fps = default_fps(traj, chosen)
+        try:
+            fps = float(fps)
+        except (TypeError, ValueError):
+            raise InputError(f"--fps {fps!r}: expected a number of frames per second") from None
+        if not (0 < fps <= 240) or not math.isfinite(fps):
+            raise InputError(f"--fps {fps:g}: allowed 0 < fps <= 240")
+        out = Path(output) if output is not None else default_output(path)
+        kind = output_format(out)
+        if kind == "png" and len(chosen) != 1:
+            raise InputError(f"output {str(out)!r} is one PNG but --frames selects {len(chosen)} "
+                             "frames; pick one frame (--frames K) or give a folder")
+        if kind == "mp4":
+            w, h = w + w % 2, h + h % 2
+        _check_writable(out, kind, path)
+        coloring = choose_coloring(traj, color_by, chosen)
+        check_opengl()
+
+        source = str(traj.attrs.get("scene_source", "") or "")
+        name = Path(source).stem if source and not source.startswith("<") else path.stem
+        caption = f"{name} \u00b7 {traj.n_particles:,} particles"
+        renderer = FrameRenderer(scene, traj.n_particles, (w, h), camera, coloring, caption)
+        writer = (_Mp4Writer(out, (w, h), fps) if kind == "mp4" else
+                  _GifWriter(out, (w, h), fps) if kind == "gif" else
+                  _PngWriter(out, single=(kind == "png")))
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=len(chosen), unit="frame", dynamic_ncols=True,
+                       desc=f"render {out.name or out}")
+        times = traj.times
+        try:
+            for k in chosen:
+                img = renderer.draw(traj.positions(k), coloring.values(traj, k), float(times[k]))
+                writer.write(img)
+                if bar is not None:
+                    bar.update(1)
+            files = writer.close()
+        except BaseException:
+            writer.abort()
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+            renderer.close()
+    return RenderResult(output=out, format="png" if kind == "frames" else kind,
+                        frames=tuple(chosen), size=(w, h), fps=fps, color_by=coloring.name,
+                        color_range=coloring.range, wall_time=time.perf_counter() - start,
+                        files=tuple(files) if kind == "frames" else ())
+
+
+def format_result(result: RenderResult) -> str:
+    """One line for the CLI."""
+    what = {"mp4": "MP4", "gif": "GIF", "png": "PNG"}[result.format]
+    n = len(result.frames)
+    rate = f", {result.fps:g} fps" if result.format in ("mp4", "gif") else ""
+    return (f"wrote {what} of {n} frame{'s' if n != 1 else ''} ({result.size[0]}x{result.size[1]}"
+            f"{rate}) to {result.output} in {result.wall_time:.1f} s "
+            f"({result.frames_per_second:.1f} frames/s)")

@@ -1,0 +1,362 @@
+"""`pbf render`: real offscreen frames (EGL, Mesa's llvmpipe on CI), movies that decode, and a
+one-line error with exit 2 for every bad input.
+
+These tests really render. Where there is no OpenGL they fail (loudly: the probe's one-line
+error); only PBF_SKIP_RENDER=1 skips the ones that need a picture.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from PIL import Image
+
+from pbfcli.cli import main
+from pbfcli.render import Coloring, FrameRenderer, parse_frames, render
+from pbfcli.errors import InputError
+from pbfcli.run import run_scene
+from pbfcli.scene import loads_scene
+from pbfcli.trajectory import Trajectory
+
+needs_render = pytest.mark.skipif(os.environ.get("PBF_SKIP_RENDER") == "1",
+                                  reason="PBF_SKIP_RENDER=1: no offscreen rendering here")
+
+# A block of fluid resting on the floor of a unit tank (216 particles).
+RESTING = """
+[simulation]
+duration = 0.008
+dt = 0.004
+backend = "cpu"
+[fluid]
+spacing = 0.05
+[[fluid.block]]
+min = [0.35, 0.0, 0.35]
+max = [0.65, 0.3, 0.65]
+[domain]
+max = [1.0, 1.0, 1.0]
+[output]
+fps = 250
+[render]
+color_by = "none"
+size = [320, 240]
+camera = "front"
+"""
+
+# A block in mid-air: it falls 0.196 m in 0.2 s (125 particles, 3 frames).
+FALLING = """
+[simulation]
+duration = 0.2
+dt = 0.005
+backend = "cpu"
+[fluid]
+spacing = 0.04
+[[fluid.block]]
+min = [0.4, 0.6, 0.4]
+max = [0.6, 0.8, 0.6]
+[domain]
+max = [1.0, 1.0, 1.0]
+[output]
+fps = 10
+[render]
+color_by = "speed"
+size = [320, 240]
+camera = "front"
+"""
+
+
+def _trajectory(tmp_path_factory, name: str, text: str, overrides=()) -> Path:
+    path = tmp_path_factory.mktemp("render") / f"{name}.h5"
+    run_scene(loads_scene(text, overrides=overrides), path, backend="cpu")
+    return path
+
+
+@pytest.fixture(scope="module")
+def resting(tmp_path_factory) -> Path:
+    return _trajectory(tmp_path_factory, "resting", RESTING)
+
+
+@pytest.fixture(scope="module")
+def falling(tmp_path_factory) -> Path:
+    return _trajectory(tmp_path_factory, "falling", FALLING)
+
+
+def fluid_mask(img: np.ndarray) -> np.ndarray:
+    """Pixels of the water blue (colour "none"): blue well above red; the background is grey."""
+    r, g, b = (img[..., c].astype(int) for c in range(3))
+    return (b - r > 45) & (b > 70)
+
+
+def bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    rows, cols = np.nonzero(mask)
+    return cols.min(), rows.min(), cols.max(), rows.max()
+
+
+def block_corners(lo, hi) -> np.ndarray:
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                     for z in (lo[2], hi[2])], dtype=float)
+
+
+def renderer_for(path: Path, size=(320, 240), camera="front") -> FrameRenderer:
+    with Trajectory(path) as traj:
+        return FrameRenderer(traj.scene, traj.n_particles, size, camera, Coloring("none"))
+
+
+# --------------------------------------------------------------------------- pictures
+@needs_render
+@pytest.mark.parametrize("camera", ["front", "iso"])
+def test_fluid_pixels_where_the_block_projects(resting, tmp_path, camera):
+    out = tmp_path / "f.png"
+    render(resting, out, frames="0", camera=camera)
+    img = np.asarray(Image.open(out).convert("RGB"))
+    assert img.shape == (240, 320, 3)
+    mask = fluid_mask(img)
+    assert mask.sum() > 500, "no fluid-coloured pixels"
+    fr = renderer_for(resting, camera=camera)
+    try:
+        expected = fr.world_to_pixel(block_corners([0.35, 0.0, 0.35], [0.65, 0.3, 0.65]))
+        tol = fr.point_size() / 2 + 3
+    finally:
+        fr.close()
+    x0, y0, x1, y1 = bbox(mask)
+    ex0, ey0 = expected.min(axis=0)
+    ex1, ey1 = expected.max(axis=0)
+    for got, want in ((x0, ex0), (y0, ey0), (x1, ex1), (y1, ey1)):
+        assert abs(got - want) <= tol, (camera, (x0, y0, x1, y1), (ex0, ey0, ex1, ey1), tol)
+    # inside the projected block mostly fluid; well outside it, the background
+    inner = mask[int(ey0 + tol):int(ey1 - tol), int(ex0 + tol):int(ex1 - tol)]
+    assert inner.mean() > 0.85
+    outside = np.ones_like(mask)
+    outside[max(0, int(ey0 - tol)):int(ey1 + tol) + 1, max(0, int(ex0 - tol)):int(ex1 + tol) + 1] = 0
+    assert not (mask & outside.astype(bool)).any()
+    assert img[120, 5].max() < 110 and abs(int(img[120, 5, 2]) - int(img[120, 5, 0])) < 30
+
+
+@needs_render
+def test_falling_block_moves_down(falling, tmp_path):
+    frames = tmp_path / "frames"
+    result = render(falling, frames, color_by="none")
+    assert len(result.files) == 3
+    first, last = (np.asarray(Image.open(result.files[k]).convert("RGB")) for k in (0, 2))
+    assert np.abs(first.astype(int) - last.astype(int)).sum() > 0
+    m0, m2 = fluid_mask(first), fluid_mask(last)
+    rows0, rows2 = np.nonzero(m0)[0], np.nonzero(m2)[0]
+    with Trajectory(falling) as traj:
+        drop = traj.positions(0)[:, 1].mean() - traj.positions(2)[:, 1].mean()
+    assert 0.15 < drop < 0.25
+    fr = renderer_for(falling)
+    try:
+        c0, c2 = fr.world_to_pixel([[0.5, 0.7, 0.5], [0.5, 0.7 - drop, 0.5]])
+    finally:
+        fr.close()
+    expected = c2[1] - c0[1]
+    moved = rows2.mean() - rows0.mean()
+    assert expected > 20
+    assert abs(moved - expected) < 0.2 * expected, (moved, expected)
+    # and it did not move sideways
+    assert abs(np.nonzero(m2)[1].mean() - np.nonzero(m0)[1].mean()) < 3
+
+
+@needs_render
+def test_speed_colours_change_as_it_falls(falling, tmp_path):
+    result = render(falling, tmp_path / "s", frames="0::2")
+    assert result.color_by == "speed" and result.color_range[0] == 0.0
+    assert 1.9 <= result.color_range[1] <= 4.0  # ~1.96 m/s at t = 0.2 s
+    a, b = (np.asarray(Image.open(f).convert("RGB")).astype(int) for f in result.files)
+    assert np.abs(a - b).sum() > 0
+
+
+# --------------------------------------------------------------------------- files
+@needs_render
+def test_mp4_decodes_with_frame_count_and_size(falling, tmp_path):
+    import imageio_ffmpeg
+
+    out = tmp_path / "movie.mp4"
+    result = render(falling, out, size=(161, 120), fps=12)
+    assert result.size == (162, 120)  # H.264 4:2:0: sides rounded up to even
+    reader = imageio_ffmpeg.read_frames(str(out))
+    meta = next(reader)
+    assert tuple(meta["size"]) == (162, 120)
+    frames = list(reader)
+    assert len(frames) == 3
+    assert all(len(f) == 162 * 120 * 3 for f in frames)
+    assert not list(tmp_path.glob(".*partial*"))
+
+
+@needs_render
+def test_default_output_is_an_mp4_beside_the_trajectory(resting, tmp_path):
+    import shutil
+
+    import imageio_ffmpeg
+
+    src = tmp_path / "copy.h5"
+    shutil.copy(resting, src)
+    result = CliRunner().invoke(main, ["render", str(src), "-q"])
+    assert result.exit_code == 0, result.output
+    out = tmp_path / "copy.mp4"
+    assert out.is_file() and "copy.mp4" in result.output
+    reader = imageio_ffmpeg.read_frames(str(out))
+    assert tuple(next(reader)["size"]) == (320, 240)
+    assert len(list(reader)) == 3
+
+
+@needs_render
+def test_gif_decodes_with_frame_count_and_size(falling, tmp_path):
+    out = tmp_path / "movie.gif"
+    result = CliRunner().invoke(main, ["render", str(falling), "-o", str(out), "--size", "200x150",
+                                       "--fps", "10", "-q"])
+    assert result.exit_code == 0, result.output
+    with Image.open(out) as gif:
+        assert gif.size == (200, 150)
+        assert gif.n_frames == 3
+        assert gif.info["duration"] == 100
+
+
+@needs_render
+def test_png_frames_numbered_and_complete(falling, tmp_path):
+    out = tmp_path / "frames"
+    out.mkdir()
+    (out / "frame_00009.png").write_bytes(b"stale")
+    result = CliRunner().invoke(main, ["render", str(falling), "-o", str(out) + "/",
+                                       "--frames", "::1", "--size", "96x64", "-q"])
+    assert result.exit_code == 0, result.output
+    files = sorted(p.name for p in out.iterdir())
+    assert files == ["frame_00000.png", "frame_00001.png", "frame_00002.png"]
+    for name in files:
+        with Image.open(out / name) as im:
+            im.load()
+            assert im.size == (96, 64)
+
+
+@needs_render
+def test_renders_complete_frames_of_a_cut_short_run(falling, tmp_path):
+    """A run killed after 2 frames: the frame in flight is ignored, the 2 complete ones render."""
+    import shutil
+
+    cut = tmp_path / "cut.h5"
+    shutil.copy(falling, cut)
+    with h5py.File(cut, "r+") as f:
+        f["VTKHDF/Steps"].attrs["NSteps"] = np.int64(2)
+        f["pbf"].attrs["status"] = "running"
+    result = render(cut, tmp_path / "cut", size=(64, 48))
+    assert result.frames == (0, 1)
+    assert len(list((tmp_path / "cut").glob("frame_*.png"))) == 2
+
+
+# --------------------------------------------------------------------------- bad input
+def refused(args, *needles):
+    result = CliRunner().invoke(main, ["render", *map(str, args), "-q"])
+    assert result.exit_code == 2, (result.exit_code, result.output)
+    err = result.stderr.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("pbf: error: "), err
+    assert "Traceback" not in result.output
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+def test_not_an_hdf5_file(tmp_path):
+    bad = tmp_path / "notes.h5"
+    bad.write_text("just text\n")
+    refused([bad], "not an HDF5 file")
+    refused([tmp_path / "missing.h5"], "does not exist")
+
+
+def test_hdf5_but_not_a_trajectory(tmp_path):
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f["x"] = np.arange(3)
+    refused([other], "not a pbf trajectory")
+
+
+def test_empty_trajectory(resting, tmp_path):
+    import shutil
+
+    empty = tmp_path / "empty.h5"
+    shutil.copy(resting, empty)
+    with h5py.File(empty, "r+") as f:
+        f["VTKHDF/Steps"].attrs["NSteps"] = np.int64(0)
+    refused([empty], "no complete frames")
+    assert not (tmp_path / "empty.mp4").exists()
+
+
+@pytest.mark.parametrize("spec, needle", [
+    ("5:", "start 5 is out of range"),
+    ("0:9", "stop 9 is out of range"),
+    ("7", "out of range"),
+    ("-4", "out of range"),
+    ("::0", "step must not be 0"),
+    ("2:1", "selects no frames"),
+    ("a:b", "Python slice"),
+    ("1:2:3:4", "Python slice"),
+])
+def test_frames_out_of_range(resting, tmp_path, spec, needle):
+    refused([resting, "--frames", spec, "-o", tmp_path / "x.mp4"], needle)
+    assert not (tmp_path / "x.mp4").exists()
+
+
+def test_frames_follow_python_slices():
+    assert list(parse_frames("::2", 5)) == [0, 2, 4]
+    assert list(parse_frames("-2:", 5)) == [3, 4]
+    assert list(parse_frames("1:-1", 5)) == [1, 2, 3]
+    assert list(parse_frames("::-2", 5)) == [4, 2, 0]
+    assert list(parse_frames(":5", 5)) == [0, 1, 2, 3, 4]
+    assert list(parse_frames("-1", 5)) == [4]
+    assert list(parse_frames(None, 3)) == [0, 1, 2]
+    with pytest.raises(InputError):
+        parse_frames(":", 0)
+
+
+def test_unknown_colour_field(resting, tmp_path):
+    refused([resting, "--color-by", "pressure", "-o", tmp_path / "x.mp4"], "pressure",
+            "speed, density, none")
+
+
+def test_colour_field_not_written(tmp_path_factory, tmp_path):
+    bare = _trajectory(tmp_path_factory, "bare", RESTING, ['output.fields=["position"]'])
+    refused([bare, "--color-by", "speed", "-o", tmp_path / "x.mp4"], "no velocity field")
+
+
+def test_unwritable_output(resting, tmp_path):
+    refused([resting, "-o", tmp_path / "nowhere" / "x.mp4"], "does not exist")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    refused([resting, "-o", a_file / "x.mp4"], "does not exist")
+    refused([resting, "-o", str(a_file) + "/"], "not a folder")
+    if Path("/proc/self").is_dir():  # not writable even for root
+        refused([resting, "-o", "/proc/pbf-render-test.mp4"], "not writable")
+    refused([resting, "-o", tmp_path / "x.avi"], "unknown kind")
+    refused([resting, "-o", tmp_path / "copy.h5"], "looks like a trajectory")
+    refused([resting, "-o", tmp_path / "one.png"], "one PNG")
+
+
+def test_bad_size_fps_camera(resting, tmp_path):
+    out = ["-o", tmp_path / "x.mp4"]
+    refused([resting, "--size", "1280", *out], "WIDTHxHEIGHT")
+    refused([resting, "--size", "8x8", *out], "from 16 px")
+    refused([resting, "--fps", "0", *out], "fps")
+    refused([resting, "--fps", "fast", *out], "fps")
+    refused([resting, "--camera", "bird", *out], "iso, front, side, top")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_no_opengl_is_one_line(resting, tmp_path):
+    """No EGL vendor library: the probe fails in its own process, we say so in one line."""
+    env = dict(os.environ, __EGL_VENDOR_LIBRARY_FILENAMES=str(tmp_path / "none.json"),
+               VTK_DEFAULT_OPENGL_WINDOW="vtkEGLRenderWindow")
+    proc = subprocess.run([sys.executable, "-m", "pbfcli.cli", "render", str(resting), "-q",
+                           "-o", str(tmp_path / "x.mp4")], capture_output=True, text=True,
+                          env=env, timeout=120)
+    if proc.returncode == 0:
+        pytest.skip("this machine renders even without an EGL vendor (another OpenGL path)")
+    err = proc.stderr.strip()
+    assert proc.returncode == 2, err
+    assert len(err.splitlines()) == 1 and "no OpenGL for offscreen rendering" in err, err
+    assert "libegl-mesa0" in err
+    assert not (tmp_path / "x.mp4").exists()
