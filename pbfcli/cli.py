@@ -127,5 +127,43 @@ def render(trajectory, output, frames, color_by, size, fps, camera, quiet):
     click.echo(format_result(result))
 
 
+@main.command()
+@click.option("--counts", default="2k,12k,27k,80k", show_default=True,
+              help="Particle counts, comma-separated; k and M suffixes (80k, 1M).")
+@click.option("--backend", type=click.Choice(["auto", "gpu", "cpu", "both"]), default="auto",
+              show_default=True, help="Where to run; both = cpu and gpu.")
+@click.option("--iterations", type=click.IntRange(0, 1000), default=4, show_default=True,
+              help="Constraint iterations per step.")
+@click.option("--steps", type=click.IntRange(1, 100000), default=100, show_default=True,
+              help="Timed steps per count (after an untimed warm-up).")
+@click.option("--precision", type=click.Choice(["float32", "float64"]), default="float32",
+              show_default=True)
+@click.option("--scene", "scene_path", type=click.Path(dir_okay=False, path_type=str),
+              default=None, help="Scene to scale (default: configs/bench.toml).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str),
+              default=None, help="Also write the rows as JSON to this file.")
+@handled
+def bench(counts, backend, iterations, steps, precision, scene_path, json_path):
+    """Time steps of the bench scene scaled to each particle count."""
+    import json
+
+    from .bench import HEADER, format_reference, format_row, parse_counts, run_bench
+
+    printed = []
+
+    def show(row):
+        if not printed:
+            click.echo(HEADER)
+        printed.append(row)
+        click.echo(format_row(row))
+
+    rows = run_bench(parse_counts(counts), backend=backend, precision=precision,
+                     iterations=iterations, steps=steps, scene_path=scene_path, progress=show)
+    click.echo("\n" + format_reference())
+    if json_path:
+        with open(json_path, "w", encoding="utf-8") as fh:
+            json.dump([r.as_dict() for r in rows], fh, indent=2)
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

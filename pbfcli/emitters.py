@@ -16,6 +16,8 @@ from .scene import Scene
 CPU_BYTES_PER_PARTICLE = 20 * 3 * 8 + 40 * 120
 # GPU target of DESIGN §8 (under 200 bytes per particle); the GPU backend checks its own figure.
 GPU_BYTES_PER_PARTICLE = 200
+# Host bytes to build the initial lattice and hand it to any backend (float64 temporaries).
+SETUP_BYTES_PER_PARTICLE = 200
 
 
 def _block_axis(lo: float, hi: float, s: float) -> np.ndarray:
@@ -49,15 +51,18 @@ def available_memory() -> int:
 
 
 def check_memory(scene: Scene, backend: str = "cpu") -> int:
-    """Refuse a scene whose particle count needs more memory than the machine has."""
+    """Refuse a scene whose particle count needs more host memory than the machine has.
+
+    ``backend`` is the resolved one ("cpu" or "gpu"); the GPU backend checks device memory itself.
+    """
     count = estimate_particle_count(scene)
-    if backend == "cpu":
-        need, have = count * CPU_BYTES_PER_PARTICLE, available_memory()
-        if need > have:
-            raise SceneError("fluid.spacing", scene.get("fluid.spacing"),
-                             f"{count:,} particles need about {need / 2**30:.1f} GiB on the CPU "
-                             f"backend, more than the {have / 2**30:.1f} GiB available; "
-                             "use a larger spacing", scene.source)
+    per_particle = CPU_BYTES_PER_PARTICLE if backend == "cpu" else SETUP_BYTES_PER_PARTICLE
+    need, have = count * per_particle, available_memory()
+    if need > have:
+        raise SceneError("fluid.spacing", scene.get("fluid.spacing"),
+                         f"{count:,} particles need about {need / 2**30:,.1f} GiB of host memory "
+                         f"on the {backend} backend, more than the {have / 2**30:.1f} GiB "
+                         "available; use a larger spacing", scene.source)
     return count
 
 
@@ -75,9 +80,13 @@ def obstacle_sdf(obs: Obstacle, p: np.ndarray) -> np.ndarray:
     return outside + np.minimum(d.max(axis=1), 0.0)
 
 
-def initial_particles(scene: Scene, params: SimParams) -> tuple[np.ndarray, np.ndarray]:
-    """Positions (solver coordinates) and velocities of the initial lattice, float64 [N, 3]."""
-    check_memory(scene, scene.get("simulation.backend"))
+def initial_particles(scene: Scene, params: SimParams,
+                      backend: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
+    """Positions (solver coordinates) and velocities of the initial lattice, float64 [N, 3].
+
+    ``backend`` (resolved: "cpu" or "gpu") sets the memory check made before any allocation.
+    """
+    check_memory(scene, backend)
     s = params.spacing
     origin = np.asarray(params.origin)
     pos, vel = [], []

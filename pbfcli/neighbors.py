@@ -10,8 +10,13 @@ pairs where a particle is the first index, ``U.T @ x`` for those where it is the
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import csc_matrix, csr_matrix
 from scipy.spatial import cKDTree
+
+try:  # SciPy's compiled CSR/CSC kernels, called without building a matrix object per sum
+    from scipy.sparse._sparsetools import csc_matvec, csr_matvec
+except ImportError:  # pragma: no cover - layout of a future SciPy
+    csc_matvec = csr_matvec = None
+    from scipy.sparse import csc_matrix, csr_matrix
 
 
 class NeighborPairs:
@@ -19,14 +24,15 @@ class NeighborPairs:
 
     def __init__(self, positions: np.ndarray, radius: float):
         self.n = len(positions)
-        tree = cKDTree(np.asarray(positions, dtype=np.float64))
+        tree = cKDTree(np.asarray(positions, dtype=np.float64), balanced_tree=False,
+                       compact_nodes=False)
         pairs = tree.query_pairs(radius, output_type="ndarray")
-        if len(pairs):
-            order = np.lexsort((pairs[:, 1], pairs[:, 0]))
-            pairs = pairs[order]
-        index = np.int64 if self.n * 40 > np.iinfo(np.int32).max else np.int32
-        self.first = np.ascontiguousarray(pairs[:, 0], dtype=index)
-        self.second = np.ascontiguousarray(pairs[:, 1], dtype=index)
+        # Sort by (i, j) through one int64 key: deterministic, and several times faster than
+        # lexsort. The pair set itself does not depend on the tree's traversal order.
+        key = np.sort(pairs[:, 0].astype(np.int64) * self.n + pairs[:, 1])
+        index = np.int64 if self.n > np.iinfo(np.int32).max // 64 else np.int32
+        self.first = (key // self.n).astype(index)
+        self.second = (key % self.n).astype(index)
         self.indptr = np.zeros(self.n + 1, dtype=index)
         np.cumsum(np.bincount(self.first, minlength=self.n), out=self.indptr[1:])
         self._ones: dict[np.dtype, np.ndarray] = {}
@@ -34,34 +40,36 @@ class NeighborPairs:
     def __len__(self) -> int:
         return len(self.first)
 
-    def _matrices(self, data: np.ndarray) -> tuple[csr_matrix, csc_matrix]:
-        shape = (self.n, self.n)
-        upper = csr_matrix((data, self.second, self.indptr), shape=shape, copy=False)
-        lower = csc_matrix((data, self.second, self.indptr), shape=shape, copy=False)  # U^T
-        return upper, lower
-
     def _vector(self, x: np.ndarray | None, dtype: np.dtype) -> np.ndarray:
         if x is not None:
-            return x
+            return np.ascontiguousarray(x, dtype=dtype)
         if dtype not in self._ones:
             self._ones[dtype] = np.ones(self.n, dtype=dtype)
         return self._ones[dtype]
 
+    def _upper_lower(self, data: np.ndarray, x: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(U @ x, U.T @ x) for the pair matrix U with entries data (one per pair i < j)."""
+        data = np.ascontiguousarray(data)
+        x = self._vector(x, data.dtype)
+        if csr_matvec is None:  # pragma: no cover
+            shape = (self.n, self.n)
+            return (csr_matrix((data, self.second, self.indptr), shape=shape) @ x,
+                    csc_matrix((data, self.second, self.indptr), shape=shape) @ x)
+        upper = np.zeros(self.n, dtype=data.dtype)
+        lower = np.zeros(self.n, dtype=data.dtype)
+        csr_matvec(self.n, self.n, self.indptr, self.second, data, x, upper)
+        csc_matvec(self.n, self.n, self.indptr, self.second, data, x, lower)
+        return upper, lower
+
     def symmetric_sum(self, data: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
         """out_i = sum over neighbours j of a_ij x_j for a symmetric pair quantity a_ij = a_ji."""
-        if not len(self):
-            return np.zeros(self.n, dtype=data.dtype)
-        upper, lower = self._matrices(data)
-        x = self._vector(x, data.dtype)
-        return upper @ x + lower @ x
+        upper, lower = self._upper_lower(data, x)
+        return upper + lower
 
     def antisymmetric_sum(self, data: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
         """out_i = sum over neighbours j of a_ij x_j for a_ij = -a_ji (data holds a_ij, i < j)."""
-        if not len(self):
-            return np.zeros(self.n, dtype=data.dtype)
-        upper, lower = self._matrices(data)
-        x = self._vector(x, data.dtype)
-        return upper @ x - lower @ x
+        upper, lower = self._upper_lower(data, x)
+        return upper - lower
 
     def neighbor_sets(self) -> list[set[int]]:
         """Each particle's neighbours as a set (for tests; O(pairs) Python objects)."""

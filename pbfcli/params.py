@@ -26,7 +26,7 @@ JITTER_FRACTION = 0.01  # initial lattice jitter, as a fraction of spacing, when
 class Tensile:
     """s_corr = -k (W(r)/W(dq))^n (E5)."""
 
-    k: float
+    k: float  # the scene's k expressed in lambda's unit: k / D0 (see SimParams.from_scene)
     n: int
     inv_w_dq: float  # 1 / W(|dq|, h), precomputed
 
@@ -51,7 +51,8 @@ class SimParams:
     h: float
     mass: float
     rest_density: float
-    relaxation: float
+    relaxation: float  # epsilon of E4 in 1/m^2: the scene's relative relaxation x D0
+    resting_gradient_sum: float  # D0 = sum_k |grad_pk C_i|^2 of an interior lattice particle
     dt: float  # one solver step: scene dt / substeps
     substeps: int
     iterations: int
@@ -119,10 +120,17 @@ class SimParams:
         total_dt_steps = g("simulation.steps") or max(1, round(g("simulation.duration") / dt))
         dt_per_frame = max(1, round(1.0 / (g("output.fps") * dt)))
         n_frames = math.ceil(total_dt_steps / dt_per_frame)
+        mass = calibrated_mass(spacing, h, rest_density)
+        # D0 sets the scale of lambda (E4). Relaxation and s_corr are given relative to it, so
+        # that one value behaves the same at every resolution (D0 grows as 1/spacing^2).
+        resting = lattice_gradient_sum(spacing, h, mass / rest_density)
         tensile = None
         if scene.enabled("physics.tensile"):
             w_dq = poly6(g("physics.tensile.dq") * h, h)
-            tensile = Tensile(g("physics.tensile.k"), g("physics.tensile.n"), 1.0 / w_dq)
+            # E5 adds s_corr to lambda_i + lambda_j; the paper's k is a constraint value (like
+            # C), so it enters in lambda's unit as k / D0, the lambda that C = k would give.
+            tensile = Tensile(g("physics.tensile.k") / resting, g("physics.tensile.n"),
+                              1.0 / w_dq)
         obstacles = []
         for obs in g("obstacle") or []:
             if obs["type"] == "sphere":
@@ -141,9 +149,10 @@ class SimParams:
             domain_size=_vec(size),
             spacing=spacing,
             h=h,
-            mass=calibrated_mass(spacing, h, rest_density),
+            mass=mass,
             rest_density=rest_density,
-            relaxation=g("physics.relaxation"),
+            relaxation=g("physics.relaxation") * resting,
+            resting_gradient_sum=resting,
             dt=dt / substeps,
             substeps=substeps,
             iterations=g("simulation.iterations"),
@@ -179,6 +188,21 @@ def lattice_density_sum(spacing: float, h: float) -> float:
     k = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
     x, y, z = np.meshgrid(k, k, k, indexing="ij")
     return float(np.sum(poly6(np.sqrt(x * x + y * y + z * z), h)))
+
+
+def lattice_gradient_sum(spacing: float, h: float, volume: float) -> float:
+    """D0 = sum_k |grad_pk C_i|^2 (E3, E4) of a particle inside a resting cubic lattice.
+
+    On the lattice sum_j grad W_ij = 0 by symmetry, so only the neighbours' terms remain:
+    sum_j |(m / rho0) grad W(x_i - x_j)|^2.
+    """
+    reach = int(math.floor(h / spacing))
+    k = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
+    x, y, z = np.meshgrid(k, k, k, indexing="ij")
+    r = np.sqrt(x * x + y * y + z * z).ravel()
+    r = r[(r > 0) & (r <= h)]
+    grad = volume * -SPIKY / h**6 * (h - r) ** 2
+    return float(np.sum(grad * grad))
 
 
 def calibrated_mass(spacing: float, h: float, rest_density: float) -> float:

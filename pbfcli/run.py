@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,8 +49,12 @@ def check_output_path(path: Path, overwrite: bool) -> Path:
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise InputError(f"output {str(path)!r}: folder {str(folder)!r} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise InputError(f"output {str(path)!r}: folder {str(folder)!r} is not writable")
+    try:  # a real probe: os.access says yes to root even on a read-only file system
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise InputError(f"output {str(path)!r}: folder {str(folder)!r} is not writable "
+                         f"({exc.strerror or exc})") from None
     if path.is_dir():
         raise InputError(f"output {str(path)!r} is a folder; give a file name such as out.h5")
     if path.exists() and not overwrite:
@@ -66,7 +71,7 @@ def explain(scene: Scene, backend: str | None = None) -> str:
 
     params = SimParams.from_scene(scene)
     name, reason = resolve_backend_name(backend or scene.get("simulation.backend"))
-    count = len(initial_particles(scene, params)[0])
+    count = len(initial_particles(scene, params, name)[0])
     per_particle = CPU_BYTES_PER_PARTICLE if name == "cpu" else GPU_BYTES_PER_PARTICLE
     total_steps = params.steps_per_frame * params.n_frames
     lines = [
@@ -75,7 +80,8 @@ def explain(scene: Scene, backend: str | None = None) -> str:
         f"precision    {params.precision}",
         f"particles    {count:,} (lattice estimate {estimate_particle_count(scene):,})",
         f"spacing      {params.spacing:g} m, h = {params.h:g} m, mass = {params.mass:.6g} kg",
-        f"rest density {params.rest_density:g} kg/m^3, relaxation = {params.relaxation:g} 1/m^2",
+        f"rest density {params.rest_density:g} kg/m^3, relaxation epsilon = {params.relaxation:.4g} 1/m^2 "
+        f"({params.relaxation / params.resting_gradient_sum:g} of D0 = {params.resting_gradient_sum:.4g})",
         f"time step    {params.dt:g} s ({params.substeps} substep(s) of dt), "
         f"{params.iterations} iteration(s)",
         f"frames       {params.n_frames} + initial, every {params.steps_per_frame} step(s) "

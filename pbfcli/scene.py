@@ -124,9 +124,11 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
     Param("fluid.sphere[].velocity", "vec3", [0.0, 0.0, 0.0], "m/s", "initial velocity"),
     # physics
     Param("physics.gravity", "vec3", [0.0, -9.81, 0.0], "m/s^2", "gravitational acceleration"),
-    Param("physics.relaxation", "float", 600.0, "1/m^2", "constraint force mixing epsilon of E4 "
-          "(same unit as sum |grad C|^2); larger is softer", 0.0, None, low_open=True),
-    Param("physics.tensile.k", "float", 0.1, "", "strength k of s_corr (E5)", 0.0, 10.0),
+    Param("physics.relaxation", "float", 0.01, "", "constraint force mixing epsilon of E4, as a "
+          "fraction of sum_k |grad C|^2 of a resting interior particle; larger is softer",
+          0.0, None, low_open=True),
+    Param("physics.tensile.k", "float", 0.1, "", "strength k of s_corr (E5), as the constraint "
+          "value C it stands for", 0.0, 10.0),
     Param("physics.tensile.n", "int", 4, "", "exponent n of s_corr (E5)", 1, 16),
     Param("physics.tensile.dq", "float", 0.2, "", "|dq| of s_corr as a fraction of h (E5)",
           0.0, 1.0, low_open=True, high_open=True),
@@ -174,6 +176,8 @@ OBSTACLE_KEYS = {"sphere": ("center", "radius"), "box": ("min", "max"), "plane":
 def read_document(path: str | Path) -> tuple[dict, str, str]:
     """Read a TOML or YAML scene file: (document, text, format). Errors are one line."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"scene file {str(path)!r} is a folder, not a file")
     fmt = _format_of(path)
     try:
         text = path.read_text(encoding="utf-8")

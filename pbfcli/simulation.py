@@ -20,7 +20,7 @@ class Simulation:
         self.params = params or SimParams.from_scene(scene)
         self.backend_name, self.backend_reason = resolve_backend_name(
             backend or scene.get("simulation.backend"))
-        positions, velocities = initial_particles(scene, self.params)
+        positions, velocities = initial_particles(scene, self.params, self.backend_name)
         self.n_particles = len(positions)
         self.backend = create_backend(self.backend_name, self.params, self.n_particles)
         self.backend.set_state(positions, velocities)

@@ -17,75 +17,82 @@ from .base import READABLE, Backend
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+    """Cross product of two [3, K] arrays."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
 
 
 def _norm(a: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.einsum("ij,ij->i", a, a))
+    return np.sqrt(np.einsum("ij,ij->j", a, a))
 
 
 class PairKernels:
-    """poly6 W (K1) and spiky grad W (K2) of every pair at the current positions."""
+    """poly6 W (K1) and spiky grad W (K2) of every pair at the current positions.
 
-    def __init__(self, params: SimParams, pairs: NeighborPairs, p: np.ndarray):
-        dt = p.dtype
-        h = dt.type(params.h)
-        self.d = p[pairs.first] - p[pairs.second]  # r_ij = p_i - p_j, [M, 3]
-        r2 = np.einsum("ij,ij->i", self.d, self.d)
-        self.r = np.sqrt(r2)
+    Component arrays are stored as rows ([3, M]) so that each is contiguous for the sparse sums.
+    """
+
+    def __init__(self, params: SimParams, pairs: NeighborPairs, p_rows: np.ndarray):
+        f = p_rows.dtype.type
+        h = f(params.h)
+        self.d = p_rows[:, pairs.first] - p_rows[:, pairs.second]  # r_ij = p_i - p_j, [3, M]
+        r2 = np.einsum("ij,ij->j", self.d, self.d)
         q = np.maximum(h * h - r2, 0)
-        self.w = dt.type(params.poly6_coeff) * q * q * q  # K1, zero beyond h
-        inside = (self.r > 0) & (self.r <= h)
-        safe_r = np.where(inside, self.r, 1)
-        scale = np.where(inside, dt.type(params.spiky_coeff) * (h - self.r) ** 2 / safe_r, 0)
-        self.grad = self.d * scale.astype(dt)[:, None]  # K2, exactly 0 at r = 0 and beyond h
+        self.w = f(params.poly6_coeff) * q * q * q  # K1, zero beyond h
+        r = np.sqrt(r2)
+        reach = np.maximum(h - r, 0)
+        # K2; exactly 0 at r = 0 (d = 0 there) and beyond h (reach = 0)
+        scale = f(params.spiky_coeff) * reach * reach / np.where(r > 0, r, 1)
+        self.grad = self.d * scale  # [3, M]
 
 
 def obstacle_distance(obs: Obstacle, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Signed distance (negative inside) and outward unit normal of an obstacle at points p."""
-    dt = p.dtype
-    a = np.asarray(obs.a, dtype=dt)
+    """Signed distance (negative inside) and outward unit normal of an obstacle at p [3, K]."""
+    f = p.dtype.type
+    a = np.asarray(obs.a, dtype=p.dtype)[:, None]
     if obs.kind == "sphere":
         rel = p - a
         dist = _norm(rel)
         up = np.zeros_like(p)
-        up[:, 1] = 1  # a point exactly at the centre leaves upwards
-        normal = np.where((dist > 0)[:, None], rel / np.where(dist > 0, dist, 1)[:, None], up)
-        return dist - dt.type(obs.b[0]), normal
+        up[1] = 1  # a point exactly at the centre leaves upwards
+        normal = np.where(dist > 0, rel / np.where(dist > 0, dist, 1), up)
+        return dist - f(obs.b[0]), normal
     if obs.kind == "plane":
-        n = np.asarray(obs.b, dtype=dt)
-        return (p - a) @ n, np.broadcast_to(n, p.shape)
-    b = np.asarray(obs.b, dtype=dt)
+        n = np.asarray(obs.b, dtype=p.dtype)[:, None]
+        return np.einsum("ij,ij->j", p - a, np.broadcast_to(n, p.shape)), \
+            np.broadcast_to(n, p.shape)
+    b = np.asarray(obs.b, dtype=p.dtype)[:, None]
     centre, half = (a + b) / 2, (b - a) / 2
     rel = p - centre
     d = np.abs(rel) - half
-    axis = np.argmax(d, axis=1)  # the face nearest to (or the most outside) the point
+    axis = np.argmax(d, axis=0)  # the face nearest to (or the most outside) the point
+    cols = np.arange(p.shape[1])
     normal = np.zeros_like(p)
-    rows = np.arange(len(p))
-    normal[rows, axis] = np.where(rel[rows, axis] >= 0, 1, -1)
-    outside = _norm(np.maximum(d, 0))
-    return outside + np.minimum(d.max(axis=1), 0), normal
+    normal[axis, cols] = np.where(rel[axis, cols] >= 0, 1, -1)
+    return _norm(np.maximum(d, 0)) + np.minimum(d.max(axis=0), 0), normal
 
 
 class NumpyBackend(Backend):
-    """All stages in NumPy/SciPy, in ``params.dtype`` (float32 or float64)."""
+    """All stages in NumPy/SciPy, in ``params.dtype`` (float32 or float64).
+
+    Particle arrays are stored as components in rows ([3, N], structure of arrays) so that the
+    gathers and sparse sums run over contiguous memory.
+    """
 
     name = "cpu"
 
     def __init__(self, params: SimParams, n_particles: int):
         super().__init__(params, n_particles)
         dt = params.dtype
-        self.x = np.zeros((self.n, 3), dtype=dt)
-        self.v = np.zeros((self.n, 3), dtype=dt)
-        self.p = np.zeros((self.n, 3), dtype=dt)
+        self.x = np.zeros((3, self.n), dtype=dt)
+        self.v = np.zeros((3, self.n), dtype=dt)
+        self.p = np.zeros((3, self.n), dtype=dt)
         self.lam = np.zeros(self.n, dtype=dt)
         self.rho = np.zeros(self.n, dtype=dt)
-        self.delta = np.zeros((self.n, 3), dtype=dt)
+        self.delta = np.zeros((3, self.n), dtype=dt)
         self.pairs: NeighborPairs | None = None
-        self._gravity = np.asarray(params.gravity, dtype=dt)
-        self._upper = np.asarray(params.domain_size, dtype=dt)
+        self._gravity = np.asarray(params.gravity, dtype=dt)[:, None]
+        self._upper = np.asarray(params.domain_size, dtype=dt)[:, None]
         self._f = dt.type  # scalar constructor in the working precision
 
     @property
@@ -94,22 +101,22 @@ class NumpyBackend(Backend):
 
     # ------------------------------------------------------------------ state transfer
     def set_state(self, positions, velocities):
-        self.x[:] = positions
-        self.v[:] = velocities
+        self.x[:] = np.asarray(positions).T
+        self.v[:] = np.asarray(velocities).T
         self.p[:] = self.x
 
     def get_state(self):
-        return self.x.copy(), self.v.copy()
+        return self.x.T.copy(), self.v.T.copy()
 
     def read(self, name):
         arrays = {"position": self.x, "velocity": self.v, "predicted": self.p,
                   "lambda": self.lam, "density": self.rho, "delta": self.delta}
         if name not in arrays:
             raise KeyError(f"unknown array {name!r}; readable: {', '.join(READABLE)}")
-        return arrays[name].copy()
+        return arrays[name].T.copy()
 
     def frame_density(self):
-        return self._density(NeighborPairs(self.x, self.params.h), self.x)
+        return self._density(NeighborPairs(self.x.T, self.params.h), self.x)
 
     def _density(self, pairs: NeighborPairs, p: np.ndarray) -> np.ndarray:
         prm, f = self.params, self._f
@@ -124,7 +131,7 @@ class NumpyBackend(Backend):
         self.p[:] = self.x + f(self.params.dt) * self.v
 
     def find_neighbors(self):
-        self.pairs = NeighborPairs(self.p, self.params.h)
+        self.pairs = NeighborPairs(self.p.T, self.params.h)
 
     def compute_lambda(self):
         prm, f, pairs = self.params, self._f, self.pairs
@@ -133,9 +140,9 @@ class NumpyBackend(Backend):
         self.rho = f(prm.mass) * (w_self + pairs.symmetric_sum(k.w))  # E1
         constraint = np.maximum(self.rho / f(prm.rest_density) - 1, 0)  # E2, unilateral
         scale = f(prm.volume)  # grad_pk C_i = (m / rho0) grad W (E3 with E1's mass)
-        grad_i = np.stack([pairs.antisymmetric_sum(k.grad[:, a]) for a in range(3)], axis=1)
-        grad_sq = np.einsum("ij,ij->i", k.grad, k.grad)
-        denom = scale * scale * (np.einsum("ij,ij->i", grad_i, grad_i)
+        grad_i = np.stack([pairs.antisymmetric_sum(k.grad[a]) for a in range(3)])
+        grad_sq = np.einsum("ij,ij->j", k.grad, k.grad)
+        denom = scale * scale * (np.einsum("ij,ij->j", grad_i, grad_i)
                                  + pairs.symmetric_sum(grad_sq))
         self.lam = -constraint / (denom + f(prm.relaxation))  # E4
         self._grad_i = grad_i
@@ -148,11 +155,11 @@ class NumpyBackend(Backend):
             weight = -f(prm.tensile.k) * (k.w * f(prm.tensile.inv_w_dq)) ** prm.tensile.n
         delta = np.empty_like(self.p)
         for a in range(3):  # E6: sum_j (lambda_i + lambda_j + s_corr) grad W_ij
-            g = k.grad[:, a]
-            total = self.lam * self._grad_i[:, a] + pairs.antisymmetric_sum(g, self.lam)
+            g = k.grad[a]
+            total = self.lam * self._grad_i[a] + pairs.antisymmetric_sum(g, self.lam)
             if weight is not None:
                 total += pairs.antisymmetric_sum(weight * g)
-            delta[:, a] = total
+            delta[a] = total
         delta *= f(prm.volume)
         self.delta = delta
         self.p += delta
@@ -162,7 +169,7 @@ class NumpyBackend(Backend):
         for obs in self.params.obstacles:
             dist, normal = obstacle_distance(obs, p)
             inside = dist < 0
-            p[inside] -= dist[inside, None] * normal[inside]
+            p[:, inside] -= dist[inside] * normal[:, inside]
         np.clip(p, 0, self._upper, out=p)
 
     def update_velocity(self):
@@ -171,21 +178,21 @@ class NumpyBackend(Backend):
         keep_normal, keep_tangent = f(-prm.restitution), f(1 - prm.friction)
         tol = f(prm.contact_tolerance)
         for a in range(3):  # domain walls, normal +e_a at the lower wall, -e_a at the upper
-            for touching, into in ((self.p[:, a] <= tol, v[:, a] <= 0),
-                                   (self.p[:, a] >= self._upper[a] - tol, v[:, a] >= 0)):
+            others = [b for b in range(3) if b != a]
+            for touching, into in ((self.p[a] <= tol, v[a] <= 0),
+                                   (self.p[a] >= self._upper[a, 0] - tol, v[a] >= 0)):
                 hit = touching & into
                 if hit.any():
-                    others = [b for b in range(3) if b != a]
-                    v[hit, a] *= keep_normal
-                    v[np.ix_(hit, others)] *= keep_tangent
+                    v[a, hit] *= keep_normal
+                    v[np.ix_(others, np.flatnonzero(hit))] *= keep_tangent
         for obs in prm.obstacles:
             dist, normal = obstacle_distance(obs, self.p)
-            vn = np.einsum("ij,ij->i", v, normal)
+            vn = np.einsum("ij,ij->j", v, normal)
             hit = (dist <= tol) & (vn <= 0)
             if hit.any():
-                vn_hit = vn[hit, None]
-                tangent = v[hit] - vn_hit * normal[hit]
-                v[hit] = keep_tangent * tangent + keep_normal * vn_hit * normal[hit]
+                vn_hit, n_hit = vn[hit], normal[:, hit]
+                tangent = v[:, hit] - vn_hit * n_hit
+                v[:, hit] = keep_tangent * tangent + keep_normal * vn_hit * n_hit
         self.v = v
 
     def apply_vorticity(self):
@@ -194,24 +201,24 @@ class NumpyBackend(Backend):
         vol = f(prm.volume)
         # E7: omega_i = sum_j v_ij x grad_pj W(p_i - p_j) = sum_j grad W_ij x (v_j - v_i);
         # the pair term is the same for i and j, so one symmetric sum per component.
-        rel_v = self.v[pairs.second] - self.v[pairs.first]
+        rel_v = self.v[:, pairs.second] - self.v[:, pairs.first]
         curl = _cross(k.grad, rel_v)
-        omega = vol * np.stack([pairs.symmetric_sum(curl[:, a]) for a in range(3)], axis=1)
+        omega = vol * np.stack([pairs.symmetric_sum(curl[a]) for a in range(3)])
         # eta = grad |omega|, SPH difference form: sum_j (|w_j| - |w_i|) grad W_ij (symmetric).
         mag = _norm(omega)
-        diff = (mag[pairs.second] - mag[pairs.first])[:, None] * k.grad
-        eta = vol * np.stack([pairs.symmetric_sum(diff[:, a]) for a in range(3)], axis=1)
+        diff = (mag[pairs.second] - mag[pairs.first]) * k.grad
+        eta = vol * np.stack([pairs.symmetric_sum(diff[a]) for a in range(3)])
         eta_len = _norm(eta)
         has_dir = eta_len > f(1e-12) * np.maximum(f(1), mag)  # |eta| = 0: no force
-        direction = np.where(has_dir[:, None], eta / np.where(has_dir, eta_len, 1)[:, None], 0)
+        direction = np.where(has_dir, eta / np.where(has_dir, eta_len, 1), 0)
         self.v += f(prm.dt * prm.vorticity_epsilon) * _cross(direction, omega)
 
     def apply_viscosity(self):
         prm, f, pairs = self.params, self._f, self.pairs
         k = PairKernels(prm, pairs, self.p)
         # E8: v_i += c sum_j (m / rho0) (v_j - v_i) W_ij; the pair term flips sign for j.
-        rel_v = (self.v[pairs.second] - self.v[pairs.first]) * k.w[:, None]
-        change = np.stack([pairs.antisymmetric_sum(rel_v[:, a]) for a in range(3)], axis=1)
+        rel_v = (self.v[:, pairs.second] - self.v[:, pairs.first]) * k.w
+        change = np.stack([pairs.antisymmetric_sum(rel_v[a]) for a in range(3)])
         self.v = self.v + f(prm.xsph * prm.volume) * change
 
     def commit_positions(self):
