@@ -115,7 +115,7 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
         final = _write_frame(sim, writer)
         try:
             for _ in range(params.n_frames):
-                sim.advance(params.steps_per_frame)
+                sim.advance_frame()
                 final = _write_frame(sim, writer)
                 if bar is not None:
                     bar.update(params.steps_per_frame)

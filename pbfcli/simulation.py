@@ -48,6 +48,10 @@ class Simulation:
             b.apply_viscosity()  # E8
         b.commit_positions()  # x = p
 
+    def advance_frame(self) -> None:
+        """Run the solver steps of one output frame interval."""
+        self.advance(self.params.steps_per_frame)
+
     def advance(self, steps: int) -> None:
         """Run ``steps`` solver steps (a GPU backend may replay them as one graph)."""
         if steps > 0:
