@@ -54,13 +54,14 @@ def count_outside(positions: np.ndarray, domain_size) -> int:
     return int(np.count_nonzero(np.any((x < 0) | (x > upper) | ~np.isfinite(x), axis=1)))
 
 
-def frame_metrics(params, step: int, positions, velocities, density) -> FrameMetrics:
+def frame_metrics(params, step: int, positions, velocities, density,
+                  time: float | None = None) -> FrameMetrics:
     """All per-frame metrics of one state (solver coordinates)."""
     avg, peak = density_error(density, params.rest_density)
     v = np.asarray(velocities, dtype=np.float64)
     speed = float(np.sqrt(np.einsum("ij,ij->i", v, v).max())) if len(v) else 0.0
     return FrameMetrics(
-        time=step * params.dt,
+        time=step * params.dt if time is None else float(time),
         step=int(step),
         avg_density_error=avg,
         max_density_error=peak,

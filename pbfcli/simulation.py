@@ -25,13 +25,10 @@ class Simulation:
         self.backend = create_backend(self.backend_name, self.params, self.n_particles)
         self.backend.set_state(positions, velocities)
         self.step_count = 0
+        self.time = 0.0  # simulated seconds (kept apart from steps: dt may vary, see "auto")
         # Strategy chosen once: the optional terms are resolved here, not in the hot loop.
         self._vorticity = self.params.vorticity_epsilon is not None
         self._viscosity = self.params.xsph is not None
-
-    @property
-    def time(self) -> float:
-        return self.step_count * self.params.dt
 
     def step(self) -> None:
         """One PBF solver step (Macklin & Müller 2013, Algorithm 1)."""
@@ -57,11 +54,14 @@ class Simulation:
         if steps > 0:
             self.backend.run_steps(steps, self.step)
             self.step_count += steps
+            self.time += steps * self.backend.params.dt
 
-    def set_state(self, positions: np.ndarray, velocities: np.ndarray, step: int = 0) -> None:
+    def set_state(self, positions: np.ndarray, velocities: np.ndarray, step: int = 0,
+                  time: float | None = None) -> None:
         """Replace the particle state (solver coordinates), e.g. to resume a run."""
         self.backend.set_state(positions, velocities)
         self.step_count = int(step)
+        self.time = float(time) if time is not None else step * self.params.dt
 
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """(positions, velocities) on the host, solver coordinates (origin = domain.min)."""
@@ -77,4 +77,4 @@ class Simulation:
         """Density error, energies, particles outside the domain, of the current state."""
         x, v = state if state is not None else self.state()
         rho = density if density is not None else self.backend.frame_density()
-        return frame_metrics(self.params, self.step_count, x, v, rho)
+        return frame_metrics(self.params, self.step_count, x, v, rho, time=self.time)
