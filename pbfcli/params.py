@@ -83,6 +83,16 @@ class SimParams:
         return 1e-4 * self.h
 
     @property
+    def speed_limit(self) -> float:
+        """Largest speed kept: one smoothing radius per solver step.
+
+        Beyond it a particle would cross its whole neighbourhood in one step and the step's
+        neighbour set (fixed at the predicted positions) no longer describes it; runs within the
+        usual CFL limit (0.4 h / dt) never reach it. Clamping keeps the extremes finite.
+        """
+        return self.h / self.dt
+
+    @property
     def grid_dims(self) -> tuple[int, int, int]:
         """Cells of size h covering the domain (at least one per axis)."""
         return tuple(max(1, int(math.ceil(s / self.h))) for s in self.domain_size)

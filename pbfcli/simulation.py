@@ -38,6 +38,8 @@ class Simulation:
         for _ in range(self.params.iterations):
             b.compute_lambda()  # E1-E4
             b.apply_delta()  # E5-E6, collision response, p += dp
+        if not self.params.iterations:
+            b.enforce_boundaries()  # no solve, but the walls still hold
         b.update_velocity()  # v = (p - x) / dt
         if self._vorticity:
             b.apply_vorticity()  # E7

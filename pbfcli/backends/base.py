@@ -88,6 +88,10 @@ class Backend(ABC):
     def apply_delta(self) -> None:
         """Δp (E6, with s_corr E5 if enabled), p += Δp, collision response (lines 12-17)."""
 
+    def enforce_boundaries(self) -> None:
+        """Collision response alone on p (a solve of zero iterations still keeps the walls)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot run zero iterations")
+
     @abstractmethod
     def update_velocity(self) -> None:
         """v = (p - x) / dt, then restitution and friction where p touches a wall (line 21)."""

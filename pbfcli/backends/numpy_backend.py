@@ -165,6 +165,9 @@ class NumpyBackend(Backend):
         self.p += delta
         self._collide(self.p)
 
+    def enforce_boundaries(self):
+        self._collide(self.p)
+
     def _collide(self, p: np.ndarray) -> None:
         for obs in self.params.obstacles:
             dist, normal = obstacle_distance(obs, p)
@@ -193,7 +196,16 @@ class NumpyBackend(Backend):
                 vn_hit, n_hit = vn[hit], normal[:, hit]
                 tangent = v[:, hit] - vn_hit * n_hit
                 v[:, hit] = keep_tangent * tangent + keep_normal * vn_hit * n_hit
-        self.v = v
+        self.v = self._limit_speed(v)
+
+    def _limit_speed(self, v: np.ndarray) -> np.ndarray:
+        """Scale down velocities faster than params.speed_limit (keeps their direction)."""
+        limit = self._f(self.params.speed_limit)
+        speed = _norm(v)
+        fast = speed > limit
+        if fast.any():
+            v[:, fast] *= limit / speed[fast]
+        return v
 
     def apply_vorticity(self):
         prm, f, pairs = self.params, self._f, self.pairs
@@ -211,7 +223,8 @@ class NumpyBackend(Backend):
         eta_len = _norm(eta)
         has_dir = eta_len > f(1e-12) * np.maximum(f(1), mag)  # |eta| = 0: no force
         direction = np.where(has_dir, eta / np.where(has_dir, eta_len, 1), 0)
-        self.v += f(prm.dt * prm.vorticity_epsilon) * _cross(direction, omega)
+        self.v = self._limit_speed(
+            self.v + f(prm.dt * prm.vorticity_epsilon) * _cross(direction, omega))
 
     def apply_viscosity(self):
         prm, f, pairs = self.params, self._f, self.pairs
@@ -219,7 +232,7 @@ class NumpyBackend(Backend):
         # E8: v_i += c sum_j (m / rho0) (v_j - v_i) W_ij; the pair term flips sign for j.
         rel_v = (self.v[:, pairs.second] - self.v[:, pairs.first]) * k.w
         change = np.stack([pairs.antisymmetric_sum(rel_v[a]) for a in range(3)])
-        self.v = self.v + f(prm.xsph * prm.volume) * change
+        self.v = self._limit_speed(self.v + f(prm.xsph * prm.volume) * change)
 
     def commit_positions(self):
         self.x[:] = self.p

@@ -1,0 +1,107 @@
+"""Stability at the extremes (DESIGN §7): no NaN or Inf, every particle inside the domain,
+velocities bounded — or a refusal before the run with a clear message."""
+
+import numpy as np
+import pytest
+
+from pbfcli import Simulation, loads_scene
+from pbfcli.backends import gpu_available
+
+BASE = """
+[simulation]
+steps = {steps}
+dt = 0.004
+iterations = 4
+precision = "float32"
+[fluid]
+spacing = 0.05
+[[fluid.block]]
+min = [{x0}, {y0}, {z0}]
+max = [{x1}, {y1}, {z1}]
+[domain]
+min = [{dx0}, {dy0}, {dz0}]
+max = [{dx1}, {dy1}, {dz1}]
+"""
+
+
+def scene_text(offset=0.0, block=((0.0, 0.0, 0.0), (0.3, 0.3, 0.3)), domain_max=(0.6, 0.6, 0.3),
+               steps=40):
+    (x0, y0, z0), (x1, y1, z1) = [[c + offset for c in corner] for corner in block]
+    dx1, dy1, dz1 = [c + offset for c in domain_max]
+    return BASE.format(steps=steps, x0=x0, y0=y0, z0=z0, x1=x1, y1=y1, z1=z1,
+                       dx0=offset, dy0=offset, dz0=offset, dx1=dx1, dy1=dy1, dz1=dz1)
+
+
+def cfl_dt(spacing=0.05, speed=2.0):
+    """The usual limit dt = 0.4 h / v_max for h = 2 spacing and the speeds a 0.3 m drop reaches."""
+    return 0.4 * 2 * spacing / speed
+
+
+CASES = {
+    "dt_at_cfl": ([f"simulation.dt={cfl_dt()}"], None),
+    "dt_10x_cfl": ([f"simulation.dt={10 * cfl_dt()}"], None),
+    "zero_iterations": (["simulation.iterations=0"], None),
+    "hundred_iterations": (["simulation.iterations=100", "simulation.steps=5"], None),
+    "relaxation_tiny": (["physics.relaxation=1e-12"], None),
+    "relaxation_huge": (["physics.relaxation=1e12"], None),
+    "high_viscosity": (["physics.viscosity.xsph=1.0"], None),
+    "high_vorticity": (["physics.vorticity.epsilon=1000.0"], None),
+    "far_from_origin": ([], dict(offset=1e4)),
+    "single_particle": (["fluid.block.0.max=[0.04,0.04,0.04]"], None),
+    "particle_on_wall_and_corner": ([], "wall"),
+    "all_in_one_cell": ([], "cell"),
+    "two_coincident": ([], "coincident"),
+}
+
+
+def build(case: str, backend: str) -> Simulation:
+    overrides, layout = CASES[case]
+    kwargs = layout if isinstance(layout, dict) else {}
+    text = scene_text(**kwargs)
+    sim = Simulation(loads_scene(text, overrides=overrides + [f"simulation.backend={backend}"]))
+    x, v = sim.state()
+    if layout == "wall":  # exactly on the floor, on a side wall, and in a corner
+        x[0] = [0.0, 0.0, 0.0]
+        x[1] = [0.6, 0.1, 0.15]
+        x[2] = [0.6, 0.6, 0.3]
+        v[:3] = [[-1.0, -1.0, -1.0], [2.0, 0.0, 0.0], [1.0, 1.0, 1.0]]
+    elif layout == "cell":  # every particle within one grid cell (of size h)
+        rng = np.random.default_rng(0)
+        x = rng.uniform(0.2, 0.2 + 0.5 * sim.params.h, size=x.shape)
+    elif layout == "coincident":
+        x[1] = x[0]
+        x[5:10] = x[4]
+    sim.set_state(x.astype(x.dtype), v)
+    return sim
+
+
+def check_stable(sim: Simulation, steps: int):
+    speed_limit = 10 * sim.params.h / sim.params.dt + 10.0
+    for _ in range(steps // 10):
+        sim.advance(10)
+        x, v = sim.state()
+        assert np.isfinite(x).all() and np.isfinite(v).all()
+        assert sim.metrics().outside_domain == 0
+        assert np.abs(v).max() <= speed_limit
+    rho = sim.backend.frame_density()
+    assert np.isfinite(rho).all()
+
+
+BACKENDS = ["cpu", pytest.param("gpu", marks=[pytest.mark.gpu, pytest.mark.skipif(
+    not gpu_available()[0], reason="no GPU")])]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_extreme_case_stays_finite_and_inside(case, backend):
+    sim = build(case, backend)
+    check_stable(sim, 40 if case != "hundred_iterations" else 10)
+
+
+def test_far_from_origin_matches_near_origin_in_float32():
+    near = build("far_from_origin", "cpu")
+    text = scene_text()
+    origin = Simulation(loads_scene(text, overrides=["simulation.backend=cpu"]))
+    near.advance(20)
+    origin.advance(20)
+    np.testing.assert_allclose(near.state()[0], origin.state()[0], atol=1e-6)
