@@ -1,0 +1,278 @@
+// common.cuh: shared __device__ helpers of every pbf stage (precision, constants, SPH kernels,
+// the sorted uniform grid and its neighbour loop, collision response).
+//
+// The loader (pbfcli/backends/kernels.py) prepends the variant's switches before this header:
+//   PBF_DOUBLE      1: real = double, 0: real = float
+//   PBF_TENSILE     1: s_corr (E5) is compiled into pbf_delta
+//   PBF_VORTICITY   1: pbf_vorticity_* kernels exist (E7)
+//   PBF_VISCOSITY   1: pbf_viscosity exists (E8)
+//   PBF_OBSTACLES   1: static obstacles are compiled into pbf_delta and pbf_update_velocity
+//   PBF_HASHED_GRID 1: cell keys are a hash of the cell coordinates (domain large relative to h)
+//   PBF_BLOCK       threads per block of every kernel
+#ifndef PBF_COMMON_CUH
+#define PBF_COMMON_CUH
+
+#ifndef PBF_DOUBLE
+#define PBF_DOUBLE 0
+#endif
+#ifndef PBF_TENSILE
+#define PBF_TENSILE 0
+#endif
+#ifndef PBF_VORTICITY
+#define PBF_VORTICITY 0
+#endif
+#ifndef PBF_VISCOSITY
+#define PBF_VISCOSITY 0
+#endif
+#ifndef PBF_OBSTACLES
+#define PBF_OBSTACLES 0
+#endif
+#ifndef PBF_HASHED_GRID
+#define PBF_HASHED_GRID 0
+#endif
+#ifndef PBF_BLOCK
+#define PBF_BLOCK 128
+#endif
+
+#if PBF_DOUBLE
+typedef double real;
+#if defined(__CUDACC_VER_MAJOR__) && __CUDACC_VER_MAJOR__ >= 13
+typedef double4_32a real4;  // xyz used, w padding: one 32-byte access per particle
+#else
+typedef double4 real4;
+#endif
+#else
+typedef float real;
+typedef float4 real4;  // xyz used, w padding: one 16-byte access per particle
+#endif
+
+// Everything a kernel needs that is derived once per scene (SimParams), uploaded once into
+// device memory and read through one pointer. Doubles first, then reals, then ints, so that the
+// host's numpy dtype (pbfcli/backends/cupy_backend.py, CONSTS_FIELDS) has the same layout.
+struct PbfConsts {
+    double pair_h2;       // h*h in double: the pair test |p0_i - p0_j|^2 <= h^2 (as cKDTree)
+    double inv_cell;      // 1 / cell size; cell size = h (1 + 1e-6), so a pair <= h is adjacent
+    real h;               // smoothing radius
+    real h2;              // h*h in the working precision (K1)
+    real poly6;           // 315 / (64 pi h^9)      (K1)
+    real spiky;           // -45 / (pi h^6)         (K2)
+    real mass;            // particle mass m        (E1)
+    real rest_density;    // rho0                   (E2)
+    real volume;          // m / rho0               (E3, E6, E7, E8)
+    real relaxation;      // epsilon of E4
+    real w_self;          // W(0, h): the particle's own term of E1
+    real dt;              // solver step
+    real gravity_x, gravity_y, gravity_z;
+    real upper_x, upper_y, upper_z;  // domain size: the box is [0, upper] in solver coordinates
+    real keep_normal;     // -restitution: normal velocity kept (reflected) at a contact
+    real keep_tangent;    // 1 - friction
+    real contact_tol;     // distance within which a particle touches a wall
+    real tensile_k;       // E5 k
+    real tensile_inv_wdq; // E5 1 / W(dq, h)
+    real vort_scale;      // dt * epsilon_vorticity (E7, velocity change dt f)
+    real xsph_scale;      // c * m / rho0 (E8)
+    real eta_floor;       // 1e-12: |eta| below this (times max(1, |omega|)) means no direction
+    real speed_limit;     // h / dt: faster velocities are scaled down to it (SimParams.speed_limit)
+    int tensile_n;        // E5 n
+    int n_obstacles;
+    int nx, ny, nz;       // cells per axis (clamped)
+    int n_buckets;        // cell-table size: nx*ny*nz, or a power of two when hashed
+};
+
+struct real3 {
+    real x, y, z;
+};
+
+__device__ __forceinline__ real3 make3(real x, real y, real z) { real3 r = {x, y, z}; return r; }
+__device__ __forceinline__ real3 xyz(const real4 a) { return make3(a.x, a.y, a.z); }
+__device__ __forceinline__ real4 pack4(const real3 a) {
+    real4 r; r.x = a.x; r.y = a.y; r.z = a.z; r.w = real(0); return r;
+}
+__device__ __forceinline__ real3 operator+(real3 a, real3 b) { return make3(a.x + b.x, a.y + b.y, a.z + b.z); }
+__device__ __forceinline__ real3 operator-(real3 a, real3 b) { return make3(a.x - b.x, a.y - b.y, a.z - b.z); }
+__device__ __forceinline__ real3 operator*(real s, real3 a) { return make3(s * a.x, s * a.y, s * a.z); }
+__device__ __forceinline__ void operator+=(real3& a, real3 b) { a.x += b.x; a.y += b.y; a.z += b.z; }
+__device__ __forceinline__ real dot(real3 a, real3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+__device__ __forceinline__ real3 cross(real3 a, real3 b) {
+    return make3(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x);
+}
+__device__ __forceinline__ real comp(real3 a, int k) { return k == 0 ? a.x : (k == 1 ? a.y : a.z); }
+
+// Velocities faster than speed_limit are scaled down to it, direction kept (as NumPy's
+// _limit_speed): beyond one h per step the step's fixed pair set no longer describes a particle.
+__device__ __forceinline__ real3 limit_speed(real limit, real3 v) {
+    const real speed = sqrt(v.x * v.x + v.y * v.y + v.z * v.z);
+    if (speed > limit) {
+        const real scale = limit / speed;
+        v = make3(v.x * scale, v.y * scale, v.z * scale);
+    }
+    return v;
+}
+
+__device__ __forceinline__ int thread_index() { return blockIdx.x * blockDim.x + threadIdx.x; }
+
+// ---------------------------------------------------------------------------------- SPH kernels
+// K1 poly6: W = 315/(64 pi h^9) (h^2 - r^2)^3 for r <= h, else 0 (of r^2, like NumPy's PairKernels).
+__device__ __forceinline__ real poly6(const PbfConsts& c, real r2) {
+    real q = c.h2 - r2;
+    q = q > real(0) ? q : real(0);
+    return c.poly6 * q * q * q;
+}
+
+// K2 spiky gradient: grad W = -45/(pi h^6) (h - r)^2 r/|r| for 0 < r <= h, exactly 0 otherwise.
+__device__ __forceinline__ real3 spiky_grad(const PbfConsts& c, real3 d, real r2) {
+    const real r = sqrt(r2);
+    if (!(r > real(0) && r <= c.h)) return make3(0, 0, 0);
+    const real hr = c.h - r;
+    const real s = c.spiky * (hr * hr) / r;
+    return s * d;
+}
+
+// ---------------------------------------------------------------------------------- pair test
+// The pair set of a step: |p0_i - p0_j|^2 <= h^2 at the predicted positions p0, evaluated exactly
+// as SciPy's cKDTree does (double, ((dx^2 + dy^2) + dz^2), no fused multiply-add), so that both
+// backends agree on pairs at a distance of exactly h (common on a lattice with h = 2 s).
+__device__ __forceinline__ bool pair_exact(real4 a, real4 b, double h2) {
+    const double dx = __dsub_rn(double(a.x), double(b.x));
+    const double dy = __dsub_rn(double(a.y), double(b.y));
+    const double dz = __dsub_rn(double(a.z), double(b.z));
+    const double s = __dadd_rn(__dadd_rn(__dmul_rn(dx, dx), __dmul_rn(dy, dy)), __dmul_rn(dz, dz));
+    return s <= h2;
+}
+
+__device__ __forceinline__ bool is_pair(const PbfConsts& c, real4 a, real4 b) {
+#if PBF_DOUBLE
+    return pair_exact(a, b, c.pair_h2);
+#else
+    // float prefilter: a float difference of two floats is exact to 1 ulp of the result, so
+    // outside a band of 1e-5 relative the float answer is the double answer.
+    const float dx = a.x - b.x, dy = a.y - b.y, dz = a.z - b.z;
+    const float s = dx * dx + dy * dy + dz * dz;
+    const float h2 = c.h2;
+    if (s < h2 * 0.99999f) return true;
+    if (s > h2 * 1.00001f) return false;
+    return pair_exact(a, b, c.pair_h2);
+#endif
+}
+
+// ---------------------------------------------------------------------------------- grid
+// Cell of a position: floor(p / cell) per axis in double, clamped to the domain's cells. Clamping
+// is 1-Lipschitz, so particles outside the box still find every neighbour in the 27 cells.
+__device__ __forceinline__ int cell_axis(real x, double inv_cell, int n) {
+    double f = floor(double(x) * inv_cell);
+    f = f < 0.0 ? 0.0 : f;
+    f = f > double(n - 1) ? double(n - 1) : f;
+    return int(f);
+}
+
+__device__ __forceinline__ int3 cell_of(const PbfConsts& c, real4 p) {
+    return make_int3(cell_axis(p.x, c.inv_cell, c.nx), cell_axis(p.y, c.inv_cell, c.ny),
+                     cell_axis(p.z, c.inv_cell, c.nz));
+}
+
+// Key of a cell in the cell table: the linear index (x fastest), or a hash of it modulo the
+// power-of-two table size when the domain has more cells than the table.
+__device__ __forceinline__ int cell_key(const PbfConsts& c, int x, int y, int z) {
+#if PBF_HASHED_GRID
+    unsigned int hsh = (unsigned int)x * 73856093u ^ (unsigned int)y * 19349663u ^
+                       (unsigned int)z * 83492791u;
+    return int(hsh & (unsigned int)(c.n_buckets - 1));
+#else
+    return (z * c.ny + y) * c.nx + x;
+#endif
+}
+
+// Call f(j) for every j != i with |p0_i - p0_j| <= h (the step's pair set), j in sorted order.
+// start[k] .. start[k+1] is the range of cell key k in the sorted arrays (n_buckets + 1 entries).
+// Dense grid: the three cells of a row along x are contiguous, so 9 ranges cover the 27 cells.
+// Hashed grid: 27 buckets, each particle checked to really lie in the visited cell, so a bucket
+// that two of the 27 cells share is not counted twice.
+template <class F>
+__device__ __forceinline__ void for_each_pair(const PbfConsts& c, const real4* __restrict__ p0,
+                                              const int* __restrict__ start, int i, real4 p0i,
+                                              F&& f) {
+    const int3 ci = cell_of(c, p0i);
+    for (int z = max(ci.z - 1, 0); z <= min(ci.z + 1, c.nz - 1); ++z) {
+        for (int y = max(ci.y - 1, 0); y <= min(ci.y + 1, c.ny - 1); ++y) {
+#if PBF_HASHED_GRID
+            for (int x = max(ci.x - 1, 0); x <= min(ci.x + 1, c.nx - 1); ++x) {
+                const int k = cell_key(c, x, y, z);
+                const int e = start[k + 1];
+                for (int j = start[k]; j < e; ++j) {
+                    if (j == i) continue;
+                    const real4 p0j = p0[j];
+                    const int3 cj = cell_of(c, p0j);
+                    if (cj.x != x || cj.y != y || cj.z != z) continue;
+                    if (is_pair(c, p0i, p0j)) f(j);
+                }
+            }
+#else
+            const int row = (z * c.ny + y) * c.nx;
+            const int b = start[row + max(ci.x - 1, 0)];
+            const int e = start[row + min(ci.x + 1, c.nx - 1) + 1];
+            for (int j = b; j < e; ++j) {
+                if (j == i) continue;
+                if (is_pair(c, p0i, p0[j])) f(j);
+            }
+#endif
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------- collisions
+// Obstacles are uploaded as 8 reals each: kind (0 sphere, 1 box, 2 plane), a[3], b[3], pad.
+// sphere: a = centre, b.x = radius; box: a = centre, b = half extent (both computed on the host
+// as NumPy does); plane: a = point, b = unit normal (towards the fluid).
+#define PBF_OBSTACLE_STRIDE 8
+
+// Signed distance (negative inside) and outward unit normal of obstacle o at p (as NumPy's
+// obstacle_distance).
+__device__ __forceinline__ real obstacle_distance(const real* __restrict__ o, real3 p, real3& normal) {
+    const int kind = int(o[0]);
+    const real3 a = make3(o[1], o[2], o[3]);
+    const real3 b = make3(o[4], o[5], o[6]);
+    if (kind == 0) {
+        const real3 rel = p - a;
+        const real dist = sqrt(dot(rel, rel));
+        normal = dist > real(0) ? make3(rel.x / dist, rel.y / dist, rel.z / dist) : make3(0, 1, 0);
+        return dist - b.x;
+    }
+    if (kind == 2) {
+        normal = b;
+        const real3 rel = p - a;
+        return rel.x * b.x + rel.y * b.y + rel.z * b.z;
+    }
+    const real3 rel = p - a;
+    const real3 d = make3(fabs(rel.x) - b.x, fabs(rel.y) - b.y, fabs(rel.z) - b.z);
+    int axis = 0;  // the face nearest to (or the most outside) the point; first on ties
+    real dmax = d.x;
+    if (d.y > dmax) { axis = 1; dmax = d.y; }
+    if (d.z > dmax) { axis = 2; dmax = d.z; }
+    const real sign = comp(rel, axis) >= real(0) ? real(1) : real(-1);
+    normal = make3(axis == 0 ? sign : real(0), axis == 1 ? sign : real(0), axis == 2 ? sign : real(0));
+    const real ox = d.x > real(0) ? d.x : real(0);
+    const real oy = d.y > real(0) ? d.y : real(0);
+    const real oz = d.z > real(0) ? d.z : real(0);
+    const real outside = sqrt(ox * ox + oy * oy + oz * oz);
+    return outside + (dmax < real(0) ? dmax : real(0));
+}
+
+__device__ __forceinline__ real clamp_real(real x, real lo, real hi) {
+    return x < lo ? lo : (x > hi ? hi : x);
+}
+
+// Collision response of a position: obstacles in scene order push p out along their normal, then
+// the domain box [0, upper] has the last word.
+__device__ __forceinline__ real3 collide(const PbfConsts& c, const real* __restrict__ obstacles, real3 p) {
+#if PBF_OBSTACLES
+    for (int k = 0; k < c.n_obstacles; ++k) {
+        real3 normal;
+        const real dist = obstacle_distance(obstacles + PBF_OBSTACLE_STRIDE * k, p, normal);
+        if (dist < real(0)) p = p - dist * normal;
+    }
+#endif
+    return make3(clamp_real(p.x, real(0), c.upper_x), clamp_real(p.y, real(0), c.upper_y),
+                 clamp_real(p.z, real(0), c.upper_z));
+}
+
+#endif  // PBF_COMMON_CUH

@@ -1,0 +1,47 @@
+// delta.cu: the Jacobi position correction and collision response (lines 12-17 of Algorithm 1).
+#include "common.cuh"
+
+// pbf_delta: for every particle i (sorted order), over the step's pairs j (fixed by p0):
+//   s_corr_ij = -k (W(p_i - p_j) / W(dq))^n            (E5, only if PBF_TENSILE)
+//   dp_i = (m/rho0) sum_j (lambda_i + lambda_j + s_corr_ij) gradW(p_i - p_j)      (E6)
+//   p_out_i = collide(p_i + dp_i): obstacles in scene order, then the domain box
+// Every dp is computed from the same positions p (Jacobi), so p_out must not alias p.
+// p0, p: [n] real4; start: [n_buckets + 1]; lambda: [n] real; obstacles: [n_obstacles * 8] real;
+// p_out: [n] real4 or null (only dp wanted); delta_out: [n] real4 or null (dp not kept).
+extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
+pbf_delta(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
+          const real4* __restrict__ p0, const real4* __restrict__ p,
+          const int* __restrict__ start, const real* __restrict__ lambda,
+          real4* __restrict__ p_out, real4* __restrict__ delta_out) {
+    const int i = thread_index();
+    if (i >= n) return;
+    const PbfConsts& c = *cp;
+    const real3 pi = xyz(p[i]);
+    const real lambda_i = lambda[i];
+    real3 sum = make3(0, 0, 0);
+    for_each_pair(c, p0, start, i, p0[i], [&](int j) {
+        const real3 d = pi - xyz(p[j]);
+        const real r2 = dot(d, d);
+        real weight = lambda_i + lambda[j];
+#if PBF_TENSILE
+        const real ratio = poly6(c, r2) * c.tensile_inv_wdq;
+        real power = real(1);
+        for (int k = 0; k < c.tensile_n; ++k) power *= ratio;
+        weight += -c.tensile_k * power;
+#endif
+        sum += weight * spiky_grad(c, d, r2);
+    });
+    const real3 dp = c.volume * sum;
+    if (delta_out) delta_out[i] = pack4(dp);
+    if (p_out) p_out[i] = pack4(collide(c, obstacles, pi + dp));
+}
+
+// pbf_collide: p_out_i = collide(p_i), the collision response alone (a step of zero iterations
+// still keeps the walls: Backend.enforce_boundaries).  p, p_out: [n] real4, not aliased.
+extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
+pbf_collide(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
+            const real4* __restrict__ p, real4* __restrict__ p_out) {
+    const int i = thread_index();
+    if (i >= n) return;
+    p_out[i] = pack4(collide(*cp, obstacles, xyz(p[i])));
+}

@@ -1,0 +1,21 @@
+// density.cu: rho at arbitrary positions, for the frames (Backend.frame_density).
+#include "common.cuh"
+
+// pbf_density: rho_i = m (W(0) + sum_{j: |x_i - x_j| <= h} W(x_i - x_j))     (E1, K1)
+// pos: [n] real4 positions in the sorted order of their own grid (start: [n_buckets + 1]);
+// rho_out: [n] real, same order.
+extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
+pbf_density(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ pos,
+            const int* __restrict__ start, real* __restrict__ rho_out) {
+    const int i = thread_index();
+    if (i >= n) return;
+    const PbfConsts& c = *cp;
+    const real4 xi4 = pos[i];
+    const real3 xi = xyz(xi4);
+    real w_sum = 0;
+    for_each_pair(c, pos, start, i, xi4, [&](int j) {
+        const real3 d = xi - xyz(pos[j]);
+        w_sum += poly6(c, dot(d, d));
+    });
+    rho_out[i] = c.mass * (c.w_self + w_sum);
+}

@@ -1,0 +1,35 @@
+// lambda.cu: the density constraint's Lagrange multiplier (lines 9-11 of Algorithm 1).
+#include "common.cuh"
+
+// pbf_lambda: for every particle i (sorted order), over the step's pairs j (fixed by p0):
+//   rho_i    = m (W(0) + sum_j W(p_i - p_j))                                   (E1, K1)
+//   C_i      = max(rho_i / rho0 - 1, 0)                                        (E2, unilateral)
+//   grad_i   = (m/rho0) sum_j gradW(p_i - p_j);  grad_j = -(m/rho0) gradW(p_i - p_j)  (E3, K2)
+//   lambda_i = -C_i / (|grad_i|^2 + sum_j |grad_j|^2 + eps)                     (E4)
+// p0: [n] real4 predicted positions (pair set); p: [n] real4 current positions;
+// start: [n_buckets + 1] int cell ranges; lambda_out, rho_out: [n] real.
+extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
+pbf_lambda(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ p0,
+           const real4* __restrict__ p, const int* __restrict__ start,
+           real* __restrict__ lambda_out, real* __restrict__ rho_out) {
+    const int i = thread_index();
+    if (i >= n) return;
+    const PbfConsts& c = *cp;
+    const real3 pi = xyz(p[i]);
+    real w_sum = 0, grad_sq = 0;
+    real3 grad_i = make3(0, 0, 0);
+    for_each_pair(c, p0, start, i, p0[i], [&](int j) {
+        const real3 d = pi - xyz(p[j]);
+        const real r2 = dot(d, d);
+        w_sum += poly6(c, r2);
+        const real3 g = spiky_grad(c, d, r2);
+        grad_i += g;
+        grad_sq += dot(g, g);
+    });
+    const real rho = c.mass * (c.w_self + w_sum);
+    real constraint = rho / c.rest_density - real(1);
+    constraint = constraint > real(0) ? constraint : real(0);
+    const real denom = c.volume * c.volume * (dot(grad_i, grad_i) + grad_sq);
+    rho_out[i] = rho;
+    lambda_out[i] = -constraint / (denom + c.relaxation);
+}

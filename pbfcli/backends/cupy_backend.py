@@ -1,0 +1,406 @@
+"""The GPU backend: every stage a CUDA kernel of ``kernels/``, launched through CuPy.
+
+All particle state lives on the GPU in ``params.dtype`` as [N, 4] arrays (xyz + padding, one
+16- or 32-byte access per particle). Each step sorts the particles by grid cell (cell size h,
+a counting sort that is deterministic: ties inside a cell are ordered by the particle's original
+id, so the sorted order depends on the positions alone) and keeps the state in that order; ``id``
+maps a storage slot to the particle's original index, and host transfers undo the permutation.
+
+The step's pair set is fixed at ``find_neighbors`` by keeping the predicted positions ``p0``:
+every neighbour loop visits the 27 cells of ``p0_i`` and takes j when ``|p0_i - p0_j| <= h``
+(tested in double exactly as SciPy's cKDTree does), while the kernels are evaluated at the current
+positions: the same semantics as the NumPy reference (:mod:`pbfcli.backends.base`), without a
+neighbour list and its capacity. Sums are per-particle loops in registers: no float atomics.
+
+``run_steps`` captures the stage launches of a whole interval in a CUDA graph and replays it: no
+host round trip inside the interval, no per-kernel launch cost.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import InputError
+from ..params import SimParams
+from .base import READABLE, Backend
+from .kernels import DEFAULT_BLOCK, KernelVariant, load_kernels
+
+#: Relative margin of the cell size over h: a pair at distance <= h is always in adjacent cells,
+#: whatever the rounding of p / cell (computed in double).
+CELL_MARGIN = 1e-6
+#: A dense cell table is used while it has at most this many cells per particle (or 2^18 cells);
+#: beyond that (a domain large relative to h) cells are hashed into a power-of-two table.
+DENSE_CELLS_PER_PARTICLE = 2
+DENSE_CELLS_MIN = 1 << 18
+SCAN_TILE = 1024  # PBF_SCAN_TILE of grid.cu
+SCAN_THREADS = 256
+#: Fraction of the free device memory a simulation may take.
+MEMORY_FRACTION = 0.9
+#: Shortest interval worth capturing in a CUDA graph (a capture costs about one eager run).
+GRAPH_MIN_STEPS = 2
+
+# Fields of struct PbfConsts (kernels/common.cuh), in order; "d" double, "r" real, "i" int32.
+CONSTS_FIELDS = (
+    ("pair_h2", "d"), ("inv_cell", "d"),
+    ("h", "r"), ("h2", "r"), ("poly6", "r"), ("spiky", "r"), ("mass", "r"),
+    ("rest_density", "r"), ("volume", "r"), ("relaxation", "r"), ("w_self", "r"), ("dt", "r"),
+    ("gravity_x", "r"), ("gravity_y", "r"), ("gravity_z", "r"),
+    ("upper_x", "r"), ("upper_y", "r"), ("upper_z", "r"),
+    ("keep_normal", "r"), ("keep_tangent", "r"), ("contact_tol", "r"),
+    ("tensile_k", "r"), ("tensile_inv_wdq", "r"), ("vort_scale", "r"), ("xsph_scale", "r"),
+    ("eta_floor", "r"), ("speed_limit", "r"),
+    ("tensile_n", "i"), ("n_obstacles", "i"), ("nx", "i"), ("ny", "i"), ("nz", "i"),
+    ("n_buckets", "i"),
+)
+OBSTACLE_KINDS = {"sphere": 0, "box": 1, "plane": 2}
+OBSTACLE_STRIDE = 8
+
+
+def grid_layout(params: SimParams, n_particles: int) -> tuple[tuple[int, int, int], int, bool, float]:
+    """(cells per axis, cell-table size, hashed?, 1/cell size) for a scene and particle count."""
+    cell = params.h * (1.0 + CELL_MARGIN)
+    dims = tuple(int(min(max(1, math.ceil(s / cell)), 1 << 30)) for s in params.domain_size)
+    cells = dims[0] * dims[1] * dims[2]
+    if cells <= max(DENSE_CELLS_PER_PARTICLE * n_particles, DENSE_CELLS_MIN):
+        return dims, cells, False, 1.0 / cell
+    buckets = 1 << max(12, (max(1, n_particles) - 1).bit_length())
+    return dims, buckets, True, 1.0 / cell
+
+
+def bytes_needed(params: SimParams, n_particles: int) -> int:
+    """Device bytes the backend allocates for a scene (state, scratch, cell tables)."""
+    real = params.dtype.itemsize
+    vectors = 6 + (1 if params.vorticity_epsilon is not None else 0)  # [N, 4] arrays
+    scalars_real = 3  # lambda, rho, frame density
+    scalars_int = 6  # id, spare id, key, unsorted, order, (rounding slack)
+    _, buckets, _, _ = grid_layout(params, n_particles)
+    tiles = -(-(buckets + 1) // SCAN_TILE)
+    return (n_particles * (vectors * 4 * real + scalars_real * real + scalars_int * 4)
+            + (2 * buckets + 1 + tiles) * 4 + (1 << 16))
+
+
+def consts_array(params: SimParams, dims, buckets: int, inv_cell: float) -> np.ndarray:
+    """struct PbfConsts as a one-element numpy record, with the values NumPy's stages use."""
+    dt = params.dtype
+    f = dt.type
+    kinds = {"d": np.float64, "r": dt, "i": np.int32}
+    record = np.zeros(1, dtype=np.dtype([(n, kinds[k]) for n, k in CONSTS_FIELDS], align=True))
+    h = f(params.h)
+    tensile = params.tensile
+    values = {
+        "pair_h2": params.h * params.h, "inv_cell": inv_cell,
+        "h": h, "h2": h * h, "poly6": f(params.poly6_coeff), "spiky": f(params.spiky_coeff),
+        "mass": f(params.mass), "rest_density": f(params.rest_density), "volume": f(params.volume),
+        "relaxation": f(params.relaxation), "w_self": f(params.poly6_coeff * params.h ** 6),
+        "dt": f(params.dt),
+        "gravity_x": params.gravity[0], "gravity_y": params.gravity[1],
+        "gravity_z": params.gravity[2],
+        "upper_x": params.domain_size[0], "upper_y": params.domain_size[1],
+        "upper_z": params.domain_size[2],
+        "keep_normal": f(-params.restitution), "keep_tangent": f(1 - params.friction),
+        "contact_tol": f(params.contact_tolerance),
+        "tensile_k": tensile.k if tensile else 0.0,
+        "tensile_inv_wdq": tensile.inv_w_dq if tensile else 0.0,
+        "vort_scale": params.dt * params.vorticity_epsilon
+        if params.vorticity_epsilon is not None else 0.0,
+        "xsph_scale": params.xsph * params.volume if params.xsph is not None else 0.0,
+        "eta_floor": 1e-12, "speed_limit": f(params.speed_limit),
+        "tensile_n": tensile.n if tensile else 0, "n_obstacles": len(params.obstacles),
+        "nx": dims[0], "ny": dims[1], "nz": dims[2], "n_buckets": buckets,
+    }
+    for name, value in values.items():
+        record[name] = value
+    return record
+
+
+def obstacles_array(params: SimParams) -> np.ndarray:
+    """[n_obstacles * 8] reals: kind, a, b, pad (box as centre and half extent, as NumPy does)."""
+    dt = params.dtype
+    rows = []
+    for obs in params.obstacles:
+        a, b = np.asarray(obs.a, dtype=dt), np.asarray(obs.b, dtype=dt)
+        if obs.kind == "box":
+            a, b = (a + b) / 2, (b - a) / 2
+        rows.append(np.concatenate([[OBSTACLE_KINDS[obs.kind]], a, b, [0]]).astype(dt))
+    if not rows:
+        return np.zeros(OBSTACLE_STRIDE, dtype=dt)
+    return np.concatenate(rows)
+
+
+class CupyBackend(Backend):
+    """All stages as CUDA kernels (kernels/*.cu) on one GPU, in float32 or float64."""
+
+    name = "gpu"
+
+    def __init__(self, params: SimParams, n_particles: int, block: int = DEFAULT_BLOCK):
+        super().__init__(params, n_particles)
+        import cupy
+
+        self._cp = cupy
+        self.dims, self.n_buckets, hashed, inv_cell = grid_layout(params, self.n)
+        need = bytes_needed(params, self.n)
+        free, total = cupy.cuda.runtime.memGetInfo()
+        if need > MEMORY_FRACTION * free:
+            raise InputError(
+                f"{self.n:,} particles need about {need / 2**30:.2f} GiB on the GPU "
+                f"({need / max(1, self.n):.0f} B/particle), more than the "
+                f"{free / 2**30:.2f} GiB free of {total / 2**30:.1f} GiB on {self.device}; "
+                "use a larger fluid.spacing")
+        self.variant = KernelVariant.for_params(params, hashed_grid=hashed, block=block)
+        self._kernels = load_kernels(self.variant)  # compiled and loaded before any capture
+        self.block = block
+        self.stream = cupy.cuda.Stream(non_blocking=True)
+        dt, n = params.dtype, self.n
+        with self.stream:
+            vec = lambda: cupy.zeros((n, 4), dtype=dt)  # noqa: E731
+            self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a = (
+                vec(), vec(), vec(), vec(), vec(), vec())
+            self.omega = vec() if params.vorticity_epsilon is not None else None
+            self.lam = cupy.zeros(n, dtype=dt)
+            self.rho = cupy.zeros(n, dtype=dt)
+            self.id = cupy.arange(n, dtype=np.int32)
+            self.spare_id = cupy.zeros(n, dtype=np.int32)
+            self.key = cupy.zeros(n, dtype=np.int32)
+            self.unsorted = cupy.zeros(n, dtype=np.int32)
+            self.order = cupy.zeros(n, dtype=np.int32)
+            self.count = cupy.zeros(self.n_buckets, dtype=np.int32)  # zero between uses
+            self.start = cupy.zeros(self.n_buckets + 1, dtype=np.int32)
+            self.tiles = -(-self.n_buckets // SCAN_TILE)
+            self.tile_sums = cupy.zeros(self.tiles, dtype=np.int32)
+            self.consts = cupy.asarray(consts_array(params, self.dims, self.n_buckets, inv_cell)
+                                       .view(np.uint8))
+            self.obstacles = cupy.asarray(obstacles_array(params))
+        self.frame_rho = None
+        self.p = self.p0  # current predicted / corrected positions (one of p0, p_a, spare_x)
+        self._delta_source = None  # positions the last apply_delta started from, while intact
+        self._grid_valid = False
+        self._graphs: dict[tuple, object] = {}
+        self._nullptr = np.uint64(0)
+        self._n32 = np.int32(n)
+        self._blocks = max(1, -(-n // block))
+        self.stream.synchronize()
+
+    # ------------------------------------------------------------------ description
+    @property
+    def device(self) -> str:
+        cupy = self._cp
+        dev = cupy.cuda.Device()
+        props = cupy.cuda.runtime.getDeviceProperties(dev.id)
+        name = props["name"]
+        name = name.decode() if isinstance(name, bytes) else str(name)
+        return f"{name} (CUDA device {dev.id})"
+
+    def memory_bytes(self) -> int:
+        """Device bytes held by this backend's arrays."""
+        arrays = [self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a, self.omega,
+                  self.lam, self.rho, self.id, self.spare_id, self.key, self.unsorted, self.order,
+                  self.count, self.start, self.tile_sums, self.consts, self.obstacles,
+                  self.frame_rho]
+        return sum(a.nbytes for a in arrays if a is not None)
+
+    # ------------------------------------------------------------------ launching
+    def _launch(self, name: str, count: int | None, *args) -> None:
+        blocks = self._blocks if count is None else max(1, -(-count // self.block))
+        with self.stream:
+            self._kernels[name]((blocks,), (self.block,), args)
+
+    def _buffer_state(self) -> tuple:
+        return tuple(a.data.ptr for a in (self.x, self.v, self.spare_x, self.spare_v, self.id,
+                                          self.spare_id, self.p))
+
+    def _require_grid(self) -> None:
+        if not self._grid_valid:
+            raise RuntimeError("find_neighbors must run before this stage (the cell tables "
+                               "were rebuilt by frame_density or not built yet)")
+
+    # ------------------------------------------------------------------ state transfer
+    def _upload(self, dest, values: np.ndarray) -> None:
+        host = np.zeros((self.n, 4), dtype=self.params.dtype)
+        host[:, :3] = values
+        dest.set(host, stream=self.stream)
+
+    def _download(self, array, width: int | None = 3) -> np.ndarray:
+        """A storage-order device array on the host, in original particle order."""
+        sorted_host = array.get(stream=self.stream)
+        ids = self.id.get(stream=self.stream)
+        self.stream.synchronize()
+        if width is not None:
+            sorted_host = sorted_host[:, :width]
+        out = np.empty_like(sorted_host)
+        out[ids] = sorted_host
+        return out
+
+    def set_state(self, positions, velocities):
+        self._upload(self.x, positions)
+        self._upload(self.v, velocities)
+        with self.stream:
+            self.id[...] = self._cp.arange(self.n, dtype=np.int32)
+            self.p0[...] = self.x
+        self.p = self.p0
+        self._grid_valid = False
+        self._delta_source = None
+        self.stream.synchronize()
+
+    def get_state(self):
+        return self._download(self.x), self._download(self.v)
+
+    def read(self, name):
+        if name == "position":
+            return self._download(self.x)
+        if name == "velocity":
+            return self._download(self.v)
+        if name == "predicted":
+            return self._download(self.p)
+        if name == "lambda":
+            return self._download(self.lam, None)
+        if name == "density":
+            return self._download(self.rho, None)
+        if name == "delta":
+            return self._download(self._recompute_delta())
+        raise KeyError(f"unknown array {name!r}; readable: {', '.join(READABLE)}")
+
+    def _recompute_delta(self):
+        """Δp of the last apply_delta, recomputed (same kernel, same inputs, so the same bits)
+        from the positions it started from; the step itself never stores Δp."""
+        if self._delta_source is None or not self._grid_valid:
+            raise RuntimeError("delta is readable only right after apply_delta")
+        delta = self._cp.empty((self.n, 4), dtype=self.params.dtype)
+        self._launch("pbf_delta", None, self._n32, self.consts, self.obstacles, self.p0,
+                     self._delta_source, self.start, self.lam, self._nullptr, delta)
+        return delta
+
+    def frame_density(self):
+        """rho (E1) at x with a grid of its own; the state's order is left as it is."""
+        cp = self._cp
+        if self.frame_rho is None:
+            with self.stream:
+                self.frame_rho = cp.empty(self.n, dtype=self.params.dtype)
+        scratch = self.p_a if self.p is not self.p_a else self.spare_x
+        self._launch("pbf_cell_keys", None, self._n32, self.consts, self.x, self.key, self.count)
+        self._sort_by_key(self.id)
+        self._launch("pbf_gather_positions", None, self._n32, self.order, self.x, self.id,
+                     scratch, self.spare_id)
+        self._launch("pbf_density", None, self._n32, self.consts, scratch, self.start,
+                     self.frame_rho)
+        self._grid_valid = False
+        self._delta_source = None
+        rho_sorted = self.frame_rho.get(stream=self.stream)
+        ids = self.spare_id.get(stream=self.stream)
+        self.stream.synchronize()
+        out = np.empty_like(rho_sorted)
+        out[ids] = rho_sorted
+        return out
+
+    # ------------------------------------------------------------------ stages
+    def predict(self):
+        self._launch("pbf_predict", None, self._n32, self.consts, self.x, self.v, self.p_a,
+                     self.key, self.count)
+        self.p = self.p_a
+        self._grid_valid = False
+        self._delta_source = None
+
+    def _sort_by_key(self, ids) -> None:
+        """start (cell ranges) and order (storage slot of each sorted slot) from key and count."""
+        m = np.int32(self.n_buckets)
+        with self.stream:
+            self._kernels["pbf_scan_tiles"]((self.tiles,), (SCAN_THREADS,),
+                                            (m, self.count, self.start, self.tile_sums))
+            self._kernels["pbf_scan_totals"]((1,), (SCAN_THREADS,),
+                                             (np.int32(self.tiles), m, self.tile_sums,
+                                              self.start))
+        self._launch("pbf_scan_add", self.n_buckets, m, self.start, self.tile_sums)
+        self._launch("pbf_scatter", None, self._n32, self.key, self.count, self.start,
+                     self.unsorted)
+        self._launch("pbf_rank", None, self._n32, self.key, ids, self.start, self.unsorted,
+                     self.order)
+
+    def find_neighbors(self):
+        # keys and the cell histogram were computed by pbf_predict at p (fused, DESIGN §2)
+        self._sort_by_key(self.id)
+        self._launch("pbf_gather", None, self._n32, self.order, self.x, self.v, self.p,
+                     self.id, self.spare_x, self.spare_v, self.p0, self.spare_id)
+        self.x, self.spare_x = self.spare_x, self.x
+        self.v, self.spare_v = self.spare_v, self.v
+        self.id, self.spare_id = self.spare_id, self.id
+        self.p = self.p0
+        self._grid_valid = True
+
+    def compute_lambda(self):
+        self._require_grid()
+        self._launch("pbf_lambda", None, self._n32, self.consts, self.p0, self.p, self.start,
+                     self.lam, self.rho)
+
+    def apply_delta(self):
+        self._require_grid()
+        dest = self.p_a if self.p is not self.p_a else self.spare_x  # Jacobi: never in place
+        self._launch("pbf_delta", None, self._n32, self.consts, self.obstacles, self.p0, self.p,
+                     self.start, self.lam, dest, self._nullptr)
+        self._delta_source = self.p
+        self.p = dest
+
+    def enforce_boundaries(self):
+        dest = self.p_a if self.p is not self.p_a else self.spare_x  # p0 keeps the pair set
+        self._launch("pbf_collide", None, self._n32, self.consts, self.obstacles, self.p, dest)
+        self.p = dest
+
+    def update_velocity(self):
+        self._launch("pbf_update_velocity", None, self._n32, self.consts, self.obstacles, self.x,
+                     self.p, self.v)
+
+    def apply_vorticity(self):
+        if self.omega is None:
+            return  # the scene has no vorticity term: nothing compiled, nothing launched
+        self._require_grid()
+        self._launch("pbf_vorticity_omega", None, self._n32, self.consts, self.p0, self.p,
+                     self.start, self.v, self.omega)
+        self._launch("pbf_vorticity_apply", None, self._n32, self.consts, self.p0, self.p,
+                     self.start, self.omega, self.v)
+
+    def apply_viscosity(self):
+        if not self.variant.viscosity:
+            return
+        self._require_grid()
+        self._launch("pbf_viscosity", None, self._n32, self.consts, self.p0, self.p, self.start,
+                     self.v, self.spare_v)
+        self.v, self.spare_v = self.spare_v, self.v
+
+    def commit_positions(self):
+        self._launch("pbf_commit", None, self._n32, self.x, self.p)
+
+    # ------------------------------------------------------------------ execution
+    def run_steps(self, count, step):
+        """Run ``count`` steps as one CUDA graph (captured once per interval and buffer state)."""
+        if count < GRAPH_MIN_STEPS:
+            for _ in range(count):
+                step()
+            return
+        key = (count, self._buffer_state())
+        entry = self._graphs.get(key)
+        if entry is None:
+            self.stream.begin_capture()
+            try:
+                for _ in range(count):
+                    step()
+            finally:
+                graph = self.stream.end_capture()
+            after = self._host_state()
+            self._graphs[key] = (graph, after)
+        else:
+            graph, after = entry
+            self._set_host_state(after)
+        graph.launch(stream=self.stream)
+
+    def _host_state(self) -> dict:
+        names = ("x", "v", "spare_x", "spare_v", "id", "spare_id", "p", "_delta_source")
+        state = {name: getattr(self, name) for name in names}
+        state["_grid_valid"] = self._grid_valid
+        return state
+
+    def _set_host_state(self, state: dict) -> None:
+        for name, value in state.items():
+            setattr(self, name, value)
+
+    def synchronize(self):
+        self.stream.synchronize()

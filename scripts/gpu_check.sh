@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The script run on the GPU machine (the device tool): environment report, the gpu tests and
+# `pbf bench` in float32 and float64, logs under $OUT. Usage: scripts/gpu_check.sh [env] [test]
+# [bench] [COUNTS]   (default: env test bench; COUNTS defaults to 2k,12k,27k,80k,1M)
+set -u -o pipefail
+export PYTHONUNBUFFERED=1
+OUT=${OUT:-/tmp/pbf_out}
+mkdir -p "$OUT"
+REPO=$(cd "$(dirname "$0")/.." && pwd)
+steps=${*:-env test bench}
+COUNTS=${PBF_COUNTS:-2k,12k,27k,80k,1M}
+
+# Wheels the device's Python lacks travel in .whl/ (git-ignored); none are needed so far.
+if compgen -G "$REPO/.whl/*.whl" >/dev/null; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+        --target /tmp/site "$REPO"/.whl/*.whl && export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}
+fi
+# The checkout itself, uninstalled: pbfcli reads kernels/ next to the package.
+export PYTHONPATH=$REPO${PYTHONPATH:+:$PYTHONPATH}
+
+for step in $steps; do
+case $step in
+env)
+    { python3 --version; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
+      python3 -m pip list 2>/dev/null | grep -i -E '^(cupy|numpy|scipy|h5py|click|pyyaml|tqdm|pytest) '
+    } 2>&1 | tee "$OUT/env.log" ;;
+test)
+    (cd /tmp && timeout 420 python3 -m pytest -q -rs -p no:cacheprovider --durations=8 \
+        "$REPO/tests/test_gpu_parity.py" "$REPO/tests/test_kernel_compile.py") 2>&1 \
+        | tee "$OUT/gpu_tests.log" ;;
+bench)
+    for precision in float32 float64; do
+        (cd /tmp && python3 -m pbfcli.cli bench --counts "$COUNTS" --backend gpu \
+            --precision $precision --json "$OUT/bench_$precision.json") 2>&1 \
+            | tee "$OUT/bench_$precision.log"
+    done ;;
+*)
+    echo "unknown step $step" ;;
+esac
+done

@@ -1,0 +1,263 @@
+"""The GPU backend against the NumPy reference (issue 3, item 5). Skipped where there is no GPU.
+
+Errors are norm-wise, ||gpu - cpu|| / ||cpu||, with tolerances keyed by precision. Velocities
+come from (p - x) / dt, a difference that loses digits in float32, so they are compared on the
+scale they are computed from: ||dt (v_gpu - v_cpu)|| / ||p||.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pbfcli.backends import gpu_available
+from pbfcli.emitters import estimate_particle_count
+from pbfcli.metrics import kinetic_energy, potential_energy
+from pbfcli.params import SimParams
+from pbfcli.scene import load_scene, loads_scene
+from pbfcli.simulation import Simulation
+
+GPU_OK, GPU_WHY = gpu_available()
+pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not GPU_OK, reason=f"no GPU: {GPU_WHY}")]
+
+CONFIGS = sorted(p for p in (Path(__file__).resolve().parent.parent / "configs").iterdir()
+                 if p.suffix in (".toml", ".yaml", ".yml"))
+STAGE_TOL = {"float64": 1e-10, "float32": 1e-5}
+
+ALL_TERMS = """
+[simulation]
+steps = 10
+dt = 0.004
+iterations = 3
+precision = "{precision}"
+
+[fluid]
+spacing = 0.05
+
+[[fluid.block]]
+min = [0.2, 0.2, 0.2]
+max = [0.6, 0.6, 0.6]
+
+[physics]
+gravity = [0.0, -9.81, 0.0]
+relaxation = {relaxation}
+
+[physics.tensile]
+k = 0.1
+n = 4
+dq = 0.2
+
+[physics.vorticity]
+epsilon = 0.01
+
+[physics.viscosity]
+xsph = 0.05
+
+[domain]
+min = [0.0, 0.0, 0.0]
+max = [{size}, 1.0, 1.0]
+restitution = 0.3
+friction = 0.2
+
+[[obstacle]]
+type = "sphere"
+center = [0.5, 0.1, 0.5]
+radius = 0.12
+
+[[obstacle]]
+type = "box"
+min = [0.05, 0.0, 0.05]
+max = [0.2, 0.15, 0.2]
+
+[[obstacle]]
+type = "plane"
+point = [0.0, 0.03, 0.0]
+normal = [0.0, 1.0, 0.1]
+"""
+
+
+def rel_err(a, b) -> float:
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    assert np.isfinite(a).all(), "non-finite GPU values"
+    scale = np.linalg.norm(b)
+    return float(np.linalg.norm(a - b) / (scale if scale > 0 else 1.0))
+
+
+def all_terms_scene(precision: str, size: float = 1.0):
+    from pbfcli.scene import PARAMETERS
+    relaxation = PARAMETERS["physics.relaxation"].default
+    return loads_scene(ALL_TERMS.format(precision=precision, size=size, relaxation=relaxation))
+
+
+def pair(scene, n_override=None):
+    params = SimParams.from_scene(scene)
+    gpu = Simulation(scene, backend="gpu", params=params)
+    cpu = Simulation(scene, backend="cpu", params=params)
+    return params, gpu, cpu
+
+
+def random_cloud(params, n: int, seed: int):
+    """A compressed random cloud inside the domain (rho > rho0 for most particles)."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0.25, 0.6, size=(n, 3))
+    v = rng.normal(0.0, 0.5, size=(n, 3))
+    return x, v
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("size", [1.0, 3000.0], ids=["dense-grid", "hashed-grid"])
+def test_each_stage_matches_numpy(precision, size):
+    scene = all_terms_scene(precision, size)
+    params, gpu_sim, cpu_sim = pair(scene)
+    gpu, cpu = gpu_sim.backend, cpu_sim.backend
+    if size > 1.0:
+        assert gpu.variant.hashed_grid
+    tol = STAGE_TOL[precision]
+    n = gpu.n
+    x, v = random_cloud(params, n, seed=7)
+    for b in (gpu, cpu):
+        b.set_state(x.astype(params.dtype), v.astype(params.dtype))
+    p_scale = np.linalg.norm(cpu.read("position"))
+
+    def check_velocity(stage):
+        err = params.dt * np.linalg.norm(gpu.read("velocity") - cpu.read("velocity")) / p_scale
+        assert err < tol, f"{stage}: velocity error {err:.2e}"
+
+    for b in (gpu, cpu):
+        b.predict()
+    assert rel_err(gpu.read("predicted"), cpu.read("predicted")) < tol
+    check_velocity("predict")
+    for b in (gpu, cpu):
+        b.find_neighbors()
+    for iteration in range(params.iterations):
+        for b in (gpu, cpu):
+            b.compute_lambda()
+        assert rel_err(gpu.read("density"), cpu.read("density")) < tol, iteration
+        assert rel_err(gpu.read("lambda"), cpu.read("lambda")) < tol * 10, iteration
+        for b in (gpu, cpu):
+            b.apply_delta()
+        assert rel_err(gpu.read("delta"), cpu.read("delta")) < tol * 10, iteration
+        assert rel_err(gpu.read("predicted"), cpu.read("predicted")) < tol, iteration
+    for stage in ("update_velocity", "apply_vorticity", "apply_viscosity"):
+        for b in (gpu, cpu):
+            getattr(b, stage)()
+        check_velocity(stage)
+    for b in (gpu, cpu):
+        b.commit_positions()
+    assert rel_err(gpu.read("position"), cpu.read("position")) < tol
+    assert rel_err(gpu.frame_density(), cpu.frame_density()) < tol
+
+
+def _small(path: Path, target: int = 2500) -> list[str]:
+    """Overrides that bring a config to about ``target`` particles, in float64."""
+    scene = load_scene(path)
+    count = estimate_particle_count(scene)
+    spacing = scene.get("fluid.spacing") * max(1.0, (count / target) ** (1 / 3))
+    return [f"fluid.spacing={spacing:.6g}", "simulation.precision=float64"]
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+def test_every_config_20_steps(path):
+    scene = load_scene(path, _small(path))
+    _, gpu, cpu = pair(scene)
+    for sim in (gpu, cpu):
+        for _ in range(20):
+            sim.step()
+    xg, vg = gpu.state()
+    xc, vc = cpu.state()
+    assert rel_err(xg, xc) < 1e-9
+    assert rel_err(vg, vc) < 1e-7
+    assert rel_err(gpu.backend.frame_density(), cpu.backend.frame_density()) < 1e-9
+
+
+def _energy(sim) -> float:
+    x, v = sim.state()
+    return (kinetic_energy(v, sim.params.mass)
+            + potential_energy(x, sim.params.mass, sim.params.gravity))
+
+
+@pytest.mark.slow
+def test_dam_break_500_steps_metrics_match():
+    path = next(p for p in CONFIGS if p.stem == "dam_break")
+    scene = load_scene(path, ["simulation.precision=float64"])
+    _, gpu, cpu = pair(scene)
+    gpu.advance(500)
+    for _ in range(500):
+        cpu.step()
+    mg, mc = gpu.metrics(), cpu.metrics()
+    assert mg.outside_domain == 0
+    assert abs(mg.avg_density_error - mc.avg_density_error) <= 0.02 * max(
+        mc.avg_density_error, 1e-3)
+    eg, ec = _energy(gpu), _energy(cpu)
+    assert abs(eg - ec) <= 0.02 * abs(ec)
+
+
+def test_two_runs_bitwise_identical_and_graph_equals_eager():
+    path = next(p for p in CONFIGS if p.stem == "dam_break")
+    scene = load_scene(path, _small(path, 4000)[:1])
+    runs = []
+    for _ in range(2):
+        sim = Simulation(scene, backend="gpu")
+        sim.advance(30)  # graph capture of 30 steps
+        sim.advance(30)  # replay
+        sim.advance(7)  # odd interval: another buffer state
+        runs.append(sim.state())
+    eager = Simulation(scene, backend="gpu")
+    for _ in range(67):
+        eager.step()
+    for (xa, va), (xb, vb) in zip(runs[1:] + [eager.state()], runs[:1] * 2):
+        assert np.array_equal(xa, xb) and np.array_equal(va, vb)
+
+
+def _cluster_scene(precision="float64"):
+    return loads_scene(f"""
+[simulation]
+steps = 5
+iterations = 4
+precision = "{precision}"
+[fluid]
+spacing = 0.05
+[[fluid.block]]
+min = [0.4, 0.4, 0.4]
+max = [0.6, 0.6, 0.6]
+[domain]
+max = [1.0, 1.0, 1.0]
+""")
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_dense_cluster_all_in_one_cell(precision):
+    scene = _cluster_scene(precision)
+    params, gpu, cpu = pair(scene)
+    rng = np.random.default_rng(3)
+    n = gpu.n_particles
+    x = 0.5 + rng.uniform(-0.1, 0.1, size=(n, 3)) * params.h  # every particle in one cell
+    v = np.zeros((n, 3))
+    for sim in (gpu, cpu):
+        sim.set_state(x, v)
+        for _ in range(3):
+            sim.step()
+    xg, vg = gpu.state()
+    xc, vc = cpu.state()
+    assert np.isfinite(xg).all() and np.isfinite(vg).all()
+    assert rel_err(xg, xc) < STAGE_TOL[precision] * 10
+
+
+def test_coincident_particles_finite_and_match():
+    scene = _cluster_scene()
+    params, gpu, cpu = pair(scene)
+    n = gpu.n_particles
+    x = np.full((n, 3), 0.5)
+    x[: n // 2] += 0.3 * params.h  # two stacks of exactly coincident particles
+    v = np.zeros((n, 3))
+    for sim in (gpu, cpu):
+        sim.set_state(x, v)
+        for _ in range(3):
+            sim.step()
+    xg, vg = gpu.state()
+    xc, vc = cpu.state()
+    assert np.isfinite(xg).all() and np.isfinite(vg).all()
+    assert rel_err(xg, xc) < 1e-10
+    assert rel_err(vg, vc) < 1e-8

@@ -1,0 +1,55 @@
+"""Every kernel variant compiles for sm_90 with nvcc (issue 3, item 6): no GPU needed.
+
+The ptxas resource report (registers, stack, spills per kernel) of each variant is written to
+``<pytest tmp>/ptxas/<variant>.txt`` and checked against a small bound. Seen with nvcc 13.0: most
+kernels have no local memory at all; a few keep 4-20 bytes (the registers that the IEEE
+division / sqrt slow-path subroutine saves across its call, and in the hashed-grid loops a few
+spilled values). The bound catches a regression to real spilling (arrays in local memory).
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+
+import pytest
+
+from pbfcli.backends.kernels import all_variants, variant_source
+
+NVCC = shutil.which("nvcc")
+MAX_SPILL_BYTES = 32
+_PROPS = re.compile(r"Function properties for (\w+)\s*\n\s*(\d+) bytes stack frame, "
+                    r"(\d+) bytes spill stores, (\d+) bytes spill loads")
+
+
+def test_variant_sources_exclude_disabled_terms():
+    variant = all_variants()[0]
+    plain = variant_source(variant)
+    assert variant.defines() in plain
+    assert "#define PBF_VORTICITY 0" in variant.defines()
+    assert "pbf_vorticity_omega" not in variant.kernel_names()
+
+
+@pytest.mark.skipif(NVCC is None, reason="nvcc not on PATH")
+@pytest.mark.parametrize("variant", all_variants(), ids=lambda v: v.tag)
+def test_variant_compiles_for_sm90(variant, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ptxas", numbered=False) if not hasattr(
+        test_variant_compiles_for_sm90, "folder") else test_variant_compiles_for_sm90.folder
+    test_variant_compiles_for_sm90.folder = folder
+    source = folder / f"{variant.tag}.cu"
+    source.write_text(variant_source(variant))
+    result = subprocess.run(
+        [NVCC, "-std=c++17", "-arch=sm_90", "-Xptxas", "-v", "-c", str(source),
+         "-o", str(folder / f"{variant.tag}.o")],
+        capture_output=True, text=True, timeout=300)
+    report = result.stdout + result.stderr
+    (folder / f"{variant.tag}.txt").write_text(report)
+    assert result.returncode == 0, report[-3000:]
+    assert "warning" not in report.lower(), report[-3000:]
+    props = {m.group(1): tuple(int(g) for g in m.groups()[1:]) for m in _PROPS.finditer(report)}
+    exported = set(variant.kernel_names())
+    assert exported <= set(props), f"missing kernels: {exported - set(props)}"
+    assert not set(props) - exported, "a disabled term's kernel was compiled"
+    for name, (stack, spill_st, spill_ld) in props.items():
+        assert spill_st <= MAX_SPILL_BYTES and spill_ld <= MAX_SPILL_BYTES, (name, report)
