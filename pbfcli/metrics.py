@@ -8,7 +8,7 @@ import numpy as np
 
 #: Per-frame metric names, in the order the trajectory stores them.
 FRAME_METRICS = ("time", "step", "avg_density_error", "max_density_error", "kinetic_energy",
-                 "potential_energy", "outside_domain", "max_speed")
+                 "potential_energy", "outside_domain", "max_speed", "iterations")
 
 
 @dataclass(frozen=True)
@@ -23,6 +23,7 @@ class FrameMetrics:
     potential_energy: float  # J, relative to the domain's lower corner
     outside_domain: int  # particles outside the domain box
     max_speed: float  # m/s
+    iterations: float  # constraint iterations per step since the previous frame (mean)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -55,7 +56,7 @@ def count_outside(positions: np.ndarray, domain_size) -> int:
 
 
 def frame_metrics(params, step: int, positions, velocities, density,
-                  time: float | None = None) -> FrameMetrics:
+                  time: float | None = None, iterations: float | None = None) -> FrameMetrics:
     """All per-frame metrics of one state (solver coordinates)."""
     avg, peak = density_error(density, params.rest_density)
     v = np.asarray(velocities, dtype=np.float64)
@@ -69,4 +70,5 @@ def frame_metrics(params, step: int, positions, velocities, density,
         potential_energy=potential_energy(positions, params.mass, params.gravity),
         outside_domain=count_outside(positions, params.domain_size),
         max_speed=speed,
+        iterations=float(params.iterations if iterations is None else iterations),
     )

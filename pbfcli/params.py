@@ -63,6 +63,9 @@ class SimParams:
     friction: float
     poly6_coeff: float  # POLY6 / h^9
     spiky_coeff: float  # SPIKY / h^6
+    target_density_error: float | None = None  # adaptive solve target (fraction), None = off
+    max_iterations: int = 100
+    cfl: float | None = None  # dt = "auto": Courant number; None = fixed dt
     tensile: Tensile | None = None
     vorticity_epsilon: float | None = None
     xsph: float | None = None
@@ -99,12 +102,16 @@ class SimParams:
 
     @property
     def frame_dt(self) -> float:
+        """Simulated time between two written frames."""
         return self.dt * self.steps_per_frame
 
     def stages(self) -> list[str]:
         """The stages one step runs, in order (what ``pbf run --explain`` lists)."""
         out = ["predict", "find_neighbors"]
-        if self.iterations:
+        if self.target_density_error is not None:
+            out.append(f"until avg density error < {100 * self.target_density_error:g} % (at most "
+                       f"{self.max_iterations}) x [compute_lambda (E1-E4), apply_delta]")
+        elif self.iterations:
             delta = "apply_delta (E5 s_corr, E6" if self.tensile else "apply_delta (E6"
             delta += ", walls" + (", obstacles" if self.obstacles else "") + ")"
             out.append(f"{self.iterations} x [compute_lambda (E1-E4), {delta}]")
@@ -127,9 +134,17 @@ class SimParams:
         size = np.array(g("domain.max"), dtype=np.float64) - origin
         substeps = g("simulation.substeps")
         dt = g("simulation.dt")
-        total_dt_steps = g("simulation.steps") or max(1, round(g("simulation.duration") / dt))
-        dt_per_frame = max(1, round(1.0 / (g("output.fps") * dt)))
-        n_frames = math.ceil(total_dt_steps / dt_per_frame)
+        cfl = None
+        if dt == "auto":  # the frame interval is fixed; its steps are chosen per frame (CFL)
+            cfl = g("simulation.cfl")
+            dt = 1.0 / g("output.fps")
+            dt_per_frame = 1
+            n_frames = math.ceil(g("simulation.duration") * g("output.fps") - 1e-9)
+        else:
+            total_dt_steps = g("simulation.steps") or max(1, round(g("simulation.duration") / dt))
+            dt_per_frame = max(1, round(1.0 / (g("output.fps") * dt)))
+            n_frames = math.ceil(total_dt_steps / dt_per_frame)
+        target = g("simulation.max_density_error")
         mass = calibrated_mass(spacing, h, rest_density)
         # D0 sets the scale of lambda (E4). Relaxation and s_corr are given relative to it, so
         # that one value behaves the same at every resolution (D0 grows as 1/spacing^2).
@@ -173,6 +188,9 @@ class SimParams:
             friction=g("domain.friction"),
             poly6_coeff=POLY6 / h**9,
             spiky_coeff=SPIKY / h**6,
+            target_density_error=None if target is None else target / 100.0,
+            max_iterations=g("simulation.max_iterations"),
+            cfl=cfl,
             tensile=tensile,
             vorticity_epsilon=g("physics.vorticity.epsilon") if scene.enabled(
                 "physics.vorticity") else None,

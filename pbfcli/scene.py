@@ -98,10 +98,18 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
           0.0, None, low_open=True),
     Param("simulation.steps", "int", None, "", "number of dt steps to run instead of duration",
           1, None),
-    Param("simulation.dt", "float", 0.004, "s", "time per step (each split into substeps)",
-          0.0, 1.0, low_open=True),
+    Param("simulation.dt", "float_or_auto", 0.004, "s", "time per step (each split into "
+          "substeps); \"auto\": CFL-limited, dt = cfl h / v_max, chosen per frame", 0.0, 1.0,
+          low_open=True),
+    Param("simulation.cfl", "float", 0.4, "", "Courant number of dt = \"auto\"", 0.0, 1.0,
+          low_open=True),
     Param("simulation.substeps", "int", 1, "", "solver steps per dt, each of dt/substeps", 1, 1000),
     Param("simulation.iterations", "int", 4, "", "constraint iterations per solver step", 0, 1000),
+    Param("simulation.max_density_error", "float", None, "%", "adaptive solve: iterate until "
+          "the average density error is below this (iterations is then ignored)", 0.0, 100.0,
+          low_open=True),
+    Param("simulation.max_iterations", "int", 100, "", "adaptive solve: most iterations per "
+          "step", 1, 10000),
     Param("simulation.precision", "str", "float32", "", "floating-point precision of the state",
           choices=("float32", "float64")),
     Param("simulation.backend", "str", "auto", "", "where the stages run; auto takes a GPU if "
@@ -410,6 +418,10 @@ def _check_geometry(doc: dict, source: str) -> None:
         if not hi[a] > lo[a]:
             raise SceneError("domain.max", hi, f"must exceed domain.min = {lo} on every axis",
                              source)
+    sim = doc["simulation"]
+    if sim["dt"] == "auto" and sim.get("steps") is not None:
+        raise SceneError("simulation.steps", sim["steps"], "cannot be combined with dt = "
+                         "\"auto\" (steps of varying length); give simulation.duration", source)
     fluid = doc["fluid"]
     if not fluid.get("block") and not fluid.get("sphere"):
         raise SceneError("fluid", None, "no fluid: give at least one [[fluid.block]] or "

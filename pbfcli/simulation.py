@@ -29,16 +29,16 @@ class Simulation:
         # Strategy chosen once: the optional terms are resolved here, not in the hot loop.
         self._vorticity = self.params.vorticity_epsilon is not None
         self._viscosity = self.params.xsph is not None
+        self._adaptive = self.params.target_density_error is not None
+        self.iterations_used: list[int] = []  # per step, since the last frame (adaptive solve)
 
     def step(self) -> None:
         """One PBF solver step (Macklin & Müller 2013, Algorithm 1)."""
         b = self.backend
         b.predict()  # v += dt f_ext; p = x + dt v
         b.find_neighbors()  # neighbours of p, fixed for the step
-        for _ in range(self.params.iterations):
-            b.compute_lambda()  # E1-E4
-            b.apply_delta()  # E5-E6, collision response, p += dp
-        if not self.params.iterations:
+        iterations = self._solve_adaptive() if self._adaptive else self._solve_fixed()
+        if not iterations:
             b.enforce_boundaries()  # no solve, but the walls still hold
         b.update_velocity()  # v = (p - x) / dt
         if self._vorticity:
@@ -47,16 +47,60 @@ class Simulation:
             b.apply_viscosity()  # E8
         b.commit_positions()  # x = p
 
+    def _solve_fixed(self) -> int:
+        b = self.backend
+        for _ in range(self.params.iterations):
+            b.compute_lambda()  # E1-E4
+            b.apply_delta()  # E5-E6, collision response, p += dp
+        return self.params.iterations
+
+    def _solve_adaptive(self) -> int:
+        """Iterate until the average density error is under target (at most max_iterations)."""
+        b, target = self.backend, self.params.target_density_error
+        used = 0
+        while used < self.params.max_iterations:
+            b.compute_lambda()
+            if b.density_error() <= target:
+                break
+            b.apply_delta()
+            used += 1
+        self.iterations_used.append(used)
+        return used
+
     def advance_frame(self) -> None:
-        """Run the solver steps of one output frame interval."""
-        self.advance(self.params.steps_per_frame)
+        """Run the solver steps of one output frame interval (CFL-limited for dt = "auto")."""
+        if self.params.cfl is None:
+            self.advance(self.params.steps_per_frame)
+            return
+        interval = self.params.frame_dt
+        _, v = self.state()
+        gravity = float(np.linalg.norm(self.params.gravity))
+        # the fastest particle now, plus what gravity can add before the next frame
+        v_max = float(np.sqrt((v.astype(np.float64) ** 2).sum(axis=1).max())) if len(v) else 0.0
+        v_max += gravity * interval
+        steps = max(self.params.substeps,
+                    int(np.ceil(interval * v_max / (self.params.cfl * self.params.h))))
+        self.backend.set_time_step(interval / steps)
+        self.advance(steps)
 
     def advance(self, steps: int) -> None:
         """Run ``steps`` solver steps (a GPU backend may replay them as one graph)."""
-        if steps > 0:
+        if steps <= 0:
+            return
+        if self._adaptive:  # decisions on the host between iterations: nothing to capture
+            for _ in range(steps):
+                self.step()
+        else:
             self.backend.run_steps(steps, self.step)
-            self.step_count += steps
-            self.time += steps * self.backend.params.dt
+        self.step_count += steps
+        self.time += steps * self.backend.params.dt
+
+    def mean_iterations(self) -> float:
+        """Iterations per step since the last call (the fixed count unless adaptive)."""
+        if not self._adaptive:
+            return float(self.params.iterations)
+        used, self.iterations_used = self.iterations_used, []
+        return float(np.mean(used)) if used else 0.0
 
     def set_state(self, positions: np.ndarray, velocities: np.ndarray, step: int = 0,
                   time: float | None = None) -> None:
@@ -79,4 +123,5 @@ class Simulation:
         """Density error, energies, particles outside the domain, of the current state."""
         x, v = state if state is not None else self.state()
         rho = density if density is not None else self.backend.frame_density()
-        return frame_metrics(self.params, self.step_count, x, v, rho, time=self.time)
+        return frame_metrics(self.backend.params, self.step_count, x, v, rho, time=self.time,
+                             iterations=self.mean_iterations())

@@ -136,3 +136,57 @@ def test_params_derive_stages_from_enabled_terms():
     stages = " ".join(full.stages())
     assert "E5" in stages and "E7" in stages and "E8" in stages and "obstacles" in stages
     assert full.mass == pytest.approx(calibrated_mass(full.spacing, full.h, 1000.0))
+
+
+def compressed_block(overrides):
+    sim = Simulation(loads_scene(LATTICE, overrides=overrides))
+    x, v = sim.state()
+    centre = x.mean(axis=0)
+    sim.set_state(centre + 0.9 * (x - centre), v)
+    return sim
+
+
+@pytest.mark.parametrize("target", [1.0, 0.3])
+def test_adaptive_solve_reaches_its_target(target):
+    sim = compressed_block([f"simulation.max_density_error={target}"])
+    sim.step()
+    used = sim.iterations_used[-1]
+    assert 0 < used < sim.params.max_iterations
+    sim.backend.compute_lambda()  # the density of the corrected positions
+    assert sim.backend.density_error() <= target / 100
+
+
+def test_tighter_target_uses_more_iterations():
+    used = {}
+    for target in (2.0, 0.5, 0.1):
+        sim = compressed_block([f"simulation.max_density_error={target}"])
+        sim.step()
+        used[target] = sim.iterations_used[-1]
+    assert used[2.0] < used[0.5] < used[0.1], used
+
+
+def test_adaptive_iterations_are_recorded_per_frame(tmp_path):
+    from pbfcli import Trajectory, run_scene
+    scene = load_scene(CONFIGS / "dam_break.toml", overrides=[
+        "simulation.backend=cpu", "fluid.spacing=0.06", "simulation.duration=0.2",
+        "simulation.max_density_error=0.5"])
+    run_scene(scene, tmp_path / "a.h5")
+    with Trajectory(tmp_path / "a.h5") as traj:
+        its = traj.metrics()["iterations"]
+    assert its[0] == 0 and (its[1:] >= 0).all() and its[1:].max() > 0
+
+
+def test_cfl_time_step_follows_the_speed():
+    scene = load_scene(CONFIGS / "dam_break.toml", overrides=[
+        "simulation.backend=cpu", "fluid.spacing=0.06", "simulation.dt=\"auto\"",
+        "simulation.cfl=0.4", "simulation.duration=0.5"])
+    sim = Simulation(scene)
+    steps = []
+    for _ in range(sim.params.n_frames):
+        before = sim.step_count
+        sim.advance_frame()
+        steps.append(sim.step_count - before)
+        _, v = sim.state()
+        assert np.sqrt((v**2).sum(axis=1)).max() * sim.backend.params.dt <= 0.4 * sim.params.h * 1.5
+    assert steps[-1] > steps[0]  # the column speeds up: shorter steps
+    assert sim.time == pytest.approx(sim.params.n_frames * sim.params.frame_dt)

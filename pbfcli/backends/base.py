@@ -108,6 +108,20 @@ class Backend(ABC):
     def commit_positions(self) -> None:
         """x = p (line 23)."""
 
+    def density_error(self) -> float:
+        """Average density error (rho/rho0 - 1 over rho > rho0) of the last compute_lambda.
+
+        Used by the adaptive solve between iterations. This default reads the densities back;
+        a GPU backend may reduce on the device.
+        """
+        from ..metrics import density_error
+        return density_error(self.read("density"), self.params.rest_density)[0]
+
+    def set_time_step(self, dt: float) -> None:
+        """Change the solver step (dt = "auto"); a backend caching dt must override this."""
+        import dataclasses
+        self.params = dataclasses.replace(self.params, dt=float(dt))
+
     # ------------------------------------------------------------------ execution
     def run_steps(self, count: int, step: Callable[[], None]) -> None:
         """Run ``step`` (which calls the stages above) ``count`` times.
