@@ -39,13 +39,14 @@ FORMATS = ("mp4", "gif", "png")
 _FIELD_SOURCE = {"speed": "velocity", "density": "density"}
 _LABELS = {"speed": "speed (m/s)", "density": "density (kg/m\u00b3)"}
 MAX_SIZE = (7680, 4320)
+ISO_VIEW = (1.0, 0.30, 0.50)  # the iso camera's direction: parts front, side and up
 MIN_SIZE = 16
 PNG_PATTERN = "frame_{:05d}.png"
 
 # Colours (linear RGB in 0..1): a dark slate studio, a pale floor, water blues.
 BACKGROUND_TOP = (0.22, 0.25, 0.30)
 BACKGROUND_BOTTOM = (0.05, 0.06, 0.08)
-FLOOR = (0.36, 0.38, 0.42)
+FLOOR = (0.30, 0.32, 0.36)
 EDGES = (0.78, 0.82, 0.88)
 OBSTACLE = (0.80, 0.74, 0.66)
 TEXT = (0.93, 0.95, 0.97)
@@ -264,7 +265,9 @@ def check_opengl() -> str:
     window = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else ""
     if proc.returncode != 0 or not window:
         why = {3: "VTK found no OpenGL", 4: "an offscreen frame came back empty"}.get(
-            proc.returncode, f"VTK could not create an EGL/OpenGL context (exit {proc.returncode})")
+            proc.returncode, "VTK could not create an EGL/OpenGL context (the probe "
+            + (f"crashed, signal {-proc.returncode})" if proc.returncode < 0
+               else f"exited {proc.returncode})"))
         raise InputError(f"no OpenGL for offscreen rendering: {why}; {hint}")
     _OPENGL["window"] = window
     return window
@@ -387,7 +390,7 @@ def frame_domain(lo, hi, up, camera: str, aspect: float, box=(-0.94, 0.94, -0.92
     front = _unit(axes[thin] - up * np.dot(axes[thin], up))
     side = _unit(axes[wide] - up * np.dot(axes[wide], up))
     direction = {"front": front, "side": side, "top": up,
-                 "iso": _unit(front + 0.55 * side + 0.60 * up)}[camera]
+                 "iso": _unit(ISO_VIEW[0] * front + ISO_VIEW[1] * side + ISO_VIEW[2] * up)}[camera]
     view_up = -front if camera == "top" else up
     view_up = _unit(view_up - direction * np.dot(view_up, direction))
     right = np.cross(-direction, view_up)
@@ -744,33 +747,17 @@ class _PngWriter:
 
 
 # --------------------------------------------------------------------------- the API
-class _UnlockedTrajectory(Trajectory):
-    """A trajectory opened without HDF5's file lock: a run may still be writing it."""
-
-    def __init__(self, path: Path):
-        import h5py
-
-        self.path = Path(path)
-        try:
-            self.file = h5py.File(self.path, "r", locking=False)
-        except (OSError, ValueError) as exc:
-            first = str(exc).splitlines()[0] if str(exc) else "unreadable"
-            raise InputError(f"{str(path)!r} is held open for writing and cannot be read now "
-                             f"({first})") from None
-        try:
-            self._check()
-        except BaseException:
-            self.file.close()
-            raise
-
-
 def _open(path: Path) -> Trajectory:
-    """Open for reading; a file a live run holds locked is opened without the lock."""
+    """Open for reading. A file that a live run holds locked is retried without HDF5's lock
+    where the reader offers that (``Trajectory(path, locking=False)``)."""
     try:
         return Trajectory(path)
     except InputError as exc:
         if "unable to lock" in str(exc).lower():
-            return _UnlockedTrajectory(path)
+            try:
+                return Trajectory(path, locking=False)
+            except TypeError:  # a reader without the option: its own message stands
+                raise exc from None
         if path.is_file() and not _is_hdf5(path):
             raise InputError(f"{str(path)!r} is not an HDF5 file, so not a pbf trajectory") \
                 from None

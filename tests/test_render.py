@@ -93,6 +93,13 @@ def fluid_mask(img: np.ndarray) -> np.ndarray:
     return (b - r > 45) & (b > 70)
 
 
+def keep_rows(path: Path, frames: float) -> None:
+    """Cut the stored points to ``frames`` frames' worth, as a run killed mid-write leaves them."""
+    with h5py.File(path, "r+") as f:
+        n = int(f["pbf"].attrs["n_particles"])
+        f["VTKHDF/Points"].resize(int(frames * n), axis=0)
+
+
 def bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     rows, cols = np.nonzero(mask)
     return cols.min(), rows.min(), cols.max(), rows.max()
@@ -241,12 +248,50 @@ def test_renders_complete_frames_of_a_cut_short_run(falling, tmp_path):
 
     cut = tmp_path / "cut.h5"
     shutil.copy(falling, cut)
-    with h5py.File(cut, "r+") as f:
-        f["VTKHDF/Steps"].attrs["NSteps"] = np.int64(2)
-        f["pbf"].attrs["status"] = "running"
+    keep_rows(cut, 2.5)  # killed half way through writing the third frame's points
     result = render(cut, tmp_path / "cut", size=(64, 48))
     assert result.frames == (0, 1)
     assert len(list((tmp_path / "cut").glob("frame_*.png"))) == 2
+
+
+_WRITER = """
+import os, sys, time
+from pbfcli.run import _write_frame
+from pbfcli.scene import loads_scene
+from pbfcli.simulation import Simulation
+from pbfcli.trajectory import TrajectoryWriter
+scene = loads_scene(sys.argv[2])
+sim = Simulation(scene, backend="cpu")
+w = TrajectoryWriter(sys.argv[1], scene=scene, params=sim.params, n_particles=sim.n_particles,
+                     backend="cpu", device="test", overwrite=True)
+_write_frame(sim, w)
+sim.advance(sim.params.steps_per_frame)
+_write_frame(sim, w)
+print("2 frames", flush=True)
+if sys.argv[3] == "crash":
+    os._exit(9)  # killed: the file is never closed
+time.sleep(60)
+"""
+
+
+@needs_render
+@pytest.mark.xfail(reason="needs the SWMR trajectory writer/reader of issue 6: a writer opened "
+                          "with libver='latest' and no SWMR cannot be read by another process",
+                   strict=False)
+@pytest.mark.parametrize("how", ["live", "crash"])
+def test_renders_a_run_being_written_or_killed(tmp_path, how):
+    path = tmp_path / f"{how}.h5"
+    writer = subprocess.Popen([sys.executable, "-c", _WRITER, str(path), FALLING, how],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert writer.stdout.readline().strip() == "2 frames"
+        if how == "crash":
+            writer.wait(timeout=30)
+        result = render(path, tmp_path / "out", size=(64, 48))
+        assert result.frames == (0, 1)
+    finally:
+        writer.kill()
+        writer.wait()
 
 
 # --------------------------------------------------------------------------- bad input
@@ -280,8 +325,7 @@ def test_empty_trajectory(resting, tmp_path):
 
     empty = tmp_path / "empty.h5"
     shutil.copy(resting, empty)
-    with h5py.File(empty, "r+") as f:
-        f["VTKHDF/Steps"].attrs["NSteps"] = np.int64(0)
+    keep_rows(empty, 0.5)
     refused([empty], "no complete frames")
     assert not (tmp_path / "empty.mp4").exists()
 
