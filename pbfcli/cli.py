@@ -68,10 +68,13 @@ _set_opt = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE"
 @click.option("--backend", type=click.Choice(["auto", "gpu", "cpu"]), default=None,
               help="Override simulation.backend.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
+@click.option("--resume", is_flag=True,
+              help="Continue the output file of an interrupted run of the same scene from its "
+                   "last complete frame.")
 @click.option("--explain", is_flag=True, help="Print the resolved scene and stages, then exit.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 @handled
-def run(scene, output, overrides, backend, overwrite, explain, quiet):
+def run(scene, output, overrides, backend, overwrite, resume, explain, quiet):
     """Simulate SCENE (.toml or .yaml) and stream an HDF5 trajectory."""
     from .run import explain as explain_scene, format_summary, run_scene
     from .scene import load_scene
@@ -80,8 +83,11 @@ def run(scene, output, overrides, backend, overwrite, explain, quiet):
     if explain:
         click.echo(explain_scene(loaded, backend))
         return
+    if resume and overwrite:
+        from .errors import InputError
+        raise InputError("--resume and --overwrite exclude each other")
     summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
-                        progress=not quiet)
+                        progress=not quiet, resume=resume)
     click.echo(summary.backend_reason, err=True)
     click.echo(format_summary(summary))
 
@@ -163,6 +169,49 @@ def bench(counts, backend, iterations, steps, precision, scene_path, json_path):
     if json_path:
         with open(json_path, "w", encoding="utf-8") as fh:
             json.dump([r.as_dict() for r in rows], fh, indent=2)
+
+
+@main.command()
+@click.argument("sweep_file", type=click.Path(path_type=str))
+@click.option("--scheduler", metavar="ADDRESS", help="Use a running Dask scheduler.")
+@click.option("--workers", type=click.IntRange(1, 1024), help="CPU workers of the embedded "
+              "cluster (default: one per core, or one per GPU where there are GPUs).")
+@click.option("--gpus", metavar="0,1,...", help="GPUs to use, one worker each.")
+@click.option("-o", "--output", type=click.Path(path_type=str), help="Results folder.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@handled
+def sweep(sweep_file, scheduler, workers, gpus, output, quiet):
+    """Run a grid of scene variants on Dask, each against a converged reference."""
+    from .errors import InputError
+    from .sweep import run_sweep
+
+    gpu_list = None
+    if gpus:
+        try:
+            gpu_list = [int(g) for g in gpus.split(",") if g.strip()]
+        except ValueError:
+            raise InputError(f"--gpus {gpus!r}: a comma-separated list of GPU indices") from None
+    result = run_sweep(sweep_file, scheduler=scheduler, workers=workers, gpus=gpu_list,
+                       output=output, progress=not quiet)
+    ok = len(result.rows) - len(result.failed)
+    click.echo(f"{ok} variants done ({result.skipped} skipped as already done), "
+               f"{len(result.failed)} failed; results in {result.folder}")
+    for row in result.failed:
+        click.echo(f"failed: {row['variant']}: {row['error']}", err=True)
+
+
+@main.command()
+@click.argument("trajectory", type=click.Path(path_type=str))
+@click.option("--json", "as_json", is_flag=True, help="Print the information as JSON.")
+@handled
+def info(trajectory, as_json):
+    """Describe TRAJECTORY: scene, backend, frames, complete or interrupted, metrics."""
+    import json
+
+    from .info import format_info, trajectory_info
+
+    described = trajectory_info(trajectory)
+    click.echo(json.dumps(described, indent=2) if as_json else format_info(described))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -72,3 +72,22 @@ def frame_metrics(params, step: int, positions, velocities, density,
         max_speed=speed,
         iterations=float(params.iterations if iterations is None else iterations),
     )
+
+
+def surge_front(positions: np.ndarray, spacing: float) -> float:
+    """Dam-break surge front: the largest x (solver coordinates) of fluid on the floor.
+
+    The floor layer is the particles within two spacings of the lowest one, so that the leading
+    edge is measured where Martin & Moyce (1952) measured it, not at a lone droplet above it.
+    """
+    x = np.asarray(positions, dtype=np.float64)
+    if not len(x):
+        return 0.0
+    floor = x[:, 1] <= x[:, 1].min() + 2.0 * spacing
+    return float(x[floor, 0].max())
+
+
+def energy_drift(kinetic: np.ndarray, potential: np.ndarray) -> np.ndarray:
+    """Total energy relative to the first frame's, (E - E0) / |E0| per frame."""
+    total = np.asarray(kinetic, dtype=np.float64) + np.asarray(potential, dtype=np.float64)
+    return (total - total[0]) / (abs(total[0]) or 1.0)

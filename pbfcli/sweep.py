@@ -1,0 +1,351 @@
+"""``pbf sweep``: a grid of knob values run as tasks on Dask, each measured against a reference.
+
+A sweep file (TOML) names a base scene, base overrides, a grid of scene keys and values, and the
+overrides that make the converged reference run (many iterations, small steps, float64)::
+
+    scene = "../configs/dam_break.toml"        # relative to the sweep file
+    set = ["fluid.spacing=0.03", "simulation.duration=1.0"]
+    [grid]
+    "simulation.iterations" = [1, 2, 4, 8]
+    "simulation.substeps" = [1, 2]
+    [reference]
+    set = ["simulation.iterations=40", "simulation.substeps=4", "simulation.precision=float64"]
+    [output]
+    folder = "dam_break_sweep"                 # relative to the sweep file
+
+Every variant runs as one task on Dask (an embedded cluster: one worker per GPU, each seeing only
+its GPU through CUDA_VISIBLE_DEVICES, else one per core; or a running scheduler). Results are
+written to ``results.csv`` and ``results.json`` as they arrive; a rerun skips the variants already
+done; ``pareto.png`` plots time per step against error with the frontier marked.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import os
+import shutil
+import subprocess
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+RESULT_COLUMNS = ("variant", "status", "backend", "device", "precision", "particles", "steps",
+                  "ms_per_step", "position_error", "density_error", "density_error_ref",
+                  "energy_error", "front_error", "mean_iterations", "error")
+DEFAULT_REFERENCE = ("simulation.iterations=40", "simulation.substeps=4",
+                     "simulation.precision=float64")
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A parsed sweep file."""
+
+    source: Path
+    scene: Path
+    base: tuple[str, ...]
+    grid: dict[str, list]
+    reference: tuple[str, ...]
+    folder: Path
+
+    def variants(self) -> list[tuple[str, tuple[str, ...]]]:
+        """(label, overrides) of every grid point, in grid order."""
+        keys = list(self.grid)
+        out = []
+        for values in itertools.product(*(self.grid[k] for k in keys)):
+            sets = tuple(f"{k}={_toml_value(v)}" for k, v in zip(keys, values))
+            out.append((",".join(sets), sets))
+        return out
+
+
+def _toml_value(value) -> str:
+    return json.dumps(value) if isinstance(value, str) else str(value).lower() \
+        if isinstance(value, bool) else repr(value) if isinstance(value, float) else str(value)
+
+
+def load_sweep(path: str | Path, output: str | Path | None = None) -> SweepSpec:
+    """Read and check a sweep file; errors are one line (InputError)."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"sweep file {str(path)!r} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"sweep file {str(path)!r} cannot be read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: malformed TOML: {exc}") from None
+    allowed = {"scene", "set", "grid", "reference", "output"}
+    for key in doc:
+        if key not in allowed:
+            raise InputError(f"{path}: {key} = {doc[key]!r}: unknown key; allowed: "
+                             + ", ".join(sorted(allowed)))
+    if not isinstance(doc.get("scene"), str):
+        raise InputError(f"{path}: scene = {doc.get('scene')!r}: required, the path of the base "
+                         "scene (relative to the sweep file)")
+    grid = doc.get("grid")
+    if not isinstance(grid, dict) or not grid or not all(
+            isinstance(v, list) and v for v in grid.values()):
+        raise InputError(f"{path}: grid = {grid!r}: a table of scene keys, each with a non-empty "
+                         "list of values")
+    base = doc.get("set", [])
+    ref = doc.get("reference", {}).get("set", list(DEFAULT_REFERENCE))
+    for key, value in (("set", base), ("reference.set", ref)):
+        if not isinstance(value, list) or not all(isinstance(s, str) for s in value):
+            raise InputError(f"{path}: {key} = {value!r}: a list of \"KEY=VALUE\" strings")
+    folder = Path(output) if output else path.parent / doc.get("output", {}).get(
+        "folder", f"{path.stem}_results")
+    scene = (path.parent / doc["scene"]).resolve()
+    from .scene import load_scene
+    load_scene(scene, base)  # the base scene itself must be valid
+    return SweepSpec(source=path, scene=scene, base=tuple(base), grid=dict(grid),
+                     reference=tuple(ref), folder=folder)
+
+
+# --------------------------------------------------------------------------- one run (a task)
+
+def dam_break_column(scene) -> float:
+    """Width a of the first fluid block along x (the dam-break column), in metres."""
+    blocks = scene.get("fluid.block") or []
+    return float(blocks[0]["max"][0] - blocks[0]["min"][0]) if blocks else float("nan")
+
+
+def simulate(scene_path: str, overrides: tuple[str, ...]) -> dict:
+    """Run one scene without writing a trajectory; per-frame state and timings (a Dask task)."""
+    from .metrics import surge_front
+    from .scene import load_scene
+    from .simulation import Simulation
+
+    scene = load_scene(scene_path, overrides)
+    sim = Simulation(scene)
+    frames, metrics = [], []
+
+    def record():
+        x, v = sim.state()
+        m = sim.metrics(state=(x, v))
+        frames.append(x.astype(np.float64))
+        metrics.append(dict(m.as_dict(), front=surge_front(x, sim.params.spacing)))
+
+    record()
+    busy = 0.0
+    for _ in range(sim.params.n_frames):
+        sim.backend.synchronize()
+        start = time.perf_counter()
+        sim.advance_frame()
+        sim.backend.synchronize()
+        busy += time.perf_counter() - start
+        record()
+    return {"times": np.array([m["time"] for m in metrics]), "positions": frames,
+            "metrics": metrics, "steps": sim.step_count, "ms_per_step": 1e3 * busy / max(
+                1, sim.step_count), "backend": sim.backend_name, "device": sim.backend.device,
+            "precision": sim.params.precision, "particles": sim.n_particles}
+
+
+def compare(run: dict, reference: dict) -> dict:
+    """Errors of a run against the reference, over the frames both have at the same time."""
+    ref_index = {round(t, 9): k for k, t in enumerate(reference["times"])}
+    pairs = [(k, ref_index[round(t, 9)]) for k, t in enumerate(run["times"])
+             if round(t, 9) in ref_index]
+    if not pairs:
+        raise ValueError("no frame of the run falls on a frame time of the reference")
+    sq = [np.mean(np.sum((run["positions"][a] - reference["positions"][b]) ** 2, axis=1))
+          for a, b in pairs]
+    energy = [m["kinetic_energy"] + m["potential_energy"] for m in run["metrics"]]
+    energy_ref = [m["kinetic_energy"] + m["potential_energy"] for m in reference["metrics"]]
+    scale = abs(energy_ref[0]) or 1.0
+    return {
+        "position_error": float(np.sqrt(np.mean(sq))),
+        "density_error": float(np.mean([m["avg_density_error"] for m in run["metrics"][1:]]
+                                       or [0.0])),
+        "density_error_ref": float(np.mean([m["avg_density_error"]
+                                            for m in reference["metrics"][1:]] or [0.0])),
+        "energy_error": float(np.mean([abs(energy[a] - energy_ref[b]) for a, b in pairs]) / scale),
+        "front_error": float(np.max([abs(run["metrics"][a]["front"]
+                                         - reference["metrics"][b]["front"]) for a, b in pairs])),
+    }
+
+
+def run_variant(scene_path: str, label: str, overrides: tuple[str, ...], reference: dict) -> dict:
+    """One sweep variant as a Dask task: simulate, compare, return a result row (never raises)."""
+    row = {"variant": label}
+    try:
+        run = simulate(scene_path, overrides)
+        row.update(status="ok", backend=run["backend"], device=run["device"],
+                   precision=run["precision"], particles=run["particles"], steps=run["steps"],
+                   ms_per_step=run["ms_per_step"],
+                   mean_iterations=float(np.mean([m["iterations"] for m in run["metrics"][1:]]
+                                                 or [0.0])),
+                   **compare(run, reference), error="")
+    except Exception as exc:  # a failed variant is reported; the sweep goes on
+        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        row.update(status="failed", error=f"{type(exc).__name__}: {message}")
+    return row
+
+
+# --------------------------------------------------------------------------- the sweep
+
+def detect_gpus() -> list[int]:
+    """GPU indices visible here (nvidia-smi; CUDA_VISIBLE_DEVICES respected), without CUDA init."""
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None:
+        return [int(x) for x in visible.split(",") if x.strip().isdigit()]
+    if not shutil.which("nvidia-smi"):
+        return []
+    try:
+        out = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.SubprocessError):
+        return []
+    return [k for k, line in enumerate(out.stdout.splitlines()) if line.startswith("GPU ")]
+
+
+def worker_specs(gpus: list[int] | None, workers: int | None) -> dict[str, dict]:
+    """Dask worker specs: one single-threaded worker per GPU (seeing only it), else per core."""
+    from distributed import Nanny
+
+    if gpus:
+        return {f"gpu{g}": {"cls": Nanny, "options": {
+            "nthreads": 1, "silence_logs": 40, "env": {"CUDA_VISIBLE_DEVICES": str(g)}}}
+            for g in gpus}
+    count = workers or os.cpu_count() or 1
+    return {f"cpu{k}": {"cls": Nanny, "options": {
+        "nthreads": 1, "silence_logs": 40,
+        "env": {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}}}
+        for k in range(count)}
+
+
+@dataclass
+class SweepResult:
+    folder: Path
+    rows: list[dict] = field(default_factory=list)
+    skipped: int = 0
+
+    @property
+    def failed(self) -> list[dict]:
+        return [r for r in self.rows if r.get("status") != "ok"]
+
+
+def _write_results(folder: Path, rows: list[dict]) -> None:
+    """Rewrite results.json and results.csv atomically (a reader never sees half a file)."""
+    tmp = folder / "results.json.tmp"
+    tmp.write_text(json.dumps(rows, indent=1))
+    tmp.replace(folder / "results.json")
+    tmp = folder / "results.csv.tmp"
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=RESULT_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(folder / "results.csv")
+
+
+def _reference(client, spec: SweepSpec) -> dict:
+    """The converged reference run, cached in the results folder (keyed by its overrides)."""
+    cache = spec.folder / "reference.npz"
+    key = json.dumps({"scene": str(spec.scene), "set": list(spec.base + spec.reference)})
+    if cache.exists():
+        with np.load(cache, allow_pickle=False) as data:
+            if str(data["key"]) == key:
+                return {"times": data["times"], "positions": list(data["positions"]),
+                        "metrics": json.loads(str(data["metrics"]))}
+    ref = client.submit(simulate, str(spec.scene), spec.base + spec.reference,
+                        pure=False).result()
+    np.savez(cache, key=key, times=ref["times"], positions=np.stack(ref["positions"]),
+             metrics=json.dumps(ref["metrics"]))
+    return {k: ref[k] for k in ("times", "positions", "metrics")}
+
+
+def run_sweep(path: str | Path, *, scheduler: str | None = None, workers: int | None = None,
+              gpus: list[int] | None = None, output: str | Path | None = None,
+              progress: bool = False) -> SweepResult:
+    """Run every variant of a sweep file not already done; see the module docstring."""
+    from distributed import Client, Scheduler, SpecCluster, as_completed
+
+    spec = load_sweep(path, output)
+    spec.folder.mkdir(parents=True, exist_ok=True)
+    previous = []
+    if (spec.folder / "results.json").exists():
+        try:
+            previous = json.loads((spec.folder / "results.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            previous = []
+    done = {r["variant"]: r for r in previous if r.get("status") == "ok"}
+    result = SweepResult(folder=spec.folder, rows=list(done.values()))
+    pending = [(label, sets) for label, sets in spec.variants() if label not in done]
+    result.skipped = len(spec.variants()) - len(pending)
+    if pending:
+        cluster = None
+        if scheduler:
+            client = Client(scheduler)
+        else:
+            if gpus is None and not workers:
+                gpus = detect_gpus()
+            cluster = SpecCluster(
+                scheduler={"cls": Scheduler, "options": {"dashboard_address": None}},
+                workers=worker_specs(gpus, workers), silence_logs=40)
+            client = Client(cluster)
+        try:
+            reference = client.scatter(_reference(client, spec), broadcast=True)
+            futures = [client.submit(run_variant, str(spec.scene), label, spec.base + sets,
+                                     reference, pure=False) for label, sets in pending]
+            bar = None
+            if progress:
+                from tqdm import tqdm
+                bar = tqdm(total=len(futures), unit="variant")
+            for future in as_completed(futures):
+                result.rows.append(future.result())
+                order = {label: k for k, (label, _) in enumerate(spec.variants())}
+                result.rows.sort(key=lambda r: order.get(r["variant"], len(order)))
+                _write_results(spec.folder, result.rows)
+                if bar is not None:
+                    bar.update(1)
+            if bar is not None:
+                bar.close()
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    _write_results(spec.folder, result.rows)
+    pareto_plot(result.rows, spec.folder / "pareto.png")
+    return result
+
+
+def pareto_front(rows: list[dict], error: str = "position_error") -> list[dict]:
+    """Rows no other row beats in both time per step and error."""
+    ok = [r for r in rows if r.get("status") == "ok"]
+    return [r for r in ok if not any(
+        o["ms_per_step"] <= r["ms_per_step"] and o[error] <= r[error]
+        and (o["ms_per_step"] < r["ms_per_step"] or o[error] < r[error]) for o in ok)]
+
+
+def pareto_plot(rows: list[dict], path: Path, error: str = "position_error") -> Path | None:
+    """Time per step against error, every variant a point, the frontier a line (matplotlib)."""
+    ok = [r for r in rows if r.get("status") == "ok"]
+    if not ok:
+        return None
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
+    ax.scatter([r["ms_per_step"] for r in ok], [max(r[error], 1e-12) for r in ok],
+               color="tab:blue", zorder=3, label="variant")
+    for r in ok:
+        ax.annotate(r["variant"].replace("simulation.", ""), (r["ms_per_step"], max(r[error],
+                    1e-12)), fontsize=6, xytext=(3, 3), textcoords="offset points")
+    front = sorted(pareto_front(ok, error), key=lambda r: r["ms_per_step"])
+    ax.plot([r["ms_per_step"] for r in front], [max(r[error], 1e-12) for r in front],
+            color="tab:red", marker="o", zorder=4, label="Pareto frontier")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("wall time per step (ms)")
+    ax.set_ylabel(f"{error.replace('_', ' ')} vs reference (m)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

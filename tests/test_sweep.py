@@ -1,0 +1,61 @@
+"""pbf sweep on a real Dask cluster of two worker processes."""
+
+import json
+
+import pytest
+
+pytest.importorskip("distributed")
+
+from pbfcli.sweep import pareto_front, worker_specs  # noqa: E402
+from tests.conftest import CONFIGS  # noqa: E402
+
+SWEEP = f"""
+scene = "{CONFIGS / 'dam_break.toml'}"
+set = ["fluid.spacing=0.075", "simulation.duration=0.1", "simulation.backend=cpu"]
+[grid]
+"simulation.iterations" = [1, 4]
+"simulation.substeps" = [1, 2]
+[reference]
+set = ["simulation.iterations=12", "simulation.substeps=2", "simulation.precision=float64"]
+"""
+
+
+def test_sweep_writes_results_and_skips_done_variants(cli, tmp_path):
+    sweep = tmp_path / "tiny.toml"
+    sweep.write_text(SWEEP)
+    out = tmp_path / "results"
+    first = cli("sweep", sweep, "--workers", "2", "-o", out, "-q")
+    assert first.exit_code == 0, first.output
+    rows = json.loads((out / "results.json").read_text())
+    assert len(rows) == 4 and all(r["status"] == "ok" for r in rows)
+    assert (out / "results.csv").read_text().count("\n") == 5
+    assert (out / "pareto.png").stat().st_size > 1000
+    for row in rows:
+        assert row["ms_per_step"] > 0 and row["position_error"] >= 0
+    by_iter = {r["variant"]: r for r in rows}
+    assert by_iter["simulation.iterations=4,simulation.substeps=2"]["mean_iterations"] == 4
+    assert pareto_front(rows)
+    second = cli("sweep", sweep, "--workers", "2", "-o", out, "-q")
+    assert second.exit_code == 0
+    assert "4 skipped" in second.output
+    assert json.loads((out / "results.json").read_text()) == rows
+
+
+def test_failed_variant_is_reported_and_the_sweep_goes_on(cli, tmp_path):
+    sweep = tmp_path / "bad.toml"
+    sweep.write_text(SWEEP.replace('"simulation.substeps" = [1, 2]',
+                                   '"simulation.substeps" = [1, -1]'))
+    result = cli("sweep", sweep, "--workers", "2", "-o", tmp_path / "r", "-q")
+    assert result.exit_code == 0
+    rows = json.loads((tmp_path / "r" / "results.json").read_text())
+    assert sum(r["status"] == "ok" for r in rows) == 2
+    assert sum(r["status"] == "failed" for r in rows) == 2
+    assert "simulation.substeps" in result.stderr
+
+
+def test_one_worker_per_gpu_each_seeing_only_its_gpu():
+    specs = worker_specs([0, 1, 3], None)
+    assert list(specs) == ["gpu0", "gpu1", "gpu3"]
+    assert [s["options"]["env"]["CUDA_VISIBLE_DEVICES"] for s in specs.values()] == ["0", "1", "3"]
+    assert all(s["options"]["nthreads"] == 1 for s in specs.values())
+    assert len(worker_specs([], 3)) == 3
