@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,12 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from .emitters import CPU_BYTES_PER_PARTICLE, GPU_BYTES_PER_PARTICLE, estimate_particle_count
-from .errors import InputError, RunError
+from .errors import InputError, PbfError, RunError
 from .metrics import FrameMetrics
 from .params import SimParams
 from .scene import Scene
 from .simulation import Simulation
-from .trajectory import TrajectoryWriter
+from .trajectory import Trajectory, TrajectoryWriter
 
 
 @dataclass(frozen=True)
@@ -39,9 +42,25 @@ class RunSummary:
 
 
 def output_path(scene: Scene, output: str | Path | None = None) -> Path:
-    """-o if given, else ``output.path``, else the scene's name + .h5 in the current folder."""
-    chosen = output or scene.get("output.path") or f"{scene.name}.h5"
-    return Path(chosen)
+    """-o if given, else ``output.path``, else the scene's name + .h5 in the current folder.
+
+    ``-o`` and ``--set output.path=...`` are the user's own choice and may name any file. An
+    ``output.path`` written inside the scene file is content (scenes get shared): it must be a
+    relative path without ``..``, and it is taken relative to the current folder, never to the
+    scene's folder, so a scene cannot make pbf write outside where it is run.
+    """
+    if output:
+        return Path(output)
+    chosen = scene.get("output.path")
+    if chosen:
+        from_user = any(o.split("=", 1)[0].strip() == "output.path" for o in scene.overrides)
+        path = Path(chosen)
+        if not from_user and (path.is_absolute() or ".." in path.parts):
+            raise InputError(f"output.path = {chosen!r}: a scene may only name a file inside "
+                             "the current folder (no absolute path, no '..'); pass -o to write "
+                             "elsewhere")
+        return path
+    return Path(f"{scene.name}.h5")
 
 
 def check_output_path(path: Path, overwrite: bool) -> Path:
@@ -96,26 +115,54 @@ def explain(scene: Scene, backend: str | None = None) -> str:
 
 
 def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool = False,
-              backend: str | None = None, progress: bool = False) -> RunSummary:
-    """Simulate ``scene`` and stream its trajectory to ``output`` (see :func:`output_path`)."""
-    path = check_output_path(output_path(scene, output), overwrite)
-    sim = Simulation(scene, backend=backend)
+              backend: str | None = None, progress: bool = False,
+              resume: bool = False) -> RunSummary:
+    """Simulate ``scene`` and stream its trajectory to ``output`` (see :func:`output_path`).
+
+    With ``resume``, an existing trajectory of the same scene is continued from its last complete
+    frame, giving the file an uninterrupted run gives (a missing file, or one without a complete
+    frame, is started afresh). Every failure mid-run is a :class:`RunError` naming the step and the
+    likely cause; the complete frames stay readable and the file is marked interrupted.
+    """
+    path = output_path(scene, output)
+    start_frame, state = 0, None
+    if resume and path.exists():
+        start_frame, state = _resume_point(scene, path, backend)
+        if start_frame == 0:
+            overwrite = True  # nothing complete to keep
+    if state is None:
+        path = check_output_path(path, overwrite)
+    sim = _build(scene, backend)
     params = sim.params
-    total_steps = params.steps_per_frame * params.n_frames
+    frames_total = params.n_frames + 1  # frame 0 is the initial state
+    if state is not None:
+        _check_same_run(path, sim)
+        step, x, v, t = state
+        sim.set_state(x, v, step, time=t)
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=total_steps, unit="step", dynamic_ncols=True,
+        bar = tqdm(total=params.steps_per_frame * params.n_frames, unit="step",
+                   dynamic_ncols=True, initial=sim.step_count,
                    desc=f"{sim.n_particles:,} particles ({sim.backend_name})")
     start = time.perf_counter()
-    final: FrameMetrics
-    with TrajectoryWriter(path, scene=scene, params=params, n_particles=sim.n_particles,
-                          backend=sim.backend_name, device=sim.backend.device,
-                          overwrite=overwrite) as writer:
-        final = _write_frame(sim, writer)
+    common = dict(scene=scene, params=params, n_particles=sim.n_particles,
+                  backend=sim.backend_name, device=sim.backend.device)
+    if state is not None:
+        if start_frame >= frames_total:
+            writer = TrajectoryWriter.reopen(path, frames_total, **common)
+        else:
+            writer = TrajectoryWriter.reopen(path, start_frame, **common)
+    else:
+        writer = TrajectoryWriter(path, overwrite=overwrite, frames_expected=frames_total,
+                                  **common)
+    final: FrameMetrics | None = None
+    with writer, _sigterm_interrupts():
         try:
-            for _ in range(params.n_frames):
-                sim.advance_frame()
+            if writer.frames == 0:
+                final = _write_frame(sim, writer)
+            while writer.frames < frames_total:
+                _advance(sim)
                 final = _write_frame(sim, writer)
                 if bar is not None:
                     bar.update(params.steps_per_frame)
@@ -124,10 +171,104 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
         finally:
             if bar is not None:
                 bar.close()
+    if final is None:  # resumed a file that was already complete
+        final = sim.metrics()
     return RunSummary(path=path, frames=writer.frames, steps=sim.step_count,
                       n_particles=sim.n_particles, wall_time=time.perf_counter() - start,
                       backend=sim.backend_name, device=sim.backend.device,
                       backend_reason=sim.backend_reason, final=final)
+
+
+def _resume_point(scene: Scene, path: Path, backend: str | None):
+    """(complete frames, (step, x, v) of the last one) of the trajectory at ``path``."""
+    try:
+        traj = Trajectory(path)
+    except InputError as exc:
+        raise InputError(f"--resume: {exc}; pass --overwrite (without --resume) to start "
+                         "afresh") from None
+    with traj:
+        ours = json.loads(scene.resolved_json())
+        theirs = traj.scene
+        if ours != theirs:
+            keys = _differences(ours, theirs)
+            shown = ", ".join(keys[:3]) + (f" and {len(keys) - 3} more" if len(keys) > 3 else "")
+            raise InputError(f"--resume: {str(path)!r} was written from a different scene "
+                             f"(differs in {shown}); give the same scene and --set overrides, or "
+                             "another -o")
+        if traj.n_frames == 0:
+            return 0, None
+        return traj.n_frames, (*traj.resume_state(), traj.resume_time)
+
+
+def _check_same_run(path: Path, sim: Simulation) -> None:
+    with Trajectory(path) as traj:
+        attrs = traj.attrs
+        if attrs.get("backend") != sim.backend_name:
+            raise InputError(f"--resume: {str(path)!r} was written on the {attrs.get('backend')} "
+                             f"backend, this run would use {sim.backend_name}; pass --backend "
+                             f"{attrs.get('backend')} to continue it identically")
+        if traj.n_particles != sim.n_particles:
+            raise InputError(f"--resume: {str(path)!r} holds {traj.n_particles} particles, the "
+                             f"scene gives {sim.n_particles}")
+
+
+def _differences(a, b, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for key in sorted(set(a) | set(b)):
+            name = f"{prefix}.{key}" if prefix else str(key)
+            if key not in a or key not in b:
+                out.append(name)
+            else:
+                out += _differences(a[key], b[key], name)
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b) and \
+            all(isinstance(x, dict) for x in a + b):
+        out = []
+        for i, (x, y) in enumerate(zip(a, b)):
+            out += _differences(x, y, f"{prefix}[{i}]")
+        return out
+    return [] if a == b else [prefix or "the scene"]
+
+
+def _is_out_of_memory(exc: BaseException) -> bool:
+    if isinstance(exc, MemoryError):  # cupy's OutOfMemoryError is one
+        return True
+    text = f"{type(exc).__name__} {exc}".lower()
+    return "out of memory" in text or "outofmemory" in text or "memoryallocation" in text
+
+
+def _build(scene: Scene, backend: str | None) -> Simulation:
+    try:
+        return Simulation(scene, backend=backend)
+    except PbfError:
+        raise
+    except Exception as exc:
+        if _is_out_of_memory(exc):
+            raise RunError(f"out of memory setting up the simulation ({type(exc).__name__}); "
+                           "likely cause: too many particles for the card; use a larger "
+                           "fluid.spacing or --backend cpu") from None
+        raise
+
+
+def _advance(sim: Simulation) -> None:
+    """One frame interval of solver steps; a GPU out of memory becomes a RunError."""
+    try:
+        sim.advance_frame()
+    except PbfError:
+        raise
+    except Exception as exc:
+        if _is_out_of_memory(exc):
+            where = "GPU" if sim.backend_name == "gpu" else "host"
+            raise RunError(f"step {sim.step_count}: {where} out of memory "
+                           f"({type(exc).__name__}); likely cause: too many particles or "
+                           "neighbours for the card; use a larger fluid.spacing or "
+                           "--backend cpu; complete frames are kept") from None
+        raise
+
+
+#: a frame step moving a particle farther than this many smoothing lengths is a blow-up
+RUNAWAY_H_PER_STEP = 10.0
 
 
 def _write_frame(sim: Simulation, writer: TrajectoryWriter) -> FrameMetrics:
@@ -135,10 +276,42 @@ def _write_frame(sim: Simulation, writer: TrajectoryWriter) -> FrameMetrics:
     density = sim.backend.frame_density()
     if not (np.isfinite(x).all() and np.isfinite(v).all()):
         raise RunError(f"step {sim.step_count}: NaN or Inf in the particle state; likely cause: "
-                       "dt too large for the speeds reached, or relaxation too small")
+                       "dt too large for the speeds reached, or relaxation too small; "
+                       f"the {writer.frames} complete frames are kept")
     metrics = sim.metrics(density=density, state=(x, v))
-    writer.write_frame(x, v, density, metrics)
+    params = sim.params
+    if metrics.max_speed * params.dt > RUNAWAY_H_PER_STEP * params.h:
+        raise RunError(f"step {sim.step_count}: runaway velocity ({metrics.max_speed:.3g} m/s, "
+                       f"{metrics.max_speed * params.dt / params.h:.0f} h per step); likely "
+                       "cause: dt too large, or relaxation too small; "
+                       f"the {writer.frames} complete frames are kept")
+    try:
+        writer.write_frame(x, v, density, metrics)
+    except (OSError, RuntimeError) as exc:
+        errno_text = getattr(exc, "strerror", None) or str(exc).splitlines()[0] or \
+            type(exc).__name__
+        raise RunError(f"step {sim.step_count}: writing frame {writer.frames} to "
+                       f"{str(writer.path)!r} failed ({errno_text}); likely cause: the disk is "
+                       f"full or the file system failed; the {writer.frames} complete frames are "
+                       "kept") from None
     return metrics
+
+
+class _sigterm_interrupts:
+    """SIGTERM (a batch system's kill) stops the run like Ctrl-C: the file is marked."""
+
+    def __enter__(self):
+        self.old = None
+        if threading.current_thread() is threading.main_thread():
+            def handler(signum, frame):
+                raise KeyboardInterrupt
+            self.old = signal.signal(signal.SIGTERM, handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            signal.signal(signal.SIGTERM, self.old)
+        return False
 
 
 def format_summary(summary: RunSummary) -> str:

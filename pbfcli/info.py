@@ -1,0 +1,163 @@
+"""What a trajectory holds, for ``pbf info``: scene, backend, frames, state, metrics summary.
+
+Reads only (never writes, not even beside the file), and works on a file a run is still writing
+(SWMR) or a run left behind when it was killed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .metrics import FRAME_METRICS
+from .trajectory import Trajectory
+
+
+def _writer_alive(attrs: dict) -> bool:
+    """Whether the process that last wrote the file still runs (same host only)."""
+    pid, host = attrs.get("writer_pid"), attrs.get("writer_host")
+    if pid is None or host != socket.gethostname():
+        return host is not None and host != socket.gethostname()  # elsewhere: assume running
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    try:  # a killed process not yet reaped is a zombie: gone all the same
+        with open(f"/proc/{int(pid)}/stat") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def _number(value):
+    value = value.item() if isinstance(value, np.generic) else value
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def trajectory_info(path: str | Path) -> dict:
+    """A JSON-ready description of the trajectory at ``path``.
+
+    ``state`` is one of ``complete``; ``running`` (a live writer); ``interrupted`` (the run
+    stopped on an error, see ``message``, or was killed); ``resumable`` says whether
+    ``pbf run --resume`` can continue it (it has a complete frame and is not complete).
+    """
+    with Trajectory(path) as traj:
+        attrs = traj.attrs
+        status = str(attrs.get("status", "unknown"))
+        expected = traj.frames_expected
+        frames = traj.n_frames
+        message = str(attrs.get("message", "") or "")
+        if status == "complete" and (expected is None or frames >= expected):
+            state = "complete"
+        elif status == "running" and _writer_alive(attrs):
+            state = "running"
+        else:
+            state = "interrupted"
+            if status == "running":
+                message = ("the writing process is gone (killed?) "
+                           f"(pid {attrs.get('writer_pid', '?')})")
+        scene = traj.scene
+        try:
+            metrics = traj.metrics()
+            times = traj.times
+        except InputError:
+            raise
+        summary = {}
+        for name in FRAME_METRICS:
+            values = np.asarray(metrics[name])
+            if len(values) == 0:
+                continue
+            finite = values[np.isfinite(values)] if values.dtype.kind == "f" else values
+            summary[name] = {
+                "first": _number(values[0]), "last": _number(values[-1]),
+                "min": _number(finite.min()) if len(finite) else None,
+                "max": _number(finite.max()) if len(finite) else None,
+            }
+        source = str(attrs.get("scene_source", "") or "")
+        name = Path(source).stem if source and not source.startswith("<") else "scene"
+        return {
+            "path": str(path),
+            "scene": name,
+            "scene_source": source,
+            "scene_overrides": _json_list(attrs.get("scene_overrides", "[]")),
+            "backend": str(attrs.get("backend", "?")),
+            "device": str(attrs.get("device", "?")),
+            "precision": str(attrs.get("precision", "?")),
+            "software_version": str(attrs.get("software_version", "?")),
+            "created": str(attrs.get("created", "")),
+            "n_particles": traj.n_particles,
+            "frames": frames,
+            "frames_expected": expected,
+            "time": _number(float(times[-1])) if len(times) else None,
+            "end_time": _end_time(scene),
+            "status": status,
+            "state": state,
+            "interrupted_at_frame": frames if state == "interrupted" else None,
+            "message": message,
+            "resumable": state == "interrupted" and frames > 0,
+            "resumed": int(attrs.get("resumed", 0) or 0),
+            "fields": list(traj.fields),
+            "metrics": summary,
+        }
+
+
+def _json_list(text) -> list:
+    import json
+    try:
+        value = json.loads(text)
+    except (TypeError, ValueError):
+        return []
+    return [str(v) for v in value] if isinstance(value, list) else []
+
+
+def _end_time(scene: dict):
+    sim = scene.get("simulation", {}) if isinstance(scene, dict) else {}
+    try:
+        return _number(float(sim["steps"]) * float(sim["dt"]))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def format_info(info: dict) -> str:
+    """``pbf info`` in words."""
+    expected = info["frames_expected"]
+    frames = f"{info['frames']}" + (f" of {expected}" if expected is not None else "")
+    state = info["state"]
+    if state == "interrupted":
+        state = f"interrupted at frame {info['interrupted_at_frame']}"
+        if info["message"]:
+            state += f": {info['message']}"
+    if info["resumable"]:
+        overrides = "".join(f" --set {o}" for o in info["scene_overrides"])
+        scene = info["scene_source"] or "SCENE"
+        state += (f"\n             resumable: pbf run --resume -o {info['path']} {scene}"
+                  f"{overrides}")
+    t = info["time"]
+    lines = [
+        f"trajectory   {info['path']}",
+        f"scene        {info['scene']} ({info['scene_source'] or 'no source'})"
+        + (f", overrides {' '.join(info['scene_overrides'])}" if info["scene_overrides"] else ""),
+        f"particles    {info['n_particles']:,}",
+        f"backend      {info['backend']} on {info['device']}, {info['precision']}, "
+        f"pbf {info['software_version']}",
+        f"frames       {frames}" + (f", t = {t:g} s" if t is not None else ""),
+        f"state        {state}",
+    ]
+    if info["metrics"]:
+        lines.append("metrics      " + "first / last / min / max")
+        for name, m in info["metrics"].items():
+            if name in ("time", "step"):
+                continue
+            vals = " / ".join("-" if m[k] is None else f"{m[k]:.4g}"
+                              for k in ("first", "last", "min", "max"))
+            lines.append(f"  {name:<20} {vals}")
+    return "\n".join(lines)
