@@ -39,6 +39,7 @@ FORMATS = ("mp4", "gif", "png")
 _FIELD_SOURCE = {"speed": "velocity", "density": "density"}
 _LABELS = {"speed": "speed (m/s)", "density": "density (kg/m\u00b3)"}
 MAX_SIZE = (7680, 4320)
+SPRITE_SCALE = 1.4  # sprite diameter / particle spacing
 ISO_VIEW = (1.0, 0.30, 0.50)  # the iso camera's direction: parts front, side and up
 MIN_SIZE = 16
 PNG_PATTERN = "frame_{:05d}.png"
@@ -69,7 +70,9 @@ _SPHERE_SPRITE_GLSL = """//VTK::Light::Impl
   vec3 pbfN = vec3(pbfDisc.x, -pbfDisc.y, sqrt(1.0 - pbfR2));
   vec3 pbfL = normalize(vec3(-0.45, 0.60, 0.85));
   float pbfDiffuse = max(dot(pbfN, pbfL), 0.0);
-  float pbfSpec = pow(max(dot(pbfN, normalize(pbfL + vec3(0.0, 0.0, 1.0))), 0.0), 36.0);
+  float pbfH = max(dot(pbfN, normalize(pbfL + vec3(0.0, 0.0, 1.0))), 0.0);
+  float pbfH4 = (pbfH * pbfH) * (pbfH * pbfH);
+  float pbfSpec = pbfH4 * pbfH4 * pbfH4 * pbfH4 * pbfH4 * pbfH4 * pbfH4 * pbfH4 * pbfH4;  // ^36
   vec3 pbfBase = ambientColor + diffuseColor;
   gl_FragData[0] = vec4(pbfBase * (0.42 + 0.62 * pbfDiffuse) + vec3(0.38 * pbfSpec), 1.0);
 """
@@ -321,12 +324,13 @@ def choose_coloring(traj: Trajectory, color_by: str, frames: range) -> Coloring:
     samples = [coloring.values(traj, k) for k in picks]
     samples = [s[np.isfinite(s)] for s in samples]
     samples = [s for s in samples if s.size]
-    if color_by == "speed":
-        top = max((float(np.percentile(s, 99.5)) for s in samples), default=0.0)
+    pooled = np.concatenate(samples) if samples else np.zeros(1, dtype=np.float32)
+    if color_by == "speed":  # pooled, so a few runaway particles do not wash the colours out
+        top = float(np.percentile(pooled, 99.5))
         return Coloring("speed", _LABELS["speed"], (0.0, _nice_ceiling(max(top, 1e-3))),
                         SPEED_MAP)
     rho0 = float(traj.scene.get("fluid", {}).get("rest_density", 1000.0))
-    dev = max((float(np.percentile(np.abs(s / rho0 - 1.0), 99.0)) for s in samples), default=0.0)
+    dev = float(np.percentile(np.abs(pooled / rho0 - 1.0), 99.0))
     dev = min(max(_nice_ceiling(max(dev, 1e-3)), 0.005), 1.0)
     return Coloring("density", _LABELS["density"], (rho0 * (1 - dev), rho0 * (1 + dev)),
                     DENSITY_MAP)
@@ -454,7 +458,7 @@ class FrameRenderer:
         self.window.SetMultiSamples(0)  # MSAA costs more than the whole frame on llvmpipe
         self.renderer = pl.renderer
         pl.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
-        self.renderer.UseFXAAOn()
+        self.window.SetLineSmoothing(True)  # FXAA would double the frame's cost on llvmpipe
 
         self._add_domain(pv)
         self._add_obstacles(pv)
@@ -625,7 +629,7 @@ class FrameRenderer:
     def point_size(self) -> float:
         """Sprite diameter in pixels: a little over the particle spacing, at the domain centre."""
         spacing = float(self.scene.get("fluid", {}).get("spacing", 0.02))
-        return float(max(2.0, 1.15 * spacing * self.pixels_per_metre()))
+        return float(max(2.0, SPRITE_SCALE * spacing * self.pixels_per_metre()))
 
     def world_to_pixel(self, points) -> np.ndarray:
         """Image coordinates [M, 2] (column, row from the top) of world points [M, 3]."""

@@ -275,11 +275,9 @@ time.sleep(60)
 
 
 @needs_render
-@pytest.mark.xfail(reason="needs the SWMR trajectory writer/reader of issue 6: a writer opened "
-                          "with libver='latest' and no SWMR cannot be read by another process",
-                   strict=False)
 @pytest.mark.parametrize("how", ["live", "crash"])
 def test_renders_a_run_being_written_or_killed(tmp_path, how):
+    """A real writer process: still writing (SWMR), or killed without closing the file."""
     path = tmp_path / f"{how}.h5"
     writer = subprocess.Popen([sys.executable, "-c", _WRITER, str(path), FALLING, how],
                               stdout=subprocess.PIPE, text=True)
