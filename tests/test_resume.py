@@ -1,0 +1,160 @@
+"""Kill a real `pbf run` with SIGKILL at random points, `--resume` it, and get the very file an
+uninterrupted run writes (every dataset identical)."""
+
+from __future__ import annotations
+
+import random
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from pbfcli import Trajectory
+from pbfcli.info import trajectory_info
+from tests.conftest import REPO, small_scene_text
+
+STEPS = 300  # 151 frames of 216 particles: about a second of writing
+
+
+def datasets(path) -> dict[str, np.ndarray]:
+    out = {}
+    with h5py.File(path, "r", swmr=True) as f:  # a killed file needs swmr=True (or --resume)
+        f.visititems(lambda name, obj: out.__setitem__(name, obj[()])
+                     if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def assert_same_datasets(a, b):
+    da, db = datasets(a), datasets(b)
+    assert da.keys() == db.keys()
+    for key in da:
+        assert da[key].dtype == db[key].dtype, key
+        assert np.array_equal(da[key], db[key]), key
+
+
+def pbf(*args, **kwargs):
+    return subprocess.Popen([sys.executable, "-m", "pbfcli.cli", *map(str, args)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def frames_now(path) -> int:
+    try:
+        with Trajectory(path) as traj:
+            return traj.n_frames
+    except Exception:  # not there yet, or being created
+        return -1
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    path = tmp_path_factory.mktemp("scene") / "block.toml"
+    path.write_text(small_scene_text(steps=STEPS))
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference(scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "ref.h5"
+    proc = pbf("run", scene, "-o", out, "-q")
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    return out
+
+
+def kill_at(scene, out, after_frames: int, jitter: float) -> int:
+    """Start a run, SIGKILL it once a reader sees ``after_frames`` frames (+ jitter seconds)."""
+    proc = pbf("run", scene, "-o", out, "-q")
+    deadline = time.monotonic() + 60
+    while after_frames >= 0 and frames_now(out) < after_frames and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.002)
+    time.sleep(jitter)
+    proc.kill()  # SIGKILL
+    proc.communicate(timeout=30)
+    return frames_now(out)
+
+
+def test_kill_anywhere_then_resume_gives_the_uninterrupted_file(scene, reference, tmp_path):
+    rng = random.Random(20261214)
+    frames = STEPS // 2 + 1
+    # one kill before the file has a frame (mostly before it exists), then random points
+    points = [(-1, 0.3)] + [(rng.randrange(0, frames - 10), rng.uniform(0, 0.02))
+                            for _ in range(6)]
+    seen = []
+    for i, (after, jitter) in enumerate(points):
+        out = tmp_path / f"killed{i}.h5"
+        left = kill_at(scene, out, after, jitter)
+        seen.append(left)
+        if left > 0:
+            info = trajectory_info(out)
+            assert info["state"] == "interrupted" and info["resumable"], info
+            assert info["frames"] == left
+            with Trajectory(out) as traj:  # every complete frame reads back
+                for k in range(traj.n_frames):
+                    assert traj.positions(k).shape == (traj.n_particles, 3)
+        proc = pbf("run", "--resume", scene, "-o", out, "-q")
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err
+        assert_same_datasets(reference, out)
+        with Trajectory(out) as traj:
+            assert traj.status == "complete" and traj.n_frames == frames
+    assert len({s for s in seen if s > 0}) >= 5, seen  # at least 5 distinct kill points
+
+
+def test_resume_twice_and_resume_of_a_complete_file(cli, scene, reference, tmp_path):
+    out = tmp_path / "again.h5"
+    kill_at(scene, out, 20, 0.0)
+    kill_at_resume = pbf("run", "--resume", scene, "-o", out, "-q")
+    while frames_now(out) < 60 and kill_at_resume.poll() is None:
+        time.sleep(0.002)
+    kill_at_resume.kill()
+    kill_at_resume.communicate(timeout=30)
+    result = cli("run", "--resume", scene, "-o", out, "-q")
+    assert result.exit_code == 0, result.output
+    assert_same_datasets(reference, out)
+    result = cli("run", "--resume", scene, "-o", out, "-q")  # complete: nothing to do
+    assert result.exit_code == 0, result.output
+    assert_same_datasets(reference, out)
+
+
+def test_info_says_interrupted_and_resume_completes_it(cli, scene, reference, tmp_path):
+    out = tmp_path / "cut.h5"
+    left = kill_at(scene, out, 30, 0.0)
+    assert left >= 30
+    result = cli("info", out)
+    assert result.exit_code == 0, result.output
+    assert f"interrupted at frame {left}" in result.output
+    assert "resumable" in result.output
+    result = cli("run", "--resume", scene, "-o", out, "-q")
+    assert result.exit_code == 0, result.output
+    result = cli("info", out)
+    assert "state        complete" in result.output
+    assert_same_datasets(reference, out)
+
+
+@pytest.mark.parametrize("override, key", [("simulation.dt=0.003", "simulation.dt"),
+                                           ("fluid.spacing=0.06", "fluid.spacing")])
+def test_resume_with_a_different_scene_is_refused(cli, scene, tmp_path, override, key):
+    out = tmp_path / "cut.h5"
+    kill_at(scene, out, 10, 0.0)
+    before = datasets(out)
+    result = cli("run", "--resume", scene, "-o", out, "-q", "--set", override)
+    assert result.exit_code == 2, result.output
+    err = result.stderr.strip()
+    assert len(err.splitlines()) == 1 and "different scene" in err and key in err, err
+    after = datasets(out)
+    assert before.keys() == after.keys()
+    assert all(np.array_equal(before[k], after[k]) for k in before)
+
+
+def test_resume_of_something_else_is_refused(cli, scene, tmp_path):
+    out = tmp_path / "other.h5"
+    with h5py.File(out, "w") as f:
+        f["x"] = np.arange(3)
+    result = cli("run", "--resume", scene, "-o", out, "-q")
+    assert result.exit_code == 2 and "not a pbf trajectory" in result.stderr, result.output
+    result = cli("run", "--resume", "--overwrite", scene, "-o", out, "-q")
+    assert result.exit_code == 2 and "exclude" in result.stderr, result.output
