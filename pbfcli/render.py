@@ -89,13 +89,19 @@ class RenderResult:
     fps: float                  # playback frames per second (MP4, GIF)
     color_by: str
     color_range: tuple[float, float] | None
-    wall_time: float
+    wall_time: float            # the whole call, start-up included
+    frames_time: float = 0.0    # the frame loop alone: read, render, read back, write
     files: tuple[Path, ...] = ()  # the PNG files, for a folder of frames
 
     @property
     def frames_per_second(self) -> float:
-        """Rendering rate: frames rendered and written per wall-clock second."""
+        """Rendering rate over the whole call: frames per wall-clock second."""
         return len(self.frames) / max(self.wall_time, 1e-9)
+
+    @property
+    def steady_frames_per_second(self) -> float:
+        """Rendering rate of the frame loop (the scene built and its shaders compiled)."""
+        return len(self.frames) / max(self.frames_time, 1e-9)
 
 
 # --------------------------------------------------------------------------- argument parsing
@@ -518,6 +524,7 @@ class FrameRenderer:
                                                                      self.hi + pad], axis=1)))
         from vtkmodules.vtkCommonCore import vtkUnsignedCharArray
         self._pixels = vtkUnsignedCharArray()
+        self.window.Render()  # compile the shaders now, not in the first frame
 
     # ------------------------------------------------------------------ scene pieces
     def _font(self, fraction: float) -> int:
@@ -709,7 +716,7 @@ class _GifWriter:
         from PIL import Image
 
         self.frames.append(Image.fromarray(img).quantize(colors=255,
-                                                         method=Image.Quantize.FASTOCTREE,
+                                                         method=Image.Quantize.MEDIANCUT,
                                                          dither=Image.Dither.NONE))
 
     def close(self) -> list[Path]:
@@ -859,6 +866,7 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
             bar = tqdm(total=len(chosen), unit="frame", dynamic_ncols=True,
                        desc=f"render {out.name or out}")
         times = traj.times
+        loop_start = time.perf_counter()
         try:
             for k in chosen:
                 img = renderer.draw(traj.positions(k), coloring.values(traj, k), float(times[k]))
@@ -866,6 +874,7 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
                 if bar is not None:
                     bar.update(1)
             files = writer.close()
+            frames_time = time.perf_counter() - loop_start
         except BaseException:
             writer.abort()
             raise
@@ -876,7 +885,7 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
     return RenderResult(output=out, format="png" if kind == "frames" else kind,
                         frames=tuple(chosen), size=(w, h), fps=fps, color_by=coloring.name,
                         color_range=coloring.range, wall_time=time.perf_counter() - start,
-                        files=tuple(files) if kind == "frames" else ())
+                        frames_time=frames_time, files=tuple(files) if kind == "frames" else ())
 
 
 def format_result(result: RenderResult) -> str:
@@ -886,4 +895,5 @@ def format_result(result: RenderResult) -> str:
     rate = f", {result.fps:g} fps" if result.format in ("mp4", "gif") else ""
     return (f"wrote {what} of {n} frame{'s' if n != 1 else ''} ({result.size[0]}x{result.size[1]}"
             f"{rate}) to {result.output} in {result.wall_time:.1f} s "
-            f"({result.frames_per_second:.1f} frames/s)")
+            f"({result.frames_per_second:.1f} frames/s; frames alone "
+            f"{result.steady_frames_per_second:.1f} frames/s)")
