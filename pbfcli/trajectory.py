@@ -158,6 +158,7 @@ class TrajectoryWriter:
         self.dtype = np.dtype(params.precision)
         self.origin = np.asarray(params.origin, dtype=np.float64)
         self.frames = 0
+        _quiet_dealloc_errors(True)
         if _reopen:
             return
         self.file = h5py.File(self.path, "w" if overwrite else "w-", libver="latest")
@@ -322,6 +323,7 @@ class TrajectoryWriter:
         """
         if not getattr(self, "file", None) or not self.file.id.valid:
             return
+        failed = False
         try:
             pbf = self.file["pbf"]
             pbf.attrs.modify("status", _fixed(status, STATUS_LEN))
@@ -330,12 +332,12 @@ class TrajectoryWriter:
         except Exception:
             if status == "complete":
                 raise
-        finally:
-            try:
-                self.file.close()
-            except Exception:
-                if status == "complete":
-                    raise
+            failed = True
+        if not failed:
+            self.file.close()
+            _quiet_dealloc_errors(False)
+            return
+        _abandon(self.file)
 
     def __enter__(self):
         return self
@@ -347,6 +349,70 @@ class TrajectoryWriter:
             text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             self.close("interrupted", text)
         return False
+
+
+_HOOK: dict = {}
+
+
+def _quiet_dealloc_errors(on: bool) -> None:
+    """While a writer is open, h5py's "Can't decrement id ref count" reports (objects freed
+    after HDF5 failed to write, e.g. a full disk) are dropped: the failure itself is reported
+    once, as a RunError. Everything else still reaches the usual hook."""
+    import sys
+
+    if on and "old" not in _HOOK:
+        old = _HOOK["old"] = sys.unraisablehook
+
+        def hook(unraisable):
+            if "decrement id ref count" in str(unraisable.exc_value):
+                return
+            old(unraisable)
+        sys.unraisablehook = hook
+        old_except = _HOOK["old_except"] = sys.excepthook
+
+        def excepthook(kind, value, tb):  # Cython prints unraisables through this one
+            if "decrement id ref count" in str(value):
+                return
+            old_except(kind, value, tb)
+        sys.excepthook = excepthook
+    elif not on and "old" in _HOOK:
+        sys.unraisablehook = _HOOK.pop("old")
+        sys.excepthook = _HOOK.pop("old_except")
+
+
+def _abandon(file: h5py.File) -> None:
+    """Give up a file HDF5 can no longer write (disk full, file too large).
+
+    Its complete frames are already on disk; what HDF5 still holds dirty cannot be written, and
+    closing it (now, or when the interpreter ends) only repeats the write error, or crashes in
+    HDF5's own shutdown. So: close what can be closed, silence the repeats, and end the process
+    at exit (status 1, a failed run's) without running HDF5's shutdown.
+    """
+    import atexit
+    import gc
+    import sys
+
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        try:
+            file.close()
+        except Exception:
+            pass
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+    _ABANDONED.append(file)  # keep it referenced: no more dealloc attempts
+
+    if len(_ABANDONED) == 1:
+        def leave_quietly():  # only a failed run abandons a file: its exit status is 1
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(1)
+        atexit.register(leave_quietly)
+
+
+_ABANDONED: list = []
 
 
 def _params_dict(params) -> dict:

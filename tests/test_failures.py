@@ -1,0 +1,194 @@
+"""Failures mid-run: a write error or full disk, a NaN or runaway velocity, out of memory. Each
+stops the run with one line naming the step and the likely cause, exit 1, every complete frame
+kept and readable, the file marked interrupted (and resumable)."""
+
+from __future__ import annotations
+
+import errno
+import resource
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import pbfcli.trajectory as trajectory_module
+from pbfcli import Simulation, Trajectory
+from pbfcli.info import trajectory_info
+from tests.conftest import REPO, small_scene_text
+from tests.test_resume import assert_same_datasets
+
+
+@pytest.fixture
+def scene(tmp_path):
+    path = tmp_path / "block.toml"
+    path.write_text(small_scene_text(steps=40))  # 21 frames
+    return path
+
+
+def one_line_failure(result, *needles, code=1):
+    assert result.exit_code == code, result.output
+    err = result.stderr.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "Traceback" not in result.output
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+def check_kept(path, frames):
+    with Trajectory(path) as traj:
+        assert traj.n_frames == frames
+        assert traj.status == "interrupted"
+        for k in range(frames):
+            assert np.isfinite(traj.positions(k)).all()
+            assert np.isfinite(traj.field("velocity", k)).all()
+    info = trajectory_info(path)
+    assert info["state"] == "interrupted" and info["interrupted_at_frame"] == frames
+    assert info["resumable"] == (frames > 0)
+    return info
+
+
+def test_write_error_keeps_every_complete_frame(cli, scene, tmp_path, monkeypatch):
+    real_append, calls = trajectory_module._append, {"n": 0}
+
+    def failing_append(dataset, rows):  # frame 7 dies half written
+        if dataset.name == "/VTKHDF/Steps/PointOffsets" and dataset.shape[0] == 7:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        calls["n"] += 1
+        return real_append(dataset, rows)
+
+    monkeypatch.setattr(trajectory_module, "_append", failing_append)
+    out = tmp_path / "out.h5"
+    err = one_line_failure(cli("run", scene, "-o", out, "-q"), "step 14", "writing frame 7",
+                           "No space left on device", "disk is full")
+    info = check_kept(out, 7)
+    assert "No space left" in info["message"]
+    monkeypatch.setattr(trajectory_module, "_append", real_append)
+    assert cli("run", "--resume", scene, "-o", out, "-q").exit_code == 0  # and it resumes
+    ref = tmp_path / "ref.h5"
+    assert cli("run", scene, "-o", ref, "-q").exit_code == 0
+    assert_same_datasets(ref, out)
+    assert err
+
+
+def _small_file_system(limit):
+    def preexec():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # get EFBIG instead of being killed
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return preexec
+
+
+def test_a_file_system_too_small_keeps_every_complete_frame(scene, tmp_path):
+    out = tmp_path / "out.h5"
+    proc = subprocess.run([sys.executable, "-m", "pbfcli.cli", "run", scene, "-o", out, "-q"],
+                          cwd=REPO, capture_output=True, text=True, timeout=120,
+                          preexec_fn=_small_file_system(300_000))
+    assert proc.returncode == 1, proc.stderr
+    err = proc.stderr.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert "step" in err and "writing frame" in err, err
+    with Trajectory(out) as traj:
+        frames = traj.n_frames
+        assert 0 < frames < 21
+        for k in range(frames):
+            assert np.isfinite(traj.positions(k)).all()
+
+
+def _poison(monkeypatch, at_frame: int, value: float):
+    real = Simulation.advance_frame
+
+    def advance_frame(self):
+        real(self)
+        if self.step_count >= at_frame * self.params.steps_per_frame:
+            x, v = self.state()
+            v = v.copy()
+            v[3] = value
+            self.backend.set_state(x, v)
+
+    monkeypatch.setattr(Simulation, "advance_frame", advance_frame)
+
+
+def test_forced_nan_stops_with_its_message(cli, scene, tmp_path, monkeypatch):
+    _poison(monkeypatch, 5, np.nan)
+    out = tmp_path / "out.h5"
+    one_line_failure(cli("run", scene, "-o", out, "-q"), "step 10", "NaN", "dt", "relaxation",
+                     "5 complete frames are kept")
+    check_kept(out, 5)
+
+
+def test_runaway_velocity_stops_with_its_message(cli, scene, tmp_path, monkeypatch):
+    _poison(monkeypatch, 3, 1e6)
+    out = tmp_path / "out.h5"
+    one_line_failure(cli("run", scene, "-o", out, "-q"), "step 6", "runaway velocity", "dt",
+                     "relaxation")
+    check_kept(out, 3)
+
+
+class OutOfMemoryError(MemoryError):
+    """Like cupy.cuda.memory.OutOfMemoryError, a MemoryError."""
+
+
+def test_gpu_out_of_memory_mid_run_is_one_line(cli, scene, tmp_path, monkeypatch):
+    real = Simulation.advance_frame
+
+    def advance_frame(self):
+        if self.step_count >= 8:
+            raise OutOfMemoryError("Out of memory allocating 1,073,741,824 bytes "
+                                   "(allocated so far: 80,000,000,000 bytes).")
+        real(self)
+
+    monkeypatch.setattr(Simulation, "advance_frame", advance_frame)
+    out = tmp_path / "out.h5"
+    one_line_failure(cli("run", scene, "-o", out, "-q"), "step 8", "out of memory",
+                     "fluid.spacing")
+    check_kept(out, 5)
+
+
+def test_cuda_allocation_error_text_counts_as_out_of_memory(cli, scene, tmp_path,
+                                                            monkeypatch):
+    class CUDARuntimeError(RuntimeError):
+        pass
+
+    def advance_frame(self):
+        raise CUDARuntimeError("cudaErrorMemoryAllocation: out of memory")
+
+    monkeypatch.setattr(Simulation, "advance_frame", advance_frame)
+    out = tmp_path / "out.h5"
+    one_line_failure(cli("run", scene, "-o", out, "-q"), "step 0", "out of memory")
+    check_kept(out, 1)
+
+
+def test_out_of_memory_at_setup_writes_nothing(cli, scene, tmp_path, monkeypatch):
+    def init(self, *args, **kwargs):
+        raise OutOfMemoryError("Out of memory allocating 9 GiB")
+
+    monkeypatch.setattr(Simulation, "__init__", init)
+    out = tmp_path / "out.h5"
+    one_line_failure(cli("run", scene, "-o", out, "-q"), "out of memory")
+    assert not out.exists()
+
+
+def test_sigterm_marks_the_file_interrupted(tmp_path):
+    import time
+    scene = tmp_path / "long.toml"
+    scene.write_text(small_scene_text(steps=4000))
+    out = tmp_path / "out.h5"
+    proc = subprocess.Popen([sys.executable, "-m", "pbfcli.cli", "run", scene, "-o", out, "-q"],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            with Trajectory(out) as traj:
+                if traj.n_frames >= 3:
+                    break
+        except Exception:
+            pass
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert len(err.strip().splitlines()) == 1 and "complete frames are kept" in err, err
+    with Trajectory(out) as traj:
+        assert traj.status == "interrupted" and traj.n_frames >= 3
