@@ -35,13 +35,11 @@ from .trajectory import Trajectory
 
 COLOR_FIELDS = ("speed", "density", "none")
 CAMERAS = ("iso", "front", "side", "top")
-FORMATS = ("mp4", "gif", "png")
 _FIELD_SOURCE = {"speed": "velocity", "density": "density"}
 _LABELS = {"speed": "speed (m/s)", "density": "density (kg/m\u00b3)"}
-MAX_SIZE = (7680, 4320)
+MIN_SIZE, MAX_SIZE = 16, (7680, 4320)
 SPRITE_SCALE = 1.4  # sprite diameter / particle spacing
 ISO_VIEW = (1.0, 0.30, 0.50)  # the iso camera's direction: parts front, side and up
-MIN_SIZE = 16
 PNG_PATTERN = "frame_{:05d}.png"
 
 # Colours (linear RGB in 0..1): a dark slate studio, a pale floor, water blues.
