@@ -392,7 +392,7 @@ def frame_domain(lo, hi, up, camera: str, aspect: float, box=(-0.94, 0.94, -0.92
     up = _unit(up)
     vertical = int(np.argmax(np.abs(up)))
     horizontal = [i for i in range(3) if i != vertical]
-    thin = min(horizontal, key=lambda i: ext[i])
+    thin = min(horizontal, key=lambda i: (ext[i], -i))  # a tie: look along z, x to the right
     wide = next(i for i in horizontal if i != thin)
     axes = np.eye(3)
     front = _unit(axes[thin] - up * np.dot(axes[thin], up))
@@ -565,7 +565,7 @@ class FrameRenderer:
                 big = 4.0 * float(np.linalg.norm(hi - lo))
                 plane = pv.Plane(center=ob["point"], direction=ob["normal"], i_size=big,
                                  j_size=big, i_resolution=1, j_resolution=1)
-                mesh = plane.clip_box(bounds, invert=False).extract_surface()
+                mesh = plane.clip_box(bounds, invert=False).extract_surface(algorithm="dataset_surface")
                 if mesh.n_points == 0:
                     continue
                 style.update(opacity=0.55, smooth_shading=False)

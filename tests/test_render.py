@@ -179,6 +179,80 @@ def test_speed_colours_change_as_it_falls(falling, tmp_path):
     assert np.abs(a - b).sum() > 0
 
 
+OBSTACLES = """
+[simulation]
+duration = 0.004
+dt = 0.004
+backend = "cpu"
+[fluid]
+spacing = 0.05
+[[fluid.block]]
+min = [0.1, 0.0, 0.1]
+max = [0.3, 0.2, 0.3]
+[domain]
+max = [1.0, 1.0, 1.0]
+[output]
+fps = 250
+[[obstacle]]
+type = "sphere"
+center = [0.55, 0.3, 0.5]
+radius = 0.15
+[[obstacle]]
+type = "box"
+min = [0.75, 0.0, 0.4]
+max = [0.95, 0.25, 0.6]
+[[obstacle]]
+type = "plane"
+point = [0.05, 0.0, 0.0]
+normal = [1.0, 0.0, 0.0]
+"""
+
+
+@needs_render
+def test_obstacles_are_drawn(tmp_path_factory, tmp_path):
+    path = _trajectory(tmp_path_factory, "obstacles", OBSTACLES)
+    out = tmp_path / "o.png"
+    render(path, out, frames="0", color_by="none", camera="front", size=(320, 240))
+    img = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    fr = renderer_for(path)
+    try:
+        sphere, box = fr.world_to_pixel([[0.55, 0.3, 0.5], [0.85, 0.125, 0.6]]).round().astype(int)
+    finally:
+        fr.close()
+    for col, row in (sphere, box):  # a warm stone colour: red above blue, unlike all else
+        r, g, b = img[row, col]
+        assert r > b + 20 and r > 90, (col, row, img[row, col])
+    assert fluid_mask(img.astype(np.uint8)).sum() > 100
+
+
+@needs_render
+def test_density_colours_centre_on_rest_density(falling, tmp_path):
+    result = render(falling, tmp_path / "d.png", frames="-1", color_by="density")
+    lo, hi = result.color_range
+    assert lo < 1000.0 < hi and abs((lo + hi) / 2 - 1000.0) < 1e-6
+
+
+@needs_render
+def test_dam_break_renders_to_an_mp4(tmp_path):
+    """The foundation's dam break (coarse, short) through the command: an MP4 of every frame."""
+    import imageio_ffmpeg
+
+    from pbfcli.scene import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parents[1] / "configs" / "dam_break.toml",
+                       ["fluid.spacing=0.05", "simulation.duration=0.2", "simulation.backend=cpu"])
+    traj = tmp_path / "dam_break.h5"
+    run_scene(scene, traj, backend="cpu")
+    with Trajectory(traj) as t:
+        n = t.n_frames
+    assert n >= 5
+    result = CliRunner().invoke(main, ["render", str(traj), "--size", "320x180", "-q"])
+    assert result.exit_code == 0, result.output
+    reader = imageio_ffmpeg.read_frames(str(tmp_path / "dam_break.mp4"))
+    assert tuple(next(reader)["size"]) == (320, 180)
+    assert len(list(reader)) == n
+
+
 # --------------------------------------------------------------------------- files
 @needs_render
 def test_mp4_decodes_with_frame_count_and_size(falling, tmp_path):
