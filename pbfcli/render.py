@@ -47,6 +47,7 @@ BACKGROUND_TOP = (0.22, 0.25, 0.30)
 BACKGROUND_BOTTOM = (0.05, 0.06, 0.08)
 FLOOR = (0.30, 0.32, 0.36)
 EDGES = (0.78, 0.82, 0.88)
+GRID = (0.40, 0.43, 0.48)
 OBSTACLE = (0.80, 0.74, 0.66)
 TEXT = (0.93, 0.95, 0.97)
 WATER = (0.13, 0.46, 0.86)
@@ -546,6 +547,22 @@ class FrameRenderer:
         quad[:, b] = [lo[b], lo[b], hi[b], hi[b]]
         floor = pv.PolyData(quad, faces=[4, 0, 1, 2, 3])
         self.plotter.add_mesh(floor, color=FLOOR, ambient=0.35, diffuse=0.65, specular=0.0)
+        # A faint grid on the floor, a nice step (0.1 m for a 1-2 m tank) for a sense of scale.
+        step = _nice_ceiling(max(hi[a] - lo[a], hi[b] - lo[b]) / 16)
+        lift = 1e-3 * float(np.linalg.norm(hi - lo)) * (1 if self.up[vertical] > 0 else -1)
+        points, lines = [], []
+        for axis, other in ((a, b), (b, a)):
+            first = math.floor(lo[axis] / step + 1e-6) + 1
+            for i in range(first, int(math.ceil(hi[axis] / step - 1e-6))):
+                p0, p1 = np.zeros(3), np.zeros(3)
+                p0[vertical] = p1[vertical] = level + lift
+                p0[axis] = p1[axis] = i * step
+                p0[other], p1[other] = lo[other], hi[other]
+                lines += [2, len(points), len(points) + 1]
+                points += [p0, p1]
+        if points:
+            grid = pv.PolyData(np.array(points), lines=np.array(lines))
+            self.plotter.add_mesh(grid, color=GRID, line_width=1.0, lighting=False)
 
     def _add_obstacles(self, pv) -> None:
         lo, hi = self.lo, self.hi
