@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The script run on the GPU machine (the device tool): environment report, the gpu tests and
 # `pbf bench` in float32 and float64, logs under $OUT. Usage: scripts/gpu_check.sh [env] [test]
-# [bench] [COUNTS]   (default: env test bench; COUNTS defaults to 2k,12k,27k,80k,1M)
+# [bench] [profile]  (default: env test bench; PBF_COUNTS defaults to 2k,12k,27k,80k,1M)
 set -u -o pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/pbf_out}
@@ -33,6 +33,14 @@ bench)
         (cd /tmp && python3 -m pbfcli.cli bench --counts "$COUNTS" --backend gpu \
             --precision $precision --json "$OUT/bench_$precision.json") 2>&1 \
             | tee "$OUT/bench_$precision.log"
+    done
+    # 10M particles must fit on one card (DESIGN §8): a short run
+    (cd /tmp && python3 -m pbfcli.cli bench --counts 10M --steps 20 --backend gpu \
+        --json "$OUT/bench_10M.json") 2>&1 | tee "$OUT/bench_10M.log" ;;
+profile)
+    for count in 80k 1M; do
+        (cd /tmp && python3 "$REPO/scripts/stage_profile.py" $count float32) 2>&1 \
+            | tee -a "$OUT/stage_profile.log"
     done ;;
 *)
     echo "unknown step $step" ;;

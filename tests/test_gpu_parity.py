@@ -233,7 +233,7 @@ def test_dense_cluster_all_in_one_cell(precision):
     params, gpu, cpu = pair(scene)
     rng = np.random.default_rng(3)
     n = gpu.n_particles
-    x = 0.5 + rng.uniform(-0.1, 0.1, size=(n, 3)) * params.h  # every particle in one cell
+    x = 0.55 + rng.uniform(-0.1, 0.1, size=(n, 3)) * params.h  # all in the cell [0.5, 0.6)^3
     v = np.zeros((n, 3))
     for sim in (gpu, cpu):
         sim.set_state(x, v)
