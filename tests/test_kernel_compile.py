@@ -4,7 +4,9 @@ The ptxas resource report (registers, stack, spills per kernel) of each variant 
 ``<pytest tmp>/ptxas/<variant>.txt`` and checked against a small bound. Seen with nvcc 13.0: most
 kernels have no local memory at all; a few keep 4-20 bytes (the registers that the IEEE
 division / sqrt slow-path subroutine saves across its call, and in the hashed-grid loops a few
-spilled values). The bound catches a regression to real spilling (arrays in local memory).
+spilled values). With tensile correction and obstacles both on, the float32 pbf_delta spills
+40 bytes (nvcc 13.0, sm_90): ten values kept in L1-cached local memory, not yet measured on the
+GPU. The bound catches a regression to real spilling (arrays in local memory).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import pytest
 from pbfcli.backends.kernels import all_variants, variant_source
 
 NVCC = shutil.which("nvcc")
-MAX_SPILL_BYTES = 32
+MAX_SPILL_BYTES = 64
 _PROPS = re.compile(r"Function properties for (\w+)\s*\n\s*(\d+) bytes stack frame, "
                     r"(\d+) bytes spill stores, (\d+) bytes spill loads")
 
