@@ -174,10 +174,15 @@ def parse_size(size) -> tuple[int, int]:
     return w, h
 
 
-def output_format(path: Path) -> str:
-    """"mp4", "gif", "png" (one file) or "frames" (a folder of numbered PNGs) for ``path``."""
+def output_format(path, folder: bool = False) -> str:
+    """"mp4", "gif", "png" (one file) or "frames" (a folder of numbered PNGs) for ``path``.
+
+    A path written with a trailing slash (``folder``) is a folder whatever its suffix.
+    """
+    folder = folder or str(path).endswith(("/", os.sep))
+    path = Path(path)
     suffix = path.suffix.lower()
-    if str(path).endswith(("/", os.sep)) or path.is_dir() or suffix == "":
+    if folder or path.is_dir() or suffix == "":
         return "frames"
     if suffix in (".mp4", ".gif", ".png"):
         return suffix[1:]
@@ -858,7 +863,8 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
         if not (0 < fps <= 240) or not math.isfinite(fps):
             raise InputError(f"--fps {fps:g}: allowed 0 < fps <= 240")
         out = Path(output) if output is not None else default_output(path)
-        kind = output_format(out)
+        kind = output_format(out, folder=output is not None
+                             and str(output).endswith(("/", os.sep)))
         if kind == "png" and len(chosen) != 1:
             raise InputError(f"output {str(out)!r} is one PNG but --frames selects {len(chosen)} "
                              "frames; pick one frame (--frames K) or give a folder")

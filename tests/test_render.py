@@ -301,18 +301,20 @@ def test_gif_decodes_with_frame_count_and_size(falling, tmp_path):
 
 @needs_render
 def test_png_frames_numbered_and_complete(falling, tmp_path):
-    out = tmp_path / "frames"
-    out.mkdir()
-    (out / "frame_00009.png").write_bytes(b"stale")
-    result = CliRunner().invoke(main, ["render", str(falling), "-o", str(out) + "/",
-                                       "--frames", "::1", "--size", "96x64", "-q"])
-    assert result.exit_code == 0, result.output
-    files = sorted(p.name for p in out.iterdir())
-    assert files == ["frame_00000.png", "frame_00001.png", "frame_00002.png"]
-    for name in files:
-        with Image.open(out / name) as im:
-            im.load()
-            assert im.size == (96, 64)
+    fresh = tmp_path / "frames.v1"  # not there yet, a suffix, but the slash says folder
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "frame_00009.png").write_bytes(b"stale")  # from a longer render before
+    for out in (fresh, old):
+        result = CliRunner().invoke(main, ["render", str(falling), "-o", str(out) + "/",
+                                           "--frames", "::1", "--size", "96x64", "-q"])
+        assert result.exit_code == 0, result.output
+        files = sorted(p.name for p in out.iterdir())
+        assert files == ["frame_00000.png", "frame_00001.png", "frame_00002.png"]
+        for name in files:
+            with Image.open(out / name) as im:
+                im.load()
+                assert im.size == (96, 64)
 
 
 @needs_render
