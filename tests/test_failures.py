@@ -189,6 +189,9 @@ def test_sigterm_marks_the_file_interrupted(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert len(err.strip().splitlines()) == 1 and "complete frames are kept" in err, err
+    # Interpreter shutdown after SIGTERM may add an "Exception ignored in ..." warning of its
+    # own under load (seen in CI); pbf itself must say exactly one line.
+    ours = [line for line in err.strip().splitlines() if line.startswith("pbf:")]
+    assert len(ours) == 1 and "complete frames are kept" in ours[0], err
     with Trajectory(out) as traj:
         assert traj.status == "interrupted" and traj.n_frames >= 3
