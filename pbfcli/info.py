@@ -44,6 +44,17 @@ def _number(value):
 
 
 def trajectory_info(path: str | Path) -> dict:
+    """A JSON-ready description of the trajectory at ``path`` (see :func:`_describe`)."""
+    try:
+        return _describe(path)
+    except InputError:
+        raise
+    except Exception as exc:  # a damaged value that the reader let through
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"{str(path)!r}: damaged pbf trajectory ({first})") from None
+
+
+def _describe(path: str | Path) -> dict:
     """A JSON-ready description of the trajectory at ``path``.
 
     ``state`` is one of ``complete``; ``running`` (a live writer); ``interrupted`` (the run

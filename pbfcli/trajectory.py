@@ -608,7 +608,13 @@ def _open_hdf5(path: Path, locking: bool | None = None) -> h5py.File:
         raise InputError(f"{str(path)!r} is a folder, not a trajectory file")
     kwargs = {} if locking is None else {"locking": locking}
     first: BaseException | None = None
-    for swmr in (True, False):
+    flags, truncated = _superblock_state(path)
+    if truncated:
+        raise InputError(f"{str(path)!r}: truncated HDF5 file (shorter than its superblock "
+                         "says); its frames cannot be read")
+    # SWMR only where a writer has the file open (or was killed with it open): a SWMR reader
+    # skips HDF5's end-of-file check and retries bad reads, which on a damaged file means a hang.
+    for swmr in ((True, False) if flags else (False,)):
         try:
             return h5py.File(path, "r", swmr=swmr, **kwargs)
         except (OSError, ValueError, RuntimeError) as exc:
@@ -626,6 +632,26 @@ def _open_hdf5(path: Path, locking: bool | None = None) -> h5py.File:
         raise InputError(f"{str(path)!r} is not an HDF5 file, so not a pbf trajectory")
     raise InputError(f"{str(path)!r} is not a readable HDF5 file "
                      f"({_first_line(first)})") from None
+
+
+def _superblock_state(path: Path) -> tuple[int, bool]:
+    """(write flags, truncated?) of a version 2/3 superblock at offset 0; (0, False) otherwise."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(64)
+            size = os.fstat(fh.fileno()).st_size
+    except OSError:
+        return 0, False
+    if head[:8] != _SIGNATURE or len(head) < 12 or head[8] not in (2, 3) or \
+            head[9] not in (2, 4, 8):
+        return 0, False
+    o = head[9]
+    end = 12 + 4 * o
+    if len(head) < end + 4 or lookup3(head[:end]) != int.from_bytes(head[end:end + 4], "little"):
+        return 0, False  # let HDF5 report the damaged superblock
+    base = int.from_bytes(head[12:12 + o], "little")
+    eof = int.from_bytes(head[12 + 2 * o:12 + 3 * o], "little")
+    return head[11], head[11] == 0 and base + eof > size  # a live writer may run ahead
 
 
 def _has_signature(path: Path) -> bool:
