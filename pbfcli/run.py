@@ -157,12 +157,14 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
         writer = TrajectoryWriter(path, overwrite=overwrite, frames_expected=frames_total,
                                   **common)
     final: FrameMetrics | None = None
-    with writer, _sigterm_interrupts():
+    with writer, _sigterm_interrupts() as terminate:
         try:
             if writer.frames == 0:
                 final = _write_frame(sim, writer)
             while writer.frames < frames_total:
+                terminate.check()
                 _advance(sim)
+                terminate.check()
                 final = _write_frame(sim, writer)
                 if bar is not None:
                     bar.update(params.steps_per_frame)
@@ -298,15 +300,26 @@ def _write_frame(sim: Simulation, writer: TrajectoryWriter) -> FrameMetrics:
 
 
 class _sigterm_interrupts:
-    """SIGTERM (a batch system's kill) stops the run like Ctrl-C: the file is marked."""
+    """SIGTERM (a batch system's kill) stops the run like Ctrl-C: the file is marked.
+
+    The handler only records the signal; the run loop stops at the next frame boundary. Raising
+    from the handler itself could land inside an interpreter callback (a weakref's), where the
+    exception is printed and dropped and the run would go on to exit 0.
+    """
 
     def __enter__(self):
         self.old = None
+        self.requested = False
         if threading.current_thread() is threading.main_thread():
             def handler(signum, frame):
-                raise KeyboardInterrupt
+                self.requested = True
             self.old = signal.signal(signal.SIGTERM, handler)
         return self
+
+    def check(self) -> None:
+        """Stop (as an interrupt) if SIGTERM has arrived."""
+        if self.requested:
+            raise KeyboardInterrupt
 
     def __exit__(self, *exc):
         if self.old is not None:
