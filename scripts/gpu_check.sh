@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The script run on the GPU machine (the device tool): environment report, the gpu tests and
 # `pbf bench` in float32 and float64, logs under $OUT. Usage: scripts/gpu_check.sh [env] [test]
-# [bench] [profile]  (default: env test bench; PBF_COUNTS defaults to 2k,12k,27k,80k,1M)
+# [bench] [profile] [divergence]  (default: env test bench; PBF_COUNTS defaults to 2k,12k,27k,80k,1M)
 set -u -o pipefail
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/pbf_out}
@@ -38,10 +38,13 @@ bench)
     (cd /tmp && python3 -m pbfcli.cli bench --counts 10M --steps 20 --backend gpu \
         --json "$OUT/bench_10M.json") 2>&1 | tee "$OUT/bench_10M.log" ;;
 profile)
-    for count in 80k 1M; do
+    for count in 2k 80k 1M; do
         (cd /tmp && python3 "$REPO/scripts/stage_profile.py" $count float32) 2>&1 \
             | tee -a "$OUT/stage_profile.log"
     done ;;
+divergence)
+    (cd /tmp && timeout 200 python3 "$REPO/scripts/divergence.py" "$REPO/configs/dam_break.toml" \
+        300 50 simulation.precision=float64) 2>&1 | tee "$OUT/divergence.log" ;;
 *)
     echo "unknown step $step" ;;
 esac

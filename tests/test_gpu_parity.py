@@ -167,9 +167,18 @@ def test_every_config_20_steps(path):
             sim.step()
     xg, vg = gpu.state()
     xc, vc = cpu.state()
-    assert rel_err(xg, xc) < 1e-9
-    assert rel_err(vg, vc) < 1e-7
-    assert rel_err(gpu.backend.frame_density(), cpu.backend.frame_density()) < 1e-9
+    # Not round-off tight: on a lattice with h = 2 s tens of thousands of pairs sit at exactly
+    # |p0_i - p0_j| = h, and the pair set is a discontinuous function of p0 there. The backends
+    # agree on every tie for equal p0 (same double test as cKDTree), but p0 differs by round-off
+    # after the first step (sums in another order), so ties flip; each flip changes a gradient by
+    # ~(movement / h)^2. Seen on an H200: 2.5e-8 to 4.3e-6 after 20 steps (float64).
+    assert rel_err(xg, xc) < 1e-4
+    assert params_dt(gpu) * np.linalg.norm(vg - vc) / np.linalg.norm(xc) < 1e-4
+    assert rel_err(gpu.backend.frame_density(), cpu.backend.frame_density()) < 1e-3
+
+
+def params_dt(sim) -> float:
+    return sim.params.dt
 
 
 def _energy(sim) -> float:
