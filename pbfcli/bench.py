@@ -1,7 +1,8 @@
 """``pbf bench``: ms per step of configs/bench.toml scaled to each particle count (DESIGN §6, §8).
 
 The scene's geometry is kept and ``fluid.spacing`` chosen so that the fluid block holds about the
-asked count. Per count: one warm-up interval (kernel compilation, graph capture, caches) that is
+asked count; where the spacing shrinks, ``dt`` shrinks with it so that the CFL number
+(speed x dt / h) stays that of the scene as given. Per count: one warm-up interval (kernel compilation, graph capture, caches) that is
 not timed, then ``steps`` timed steps in intervals of ``interval`` steps (one CUDA graph replay
 each on the GPU, timed with CUDA events; a host clock around synchronous steps on the CPU). The
 reported ms/step is the median over intervals of interval time / interval steps; the density
@@ -80,7 +81,13 @@ def scaled_overrides(scene, count: int) -> list[str]:
         if miss <= 0.01:
             break
         s *= (got / count) ** (1 / 3) * (1 + 0.003 * (1 if got > count else -1))
-    return [f"fluid.spacing={best!r}"]
+    overrides = [f"fluid.spacing={best!r}"]
+    if best < spacing:
+        # Keep the scene's CFL number (speed x dt / h): the fall speed does not depend on the
+        # resolution, so dt shrinks with the spacing. A fixed dt at 1M particles moves particles
+        # about h per step, where PBF collapses (seen on an H200: 3800 % density error at 1M).
+        overrides.append(f"simulation.dt={scene.get('simulation.dt') * best / spacing!r}")
+    return overrides
 
 
 def scene_with(scene, overrides: list[str]):
