@@ -43,6 +43,18 @@ def main() -> None:
         total += ms * reps
         print(f"  {stage:18s} {ms:8.4f} ms x {reps}")
     print(f"  {'sum (eager)':18s} {total:8.4f} ms; device memory {b.memory_bytes() / b.n:.0f} B/particle")
+    # The launch floor: a graph of 200 copies of the cheapest kernel (pbf_commit).
+    b.stream.begin_capture()
+    for _ in range(200):
+        b.commit_positions()
+    graph = b.stream.end_capture()
+    graph.launch(stream=b.stream)
+    events[0].record(b.stream)
+    graph.launch(stream=b.stream)
+    events[1].record(b.stream)
+    events[1].synchronize()
+    node_us = 1e3 * cupy.cuda.get_elapsed_time(events[0], events[1]) / 200
+    print(f"  graph node floor   {node_us:8.2f} us per pbf_commit node")
 
 
 if __name__ == "__main__":
