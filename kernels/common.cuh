@@ -73,6 +73,8 @@ struct PbfConsts {
     real xsph_scale;      // c * m / rho0 (E8)
     real eta_floor;       // 1e-12: |eta| below this (times max(1, |omega|)) means no direction
     real speed_limit;     // h / dt: faster velocities are scaled down to it (SimParams.speed_limit)
+    real wall_density;    // rho0 * wall_scale: density of the fluid continued beyond a wall
+    real wall_number;     // rho0 / m * wall_scale: its number density (sum_j grad W -> integral)
     int tensile_n;        // E5 n
     int n_obstacles;
     int nx, ny, nz;       // cells per axis (clamped)
@@ -257,8 +259,67 @@ __device__ __forceinline__ real obstacle_distance(const real* __restrict__ o, re
     return outside + (dmax < real(0) ? dmax : real(0));
 }
 
+// Distance and unit normal (into the fluid) of boundary k: the six domain walls, then obstacles.
+__device__ __forceinline__ real boundary_distance(const PbfConsts& c, const real* __restrict__ obstacles,
+                                                  int k, real3 p, real3& normal) {
+    if (k < 6) {
+        const int axis = k / 2;
+        const bool upper = k % 2;
+        const real s = upper ? real(-1) : real(1);
+        normal = make3(axis == 0 ? s : real(0), axis == 1 ? s : real(0), axis == 2 ? s : real(0));
+        const real x = comp(p, axis);
+        const real top = axis == 0 ? c.upper_x : (axis == 1 ? c.upper_y : c.upper_z);
+        return upper ? top - x : x;
+    }
+    return obstacle_distance(obstacles + (k - 6) * PBF_OBSTACLE_STRIDE, p, normal);
+}
+
 __device__ __forceinline__ real clamp_real(real x, real lo, real hi) {
     return x < lo ? lo : (x > hi ? hi : x);
+}
+
+// Fraction F(d) of the kernel support (K1) beyond a plane at distance d (params.wall_density):
+// F = (pi c / 4) int_d^h (h^2 - z^2)^4 dz, c = 315 / (64 pi h^9).
+__device__ __forceinline__ real wall_fraction(const PbfConsts& c, real d) {
+    d = clamp_real(d, real(0), c.h);
+    const real h = c.h, h2 = c.h2, h4 = h2 * h2, h6 = h4 * h2, h8 = h4 * h4;
+    const real d2 = d * d;
+    const real at_d = d * (h8 + d2 * (real(-4) / 3 * h6 + d2 * (real(6) / 5 * h4
+                      + d2 * (real(-4) / 7 * h2 + d2 / 9))));
+    const real at_h = h * h8 * real(128.0 / 315.0);
+    return real(3.14159265358979323846 / 4) * c.poly6 * (at_h - at_d);
+}
+
+// |integral of grad W (K2) beyond a plane at distance d| (params.wall_gradient):
+// S = (30 / h^6) [h (h - d)^4 / 4 - (h - d)^5 / 5].
+__device__ __forceinline__ real wall_strength(const PbfConsts& c, real d) {
+    const real reach = clamp_real(c.h - d, real(0), c.h);
+    const real r4 = reach * reach * reach * reach;
+    const real h6 = c.h2 * c.h2 * c.h2;
+    return real(30) / h6 * (c.h * r4 / real(4) - r4 * reach / real(5));
+}
+
+// Density and sum_j grad W that fluid continued beyond the domain walls and obstacles adds to
+// particle p (E1, E3): boundaries combined as independent, 1 - prod_k (1 - F_k). Same as
+// NumpyBackend._wall_terms: six walls in the order -x, +x, -y, +y, -z, +z, then obstacles.
+__device__ __forceinline__ void wall_terms(const PbfConsts& c, const real* __restrict__ obstacles,
+                                           real3 p, real& rho, real3& grad) {
+    const int n_bounds = 6 + (PBF_OBSTACLES ? c.n_obstacles : 0);
+    real free_part = real(1);
+    for (int k = 0; k < n_bounds; ++k) {
+        real3 normal;
+        const real d = boundary_distance(c, obstacles, k, p, normal);
+        free_part *= real(1) - wall_fraction(c, d);
+    }
+    rho = c.wall_density * (real(1) - free_part);
+    grad = make3(0, 0, 0);
+    for (int k = 0; k < n_bounds; ++k) {
+        real3 normal;
+        const real d = boundary_distance(c, obstacles, k, p, normal);
+        if (d >= c.h) continue;
+        const real others = free_part / (real(1) - wall_fraction(c, d));
+        grad += (-c.wall_number * wall_strength(c, d) * others) * normal;  // towards the wall
+    }
 }
 
 // Collision response of a position: obstacles in scene order push p out along their normal, then

@@ -3,7 +3,9 @@
 
 // pbf_delta: for every particle i (sorted order), over the step's pairs j (fixed by p0):
 //   s_corr_ij = -k (W(p_i - p_j) / W(dq))^n            (E5, only if PBF_TENSILE)
-//   dp_i = (m/rho0) sum_j (lambda_i + lambda_j + s_corr_ij) gradW(p_i - p_j)      (E6)
+//   dp_i = (m/rho0) [sum_j (lambda_i + lambda_j + s_corr_ij) gradW(p_i - p_j)
+//                    + lambda_i * wall_grad_i]                                 (E6 + walls)
+//   (the walls and obstacles push with lambda_i alone: wall_terms in common.cuh)
 //   p_out_i = collide(p_i + dp_i): obstacles in scene order, then the domain box
 // Every dp is computed from the same positions p (Jacobi), so p_out must not alias p.
 // p0, p: [n] real4; start: [n_buckets + 1]; lambda: [n] real; obstacles: [n_obstacles * 8] real;
@@ -31,6 +33,10 @@ pbf_delta(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obst
 #endif
         sum += weight * spiky_grad(c, d, r2);
     });
+    real wall_rho;
+    real3 wall_grad;
+    wall_terms(c, obstacles, pi, wall_rho, wall_grad);
+    sum += lambda_i * wall_grad;
     const real3 dp = c.volume * sum;
     if (delta_out) delta_out[i] = pack4(dp);
     if (p_out) p_out[i] = pack4(collide(c, obstacles, pi + dp));

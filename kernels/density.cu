@@ -1,11 +1,12 @@
 // density.cu: rho at arbitrary positions, for the frames (Backend.frame_density).
 #include "common.cuh"
 
-// pbf_density: rho_i = m (W(0) + sum_{j: |x_i - x_j| <= h} W(x_i - x_j))     (E1, K1)
+// pbf_density: rho_i = m (W(0) + sum_{j: |x_i - x_j| <= h} W(x_i - x_j)) + walls  (E1, K1)
 // pos: [n] real4 positions in the sorted order of their own grid (start: [n_buckets + 1]);
 // rho_out: [n] real, same order.
 extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_density(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ pos,
+pbf_density(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
+            const real4* __restrict__ pos,
             const int* __restrict__ start, real* __restrict__ rho_out) {
     const int i = thread_index();
     if (i >= n) return;
@@ -17,5 +18,8 @@ pbf_density(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ p
         const real3 d = xi - xyz(pos[j]);
         w_sum += poly6(c, dot(d, d));
     });
-    rho_out[i] = c.mass * (c.w_self + w_sum);
+    real wall_rho;
+    real3 wall_grad;
+    wall_terms(c, obstacles, xi, wall_rho, wall_grad);
+    rho_out[i] = c.mass * (c.w_self + w_sum) + wall_rho;
 }

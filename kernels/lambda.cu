@@ -6,10 +6,13 @@
 //   C_i      = max(rho_i / rho0 - 1, 0)                                        (E2, unilateral)
 //   grad_i   = (m/rho0) sum_j gradW(p_i - p_j);  grad_j = -(m/rho0) gradW(p_i - p_j)  (E3, K2)
 //   lambda_i = -C_i / (|grad_i|^2 + sum_j |grad_j|^2 + eps)                     (E4)
+// Walls and obstacles add the density and own-gradient of fluid continued beyond them
+// (wall_terms in common.cuh, as NumpyBackend._wall_terms).
 // p0: [n] real4 predicted positions (pair set); p: [n] real4 current positions;
 // start: [n_buckets + 1] int cell ranges; lambda_out, rho_out: [n] real.
 extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_lambda(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ p0,
+pbf_lambda(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
+           const real4* __restrict__ p0,
            const real4* __restrict__ p, const int* __restrict__ start,
            real* __restrict__ lambda_out, real* __restrict__ rho_out) {
     const int i = thread_index();
@@ -26,7 +29,11 @@ pbf_lambda(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ p0
         grad_i += g;
         grad_sq += dot(g, g);
     });
-    const real rho = c.mass * (c.w_self + w_sum);
+    real wall_rho;
+    real3 wall_grad;
+    wall_terms(c, obstacles, pi, wall_rho, wall_grad);
+    grad_i += wall_grad;  // the wall does not move: it adds to i's own gradient only
+    const real rho = c.mass * (c.w_self + w_sum) + wall_rho;
     real constraint = rho / c.rest_density - real(1);
     constraint = constraint > real(0) ? constraint : real(0);
     const real denom = c.volume * c.volume * (dot(grad_i, grad_i) + grad_sq);

@@ -14,8 +14,6 @@ from .scene import Scene
 # Host bytes one particle needs on the NumPy backend: ~20 per-particle float64 arrays of 3 and
 # ~40 neighbour pairs of (two int64 indices + distance + W + 3 gradient components + scratch).
 CPU_BYTES_PER_PARTICLE = 20 * 3 * 8 + 40 * 120
-# GPU target of DESIGN §8 (under 200 bytes per particle); the GPU backend checks its own figure.
-GPU_BYTES_PER_PARTICLE = 200
 # Host bytes to build the initial lattice and hand it to any backend (float64 temporaries).
 SETUP_BYTES_PER_PARTICLE = 200
 

@@ -53,6 +53,7 @@ class SimParams:
     rest_density: float
     relaxation: float  # epsilon of E4 in 1/m^2: the scene's relative relaxation x D0
     resting_gradient_sum: float  # D0 = sum_k |grad_pk C_i|^2 of an interior lattice particle
+    wall_scale: float  # lattice / continuum ratio of a wall's density at spacing / 2 (see below)
     dt: float  # one solver step: scene dt / substeps
     substeps: int
     iterations: int
@@ -178,6 +179,7 @@ class SimParams:
             rest_density=rest_density,
             relaxation=g("physics.relaxation") * resting,
             resting_gradient_sum=resting,
+            wall_scale=wall_lattice_scale(spacing, h, mass, rest_density),
             dt=dt / substeps,
             substeps=substeps,
             iterations=g("simulation.iterations"),
@@ -231,6 +233,47 @@ def lattice_gradient_sum(spacing: float, h: float, volume: float) -> float:
     r = r[(r > 0) & (r <= h)]
     grad = volume * -SPIKY / h**6 * (h - r) ** 2
     return float(np.sum(grad * grad))
+
+
+def wall_density(d, h):
+    """Fraction of a particle's kernel support (K1) that lies beyond a plane at distance d.
+
+    F(d) = integral of W over the half-space beyond the plane
+         = (pi c / 4) integral_d^h (h^2 - z^2)^4 dz with c = 315 / (64 pi h^9); F(0) = 1/2.
+    Walls are treated as fluid at rest continuing beyond them (a continuum of boundary
+    particles, after Akinci et al. 2012), so that a particle at a wall sees a full neighbourhood
+    and resists compression there as it does inside the fluid.
+    """
+    d = np.clip(np.asarray(d, dtype=np.float64), 0.0, h)
+
+    def antiderivative(z):
+        return (h**8 * z - 4 * h**6 * z**3 / 3 + 6 * h**4 * z**5 / 5 - 4 * h**2 * z**7 / 7
+                + z**9 / 9)
+
+    return (math.pi / 4) * (POLY6 / h**9) * (antiderivative(h) - antiderivative(d))
+
+
+def wall_gradient(d, h):
+    """|integral of grad W (K2) over the half-space beyond a plane at distance d|.
+
+    By the divergence theorem it is the spiky kernel integrated over the plane:
+    S(d) = (30 / h^6) [h (h - d)^4 / 4 - (h - d)^5 / 5]; the vector points towards the wall.
+    """
+    reach = np.clip(h - np.asarray(d, dtype=np.float64), 0.0, h)
+    return 30.0 / h**6 * (h * reach**4 / 4 - reach**5 / 5)
+
+
+def wall_lattice_scale(spacing: float, h: float, mass: float, rest_density: float) -> float:
+    """The lattice's missing density over the continuum's, for a particle s/2 from a wall.
+
+    Scaling the wall terms by it puts the initial lattice at rest next to a wall too.
+    """
+    reach = int(math.floor(h / spacing))
+    k = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
+    x, y, z = np.meshgrid(k, k, k, indexing="ij")
+    beyond = y < 0  # the layers a particle half a spacing above the wall lacks
+    missing = mass * float(np.sum(poly6(np.sqrt(x * x + y * y + z * z)[beyond], h)))
+    return missing / (rest_density * float(wall_density(spacing / 2, h)))
 
 
 def calibrated_mass(spacing: float, h: float, rest_density: float) -> float:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .emitters import CPU_BYTES_PER_PARTICLE, GPU_BYTES_PER_PARTICLE, estimate_particle_count
+from .emitters import CPU_BYTES_PER_PARTICLE, estimate_particle_count
 from .errors import InputError, PbfError, RunError
 from .metrics import FrameMetrics
 from .params import SimParams
@@ -91,7 +91,11 @@ def explain(scene: Scene, backend: str | None = None) -> str:
     params = SimParams.from_scene(scene)
     name, reason = resolve_backend_name(backend or scene.get("simulation.backend"))
     count = len(initial_particles(scene, params, name)[0])
-    per_particle = CPU_BYTES_PER_PARTICLE if name == "cpu" else GPU_BYTES_PER_PARTICLE
+    if name == "cpu":
+        per_particle = CPU_BYTES_PER_PARTICLE
+    else:  # the GPU backend's own allocation plan (no CuPy import needed)
+        from .backends.cupy_backend import bytes_needed
+        per_particle = round(bytes_needed(params, count) / max(1, count))
     total_steps = params.steps_per_frame * params.n_frames
     lines = [
         f"scene        {scene.source}",

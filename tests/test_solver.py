@@ -190,3 +190,37 @@ def test_cfl_time_step_follows_the_speed():
         assert np.sqrt((v**2).sum(axis=1)).max() * sim.backend.params.dt <= 0.4 * sim.params.h * 1.5
     assert steps[-1] > steps[0]  # the column speeds up: shorter steps
     assert sim.time == pytest.approx(sim.params.n_frames * sim.params.frame_dt)
+
+
+WALLED = LATTICE.replace("min = [-0.5, -0.5, -0.5]\nmax = [1.0, 1.0, 1.0]",
+                         "min = [0.0, 0.0, 0.0]\nmax = [0.5, 1.0, 1.0]")
+
+
+def test_walls_complete_the_density_of_a_resting_lattice():
+    """A lattice particle half a spacing from a wall has rho = rho0, as inside (wall_scale)."""
+    sim = Simulation(loads_scene(WALLED))
+    rho = sim.backend.frame_density()
+    x = sim.world_positions()
+    h, s = sim.params.h, sim.params.spacing
+    on_floor = (np.abs(x[:, 1] - s / 2) < 1e-9) & np.all(
+        (x[:, [0, 2]] > h) & (x[:, [0, 2]] < 0.5 - h), axis=1)
+    assert on_floor.sum() > 0
+    np.testing.assert_allclose(rho[on_floor], 1000.0, rtol=1e-9)
+    assert rho.max() < 1000.0 * (1 + 0.05)  # edges and corners: no double counting
+
+
+def test_no_energy_gain_at_frictionless_walls_with_small_steps():
+    """Regression: without the wall density, floor particles clumped and were shot along the
+    frictionless floor; with 4 substeps and 20 iterations the dam break gained energy."""
+    scene = load_scene(CONFIGS / "dam_break.toml", overrides=[
+        "simulation.backend=cpu", "fluid.spacing=0.06", "simulation.precision=float64",
+        "simulation.iterations=20", "simulation.substeps=4", "simulation.duration=0.45",
+        "domain.friction=0.0"])
+    sim = Simulation(scene)
+    energies = []
+    for _ in range(sim.params.n_frames):
+        sim.advance_frame()
+        m = sim.metrics()
+        energies.append(m.kinetic_energy + m.potential_energy)
+        assert m.max_speed < 1.5 * np.sqrt(2 * 9.81 * 0.6)  # the column's free-fall speed
+    assert max(energies) < energies[0] * 1.02

@@ -50,7 +50,7 @@ CONSTS_FIELDS = (
     ("upper_x", "r"), ("upper_y", "r"), ("upper_z", "r"),
     ("keep_normal", "r"), ("keep_tangent", "r"), ("contact_tol", "r"),
     ("tensile_k", "r"), ("tensile_inv_wdq", "r"), ("vort_scale", "r"), ("xsph_scale", "r"),
-    ("eta_floor", "r"), ("speed_limit", "r"),
+    ("eta_floor", "r"), ("speed_limit", "r"), ("wall_density", "r"), ("wall_number", "r"),
     ("tensile_n", "i"), ("n_obstacles", "i"), ("nx", "i"), ("ny", "i"), ("nz", "i"),
     ("n_buckets", "i"),
 )
@@ -107,6 +107,8 @@ def consts_array(params: SimParams, dims, buckets: int, inv_cell: float) -> np.n
         if params.vorticity_epsilon is not None else 0.0,
         "xsph_scale": params.xsph * params.volume if params.xsph is not None else 0.0,
         "eta_floor": 1e-12, "speed_limit": f(params.speed_limit),
+        "wall_density": f(params.rest_density * params.wall_scale),
+        "wall_number": f(params.rest_density / params.mass * params.wall_scale),
         "tensile_n": tensile.n if tensile else 0, "n_obstacles": len(params.obstacles),
         "nx": dims[0], "ny": dims[1], "nz": dims[2], "n_buckets": buckets,
     }
@@ -282,7 +284,7 @@ class CupyBackend(Backend):
         self._sort_by_key(self.id)
         self._launch("pbf_gather_positions", None, self._n32, self.order, self.x, self.id,
                      scratch, self.spare_id)
-        self._launch("pbf_density", None, self._n32, self.consts, scratch, self.start,
+        self._launch("pbf_density", None, self._n32, self.consts, self.obstacles, scratch, self.start,
                      self.frame_rho)
         self._grid_valid = False
         self._delta_source = None
@@ -329,7 +331,7 @@ class CupyBackend(Backend):
 
     def compute_lambda(self):
         self._require_grid()
-        self._launch("pbf_lambda", None, self._n32, self.consts, self.p0, self.p, self.start,
+        self._launch("pbf_lambda", None, self._n32, self.consts, self.obstacles, self.p0, self.p, self.start,
                      self.lam, self.rho)
 
     def apply_delta(self):

@@ -12,7 +12,7 @@ import platform
 import numpy as np
 
 from ..neighbors import NeighborPairs
-from ..params import Obstacle, SimParams
+from ..params import Obstacle, SimParams, wall_density, wall_gradient
 from .base import READABLE, Backend
 
 
@@ -122,7 +122,43 @@ class NumpyBackend(Backend):
         prm, f = self.params, self._f
         k = PairKernels(prm, pairs, p)
         w_self = f(prm.poly6_coeff * prm.h ** 6)  # W(0, h)
-        return f(prm.mass) * (w_self + pairs.symmetric_sum(k.w))  # E1
+        wall_rho, _ = self._wall_terms(p)
+        return f(prm.mass) * (w_self + pairs.symmetric_sum(k.w)) + wall_rho  # E1
+
+    def _boundaries(self, p: np.ndarray):
+        """(distance, unit normal into the fluid) of every wall and obstacle at points p."""
+        upper = self._upper[:, 0]
+        for a in range(3):
+            normal = np.zeros_like(p)
+            normal[a] = 1
+            yield p[a], normal  # lower wall: normal +e_a
+            yield upper[a] - p[a], -normal
+        for obs in self.params.obstacles:
+            yield obstacle_distance(obs, p)
+
+    def _wall_terms(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Density and sum_j grad W that the fluid beyond walls and obstacles adds (E1, E3).
+
+        Each boundary k within h covers a fraction F_k of the kernel support; several are
+        combined as independent, 1 - prod_k (1 - F_k), so that edges and corners are not
+        counted twice. The wall does not move: it adds to particle i's own gradient only and so
+        pushes with lambda_i alone in E6.
+        """
+        prm, f = self.params, self._f
+        covered, strengths, normals = [], [], []
+        for dist, normal in self._boundaries(p):
+            d = dist.astype(np.float64)
+            covered.append(wall_density(d, prm.h))
+            strengths.append(wall_gradient(d, prm.h))
+            normals.append(normal)
+        free = np.prod([1.0 - c for c in covered], axis=0)
+        rho = (prm.rest_density * prm.wall_scale * (1.0 - free)).astype(p.dtype)
+        grad = np.zeros_like(p)
+        number_density = prm.rest_density / prm.mass * prm.wall_scale
+        for c, s, n in zip(covered, strengths, normals):
+            others = free / (1.0 - c)  # F <= 1/2, so never a division by zero
+            grad -= (number_density * s * others).astype(p.dtype) * n  # towards the wall
+        return rho, grad
 
     # ------------------------------------------------------------------ stages
     def predict(self):
@@ -137,10 +173,11 @@ class NumpyBackend(Backend):
         prm, f, pairs = self.params, self._f, self.pairs
         k = PairKernels(prm, pairs, self.p)
         w_self = f(prm.poly6_coeff * prm.h ** 6)
-        self.rho = f(prm.mass) * (w_self + pairs.symmetric_sum(k.w))  # E1
+        wall_rho, wall_grad = self._wall_terms(self.p)
+        self.rho = f(prm.mass) * (w_self + pairs.symmetric_sum(k.w)) + wall_rho  # E1 + walls
         constraint = np.maximum(self.rho / f(prm.rest_density) - 1, 0)  # E2, unilateral
         scale = f(prm.volume)  # grad_pk C_i = (m / rho0) grad W (E3 with E1's mass)
-        grad_i = np.stack([pairs.antisymmetric_sum(k.grad[a]) for a in range(3)])
+        grad_i = np.stack([pairs.antisymmetric_sum(k.grad[a]) for a in range(3)]) + wall_grad
         grad_sq = np.einsum("ij,ij->j", k.grad, k.grad)
         denom = scale * scale * (np.einsum("ij,ij->j", grad_i, grad_i)
                                  + pairs.symmetric_sum(grad_sq))
