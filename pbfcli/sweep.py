@@ -37,7 +37,7 @@ import numpy as np
 from .errors import InputError
 
 RESULT_COLUMNS = ("variant", "status", "backend", "device", "precision", "particles", "steps",
-                  "ms_per_step", "position_error", "density_error", "density_error_ref",
+                  "ms_per_step", "s_per_simulated_s", "position_error", "density_error", "density_error_ref",
                   "energy_error", "front_error", "mean_iterations", "error")
 DEFAULT_REFERENCE = ("simulation.iterations=40", "simulation.substeps=4",
                      "simulation.precision=float64")
@@ -142,7 +142,7 @@ def simulate(scene_path: str, overrides: tuple[str, ...]) -> dict:
         record()
     return {"times": np.array([m["time"] for m in metrics]), "positions": frames,
             "metrics": metrics, "steps": sim.step_count, "ms_per_step": 1e3 * busy / max(
-                1, sim.step_count), "backend": sim.backend_name, "device": sim.backend.device,
+                1, sim.step_count), "s_per_simulated_s": busy / max(sim.time, 1e-300), "backend": sim.backend_name, "device": sim.backend.device,
             "precision": sim.params.precision, "particles": sim.n_particles}
 
 
@@ -177,7 +177,7 @@ def run_variant(scene_path: str, label: str, overrides: tuple[str, ...], referen
         run = simulate(scene_path, overrides)
         row.update(status="ok", backend=run["backend"], device=run["device"],
                    precision=run["precision"], particles=run["particles"], steps=run["steps"],
-                   ms_per_step=run["ms_per_step"],
+                   ms_per_step=run["ms_per_step"], s_per_simulated_s=run["s_per_simulated_s"],
                    mean_iterations=float(np.mean([m["iterations"] for m in run["metrics"][1:]]
                                                  or [0.0])),
                    **compare(run, reference), error="")
@@ -313,16 +313,21 @@ def run_sweep(path: str | Path, *, scheduler: str | None = None, workers: int | 
     return result
 
 
+#: The cost axis: wall time per simulated second, which compares variants of different dt and
+#: substeps fairly (time per solver step alone would favour many cheap substeps).
+COST = "s_per_simulated_s"
+
+
 def pareto_front(rows: list[dict], error: str = "position_error") -> list[dict]:
-    """Rows no other row beats in both time per step and error."""
+    """Rows no other row beats in both cost (wall time per simulated second) and error."""
     ok = [r for r in rows if r.get("status") == "ok"]
     return [r for r in ok if not any(
-        o["ms_per_step"] <= r["ms_per_step"] and o[error] <= r[error]
-        and (o["ms_per_step"] < r["ms_per_step"] or o[error] < r[error]) for o in ok)]
+        o[COST] <= r[COST] and o[error] <= r[error]
+        and (o[COST] < r[COST] or o[error] < r[error]) for o in ok)]
 
 
 def pareto_plot(rows: list[dict], path: Path, error: str = "position_error") -> Path | None:
-    """Time per step against error, every variant a point, the frontier a line (matplotlib)."""
+    """Cost against error, every variant a point, the frontier a line (matplotlib)."""
     ok = [r for r in rows if r.get("status") == "ok"]
     if not ok:
         return None
@@ -331,17 +336,17 @@ def pareto_plot(rows: list[dict], path: Path, error: str = "position_error") -> 
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
-    ax.scatter([r["ms_per_step"] for r in ok], [max(r[error], 1e-12) for r in ok],
+    ax.scatter([r[COST] for r in ok], [max(r[error], 1e-12) for r in ok],
                color="tab:blue", zorder=3, label="variant")
     for r in ok:
-        ax.annotate(r["variant"].replace("simulation.", ""), (r["ms_per_step"], max(r[error],
+        ax.annotate(r["variant"].replace("simulation.", ""), (r[COST], max(r[error],
                     1e-12)), fontsize=6, xytext=(3, 3), textcoords="offset points")
-    front = sorted(pareto_front(ok, error), key=lambda r: r["ms_per_step"])
-    ax.plot([r["ms_per_step"] for r in front], [max(r[error], 1e-12) for r in front],
+    front = sorted(pareto_front(ok, error), key=lambda r: r[COST])
+    ax.plot([r[COST] for r in front], [max(r[error], 1e-12) for r in front],
             color="tab:red", marker="o", zorder=4, label="Pareto frontier")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("wall time per step (ms)")
+    ax.set_xlabel("wall time per simulated second (s)")
     ax.set_ylabel(f"{error.replace('_', ' ')} vs reference (m)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
