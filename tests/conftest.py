@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import h5py
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,3 +56,32 @@ def cli():
         return runner.invoke(main, [str(a) for a in args], catch_exceptions=False)
 
     return invoke
+
+
+def datasets(path) -> dict[str, np.ndarray]:
+    """Every dataset of an HDF5 file (swmr=True also opens a file a killed run left)."""
+    out = {}
+    with h5py.File(path, "r", swmr=True) as f:
+        f.visititems(lambda name, obj: out.__setitem__(name, obj[()])
+                     if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def assert_same_datasets(a, b):
+    """Two trajectories hold the same datasets, bit for bit (attributes such as times aside)."""
+    da, db = datasets(a), datasets(b)
+    assert da.keys() == db.keys()
+    for key in da:
+        assert da[key].dtype == db[key].dtype, key
+        assert np.array_equal(da[key], db[key]), key
+
+
+def assert_one_line_error(result, *needles, code: int):
+    """A CLI result that failed with one line on stderr containing every needle."""
+    assert result.exit_code == code, result.output
+    err = result.stderr.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "Traceback" not in result.output
+    for needle in needles:
+        assert needle in err, err
+    return err

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import CONFIGS, small_scene_text
+from tests.conftest import CONFIGS, assert_one_line_error, small_scene_text
 
 DAM = CONFIGS / "dam_break.toml"
 
@@ -17,15 +17,8 @@ def snapshot(folder: Path) -> dict[str, tuple[int, float]]:
 
 def check_refused(cli, tmp_path, args, *needles, code=2):
     before = snapshot(tmp_path)
-    result = cli(*args)
-    assert result.exit_code == code, result.output
-    err = result.stderr.strip()
-    assert len(err.splitlines()) == 1, err
-    assert "Traceback" not in result.output
-    for needle in needles:
-        assert needle in err, err
+    assert_one_line_error(cli(*args), *needles, code=code)
     assert snapshot(tmp_path) == before
-    return err
 
 
 def run_args(tmp_path, scene=DAM, *sets, extra=()):

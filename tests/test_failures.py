@@ -17,7 +17,7 @@ import pbfcli.trajectory as trajectory_module
 from pbfcli import Simulation, Trajectory
 from pbfcli.errors import InputError
 from pbfcli.info import trajectory_info
-from tests.conftest import REPO, small_scene_text
+from tests.conftest import assert_one_line_error, REPO, small_scene_text
 from tests.test_resume import assert_same_datasets
 
 
@@ -29,13 +29,7 @@ def scene(tmp_path):
 
 
 def one_line_failure(result, *needles, code=1):
-    assert result.exit_code == code, result.output
-    err = result.stderr.strip()
-    assert len(err.splitlines()) == 1, err
-    assert "Traceback" not in result.output
-    for needle in needles:
-        assert needle in err, err
-    return err
+    return assert_one_line_error(result, *needles, code=code)
 
 
 def check_kept(path, frames):

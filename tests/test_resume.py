@@ -14,25 +14,9 @@ import pytest
 
 from pbfcli import Trajectory
 from pbfcli.info import trajectory_info
-from tests.conftest import REPO, small_scene_text
+from tests.conftest import REPO, assert_same_datasets, datasets, small_scene_text
 
 STEPS = 300  # 151 frames of 216 particles: about a second of writing
-
-
-def datasets(path) -> dict[str, np.ndarray]:
-    out = {}
-    with h5py.File(path, "r", swmr=True) as f:  # a killed file needs swmr=True (or --resume)
-        f.visititems(lambda name, obj: out.__setitem__(name, obj[()])
-                     if isinstance(obj, h5py.Dataset) else None)
-    return out
-
-
-def assert_same_datasets(a, b):
-    da, db = datasets(a), datasets(b)
-    assert da.keys() == db.keys()
-    for key in da:
-        assert da[key].dtype == db[key].dtype, key
-        assert np.array_equal(da[key], db[key]), key
 
 
 def pbf(*args, **kwargs):

@@ -2,33 +2,17 @@
 
 import tomllib
 
-import h5py
 import numpy as np
 import pytest
 import yaml
 
 from pbfcli import Simulation, Trajectory, load_scene, run_scene
 from pbfcli.metrics import FRAME_METRICS
-from tests.conftest import CONFIGS
+from tests.conftest import CONFIGS, assert_same_datasets
 
 CONFIG_FILES = sorted(p for p in CONFIGS.iterdir() if p.suffix in (".toml", ".yaml", ".yml"))
 SMALL = ["simulation.backend=cpu", "fluid.spacing=0.06", "simulation.steps=6",
          "output.fps=125"]
-
-
-def datasets(path) -> dict[str, np.ndarray]:
-    out = {}
-    with h5py.File(path, "r") as f:
-        f.visititems(lambda name, obj: out.__setitem__(name, obj[()])
-                     if isinstance(obj, h5py.Dataset) else None)
-    return out
-
-
-def assert_same_datasets(a, b):
-    da, db = datasets(a), datasets(b)
-    assert da.keys() == db.keys()
-    for key in da:
-        assert np.array_equal(da[key], db[key]), key
 
 
 def test_configs_are_all_there():

@@ -144,7 +144,7 @@ class NumpyBackend(Backend):
         counted twice. The wall does not move: it adds to particle i's own gradient only and so
         pushes with lambda_i alone in E6.
         """
-        prm, f = self.params, self._f
+        prm = self.params
         covered, strengths, normals = [], [], []
         for dist, normal in self._boundaries(p):
             d = dist.astype(np.float64)
