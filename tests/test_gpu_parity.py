@@ -270,3 +270,20 @@ def test_coincident_particles_finite_and_match():
     assert np.isfinite(xg).all() and np.isfinite(vg).all()
     assert rel_err(xg, xc) < 1e-10
     assert rel_err(vg, vc) < 1e-8
+
+
+@pytest.mark.parametrize("knob", ["simulation.dt=\"auto\"", "simulation.max_density_error=0.5"])
+def test_cfl_and_adaptive_solve_match_numpy(knob):
+    """dt = "auto" rewrites the GPU constants in place; the adaptive solve reads the density
+    error back between iterations: both must follow the NumPy backend."""
+    overrides = [knob, "fluid.spacing=0.06", "simulation.duration=0.1",
+                 "simulation.precision=float64"]
+    runs = {}
+    for backend in ("cpu", "gpu"):
+        path = next(p for p in CONFIGS if p.stem == "dam_break")
+        sim = Simulation(load_scene(path, overrides), backend=backend)
+        for _ in range(sim.params.n_frames):
+            sim.advance_frame()
+        runs[backend] = (sim.step_count, sim.time, sim.state()[0])
+    assert runs["cpu"][0] == runs["gpu"][0] and runs["cpu"][1] == pytest.approx(runs["gpu"][1])
+    np.testing.assert_allclose(runs["gpu"][2], runs["cpu"][2], atol=1e-6)

@@ -142,6 +142,7 @@ class CupyBackend(Backend):
 
         self._cp = cupy
         self.dims, self.n_buckets, hashed, inv_cell = grid_layout(params, self.n)
+        self._inv_cell = inv_cell
         need = bytes_needed(params, self.n)
         free, total = cupy.cuda.runtime.memGetInfo()
         if need > MEMORY_FRACTION * free:
@@ -372,6 +373,18 @@ class CupyBackend(Backend):
         self._launch("pbf_commit", None, self._n32, self.x, self.p)
 
     # ------------------------------------------------------------------ execution
+    def set_time_step(self, dt):
+        """New solver step (dt = "auto"): rewrite the constants in place, on the stream.
+
+        The constants keep their device address, so captured graphs stay valid and read the new
+        dt on their next replay.
+        """
+        super().set_time_step(dt)
+        host = consts_array(self.params, self.dims, self.n_buckets, self._inv_cell).view(np.uint8)
+        with self.stream:
+            self.consts.set(host, stream=self.stream)
+        self.stream.synchronize()
+
     def run_steps(self, count, step):
         """Run ``count`` steps as one CUDA graph (captured once per interval and buffer state)."""
         if count < GRAPH_MIN_STEPS:
