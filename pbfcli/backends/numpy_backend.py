@@ -35,7 +35,8 @@ class PairKernels:
     def __init__(self, params: SimParams, pairs: NeighborPairs, p_rows: np.ndarray):
         f = p_rows.dtype.type
         h = f(params.h)
-        self.d = p_rows[:, pairs.first] - p_rows[:, pairs.second]  # r_ij = p_i - p_j, [3, M]
+        # r_ij = p_i - p_j, [3, M]; np.take is several times faster than fancy indexing here
+        self.d = np.take(p_rows, pairs.first, axis=1) - np.take(p_rows, pairs.second, axis=1)
         r2 = np.einsum("ij,ij->j", self.d, self.d)
         q = np.maximum(h * h - r2, 0)
         self.w = f(params.poly6_coeff) * q * q * q  # K1, zero beyond h
@@ -126,10 +127,13 @@ class NumpyBackend(Backend):
         return f(prm.mass) * (w_self + pairs.symmetric_sum(k.w)) + wall_rho  # E1
 
     def _boundaries(self, p: np.ndarray):
-        """(distance, unit normal into the fluid) of every wall and obstacle at points p."""
+        """(distance, unit normal into the fluid) of every wall and obstacle at points p.
+
+        A domain wall's normal is one [3, 1] column; an obstacle's is [3, N].
+        """
         upper = self._upper[:, 0]
         for a in range(3):
-            normal = np.zeros_like(p)
+            normal = np.zeros((3, 1), dtype=p.dtype)
             normal[a] = 1
             yield p[a], normal  # lower wall: normal +e_a
             yield upper[a] - p[a], -normal
@@ -142,22 +146,26 @@ class NumpyBackend(Backend):
         Each boundary k within h covers a fraction F_k of the kernel support; several are
         combined as independent, 1 - prod_k (1 - F_k), so that edges and corners are not
         counted twice. The wall does not move: it adds to particle i's own gradient only and so
-        pushes with lambda_i alone in E6.
+        pushes with lambda_i alone in E6. Only particles within h of a boundary are evaluated.
         """
         prm = self.params
-        covered, strengths, normals = [], [], []
+        free = np.ones(p.shape[1], dtype=np.float64)
+        touching = []
         for dist, normal in self._boundaries(p):
-            d = dist.astype(np.float64)
-            covered.append(wall_density(d, prm.h))
-            strengths.append(wall_gradient(d, prm.h))
-            normals.append(normal)
-        free = np.prod([1.0 - c for c in covered], axis=0)
+            near = np.flatnonzero(dist < prm.h)
+            if not len(near):
+                continue
+            d = dist[near].astype(np.float64)
+            covered = wall_density(d, prm.h)
+            free[near] *= 1.0 - covered
+            touching.append((near, covered, wall_gradient(d, prm.h),
+                             normal if normal.shape[1] == 1 else normal[:, near]))
         rho = (prm.rest_density * prm.wall_scale * (1.0 - free)).astype(p.dtype)
         grad = np.zeros_like(p)
         number_density = prm.rest_density / prm.mass * prm.wall_scale
-        for c, s, n in zip(covered, strengths, normals):
-            others = free / (1.0 - c)  # F <= 1/2, so never a division by zero
-            grad -= (number_density * s * others).astype(p.dtype) * n  # towards the wall
+        for near, covered, strength, normal in touching:
+            others = free[near] / (1.0 - covered)  # F <= 1/2: never a division by zero
+            grad[:, near] -= (number_density * strength * others).astype(p.dtype) * normal
         return rho, grad
 
     # ------------------------------------------------------------------ stages
@@ -250,7 +258,7 @@ class NumpyBackend(Backend):
         vol = f(prm.volume)
         # E7: omega_i = sum_j v_ij x grad_pj W(p_i - p_j) = sum_j grad W_ij x (v_j - v_i);
         # the pair term is the same for i and j, so one symmetric sum per component.
-        rel_v = self.v[:, pairs.second] - self.v[:, pairs.first]
+        rel_v = np.take(self.v, pairs.second, axis=1) - np.take(self.v, pairs.first, axis=1)
         curl = _cross(k.grad, rel_v)
         omega = vol * np.stack([pairs.symmetric_sum(curl[a]) for a in range(3)])
         # eta = grad |omega|, SPH difference form: sum_j (|w_j| - |w_i|) grad W_ij (symmetric).
@@ -267,7 +275,7 @@ class NumpyBackend(Backend):
         prm, f, pairs = self.params, self._f, self.pairs
         k = PairKernels(prm, pairs, self.p)
         # E8: v_i += c sum_j (m / rho0) (v_j - v_i) W_ij; the pair term flips sign for j.
-        rel_v = (self.v[:, pairs.second] - self.v[:, pairs.first]) * k.w
+        rel_v = (np.take(self.v, pairs.second, axis=1) - np.take(self.v, pairs.first, axis=1)) * k.w
         change = np.stack([pairs.antisymmetric_sum(rel_v[a]) for a in range(3)])
         self.v = self._limit_speed(self.v + f(prm.xsph * prm.volume) * change)
 
