@@ -39,7 +39,8 @@ def handled(func):
         except OSError as exc:
             if _DEBUG["on"]:
                 traceback.print_exc()
-            _fail(f"{exc.strerror or exc} ({exc.filename or 'I/O'}); complete frames are kept", 1)
+            reason = str(exc.strerror or exc).strip().splitlines()[0]  # HDF5's run over lines
+            _fail(f"{reason} ({exc.filename or 'I/O'}); complete frames are kept", 1)
         except Exception as exc:  # a bug: still one line, the traceback behind --debug
             if _DEBUG["on"]:
                 traceback.print_exc()

@@ -283,9 +283,30 @@ class TrajectoryWriter:
         self.file["VTKHDF/Steps"].attrs["NSteps"] = np.int64(frames)
 
     # ------------------------------------------------------------------ frames
+    def _check_space(self) -> None:
+        """Refuse a frame the file system has no room for, before HDF5 tries to write it.
+
+        HDF5 does not always report a full disk: seen on a full tmpfs, its flushes went on
+        returning while the file's new chunks never reached the disk, and the run claimed
+        success over frames of zeros. Checking the free space first keeps every counted frame
+        real; the frame is refused with ENOSPC, which the runner reports as a full disk.
+        """
+        itemsize = self.dtype.itemsize
+        frame_bytes = self.n * itemsize * (3 + sum(3 if f == "velocity" else 1
+                                                   for f in self.fields))
+        need = 2 * frame_bytes + (256 << 10)  # the frame, its chunk metadata and some slack
+        try:
+            stats = os.statvfs(self.path.parent if str(self.path.parent) else ".")
+        except OSError:
+            return  # nothing to check against: let HDF5 report what it can
+        if stats.f_bavail * stats.f_frsize < need:
+            raise OSError(28, f"No space left on device: frame {self.frames} needs about "
+                              f"{need / 2**20:.1f} MiB", str(self.path))
+
     def write_frame(self, positions: np.ndarray, velocities: np.ndarray,
                     density: np.ndarray | None, metrics: FrameMetrics) -> None:
         """Append one complete frame (positions in solver coordinates) and flush."""
+        self._check_space()
         root, k = self.file["VTKHDF"], self.frames
         world = (np.asarray(positions, dtype=np.float64) + self.origin).astype(self.dtype)
         _append(root["Points"], world)

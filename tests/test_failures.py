@@ -17,7 +17,7 @@ import pbfcli.trajectory as trajectory_module
 from pbfcli import Simulation, Trajectory
 from pbfcli.errors import InputError
 from pbfcli.info import trajectory_info
-from tests.conftest import assert_one_line_error, REPO, small_scene_text
+from tests.conftest import CONFIGS, REPO, assert_one_line_error, small_scene_text
 from tests.test_resume import assert_same_datasets
 
 
@@ -196,3 +196,39 @@ def test_sigterm_marks_the_file_interrupted(tmp_path):
     assert len(ours) == 1 and "complete frames are kept" in ours[0], err
     with Trajectory(out) as traj:
         assert traj.status == "interrupted" and traj.n_frames >= 3
+
+
+def test_a_real_full_disk_counts_only_frames_that_reached_it(tmp_path):
+    """On a tiny tmpfs HDF5 went on flushing while new chunks never reached the disk; pbf
+    checks the free space before each frame, so every counted frame holds real data."""
+    import shutil
+    import subprocess
+    import sys
+
+    import h5py
+    import numpy as np
+
+    mount = tmp_path / "tiny"
+    mount.mkdir()
+    if shutil.which("mount") is None or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(mount)],
+            capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        out = mount / "o.h5"
+        run = subprocess.run([sys.executable, "-m", "pbfcli.cli", "run",
+                              str(CONFIGS / "dam_break.toml"), "-o", str(out), "-q",
+                              "--set", "fluid.spacing=0.05", "--set", "simulation.backend=cpu"],
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 1, run.stderr
+        ours = [line for line in run.stderr.splitlines() if line.startswith("pbf:")]
+        assert len(ours) == 1 and "disk is full" in ours[0], run.stderr
+        with h5py.File(out, "r", swmr=True) as f:
+            frames = int(f["pbf/frames_complete"][()])
+            n = int(f["pbf"].attrs["n_particles"])
+            points = f["VTKHDF/Points"][: frames * n]
+            assert frames >= 1
+            assert not np.any(np.all(points.reshape(frames, n, 3) == 0, axis=(1, 2)))
+            assert f["pbf"].attrs["status"].decode().strip("\x00 ") == "interrupted"
+    finally:
+        subprocess.run(["umount", str(mount)], capture_output=True)
