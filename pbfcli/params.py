@@ -212,12 +212,17 @@ def poly6(r, h):
     return POLY6 / h**9 * q**3
 
 
-def lattice_density_sum(spacing: float, h: float) -> float:
-    """Sum of poly6 over an infinite cubic lattice of the given spacing, seen from a lattice point."""
+def lattice_offsets(spacing: float, h: float) -> np.ndarray:
+    """Offsets [K, 3] from a point of a cubic lattice to every lattice point within reach of h
+    along each axis (the neighbourhood every lattice sum below runs over)."""
     reach = int(math.floor(h / spacing))
     k = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
-    x, y, z = np.meshgrid(k, k, k, indexing="ij")
-    return float(np.sum(poly6(np.sqrt(x * x + y * y + z * z), h)))
+    return np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def lattice_density_sum(spacing: float, h: float) -> float:
+    """Sum of poly6 over an infinite cubic lattice of the given spacing, seen from a lattice point."""
+    return float(np.sum(poly6(np.linalg.norm(lattice_offsets(spacing, h), axis=1), h)))
 
 
 def lattice_gradient_sum(spacing: float, h: float, volume: float) -> float:
@@ -226,10 +231,7 @@ def lattice_gradient_sum(spacing: float, h: float, volume: float) -> float:
     On the lattice sum_j grad W_ij = 0 by symmetry, so only the neighbours' terms remain:
     sum_j |(m / rho0) grad W(x_i - x_j)|^2.
     """
-    reach = int(math.floor(h / spacing))
-    k = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
-    x, y, z = np.meshgrid(k, k, k, indexing="ij")
-    r = np.sqrt(x * x + y * y + z * z).ravel()
+    r = np.linalg.norm(lattice_offsets(spacing, h), axis=1)
     r = r[(r > 0) & (r <= h)]
     grad = volume * -SPIKY / h**6 * (h - r) ** 2
     return float(np.sum(grad * grad))
@@ -268,11 +270,9 @@ def wall_lattice_scale(spacing: float, h: float, mass: float, rest_density: floa
 
     Scaling the wall terms by it puts the initial lattice at rest next to a wall too.
     """
-    reach = int(math.floor(h / spacing))
-    k = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
-    x, y, z = np.meshgrid(k, k, k, indexing="ij")
-    beyond = y < 0  # the layers a particle half a spacing above the wall lacks
-    missing = mass * float(np.sum(poly6(np.sqrt(x * x + y * y + z * z)[beyond], h)))
+    offsets = lattice_offsets(spacing, h)
+    beyond = offsets[offsets[:, 1] < 0]  # the layers a particle half a spacing above lacks
+    missing = mass * float(np.sum(poly6(np.linalg.norm(beyond, axis=1), h)))
     return missing / (rest_density * float(wall_density(spacing / 2, h)))
 
 

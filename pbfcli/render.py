@@ -789,28 +789,7 @@ def _open(path: Path) -> Trajectory:
                 return Trajectory(path, locking=False)
             except TypeError:  # a reader without the option: its own message stands
                 raise exc from None
-        if path.is_file() and not _is_hdf5(path):
-            raise InputError(f"{str(path)!r} is not an HDF5 file, so not a pbf trajectory") \
-                from None
         raise
-
-
-def _is_hdf5(path: Path) -> bool:
-    """The HDF5 signature at offset 0, 512, 1024, ... (a user block may come first)."""
-    signature = b"\x89HDF\r\n\x1a\n"
-    try:
-        with open(path, "rb") as fh:
-            offset = 0
-            while True:
-                fh.seek(offset)
-                head = fh.read(8)
-                if len(head) < 8:
-                    return False
-                if head == signature:
-                    return True
-                offset = 512 if offset == 0 else offset * 2
-    except OSError:
-        return True  # unreadable: let the reader's own message stand
 
 
 def default_fps(traj: Trajectory, frames: range) -> float:

@@ -641,14 +641,9 @@ def _open_hdf5(path: Path, locking: bool | None = None) -> h5py.File:
         except (OSError, ValueError, RuntimeError) as exc:
             first = first or exc
     try:
-        with open(path, "rb") as fh:
-            head = fh.read(8)
+        hdf5 = _has_signature(path)
     except OSError as exc:
         raise InputError(f"{str(path)!r} cannot be read ({exc.strerror or exc})") from None
-    try:
-        hdf5 = head == _SIGNATURE or _has_signature(path)
-    except OSError:
-        hdf5 = True
     if not hdf5:
         raise InputError(f"{str(path)!r} is not an HDF5 file, so not a pbf trajectory")
     raise InputError(f"{str(path)!r} is not a readable HDF5 file "
@@ -678,7 +673,7 @@ def _superblock_state(path: Path) -> tuple[int, bool]:
 def _has_signature(path: Path) -> bool:
     """The HDF5 signature at 0, 512, 1024, 2048, ... (a user block may come first)."""
     with open(path, "rb") as fh:
-        offset = 512
+        offset = 0
         while True:
             fh.seek(offset)
             head = fh.read(8)
@@ -686,4 +681,4 @@ def _has_signature(path: Path) -> bool:
                 return False
             if head == _SIGNATURE:
                 return True
-            offset *= 2
+            offset = 512 if offset == 0 else offset * 2
