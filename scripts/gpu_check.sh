@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
 # The script run on the GPU machine (the device tool): environment report, the gpu tests and
-# `pbf bench` in float32 and float64, logs under $OUT. Usage: scripts/gpu_check.sh [env] [test]
-# [bench] [profile] [divergence]  (default: env test bench; PBF_COUNTS defaults to 2k,12k,27k,80k,1M)
+# `pbf bench` in float32 and float64, the GPU sweep; each step's logs come back as $OUT/STEP.tgz
+# (the device returns at most 8 files). Usage: scripts/gpu_check.sh [env] [test] [bench] [sweep]
+# [profile] [divergence]  (default: env test bench; PBF_COUNTS defaults to 2k,12k,27k,80k,1M).
+# Run scripts/fetch_device_wheels.sh here first and carry .whl (dask for the sweep).
 set -u -o pipefail
 export PYTHONUNBUFFERED=1
-OUT=${OUT:-/tmp/pbf_out}
-mkdir -p "$OUT"
+FINAL_OUT=${OUT:-/tmp/pbf_out}
+mkdir -p "$FINAL_OUT"
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 steps=${*:-env test bench}
 COUNTS=${PBF_COUNTS:-2k,12k,27k,80k,1M}
 
-# Wheels the device's Python lacks travel in .whl/ (git-ignored); none are needed so far.
+# Wheels the device's Python lacks travel in .whl/ (git-ignored).
 if compgen -G "$REPO/.whl/*.whl" >/dev/null; then
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
         --target /tmp/site "$REPO"/.whl/*.whl && export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}
@@ -19,15 +21,17 @@ fi
 export PYTHONPATH=$REPO${PYTHONPATH:+:$PYTHONPATH}
 
 for step in $steps; do
+OUT=/tmp/pbf_logs/$step
+mkdir -p "$OUT"
 case $step in
 env)
     { python3 --version; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
       python3 -m pip list 2>/dev/null | grep -i -E '^(cupy|numpy|scipy|h5py|click|pyyaml|tqdm|pytest) '
     } 2>&1 | tee "$OUT/env.log" ;;
 test)
-    (cd /tmp && timeout 420 python3 -m pytest -q -rs -p no:cacheprovider --durations=8 \
-        "$REPO/tests/test_gpu_parity.py" "$REPO/tests/test_kernel_compile.py") 2>&1 \
-        | tee "$OUT/gpu_tests.log" ;;
+    # every test marked gpu (parity, extremes, resume, failures); CI compile-checks the kernels
+    (cd "$REPO" && timeout ${PBF_TEST_TIMEOUT:-420} python3 -m pytest -q -rs -p no:cacheprovider \
+        --durations=12 -m gpu tests/) 2>&1 | tee "$OUT/gpu_tests.log" ;;
 bench)
     for precision in float32 float64; do
         (cd /tmp && python3 -m pbfcli.cli bench --counts "$COUNTS" --backend gpu \
@@ -37,6 +41,12 @@ bench)
     # 10M particles must fit on one card (DESIGN §8): a short run
     (cd /tmp && python3 -m pbfcli.cli bench --counts 10M --steps 20 --backend gpu \
         --json "$OUT/bench_10M.json") 2>&1 | tee "$OUT/bench_10M.log" ;;
+sweep)
+    # the dam break's iterations x substeps trade on GPU 0 (docs/accuracy.md)
+    (cd /tmp && timeout ${PBF_SWEEP_TIMEOUT:-300} python3 -m pbfcli.cli sweep \
+        "$REPO/configs/sweeps/dam_break_gpu.toml" --gpus 0 -o /tmp/gpu_sweep -q) 2>&1 \
+        | tee "$OUT/sweep.log"
+    cp /tmp/gpu_sweep/*.csv /tmp/gpu_sweep/*.json /tmp/gpu_sweep/*.png "$OUT"/ 2>/dev/null ;;
 profile)
     for count in 2k 80k 1M; do
         (cd /tmp && python3 "$REPO/scripts/stage_profile.py" $count float32) 2>&1 \
@@ -48,4 +58,5 @@ divergence)
 *)
     echo "unknown step $step" ;;
 esac
+tar -czf "$FINAL_OUT/$step.tgz" -C /tmp/pbf_logs "$step"
 done

@@ -13,9 +13,11 @@ import numpy as np
 import pytest
 
 from pbfcli import Trajectory
+from pbfcli.backends import gpu_available
 from pbfcli.info import trajectory_info
 from tests.conftest import REPO, assert_same_datasets, datasets, small_scene_text
 
+GPU_OK, GPU_WHY = gpu_available()
 STEPS = 300  # 151 frames of 216 particles: about a second of writing
 
 
@@ -61,12 +63,14 @@ def kill_at(scene, out, after_frames: int, jitter: float) -> int:
     return frames_now(out)
 
 
-def test_kill_anywhere_then_resume_gives_the_uninterrupted_file(scene, reference, tmp_path):
-    rng = random.Random(20261214)
+def kill_and_resume_everywhere(scene, reference, tmp_path, kills: int, seed: int = 20261214):
+    """SIGKILL a run once before its first frame and at ``kills`` random frames; resume each and
+    compare every dataset with the uninterrupted ``reference``."""
+    rng = random.Random(seed)
     frames = STEPS // 2 + 1
     # one kill before the file has a frame (mostly before it exists), then random points
     points = [(-1, 0.3)] + [(rng.randrange(0, frames - 10), rng.uniform(0, 0.02))
-                            for _ in range(6)]
+                            for _ in range(kills)]
     seen = []
     for i, (after, jitter) in enumerate(points):
         out = tmp_path / f"killed{i}.h5"
@@ -85,7 +89,31 @@ def test_kill_anywhere_then_resume_gives_the_uninterrupted_file(scene, reference
         assert_same_datasets(reference, out)
         with Trajectory(out) as traj:
             assert traj.status == "complete" and traj.n_frames == frames
+    return seen
+
+
+def test_kill_anywhere_then_resume_gives_the_uninterrupted_file(scene, reference, tmp_path):
+    seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=6)
     assert len({s for s in seen if s > 0}) >= 5, seen  # at least 5 distinct kill points
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not GPU_OK, reason=f"no GPU: {GPU_WHY}")
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(precision, tmp_path):
+    """The GPU backend is deterministic too (stable sort, no float atomics), so a resumed GPU run
+    is bit for bit the uninterrupted one."""
+    scene = tmp_path / "gpu.toml"
+    scene.write_text(small_scene_text(steps=STEPS, precision=precision)
+                     .replace('backend = "cpu"', 'backend = "gpu"'))
+    reference = tmp_path / "ref.h5"
+    proc = pbf("run", scene, "-o", reference, "-q")
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    with h5py.File(reference, "r") as f:
+        assert f["pbf"].attrs["backend"] == "gpu"
+    seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=5, seed=7)
+    assert len({s for s in seen if s > 0}) >= 3, seen
 
 
 def test_resume_twice_and_resume_of_a_complete_file(cli, scene, reference, tmp_path):
