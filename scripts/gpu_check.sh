@@ -2,7 +2,7 @@
 # The script run on the GPU machine (the device tool): environment report, the gpu tests and
 # `pbf bench` in float32 and float64, the GPU sweep; each step's logs come back as $OUT/STEP.tgz
 # (the device returns at most 8 files). Usage: scripts/gpu_check.sh [env] [test] [bench] [sweep]
-# [profile] [divergence]  (default: env test bench; PBF_COUNTS defaults to 2k,12k,27k,80k,1M).
+# [lanes] [profile] [divergence]  (default: env test bench; PBF_COUNTS defaults to 2k,12k,27k,80k,1M).
 # Run scripts/fetch_device_wheels.sh here first and carry .whl (dask for the sweep).
 set -u -o pipefail
 export PYTHONUNBUFFERED=1
@@ -47,6 +47,10 @@ sweep)
         "$REPO/configs/sweeps/dam_break_gpu.toml" --gpus 0 -o /tmp/gpu_sweep -q) 2>&1 \
         | tee "$OUT/sweep.log"
     cp /tmp/gpu_sweep/*.csv /tmp/gpu_sweep/*.json /tmp/gpu_sweep/*.png "$OUT"/ 2>/dev/null ;;
+lanes)
+    # ms/step for every lane count of the neighbour loops against the rule (kernels.lanes_for)
+    (cd /tmp && timeout ${PBF_LANES_TIMEOUT:-240} python3 "$REPO/scripts/lanes_sweep.py" \
+        ${PBF_LANE_COUNTS:-2k,12k,27k,80k,250k,1M} float32) 2>&1 | tee "$OUT/lanes.log" ;;
 profile)
     for count in 2k 80k 1M; do
         (cd /tmp && python3 "$REPO/scripts/stage_profile.py" $count float32) 2>&1 \
