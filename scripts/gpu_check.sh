@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The script run on the GPU machine (the device tool): environment report, the gpu tests and
-# `pbf bench` in float32 and float64, the GPU sweep; each step's logs come back as $OUT/STEP.tgz
+# `pbf bench` in float32 and float64, the GPU sweep. Each step's output is $OUT/STEP.log as it
+# runs (kept if the call is cut short), its other files $OUT/STEP.tgz once the step ends
 # (the device returns at most 8 files). Usage: scripts/gpu_check.sh [env] [test] [bench] [sweep]
 # [lanes] [profile] [divergence]  (default: env test bench; PBF_COUNTS defaults to 2k,12k,27k,80k,1M).
 # Run scripts/fetch_device_wheels.sh here first and carry .whl (dask for the sweep).
@@ -23,6 +24,7 @@ export PYTHONPATH=$REPO${PYTHONPATH:+:$PYTHONPATH}
 for step in $steps; do
 OUT=/tmp/pbf_logs/$step
 mkdir -p "$OUT"
+exec 3>&1 1> >(tee -a "$FINAL_OUT/$step.log" >&3) 2>&1
 case $step in
 env)
     { python3 --version; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
@@ -62,5 +64,8 @@ divergence)
 *)
     echo "unknown step $step" ;;
 esac
-tar -czf "$FINAL_OUT/$step.tgz" -C /tmp/pbf_logs "$step"
+if [ -n "$(find "$OUT" -type f ! -name '*.log')" ]; then
+    tar -czf "$FINAL_OUT/$step.tgz" -C /tmp/pbf_logs "$step"
+fi
+exec 1>&3 2>&3 3>&-
 done
