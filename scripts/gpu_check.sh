@@ -2,15 +2,15 @@
 # The script run on the GPU machine (the device tool): environment report, the gpu tests and
 # `pbf bench` in float32 and float64, the GPU sweep. Each step's output is $OUT/STEP.log as it
 # runs (kept if the call is cut short), its other files $OUT/STEP.tgz once the step ends
-# (the device returns at most 8 files). Usage: scripts/gpu_check.sh [env] [test] [bench] [sweep]
-# [lanes] [profile] [divergence]  (default: env test bench; PBF_COUNTS defaults to 2k,12k,27k,80k,1M).
+# (the device returns at most 8 files). Usage: scripts/gpu_check.sh [env] [test] [bench] [bench10M] [sweep]
+# [lanes] [profile] [divergence]  (default: env test bench bench10M; PBF_COUNTS defaults to 2k,12k,27k,80k,1M).
 # Run scripts/fetch_device_wheels.sh here first and carry .whl (dask for the sweep).
 set -u -o pipefail
 export PYTHONUNBUFFERED=1
 FINAL_OUT=${OUT:-/tmp/pbf_out}
 mkdir -p "$FINAL_OUT"
 REPO=$(cd "$(dirname "$0")/.." && pwd)
-steps=${*:-env test bench}
+steps=${*:-env test bench bench10M}
 COUNTS=${PBF_COUNTS:-2k,12k,27k,80k,1M}
 
 # Wheels the device's Python lacks travel in .whl/ (git-ignored).
@@ -35,11 +35,12 @@ test)
     (cd "$REPO" && timeout ${PBF_TEST_TIMEOUT:-420} python3 -m pytest -q -rs -p no:cacheprovider \
         --durations=12 -m gpu tests/) 2>&1 | tee "$OUT/gpu_tests.log" ;;
 bench)
-    for precision in float32 float64; do
+    for precision in ${PBF_BENCH_PRECISIONS:-float32 float64}; do
         (cd /tmp && python3 -m pbfcli.cli bench --counts "$COUNTS" --backend gpu \
             --precision $precision --json "$OUT/bench_$precision.json") 2>&1 \
             | tee "$OUT/bench_$precision.log"
-    done
+    done ;;
+bench10M)
     # 10M particles must fit on one card (DESIGN §8): a short run
     (cd /tmp && python3 -m pbfcli.cli bench --counts 10M --steps 20 --backend gpu \
         --json "$OUT/bench_10M.json") 2>&1 | tee "$OUT/bench_10M.log" ;;
