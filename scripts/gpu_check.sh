@@ -32,8 +32,11 @@ env)
     } 2>&1 | tee "$OUT/env.log" ;;
 test)
     # every test marked gpu (parity, extremes, resume, failures); CI compile-checks the kernels
-    (cd "$REPO" && timeout ${PBF_TEST_TIMEOUT:-420} python3 -m pytest -q -rs -p no:cacheprovider \
-        --durations=12 -m gpu tests/) 2>&1 | tee "$OUT/gpu_tests.log" ;;
+    # (most telling first; verdicts stream with -v, pytest-timeout keeps one hang from eating all)
+    (cd "$REPO" && timeout ${PBF_TEST_TIMEOUT:-420} python3 -m pytest -v --tb=short -rfEs \
+        -p no:cacheprovider --timeout=120 --durations=12 -m gpu tests/test_gpu_parity.py \
+        tests/test_extremes.py tests/test_resume.py tests/test_failures.py tests/) 2>&1 \
+        | tee "$OUT/gpu_tests.log" ;;
 bench)
     for precision in ${PBF_BENCH_PRECISIONS:-float32 float64}; do
         (cd /tmp && python3 -m pbfcli.cli bench --counts "$COUNTS" --backend gpu \
