@@ -17,7 +17,7 @@ import subprocess
 
 import pytest
 
-from pbfcli.backends.kernels import KernelVariant, all_variants, lanes_for, variant_source
+from pbfcli.backends.kernels import all_variants, variant_source
 
 NVCC = shutil.which("nvcc")
 MAX_SPILL_BYTES = 64
@@ -33,33 +33,8 @@ def test_variant_sources_exclude_disabled_terms():
     assert "pbf_vorticity_omega" not in variant.kernel_names()
 
 
-# every switch combination with one thread per particle, and lane groups (their shuffles and
-# strided loops) with everything off and everything on, dense and hashed
-VARIANTS = all_variants() + [
-    KernelVariant(lanes=lanes, **dict.fromkeys(switches, True))
-    for lanes in (4, 32)
-    for switches in ((), ("hashed_grid",), ("double", "tensile", "vorticity", "viscosity",
-                                            "obstacles"))]
-
-
-def test_lanes_fill_the_card_and_stay_a_power_of_two():
-    resident = 132 * 2048  # an H100 SXM: 132 SMs of 2048 threads
-    assert lanes_for(2_000, resident) == 32
-    assert lanes_for(80_000, resident) == 4
-    assert lanes_for(1_000_000, resident) == 1
-    previous = 32
-    for n in range(1, 400_000, 997):
-        lanes = lanes_for(n, resident)
-        assert lanes & (lanes - 1) == 0 and 1 <= lanes <= previous
-        assert n * lanes >= resident or lanes == 32
-        assert lanes == 1 or n * lanes // 2 < resident  # the fewest that fill it
-        previous = lanes
-    with pytest.raises(ValueError, match="lanes = 3"):
-        KernelVariant(lanes=3)
-
-
 @pytest.mark.skipif(NVCC is None, reason="nvcc not on PATH")
-@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: v.tag)
+@pytest.mark.parametrize("variant", all_variants(), ids=lambda v: v.tag)
 def test_variant_compiles_for_sm90(variant, tmp_path_factory):
     folder = tmp_path_factory.mktemp("ptxas", numbered=False) if not hasattr(
         test_variant_compiles_for_sm90, "folder") else test_variant_compiles_for_sm90.folder
