@@ -54,7 +54,8 @@ sweep)
         | tee "$OUT/sweep.log"
     cp /tmp/gpu_sweep/*.csv /tmp/gpu_sweep/*.json /tmp/gpu_sweep/*.png "$OUT"/ 2>/dev/null ;;
 lanes)
-    # ms/step for every lane count of the neighbour loops against the rule (kernels.lanes_for)
+    # ms/step for every lane count of the neighbour loops against the rule (kernels.lanes_for);
+    # needs patches/gpu-lane-groups.patch applied
     (cd /tmp && timeout ${PBF_LANES_TIMEOUT:-240} python3 "$REPO/scripts/lanes_sweep.py" \
         ${PBF_LANE_COUNTS:-2k,12k,27k,80k,250k,1M} float32) 2>&1 | tee "$OUT/lanes.log" ;;
 profile)
