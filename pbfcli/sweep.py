@@ -141,8 +141,10 @@ def simulate(scene_path: str, overrides: tuple[str, ...]) -> dict:
         busy += time.perf_counter() - start
         record()
     return {"times": np.array([m["time"] for m in metrics]), "positions": frames,
-            "metrics": metrics, "steps": sim.step_count, "ms_per_step": 1e3 * busy / max(
-                1, sim.step_count), "s_per_simulated_s": busy / max(sim.time, 1e-300), "backend": sim.backend_name, "device": sim.backend.device,
+            "metrics": metrics, "steps": sim.step_count,
+            "ms_per_step": 1e3 * busy / max(1, sim.step_count),
+            "s_per_simulated_s": busy / max(sim.time, 1e-300),
+            "backend": sim.backend_name, "device": sim.backend.device,
             "precision": sim.params.precision, "particles": sim.n_particles}
 
 
@@ -203,17 +205,23 @@ def detect_gpus() -> list[int]:
     return [k for k, line in enumerate(out.stdout.splitlines()) if line.startswith("GPU ")]
 
 
+#: Workers log only critical events: a failed task is reported by the sweep itself, in one line
+#: (Dask's own "Compute Failed" record would repeat it with a traceback).
+WORKER_LOG_LEVEL = 50
+
+
 def worker_specs(gpus: list[int] | None, workers: int | None) -> dict[str, dict]:
     """Dask worker specs: one single-threaded worker per GPU (seeing only it), else per core."""
     from distributed import Nanny
 
     if gpus:
         return {f"gpu{g}": {"cls": Nanny, "options": {
-            "nthreads": 1, "silence_logs": 40, "env": {"CUDA_VISIBLE_DEVICES": str(g)}}}
+            "nthreads": 1, "silence_logs": WORKER_LOG_LEVEL,
+            "env": {"CUDA_VISIBLE_DEVICES": str(g)}}}
             for g in gpus}
     count = workers or os.cpu_count() or 1
     return {f"cpu{k}": {"cls": Nanny, "options": {
-        "nthreads": 1, "silence_logs": 40,
+        "nthreads": 1, "silence_logs": WORKER_LOG_LEVEL,
         "env": {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}}}
         for k in range(count)}
 
@@ -258,6 +266,16 @@ def _reference(client, spec: SweepSpec) -> dict:
     return {k: ref[k] for k in ("times", "positions", "metrics")}
 
 
+def _refuse_gpu_scenes_without_gpus(spec: SweepSpec) -> None:
+    """One clear line before any worker starts, instead of every task failing on CPU workers."""
+    from .backends import resolve_backend_name
+    from .scene import load_scene
+
+    for overrides in (spec.base, spec.base + spec.reference):
+        if load_scene(spec.scene, overrides).get("simulation.backend") == "gpu":
+            resolve_backend_name("gpu")  # raises BackendUnavailable, with the reason
+
+
 def run_sweep(path: str | Path, *, scheduler: str | None = None, workers: int | None = None,
               gpus: list[int] | None = None, output: str | Path | None = None,
               progress: bool = False) -> SweepResult:
@@ -283,6 +301,8 @@ def run_sweep(path: str | Path, *, scheduler: str | None = None, workers: int | 
         else:
             if gpus is None and not workers:
                 gpus = detect_gpus()
+            if not gpus:
+                _refuse_gpu_scenes_without_gpus(spec)
             cluster = SpecCluster(
                 scheduler={"cls": Scheduler, "options": {"dashboard_address": None}},
                 workers=worker_specs(gpus, workers), silence_logs=40)

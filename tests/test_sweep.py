@@ -59,3 +59,17 @@ def test_one_worker_per_gpu_each_seeing_only_its_gpu():
     assert [s["options"]["env"]["CUDA_VISIBLE_DEVICES"] for s in specs.values()] == ["0", "1", "3"]
     assert all(s["options"]["nthreads"] == 1 for s in specs.values())
     assert len(worker_specs([], 3)) == 3
+
+
+def test_gpu_scene_without_gpus_is_one_line_before_any_worker(cli, tmp_path, monkeypatch):
+    from pbfcli import backends
+
+    monkeypatch.setattr(backends, "gpu_available", lambda: (False, "no CUDA device (test)"))
+    monkeypatch.setattr("pbfcli.sweep.detect_gpus", lambda: [])
+    sweep = tmp_path / "gpu.toml"
+    sweep.write_text(SWEEP.replace('"simulation.backend=cpu"', '"simulation.backend=gpu"'))
+    result = cli("sweep", sweep, "-o", tmp_path / "r", "-q")
+    assert result.exit_code == 2
+    err = result.stderr.strip()
+    assert len(err.splitlines()) == 1 and "backend = 'gpu'" in err and "no CUDA device" in err
+    assert not (tmp_path / "r" / "results.json").exists()
