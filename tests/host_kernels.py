@@ -1,0 +1,131 @@
+"""The CUDA stage kernels compiled as plain C++ for the CPU, to check their arithmetic without a GPU.
+
+The per-particle kernels (kernels/*.cu except the grid build, whose scan needs shuffles and
+block barriers) are straight-line C++ once the CUDA keywords are defined away. A small prelude
+supplies what CUDA's headers would (vector types, the rounding intrinsics, a sequential
+atomicAdd, threadIdx); g++ builds a shared library of one KernelVariant, and ctypes runs each
+kernel once per particle. The cell table and the sorted order, which the GPU builds with
+grid.cu, are built here in NumPy the way grid.cu defines them (stable by cell key, then id).
+
+This checks the kernels' formulas (the wall terms, collision response, every optional term)
+against the NumPy backend in CI. It does not replace the GPU tests: no races, no memory
+layout of a real device, no fused multiply-add.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import re
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from pbfcli.backends.kernels import HEADER, KernelVariant, read_source
+
+GXX = shutil.which("g++")
+HOST_SOURCES = ("predict.cu", "lambda.cu", "delta.cu", "velocity.cu", "commit.cu",
+                "vorticity.cu", "viscosity.cu", "density.cu")
+
+PRELUDE = r"""
+#include <algorithm>
+#include <cmath>
+#define __global__
+#define __device__
+#define __host__
+#define __forceinline__ inline
+#define __launch_bounds__(x)
+using std::fabs; using std::floor; using std::max; using std::min; using std::sqrt;
+struct alignas(16) float4 { float x, y, z, w; };
+struct alignas(16) double4 { double x, y, z, w; };
+struct int3 { int x, y, z; };
+inline int3 make_int3(int x, int y, int z) { int3 r = {x, y, z}; return r; }
+inline double __dsub_rn(double a, double b) { return a - b; }
+inline double __dadd_rn(double a, double b) { return a + b; }
+inline double __dmul_rn(double a, double b) { return a * b; }
+inline int atomicAdd(int* address, int value) { const int old = *address; *address += value; return old; }
+struct HostDim { unsigned int x, y, z; };
+static HostDim threadIdx = {0, 0, 0}, blockIdx = {0, 0, 0}, blockDim = {1, 1, 1};
+extern "C" void pbf_host_thread(int i) { threadIdx.x = (unsigned int)i; }
+"""
+
+_INCLUDE = re.compile(r'^\s*#\s*include\s+"common\.cuh"\s*$', re.MULTILINE)
+_BUILT: dict[KernelVariant, ctypes.CDLL] = {}
+
+
+def host_source(variant: KernelVariant) -> str:
+    parts = [variant.defines(), PRELUDE, read_source(HEADER)]
+    parts += [_INCLUDE.sub("", read_source(name)) for name in HOST_SOURCES]
+    return "\n".join(parts)
+
+
+def build(variant: KernelVariant) -> ctypes.CDLL:
+    """The variant's kernels as a host shared library (built once per variant and source)."""
+    if variant in _BUILT:
+        return _BUILT[variant]
+    source = host_source(variant)
+    tag = hashlib.sha1(source.encode()).hexdigest()[:12]
+    folder = Path(tempfile.gettempdir()) / "pbf_host_kernels"
+    folder.mkdir(exist_ok=True)
+    lib = folder / f"{variant.tag}-{tag}.so"
+    if not lib.exists():
+        src = folder / f"{variant.tag}-{tag}.cpp"
+        src.write_text(source)
+        # no contraction into fused multiply-adds: the NumPy reference rounds every operation
+        result = subprocess.run([GXX, "-std=c++17", "-O2", "-fPIC", "-shared", "-ffp-contract=off",
+                                 "-Wall", "-Wno-unknown-pragmas", "-Wno-unused-function",
+                                 "-Wno-unused-variable", str(src), "-o", str(lib)],
+                                capture_output=True, text=True, timeout=300)
+        if result.returncode != 0:
+            raise RuntimeError(result.stderr[-4000:])
+    _BUILT[variant] = ctypes.CDLL(str(lib))
+    return _BUILT[variant]
+
+
+def _arg(value):
+    if isinstance(value, np.ndarray):
+        return ctypes.c_void_p(value.ctypes.data)
+    if value is None:
+        return ctypes.c_void_p(0)
+    return ctypes.c_int(int(value))
+
+
+class HostKernels:
+    """Launch a kernel of the variant over ``threads`` threads, one after another."""
+
+    def __init__(self, variant: KernelVariant):
+        self.lib = build(variant)
+
+    def launch(self, name: str, threads: int, *args) -> None:
+        kernel = getattr(self.lib, name)
+        kernel.restype = None
+        cargs = [_arg(a) for a in args]
+        set_thread = self.lib.pbf_host_thread
+        for t in range(threads):
+            set_thread(t)
+            kernel(*cargs)
+
+
+def cell_keys(positions: np.ndarray, dims, n_buckets: int, hashed: bool,
+              inv_cell: float) -> np.ndarray:
+    """grid.cu's cell key of each position: floor(p / cell) in double, clamped, then linear
+    (x fastest) or hashed into the power-of-two table."""
+    cell = np.floor(positions[:, :3].astype(np.float64) * inv_cell)
+    cell = np.clip(cell, 0, np.asarray(dims) - 1).astype(np.int64)
+    if not hashed:
+        return ((cell[:, 2] * dims[1] + cell[:, 1]) * dims[0] + cell[:, 0]).astype(np.int32)
+    c = cell.astype(np.uint32)
+    h = (c[:, 0] * np.uint32(73856093)) ^ (c[:, 1] * np.uint32(19349663)) ^ \
+        (c[:, 2] * np.uint32(83492791))
+    return (h & np.uint32(n_buckets - 1)).astype(np.int32)
+
+
+def sorted_grid(keys: np.ndarray, ids: np.ndarray, n_buckets: int):
+    """(order, start): the stable sort by (cell key, id) and the cell ranges (grid.cu)."""
+    order = np.lexsort((ids, keys))
+    start = np.zeros(n_buckets + 1, dtype=np.int32)
+    np.cumsum(np.bincount(keys, minlength=n_buckets), out=start[1:])
+    return order, start
