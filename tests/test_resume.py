@@ -63,11 +63,12 @@ def kill_at(scene, out, after_frames: int, jitter: float) -> int:
     return frames_now(out)
 
 
-def kill_and_resume_everywhere(scene, reference, tmp_path, kills: int, seed: int = 20261214):
-    """SIGKILL a run once before its first frame and at ``kills`` random frames; resume each and
-    compare every dataset with the uninterrupted ``reference``."""
+def kill_and_resume_everywhere(scene, reference, tmp_path, kills: int, seed: int = 20261214,
+                               steps: int = STEPS):
+    """SIGKILL a run of ``steps`` steps once before its first frame and at ``kills`` random
+    frames; resume each and compare every dataset with the uninterrupted ``reference``."""
     rng = random.Random(seed)
-    frames = STEPS // 2 + 1
+    frames = steps // 2 + 1
     # one kill before the file has a frame (mostly before it exists), then random points
     points = [(-1, 0.3)] + [(rng.randrange(0, frames - 10), rng.uniform(0, 0.02))
                             for _ in range(kills)]
@@ -75,6 +76,8 @@ def kill_and_resume_everywhere(scene, reference, tmp_path, kills: int, seed: int
     for i, (after, jitter) in enumerate(points):
         out = tmp_path / f"killed{i}.h5"
         left = kill_at(scene, out, after, jitter)
+        if left == frames:  # the run finished before the kill landed (a fast GPU run can)
+            continue
         seen.append(left)
         if left > 0:
             info = trajectory_info(out)
@@ -103,8 +106,9 @@ def test_kill_anywhere_then_resume_gives_the_uninterrupted_file(scene, reference
 def test_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(precision, tmp_path):
     """The GPU backend is deterministic too (stable sort, no float atomics), so a resumed GPU run
     is bit for bit the uninterrupted one."""
+    steps = 4 * STEPS  # a GPU writes frames faster: a longer run, so that kills land mid-run
     scene = tmp_path / "gpu.toml"
-    scene.write_text(small_scene_text(steps=STEPS, precision=precision)
+    scene.write_text(small_scene_text(steps=steps, precision=precision)
                      .replace('backend = "cpu"', 'backend = "gpu"'))
     reference = tmp_path / "ref.h5"
     proc = pbf("run", scene, "-o", reference, "-q")
@@ -112,7 +116,7 @@ def test_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(precision, t
     assert proc.returncode == 0, err
     with h5py.File(reference, "r") as f:
         assert f["pbf"].attrs["backend"] == "gpu"
-    seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=5, seed=7)
+    seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=5, seed=7, steps=steps)
     assert len({s for s in seen if s > 0}) >= 3, seen
 
 
