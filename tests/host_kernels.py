@@ -129,3 +129,64 @@ def sorted_grid(keys: np.ndarray, ids: np.ndarray, n_buckets: int):
     start = np.zeros(n_buckets + 1, dtype=np.int32)
     np.cumsum(np.bincount(keys, minlength=n_buckets), out=start[1:])
     return order, start
+
+
+def as4(a: np.ndarray, dtype) -> np.ndarray:
+    """[N, 3] -> the kernels' [N, 4] (xyz, padding)."""
+    out = np.zeros((len(a), 4), dtype=dtype)
+    out[:, :3] = a
+    return out
+
+
+class HostSimulation:
+    """CupyBackend's step (the same kernels, in the same order, on the same sorted grid) run on
+    the host kernels: a whole GPU run, on the CPU."""
+
+    def __init__(self, params, positions: np.ndarray, velocities: np.ndarray):
+        from pbfcli.backends.cupy_backend import consts_array, grid_layout, obstacles_array
+
+        self.params, self.n = params, len(positions)
+        self.dims, self.n_buckets, self.hashed, inv_cell = grid_layout(params, self.n)
+        self.kernels = HostKernels(KernelVariant.for_params(params, hashed_grid=self.hashed))
+        self.consts = consts_array(params, self.dims, self.n_buckets, inv_cell)
+        self.obstacles = obstacles_array(params)
+        self.x, self.v = as4(positions, params.dtype), as4(velocities, params.dtype)
+        self.ids = np.arange(self.n)
+
+    def step(self) -> None:
+        prm, n, launch, c, obs = self.params, self.n, self.kernels.launch, self.consts, \
+            self.obstacles
+        p = np.zeros_like(self.x)
+        key = np.zeros(n, dtype=np.int32)
+        count = np.zeros(self.n_buckets, dtype=np.int32)
+        launch("pbf_predict", n, n, c, self.x, self.v, p, key, count)
+        order, start = sorted_grid(key, self.ids, self.n_buckets)  # grid.cu
+        self.x, self.v, self.ids = self.x[order], self.v[order], self.ids[order]
+        p0 = p[order]
+        p = p0.copy()
+        lam, rho = np.zeros(n, dtype=prm.dtype), np.zeros(n, dtype=prm.dtype)
+        for _ in range(prm.iterations):
+            launch("pbf_lambda", n, n, c, obs, p0, p, start, lam, rho)
+            p_out = np.zeros_like(p)
+            launch("pbf_delta", n, n, c, obs, p0, p, start, lam, p_out, None)
+            p = p_out
+        if not prm.iterations:
+            p_out = np.zeros_like(p)
+            launch("pbf_collide", n, n, c, obs, p, p_out)
+            p = p_out
+        launch("pbf_update_velocity", n, n, c, obs, self.x, p, self.v)
+        if prm.vorticity_epsilon is not None:
+            omega = np.zeros_like(p)
+            launch("pbf_vorticity_omega", n, n, c, p0, p, start, self.v, omega)
+            launch("pbf_vorticity_apply", n, n, c, p0, p, start, omega, self.v)
+        if prm.xsph is not None:
+            v_out = np.zeros_like(self.v)
+            launch("pbf_viscosity", n, n, c, p0, p, start, self.v, v_out)
+            self.v = v_out
+        launch("pbf_commit", n, n, self.x, p)
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x, v) [N, 3] in the particles' original order."""
+        x, v = np.empty((self.n, 3), self.params.dtype), np.empty((self.n, 3), self.params.dtype)
+        x[self.ids], v[self.ids] = self.x[:, :3], self.v[:, :3]
+        return x, v

@@ -15,16 +15,13 @@ from pbfcli.backends.cupy_backend import consts_array, grid_layout, obstacles_ar
 from pbfcli.backends.kernels import KernelVariant
 from pbfcli.params import SimParams
 from pbfcli.simulation import Simulation
-from tests.host_kernels import GXX, HostKernels, cell_keys, sorted_grid
+from pbfcli.metrics import density_error, kinetic_energy, potential_energy
+from pbfcli.scene import load_scene
+from tests.conftest import CONFIGS
+from tests.host_kernels import GXX, HostKernels, HostSimulation, as4, cell_keys, sorted_grid
 from tests.test_gpu_parity import STAGE_TOL, all_terms_scene, random_cloud, rel_err
 
 pytestmark = pytest.mark.skipif(GXX is None, reason="g++ not on PATH")
-
-
-def as4(a: np.ndarray, dtype) -> np.ndarray:
-    out = np.zeros((len(a), 4), dtype=dtype)
-    out[:, :3] = a
-    return out
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
@@ -117,3 +114,29 @@ def test_collide_keeps_every_particle_inside():
     kernels.launch("pbf_collide", n, n, consts_array(params, dims, n_buckets, inv_cell),
                    obstacles_array(params), p, out)
     assert (out[:, :3] >= 0).all() and (out[:, :3] <= np.asarray(params.domain_size)).all()
+
+
+@pytest.mark.slow
+def test_dam_break_500_steps_on_the_kernels_matches_numpy():
+    """The GPU test's 500-step dam break (float64, 16,000 particles), with the GPU's kernels run
+    on the host: density error and energy must follow the NumPy backend within 2 %, as the GPU
+    must. (Not at a coarser resolution: with 2,000 particles the average density error of two
+    healthy runs of this chaotic flow differs by ~8 %, a sampling effect, not a defect.)"""
+    scene = load_scene(CONFIGS / "dam_break.toml", ["simulation.precision=float64"])
+    params = SimParams.from_scene(scene)
+    cpu = Simulation(scene, backend="cpu", params=params)
+    host = HostSimulation(params, *cpu.state())
+    for _ in range(500):
+        host.step()
+        cpu.step()
+    (xh, vh), (xc, vc) = host.state(), cpu.state()
+    assert np.isfinite(xh).all() and np.isfinite(vh).all()
+    assert (xh >= 0).all() and (xh <= np.asarray(params.domain_size)).all()
+    errors = []
+    for x, v in ((xh, vh), (xc, vc)):
+        cpu.backend.set_state(x, v)
+        errors.append(density_error(cpu.backend.frame_density(), params.rest_density)[0])
+    assert abs(errors[0] - errors[1]) <= 0.02 * max(errors[1], 1e-3), errors
+    energy = [kinetic_energy(v, params.mass) + potential_energy(x, params.mass, params.gravity)
+              for x, v in ((xh, vh), (xc, vc))]
+    assert abs(energy[0] - energy[1]) <= 0.02 * abs(energy[1]), energy
