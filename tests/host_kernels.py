@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import os
 import re
 import shutil
 import subprocess
@@ -72,15 +73,17 @@ def build(variant: KernelVariant) -> ctypes.CDLL:
     folder.mkdir(exist_ok=True)
     lib = folder / f"{variant.tag}-{tag}.so"
     if not lib.exists():
-        src = folder / f"{variant.tag}-{tag}.cpp"
+        src = folder / f"{variant.tag}-{tag}.{os.getpid()}.cpp"
         src.write_text(source)
         # no contraction into fused multiply-adds: the NumPy reference rounds every operation
+        partial = folder / f"{variant.tag}-{tag}.{os.getpid()}.so"
         result = subprocess.run([GXX, "-std=c++17", "-O2", "-fPIC", "-shared", "-ffp-contract=off",
                                  "-Wall", "-Wno-unknown-pragmas", "-Wno-unused-function",
-                                 "-Wno-unused-variable", str(src), "-o", str(lib)],
+                                 "-Wno-unused-variable", str(src), "-o", str(partial)],
                                 capture_output=True, text=True, timeout=300)
         if result.returncode != 0:
             raise RuntimeError(result.stderr[-4000:])
+        os.replace(partial, lib)  # another test process never loads a half-written library
     _BUILT[variant] = ctypes.CDLL(str(lib))
     return _BUILT[variant]
 
