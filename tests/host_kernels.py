@@ -17,7 +17,6 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
-import re
 import shutil
 import subprocess
 import tempfile
@@ -25,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pbfcli.backends.kernels import HEADER, KernelVariant, read_source
+from pbfcli.backends.kernels import HEADER, KernelVariant, read_source, stage_source
 
 GXX = shutil.which("g++")
 HOST_SOURCES = ("predict.cu", "lambda.cu", "delta.cu", "velocity.cu", "commit.cu",
@@ -53,13 +52,12 @@ static HostDim threadIdx = {0, 0, 0}, blockIdx = {0, 0, 0}, blockDim = {1, 1, 1}
 extern "C" void pbf_host_thread(int i) { threadIdx.x = (unsigned int)i; }
 """
 
-_INCLUDE = re.compile(r'^\s*#\s*include\s+"common\.cuh"\s*$', re.MULTILINE)
 _BUILT: dict[KernelVariant, ctypes.CDLL] = {}
 
 
 def host_source(variant: KernelVariant) -> str:
     parts = [variant.defines(), PRELUDE, read_source(HEADER)]
-    parts += [_INCLUDE.sub("", read_source(name)) for name in HOST_SOURCES]
+    parts += [stage_source(name) for name in HOST_SOURCES]
     return "\n".join(parts)
 
 
