@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import h5py
@@ -56,6 +58,23 @@ def cli():
         return runner.invoke(main, [str(a) for a in args], catch_exceptions=False)
 
     return invoke
+
+
+def pbf_process(*args, **kwargs) -> subprocess.Popen:
+    """`pbf ARGS...` as a real process (for signals and readers alongside), output captured."""
+    return subprocess.Popen([sys.executable, "-m", "pbfcli.cli", *map(str, args)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def frames_now(path) -> int:
+    """Complete frames of a trajectory a run may be writing; -1 while it cannot be opened."""
+    from pbfcli import Trajectory
+
+    try:
+        with Trajectory(path) as traj:
+            return traj.n_frames
+    except Exception:  # not there yet, or being created
+        return -1
 
 
 def datasets(path) -> dict[str, np.ndarray]:

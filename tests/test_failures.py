@@ -17,8 +17,9 @@ import pbfcli.trajectory as trajectory_module
 from pbfcli import Simulation, Trajectory
 from pbfcli.errors import InputError
 from pbfcli.info import trajectory_info
-from tests.conftest import CONFIGS, REPO, assert_one_line_error, small_scene_text
-from tests.test_resume import assert_same_datasets
+from tests.conftest import (CONFIGS, REPO, assert_one_line_error, assert_same_datasets,
+                            frames_now, pbf_process,
+                            small_scene_text)
 
 
 @pytest.fixture
@@ -176,16 +177,9 @@ def test_sigterm_marks_the_file_interrupted(tmp_path):
     scene = tmp_path / "long.toml"
     scene.write_text(small_scene_text(steps=4000))
     out = tmp_path / "out.h5"
-    proc = subprocess.Popen([sys.executable, "-m", "pbfcli.cli", "run", scene, "-o", out, "-q"],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = pbf_process("run", scene, "-o", out, "-q")
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            with Trajectory(out) as traj:
-                if traj.n_frames >= 3:
-                    break
-        except Exception:
-            pass
+    while frames_now(out) < 3 and time.monotonic() < deadline:
         time.sleep(0.01)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)

@@ -3,8 +3,6 @@ SWMR mode, `pbf info`) open it and see a growing number of complete, readable fr
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import time
 
 import h5py
@@ -12,15 +10,14 @@ import numpy as np
 
 from pbfcli import Trajectory
 from pbfcli.info import trajectory_info
-from tests.conftest import REPO, small_scene_text
+from tests.conftest import pbf_process, small_scene_text
 
 
 def test_readers_see_a_growing_number_of_readable_frames(tmp_path):
     scene = tmp_path / "block.toml"
     scene.write_text(small_scene_text(steps=400))
     out = tmp_path / "live.h5"
-    proc = subprocess.Popen([sys.executable, "-m", "pbfcli.cli", "run", scene, "-o", out, "-q"],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = pbf_process("run", scene, "-o", out, "-q")
     counts, held_counts, h5py_counts, states = [], [], [], set()
     held = None
     try:

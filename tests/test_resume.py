@@ -4,8 +4,6 @@ uninterrupted run writes (every dataset identical)."""
 from __future__ import annotations
 
 import random
-import subprocess
-import sys
 import time
 
 import h5py
@@ -15,23 +13,11 @@ import pytest
 from pbfcli import Trajectory
 from pbfcli.backends import gpu_available
 from pbfcli.info import trajectory_info
-from tests.conftest import REPO, assert_same_datasets, datasets, small_scene_text
+from tests.conftest import (assert_same_datasets, datasets, frames_now, pbf_process,
+                            small_scene_text)
 
 GPU_OK, GPU_WHY = gpu_available()
 STEPS = 300  # 151 frames of 216 particles: about a second of writing
-
-
-def pbf(*args, **kwargs):
-    return subprocess.Popen([sys.executable, "-m", "pbfcli.cli", *map(str, args)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
-
-
-def frames_now(path) -> int:
-    try:
-        with Trajectory(path) as traj:
-            return traj.n_frames
-    except Exception:  # not there yet, or being created
-        return -1
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +30,7 @@ def scene(tmp_path_factory):
 @pytest.fixture(scope="module")
 def reference(scene, tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "ref.h5"
-    proc = pbf("run", scene, "-o", out, "-q")
+    proc = pbf_process("run", scene, "-o", out, "-q")
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     return out
@@ -52,7 +38,7 @@ def reference(scene, tmp_path_factory):
 
 def kill_at(scene, out, after_frames: int, jitter: float) -> int:
     """Start a run, SIGKILL it once a reader sees ``after_frames`` frames (+ jitter seconds)."""
-    proc = pbf("run", scene, "-o", out, "-q")
+    proc = pbf_process("run", scene, "-o", out, "-q")
     deadline = time.monotonic() + 60
     while after_frames >= 0 and frames_now(out) < after_frames and proc.poll() is None:
         assert time.monotonic() < deadline
@@ -86,7 +72,7 @@ def kill_and_resume_everywhere(scene, reference, tmp_path, kills: int, seed: int
             with Trajectory(out) as traj:  # every complete frame reads back
                 for k in range(traj.n_frames):
                     assert traj.positions(k).shape == (traj.n_particles, 3)
-        proc = pbf("run", "--resume", scene, "-o", out, "-q")
+        proc = pbf_process("run", "--resume", scene, "-o", out, "-q")
         _, err = proc.communicate(timeout=120)
         assert proc.returncode == 0, err
         assert_same_datasets(reference, out)
@@ -111,7 +97,7 @@ def test_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(precision, t
     scene.write_text(small_scene_text(steps=steps, precision=precision)
                      .replace('backend = "cpu"', 'backend = "gpu"'))
     reference = tmp_path / "ref.h5"
-    proc = pbf("run", scene, "-o", reference, "-q")
+    proc = pbf_process("run", scene, "-o", reference, "-q")
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     with h5py.File(reference, "r") as f:
@@ -123,7 +109,7 @@ def test_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(precision, t
 def test_resume_twice_and_resume_of_a_complete_file(cli, scene, reference, tmp_path):
     out = tmp_path / "again.h5"
     kill_at(scene, out, 20, 0.0)
-    kill_at_resume = pbf("run", "--resume", scene, "-o", out, "-q")
+    kill_at_resume = pbf_process("run", "--resume", scene, "-o", out, "-q")
     while frames_now(out) < 60 and kill_at_resume.poll() is None:
         time.sleep(0.002)
     kill_at_resume.kill()
