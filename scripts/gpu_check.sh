@@ -29,47 +29,43 @@ case $step in
 env)
     { python3 --version; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
       python3 -m pip list 2>/dev/null | grep -i -E '^(cupy|numpy|scipy|h5py|click|pyyaml|tqdm|pytest) '
-    } 2>&1 | tee "$OUT/env.log" ;;
+    } 2>&1 ;;
 test)
     # every test marked gpu (parity, extremes, resume, failures); CI compile-checks the kernels
     # (most telling first; verdicts stream with -v, pytest-timeout keeps one hang from eating all)
     (cd "$REPO" && timeout ${PBF_TEST_TIMEOUT:-420} python3 -m pytest -v --tb=short -rfEs \
         -p no:cacheprovider --timeout=120 --durations=12 -m gpu tests/test_gpu_parity.py \
-        tests/test_extremes.py tests/test_resume.py tests/test_failures.py tests/) 2>&1 \
-        | tee "$OUT/gpu_tests.log" ;;
+        tests/test_extremes.py tests/test_resume.py tests/test_failures.py tests/) 2>&1 ;;
 bench)
     for precision in ${PBF_BENCH_PRECISIONS:-float32 float64}; do
         (cd /tmp && python3 -m pbfcli.cli bench --counts "$COUNTS" --backend gpu \
-            --precision $precision --json "$OUT/bench_$precision.json") 2>&1 \
-            | tee "$OUT/bench_$precision.log"
+            --precision $precision --json "$OUT/bench_$precision.json") 2>&1
     done ;;
 bench10M)
     # 10M particles must fit on one card (DESIGN §8): a short run
     (cd /tmp && python3 -m pbfcli.cli bench --counts 10M --steps 20 --backend gpu \
-        --json "$OUT/bench_10M.json") 2>&1 | tee "$OUT/bench_10M.log" ;;
+        --json "$OUT/bench_10M.json") 2>&1 ;;
 sweep)
     # the dam break's iterations x substeps trade on GPU 0 (docs/accuracy.md)
     (cd /tmp && timeout ${PBF_SWEEP_TIMEOUT:-300} python3 -m pbfcli.cli sweep \
-        "$REPO/configs/sweeps/dam_break_gpu.toml" --gpus 0 -o /tmp/gpu_sweep -q) 2>&1 \
-        | tee "$OUT/sweep.log"
+        "$REPO/configs/sweeps/dam_break_gpu.toml" --gpus 0 -o /tmp/gpu_sweep -q) 2>&1
     cp /tmp/gpu_sweep/*.csv /tmp/gpu_sweep/*.json /tmp/gpu_sweep/*.png "$OUT"/ 2>/dev/null ;;
 lanes)
     # ms/step for every lane count of the neighbour loops against the rule (kernels.lanes_for);
     # needs patches/gpu-lane-groups.patch applied
     (cd /tmp && timeout ${PBF_LANES_TIMEOUT:-240} python3 "$REPO/scripts/lanes_sweep.py" \
-        ${PBF_LANE_COUNTS:-2k,12k,27k,80k,250k,1M} float32) 2>&1 | tee "$OUT/lanes.log" ;;
+        ${PBF_LANE_COUNTS:-2k,12k,27k,80k,250k,1M} float32) 2>&1 ;;
 profile)
     for count in 2k 80k 1M; do
-        (cd /tmp && python3 "$REPO/scripts/stage_profile.py" $count float32) 2>&1 \
-            | tee -a "$OUT/stage_profile.log"
+        (cd /tmp && python3 "$REPO/scripts/stage_profile.py" $count float32) 2>&1
     done ;;
 divergence)
     (cd /tmp && timeout 200 python3 "$REPO/scripts/divergence.py" "$REPO/configs/dam_break.toml" \
-        300 50 simulation.precision=float64) 2>&1 | tee "$OUT/divergence.log" ;;
+        300 50 simulation.precision=float64) 2>&1 ;;
 *)
     echo "unknown step $step" ;;
 esac
-if [ -n "$(find "$OUT" -type f ! -name '*.log')" ]; then
+if [ -n "$(ls -A "$OUT")" ]; then  # files beside the log (JSON, CSV, plots)
     tar -czf "$FINAL_OUT/$step.tgz" -C /tmp/pbf_logs "$step"
 fi
 exec 1>&3 2>&3 3>&-
