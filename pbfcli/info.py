@@ -7,33 +7,13 @@ Reads only (never writes, not even beside the file), and works on a file a run i
 from __future__ import annotations
 
 import math
-import os
-import socket
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
 from .metrics import FRAME_METRICS
-from .trajectory import Trajectory
-
-
-def _writer_alive(attrs: dict) -> bool:
-    """Whether the process that last wrote the file still runs (same host only)."""
-    pid, host = attrs.get("writer_pid"), attrs.get("writer_host")
-    if pid is None or host != socket.gethostname():
-        return host is not None and host != socket.gethostname()  # elsewhere: assume running
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, ValueError):
-        return True
-    try:  # a killed process not yet reaped is a zombie: gone all the same
-        with open(f"/proc/{int(pid)}/stat") as fh:
-            return fh.read().rsplit(")", 1)[-1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
+from .trajectory import Trajectory, writer_alive
 
 
 def _number(value):
@@ -69,7 +49,7 @@ def _describe(path: str | Path) -> dict:
         message = str(attrs.get("message", "") or "")
         if status == "complete" and (expected is None or frames >= expected):
             state = "complete"
-        elif status == "running" and _writer_alive(attrs):
+        elif status == "running" and writer_alive(attrs):
             state = "running"
         else:
             state = "interrupted"

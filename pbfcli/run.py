@@ -19,7 +19,8 @@ from .metrics import FrameMetrics
 from .params import SimParams
 from .scene import Scene
 from .simulation import Simulation
-from .trajectory import Trajectory, TrajectoryWriter
+from .trajectory import (Trajectory, TrajectoryWriter, cut_to_complete_frames, hdf5_crash_signal,
+                         writer_alive)
 
 
 @dataclass(frozen=True)
@@ -131,6 +132,7 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
     path = output_path(scene, output)
     start_frame, state = 0, None
     if resume and path.exists():
+        _recover(scene, path, backend)
         start_frame, state = _resume_point(scene, path, backend)
         if start_frame == 0:
             overwrite = True  # nothing complete to keep
@@ -185,6 +187,24 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
                       backend_reason=sim.backend_reason, final=final)
 
 
+def _recover(scene: Scene, path: Path, backend: str | None) -> None:
+    """Check the trajectory and cut it to its complete frames in a child process first, so that
+    a file whose damage crashes the HDF5 library is reported, not the crash of this process."""
+    def recover():
+        if _resume_point(scene, path, backend)[0]:
+            cut_to_complete_frames(path)
+
+    crash = hdf5_crash_signal(recover)
+    if crash is not None:
+        try:
+            name = signal.Signals(crash).name
+        except ValueError:
+            name = f"signal {crash}"
+        raise InputError(f"--resume: {str(path)!r} is damaged past repair (reading it crashed the "
+                         f"HDF5 library: {name}); pass --overwrite (without --resume) to start "
+                         "afresh")
+
+
 def _resume_point(scene: Scene, path: Path, backend: str | None):
     """(complete frames, (step, x, v) of the last one) of the trajectory at ``path``."""
     try:
@@ -193,6 +213,11 @@ def _resume_point(scene: Scene, path: Path, backend: str | None):
         raise InputError(f"--resume: {exc}; pass --overwrite (without --resume) to start "
                          "afresh") from None
     with traj:
+        attrs = traj.attrs
+        if traj.status == "running" and writer_alive(attrs):
+            raise InputError(f"--resume: {str(path)!r} is being written by a run that is still "
+                             f"going (pid {attrs.get('writer_pid', '?')} on "
+                             f"{attrs.get('writer_host', '?')}); let it finish or stop it first")
         ours = json.loads(scene.resolved_json())
         theirs = traj.scene
         if ours != theirs:

@@ -182,7 +182,7 @@ class TrajectoryWriter:
         clear_write_flags(self.path)
         self.file = h5py.File(self.path, "r+", libver="latest")
         try:
-            self._truncate(frames)
+            _truncate(self.file, frames, self.n, self.path)
             pbf = self.file["pbf"]
             pbf.attrs["status"] = _fixed("running", STATUS_LEN)
             pbf.attrs["message"] = _fixed("", MESSAGE_LEN)
@@ -261,26 +261,6 @@ class TrajectoryWriter:
         resume.attrs["slot"] = np.int64(0)
         resume.attrs["step"] = np.int64(0)
         f.flush()
-
-    def _appendables(self):
-        """(dataset, rows per frame) of every dataset that grows by frame."""
-        root, pbf = self.file["VTKHDF"], self.file["pbf"]
-        out = [(root["Points"], self.n)]
-        out += [(root["PointData"][name], self.n) for name in root["PointData"]]
-        steps = root["Steps"]
-        out += [(steps[name], 1) for name in steps if isinstance(steps[name], h5py.Dataset)]
-        out += [(steps["PointDataOffsets"][name], 1) for name in steps["PointDataOffsets"]]
-        out += [(pbf["metrics"][name], 1) for name in pbf["metrics"]]
-        return out
-
-    def _truncate(self, frames: int) -> None:
-        for dataset, rows in self._appendables():
-            if dataset.shape[0] < frames * rows:
-                raise InputError(f"{str(self.path)!r}: {dataset.name} holds fewer rows than "
-                                 f"its {frames} complete frames; the file is damaged")
-            dataset.resize(frames * rows, axis=0)
-        self.file["pbf/frames_complete"][()] = np.int64(frames)
-        self.file["VTKHDF/Steps"].attrs["NSteps"] = np.int64(frames)
 
     # ------------------------------------------------------------------ frames
     def _check_space(self) -> None:
@@ -610,6 +590,93 @@ class Trajectory:
     def __exit__(self, *exc):
         self.close()
         return False
+
+
+def _appendables(file: h5py.File, n_particles: int):
+    """(dataset, rows per frame) of every dataset of a trajectory that grows by frame."""
+    root, pbf = file["VTKHDF"], file["pbf"]
+    out = [(root["Points"], n_particles)]
+    out += [(root["PointData"][name], n_particles) for name in root["PointData"]]
+    steps = root["Steps"]
+    out += [(steps[name], 1) for name in steps if isinstance(steps[name], h5py.Dataset)]
+    out += [(steps["PointDataOffsets"][name], 1) for name in steps["PointDataOffsets"]]
+    out += [(pbf["metrics"][name], 1) for name in pbf["metrics"]]
+    return out
+
+
+def _truncate(file: h5py.File, frames: int, n_particles: int, path: Path) -> None:
+    """Cut every growing dataset back to its first ``frames`` complete frames."""
+    for dataset, rows in _appendables(file, n_particles):
+        if dataset.shape[0] < frames * rows:
+            raise InputError(f"{str(path)!r}: {dataset.name} holds fewer rows than "
+                             f"its {frames} complete frames; the file is damaged")
+        dataset.resize(frames * rows, axis=0)
+    file["pbf/frames_complete"][()] = np.int64(frames)
+    file["VTKHDF/Steps"].attrs["NSteps"] = np.int64(frames)
+
+
+def cut_to_complete_frames(path: str | Path) -> int:
+    """Clear a killed writer's flags and cut off the rows of the frame it was writing.
+
+    What :meth:`TrajectoryWriter.reopen` does first, without touching anything that counts:
+    returns the number of complete frames kept.
+    """
+    path = Path(path)
+    with Trajectory(path) as traj:
+        frames, n = traj.n_frames, traj.n_particles
+        if frames:
+            traj.resume_state()  # read what a resume reads, while nothing has changed yet
+    clear_write_flags(path)
+    with h5py.File(path, "r+", libver="latest") as file:
+        _truncate(file, frames, n, path)
+    return frames
+
+
+def hdf5_crash_signal(work) -> int | None:
+    """Run ``work()`` in a forked child; the number of the signal that killed it, or None.
+
+    HDF5's C library can crash (SIGSEGV) on a file that a writer killed mid-flush left behind,
+    and no Python handler survives that: a child takes the crash instead of the user's process,
+    which then reports the file as damaged. Where forking is unsafe (other threads run, or no
+    fork) the work is left to the caller.
+    """
+    import faulthandler
+    import threading
+
+    if not hasattr(os, "fork") or threading.active_count() > 1:
+        return None
+    pid = os.fork()
+    if pid == 0:  # the child: quiet (the parent reports), no cleanup of the parent's state
+        code = 1
+        try:
+            faulthandler.disable()
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
+            work()
+            code = 0
+        except BaseException:
+            pass  # the caller repeats the work and reports what goes wrong
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    return os.WTERMSIG(status) if os.WIFSIGNALED(status) else None
+
+
+def writer_alive(attrs: dict) -> bool:
+    """Whether the process that last wrote the file still runs (same host only)."""
+    pid, host = attrs.get("writer_pid"), attrs.get("writer_host")
+    if pid is None or host != socket.gethostname():
+        return host is not None and host != socket.gethostname()  # elsewhere: assume running
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    try:  # a killed process not yet reaped is a zombie: gone all the same
+        with open(f"/proc/{int(pid)}/stat") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 def _text(value):

@@ -3,7 +3,11 @@ uninterrupted run writes (every dataset identical)."""
 
 from __future__ import annotations
 
+import os
 import random
+import signal
+import subprocess
+import sys
 import time
 
 import h5py
@@ -160,3 +164,64 @@ def test_resume_of_something_else_is_refused(cli, scene, tmp_path):
     assert result.exit_code == 2 and "not a pbf trajectory" in result.stderr, result.output
     result = cli("run", "--resume", "--overwrite", scene, "-o", out, "-q")
     assert result.exit_code == 2 and "exclude" in result.stderr, result.output
+
+
+def test_a_crash_of_the_hdf5_library_is_taken_by_a_child():
+    from pbfcli.trajectory import hdf5_crash_signal
+
+    assert hdf5_crash_signal(lambda: None) is None
+    assert hdf5_crash_signal(lambda: 1 / 0) is None  # a Python error: the caller repeats and sees it
+    assert hdf5_crash_signal(lambda: os.kill(os.getpid(), signal.SIGSEGV)) == signal.SIGSEGV
+
+
+CRASHING_RESUME = """
+import os, signal, sys
+import pbfcli.run
+pbfcli.run.cut_to_complete_frames = lambda path: os.kill(os.getpid(), signal.SIGSEGV)
+from pbfcli.cli import main
+sys.argv = ["pbf", *sys.argv[1:]]
+main()
+"""
+
+
+def test_resume_of_a_file_that_crashes_hdf5_is_one_line_and_leaves_it(scene, tmp_path):
+    """Once in eight CI runs, HDF5 crashed resuming a file killed mid-flush: that crash now
+    happens in a child, and the user gets a line, exit 2 and the file as it was."""
+    out = tmp_path / "killed.h5"
+    left = kill_at(scene, out, 20, 0.0)
+    assert left > 0
+    before = datasets(out)
+    proc = subprocess.run([sys.executable, "-c", CRASHING_RESUME, "run", "--resume", str(scene),
+                           "-o", str(out), "-q"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    message = proc.stderr.strip()
+    assert "\n" not in message and "damaged past repair" in message and "SIGSEGV" in message, \
+        message
+    after = datasets(out)
+    assert after.keys() == before.keys()
+    assert all(np.array_equal(after[k], before[k]) for k in before)
+
+
+def test_resume_refuses_a_file_that_a_live_run_is_writing(scene, reference, tmp_path):
+    out = tmp_path / "live.h5"
+    writer = pbf_process("run", scene, "-o", out, "-q")
+    try:
+        deadline = time.monotonic() + 60
+        while frames_now(out) < 5 and writer.poll() is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.002)
+        if writer.poll() is not None:
+            pytest.skip("the run finished before a second one could ask to resume it")
+        proc = pbf_process("run", "--resume", scene, "-o", out, "-q")
+        _, err = proc.communicate(timeout=120)
+        alive = writer.poll() is None
+    finally:
+        writer.kill()
+        writer.communicate(timeout=30)
+    if alive:
+        assert proc.returncode == 2, err
+        assert "still going" in err and f"pid {writer.pid}" in err, err
+    proc = pbf_process("run", "--resume", scene, "-o", out, "-q")  # once it is gone, it resumes
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert_same_datasets(reference, out)
