@@ -33,8 +33,9 @@ env)
 test)
     # every test marked gpu (parity, extremes, resume, failures); CI compile-checks the kernels
     # (most telling first; verdicts stream with -v, pytest-timeout keeps one hang from eating all)
+    per_test=; python3 -c "import pytest_timeout" 2>/dev/null && per_test=--timeout=120
     (cd "$REPO" && timeout ${PBF_TEST_TIMEOUT:-420} python3 -m pytest -v --tb=short -rfEs \
-        -p no:cacheprovider --timeout=120 --durations=12 -m gpu tests/test_gpu_parity.py \
+        -p no:cacheprovider $per_test --durations=12 -m gpu tests/test_gpu_parity.py \
         tests/test_extremes.py tests/test_resume.py tests/test_failures.py tests/) 2>&1 ;;
 bench)
     for precision in ${PBF_BENCH_PRECISIONS:-float32 float64}; do
