@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import tempfile
 import threading
 import time
@@ -214,7 +215,10 @@ def _resume_point(scene: Scene, path: Path, backend: str | None):
                          "afresh") from None
     with traj:
         attrs = traj.attrs
-        if traj.status == "running" and writer_alive(attrs):
+        # only a writer known alive is refused: one on another host cannot be told from a job
+        # killed there and resubmitted here, the usual way a batch run is resumed
+        if (traj.status == "running" and attrs.get("writer_host") == socket.gethostname()
+                and writer_alive(attrs)):
             raise InputError(f"--resume: {str(path)!r} is being written by a run that is still "
                              f"going (pid {attrs.get('writer_pid', '?')} on "
                              f"{attrs.get('writer_host', '?')}); let it finish or stop it first")

@@ -225,3 +225,19 @@ def test_resume_refuses_a_file_that_a_live_run_is_writing(scene, reference, tmp_
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     assert_same_datasets(reference, out)
+
+
+def test_resume_of_a_run_killed_on_another_host_goes_ahead(scene, reference, tmp_path):
+    """A batch job killed on one node is resubmitted on another: its file still says running,
+    from a host whose processes cannot be seen, and resuming it is the point."""
+    from pbfcli.trajectory import _fixed, clear_write_flags
+
+    out = tmp_path / "moved.h5"
+    assert kill_at(scene, out, 20, 0.0) > 0
+    clear_write_flags(out)
+    with h5py.File(out, "r+") as f:
+        f["pbf"].attrs["writer_host"] = _fixed("node-that-died", 256)
+    proc = pbf_process("run", "--resume", scene, "-o", out, "-q")
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert_same_datasets(reference, out)
