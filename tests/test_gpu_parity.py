@@ -211,10 +211,12 @@ def test_two_runs_bitwise_identical_and_graph_equals_eager():
         sim = Simulation(scene, backend="gpu")
         sim.advance(30)  # graph capture of 30 steps
         sim.advance(30)  # replay
-        sim.advance(7)  # odd interval: another buffer state
+        sim.advance(7)  # odd interval: ends with the buffers swapped (capture A)
+        sim.advance(7)  # from the swapped buffers: capture B, which swaps them back
+        sim.advance(7)  # replay of A: must leave the host's buffer names swapped, as A did
         runs.append(sim.state())
     eager = Simulation(scene, backend="gpu")
-    for _ in range(67):
+    for _ in range(81):
         eager.step()
     for (xa, va), (xb, vb) in zip(runs[1:] + [eager.state()], runs[:1] * 2):
         assert np.array_equal(xa, xb) and np.array_equal(va, vb)

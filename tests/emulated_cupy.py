@@ -1,0 +1,285 @@
+"""Just enough of CuPy, on the CPU, to run the GPU backend's own Python code without a GPU.
+
+``cupy.RawModule`` compiles the very translation unit the backend hands NVRTC
+(:func:`pbfcli.backends.kernels.variant_source`) as C++ with g++ (the prelude of
+:mod:`tests.host_kernels`, plus what grid.cu needs), and a launch runs every thread of the grid
+in turn, through one exported C wrapper per kernel that takes CUDA's own argument array
+(``void** kernelParams``). The two block-cooperative scans of grid.cu, whose threads exchange
+values through shuffles and barriers, are done here in NumPy exactly as their comments define
+them. Streams run launches at once, or record them while capturing; a captured graph replays the
+recorded launches with the pointers of capture time, as a CUDA graph does.
+
+So :class:`~pbfcli.backends.cupy_backend.CupyBackend` (its buffers, their rotation, the graph
+capture and replay, the in-place dt update, the frame-density grid) runs in CI against the NumPy
+backend. What it cannot show: races, a device's memory, fused multiply-adds, NVRTC itself.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import types
+from pathlib import Path
+
+import numpy as np
+
+from tests.host_kernels import GXX, PRELUDE
+
+GRID_PRELUDE = r"""
+#define __shared__ static
+#define __syncthreads() ((void)0)
+inline int __shfl_up_sync(unsigned, int value, int) { return value; }  // scans run in NumPy
+inline int atomicSub(int* address, int value) { const int old = *address; *address -= value; return old; }
+"""
+
+# Every thread of a launch in turn, the arguments given as CUDA passes them (one pointer each).
+LAUNCHER = r"""
+#include <cstddef>
+#include <type_traits>
+#include <utility>
+template <typename... A, std::size_t... I>
+static void pbf_call(void (*kernel)(A...), void** args, std::index_sequence<I...>) {
+    kernel(*static_cast<typename std::remove_reference<A>::type*>(args[I])...);
+}
+template <typename... A>
+static void pbf_run_grid(void (*kernel)(A...), int threads, void** args) {
+    for (int t = 0; t < threads; ++t) {
+        threadIdx.x = (unsigned int)t;
+        pbf_call(kernel, args, std::index_sequence_for<A...>{});
+    }
+}
+"""
+
+KERNEL_NAME = re.compile(r'extern "C" __global__ void(?:\s+__launch_bounds__\([^)]*\))?\s+(\w+)\s*\(')
+SCANS = ("pbf_scan_tiles", "pbf_scan_totals")
+SCAN_TILE = 1024  # PBF_SCAN_TILE of grid.cu
+DEVICE_BYTES = 80 << 30
+
+
+class DeviceArray(np.ndarray):
+    """A host array with the device-array surface the backend uses (``get``, ``set``,
+    ``data.ptr``)."""
+
+    @property
+    def data(self):
+        return types.SimpleNamespace(ptr=self.__array_interface__["data"][0])
+
+    def get(self, stream=None):
+        return np.array(self)
+
+    def set(self, values, stream=None):
+        self[...] = values
+
+
+def _device(a) -> DeviceArray:
+    return np.ascontiguousarray(a).view(DeviceArray)
+
+
+class _Library:
+    """One translation unit built for the host, with a launcher per kernel."""
+
+    _built: dict[str, ctypes.CDLL] = {}
+
+    def __init__(self, code: str):
+        self.names = KERNEL_NAME.findall(_preprocessed(code))  # a variant's kernels only
+        wrappers = [f'extern "C" void pbf_host_launch_{name}(int threads, void** args) '
+                    f"{{ pbf_run_grid({name}, threads, args); }}" for name in self.names]
+        source = "\n".join([PRELUDE, GRID_PRELUDE, LAUNCHER, code, *wrappers])
+        tag = hashlib.sha1(source.encode()).hexdigest()[:16]
+        if tag not in self._built:
+            self._built[tag] = ctypes.CDLL(str(_compile(source, tag)))
+        self.lib = self._built[tag]
+
+
+def _preprocessed(code: str) -> str:
+    result = subprocess.run([GXX, "-E", "-P", "-x", "c++", "-"], input=GRID_PRELUDE + code,
+                            capture_output=True, text=True, timeout=120)
+    if result.returncode != 0:
+        raise RuntimeError(result.stderr[-4000:])
+    return result.stdout
+
+
+def _compile(source: str, tag: str) -> Path:
+    folder = Path(tempfile.gettempdir()) / "pbf_emulated_cupy"
+    folder.mkdir(exist_ok=True)
+    lib = folder / f"{tag}.so"
+    if not lib.exists():
+        src, partial = (folder / f"{tag}.{os.getpid()}.cpp", folder / f"{tag}.{os.getpid()}.so")
+        src.write_text(source)
+        result = subprocess.run([GXX, "-std=c++17", "-O2", "-fPIC", "-shared", "-ffp-contract=off",
+                                 "-w", str(src), "-o", str(partial)],
+                                capture_output=True, text=True, timeout=300)
+        if result.returncode != 0:
+            raise RuntimeError(result.stderr[-4000:])
+        os.replace(partial, lib)  # another test process never loads a half-written library
+    return lib
+
+
+def _holder(value):
+    """A C object holding one kernel argument (its address goes into kernelParams)."""
+    if isinstance(value, np.ndarray):
+        return ctypes.c_void_p(value.__array_interface__["data"][0])
+    if isinstance(value, np.uint64):
+        return ctypes.c_uint64(int(value))
+    if isinstance(value, (np.int32, int)):
+        return ctypes.c_int32(int(value))
+    raise TypeError(f"kernel argument of type {type(value).__name__}")
+
+
+class RawKernel:
+    def __init__(self, library: _Library, name: str):
+        self.library, self.name = library, name
+        self._launch = getattr(library.lib, f"pbf_host_launch_{name}")
+        self._launch.restype = None
+
+    def __call__(self, grid, block, args):
+        launch = (self, int(np.prod(grid)) * int(np.prod(block)), tuple(args))
+        stream = Stream.current()
+        if stream is not None and stream.recording is not None:
+            stream.recording.append(launch)
+        else:
+            _run(*launch)
+
+
+def _run(kernel: RawKernel, threads: int, args: tuple) -> None:
+    if kernel.name in SCANS:
+        return _scan(kernel.name, args)
+    holders = [_holder(a) for a in args]
+    params = (ctypes.c_void_p * len(holders))(*[ctypes.addressof(h) for h in holders])
+    kernel._launch(threads, params)
+
+
+def _scan(name: str, args: tuple) -> None:
+    """grid.cu's block scans, as their comments define them."""
+    if name == "pbf_scan_tiles":
+        m, count, start, tile_sums = int(args[0]), args[1], args[2], args[3]
+        for t in range(len(tile_sums)):
+            tile = count[t * SCAN_TILE:min(m, (t + 1) * SCAN_TILE)].astype(np.int64)
+            start[t * SCAN_TILE:t * SCAN_TILE + len(tile)] = np.cumsum(tile) - tile
+            tile_sums[t] = tile.sum()
+    else:
+        tiles, m, tile_sums, start = int(args[0]), int(args[1]), args[2], args[3]
+        sums = tile_sums[:tiles].astype(np.int64)
+        start[m] = sums.sum()
+        tile_sums[:tiles] = np.cumsum(sums) - sums
+
+
+class RawModule:
+    def __init__(self, code: str, backend: str = "nvrtc", options=()):
+        self.code = code
+        self._library = None
+
+    def compile(self):
+        self._library = _Library(self.code)
+
+    def get_function(self, name: str) -> RawKernel:
+        if self._library is None:
+            self.compile()
+        if name not in self._library.names:
+            raise AttributeError(f"no kernel {name!r} in the module")
+        return RawKernel(self._library, name)
+
+
+class Graph:
+    def __init__(self, launches: list):
+        self.launches = launches
+
+    def launch(self, stream=None):
+        for launch in self.launches:
+            _run(*launch)
+
+
+class Stream:
+    _stack: list["Stream"] = []
+
+    def __init__(self, non_blocking: bool = False):
+        self.recording: list | None = None
+
+    @classmethod
+    def current(cls) -> "Stream | None":
+        return cls._stack[-1] if cls._stack else None
+
+    def __enter__(self):
+        self._stack.append(self)
+        return self
+
+    def __exit__(self, *exc):
+        self._stack.pop()
+        return False
+
+    def synchronize(self):
+        pass
+
+    def begin_capture(self):
+        self.recording = []
+
+    def end_capture(self) -> Graph:
+        graph, self.recording = Graph(self.recording or []), None
+        return graph
+
+
+class Event:
+    def record(self, stream=None):
+        import time
+        self.at = time.perf_counter()
+
+    def synchronize(self):
+        pass
+
+
+class Device:
+    def __init__(self, id: int = 0):
+        self.id = id
+
+    def synchronize(self):
+        pass
+
+
+class MemoryPool:
+    def used_bytes(self):
+        return 0
+
+    def total_bytes(self):
+        return 0
+
+    def free_all_blocks(self):
+        pass
+
+
+def _module() -> types.ModuleType:
+    cupy = types.ModuleType("cupy")
+    cupy.__emulated__ = True
+    cupy.ndarray = DeviceArray
+    cupy.zeros = lambda shape, dtype=float: _device(np.zeros(shape, dtype=dtype))
+    cupy.empty = lambda shape, dtype=float: _device(np.empty(shape, dtype=dtype))
+    cupy.arange = lambda *a, dtype=None: _device(np.arange(*a, dtype=dtype))
+    cupy.asarray = lambda a, dtype=None: _device(np.array(a, dtype=dtype))
+    cupy.asnumpy = lambda a, stream=None: np.array(a)
+    cupy.RawModule = RawModule
+    cupy.RawKernel = RawKernel
+    pool = MemoryPool()
+    cupy.get_default_memory_pool = lambda: pool
+    runtime = types.SimpleNamespace(
+        getDeviceCount=lambda: 1,
+        memGetInfo=lambda: (DEVICE_BYTES, DEVICE_BYTES),
+        getDeviceProperties=lambda i: {"name": b"emulated CUDA device (host C++)"})
+    cupy.cuda = types.SimpleNamespace(
+        Stream=Stream, Device=Device, Event=Event, runtime=runtime,
+        get_elapsed_time=lambda a, b: 1e3 * (b.at - a.at))
+    return cupy
+
+
+def install(monkeypatch) -> types.ModuleType:
+    """Put the emulation in ``sys.modules["cupy"]`` for one test (undone after it), with the
+    kernel module cache emptied so that every variant is built through it."""
+    from pbfcli.backends import kernels
+
+    cupy = _module()
+    monkeypatch.setitem(sys.modules, "cupy", cupy)
+    monkeypatch.setattr(kernels, "_MODULES", {})
+    return cupy
