@@ -60,9 +60,10 @@ def cli():
     return invoke
 
 
-def pbf_process(*args, **kwargs) -> subprocess.Popen:
-    """`pbf ARGS...` as a real process (for signals and readers alongside), output captured."""
-    return subprocess.Popen([sys.executable, "-m", "pbfcli.cli", *map(str, args)], cwd=REPO,
+def pbf_process(*args, module: str = "pbfcli.cli", **kwargs) -> subprocess.Popen:
+    """`pbf ARGS...` as a real process (for signals and readers alongside), output captured;
+    ``module="tests.emulated_cupy"`` runs it on the emulated GPU."""
+    return subprocess.Popen([sys.executable, "-m", module, *map(str, args)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
 
 

@@ -283,3 +283,11 @@ def install(monkeypatch) -> types.ModuleType:
     monkeypatch.setitem(sys.modules, "cupy", cupy)
     monkeypatch.setattr(kernels, "_MODULES", {})
     return cupy
+
+
+if __name__ == "__main__":  # `python -m tests.emulated_cupy ARGS`: `pbf ARGS` on the emulated GPU
+    sys.modules["cupy"] = _module()
+    from pbfcli.cli import main
+
+    sys.argv = ["pbf", *sys.argv[1:]]
+    main()

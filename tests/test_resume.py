@@ -19,8 +19,10 @@ from pbfcli.backends import gpu_available
 from pbfcli.info import trajectory_info
 from tests.conftest import (assert_same_datasets, datasets, frames_now, pbf_process,
                             small_scene_text)
+from tests.host_kernels import GXX
 
 GPU_OK, GPU_WHY = gpu_available()
+EMULATED = "tests.emulated_cupy"  # `pbf` on the GPU backend over an emulated CuPy
 STEPS = 300  # 151 frames of 216 particles: about a second of writing
 
 
@@ -40,9 +42,9 @@ def reference(scene, tmp_path_factory):
     return out
 
 
-def kill_at(scene, out, after_frames: int, jitter: float) -> int:
+def kill_at(scene, out, after_frames: int, jitter: float, module: str = "pbfcli.cli") -> int:
     """Start a run, SIGKILL it once a reader sees ``after_frames`` frames (+ jitter seconds)."""
-    proc = pbf_process("run", scene, "-o", out, "-q")
+    proc = pbf_process("run", scene, "-o", out, "-q", module=module)
     deadline = time.monotonic() + 60
     while after_frames >= 0 and frames_now(out) < after_frames and proc.poll() is None:
         assert time.monotonic() < deadline
@@ -54,7 +56,7 @@ def kill_at(scene, out, after_frames: int, jitter: float) -> int:
 
 
 def kill_and_resume_everywhere(scene, reference, tmp_path, kills: int, seed: int = 20261214,
-                               steps: int = STEPS):
+                               steps: int = STEPS, module: str = "pbfcli.cli"):
     """SIGKILL a run of ``steps`` steps once before its first frame and at ``kills`` random
     frames; resume each and compare every dataset with the uninterrupted ``reference``."""
     rng = random.Random(seed)
@@ -65,7 +67,7 @@ def kill_and_resume_everywhere(scene, reference, tmp_path, kills: int, seed: int
     seen = []
     for i, (after, jitter) in enumerate(points):
         out = tmp_path / f"killed{i}.h5"
-        left = kill_at(scene, out, after, jitter)
+        left = kill_at(scene, out, after, jitter, module)
         if left == frames:  # the run finished before the kill landed (a fast GPU run can)
             continue
         seen.append(left)
@@ -76,7 +78,7 @@ def kill_and_resume_everywhere(scene, reference, tmp_path, kills: int, seed: int
             with Trajectory(out) as traj:  # every complete frame reads back
                 for k in range(traj.n_frames):
                     assert traj.positions(k).shape == (traj.n_particles, 3)
-        proc = pbf_process("run", "--resume", scene, "-o", out, "-q")
+        proc = pbf_process("run", "--resume", scene, "-o", out, "-q", module=module)
         _, err = proc.communicate(timeout=120)
         assert proc.returncode == 0, err
         assert_same_datasets(reference, out)
@@ -107,6 +109,24 @@ def test_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(precision, t
     with h5py.File(reference, "r") as f:
         assert f["pbf"].attrs["backend"] == "gpu"
     seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=5, seed=7, steps=steps)
+    assert len({s for s in seen if s > 0}) >= 3, seen
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(GXX is None, reason="no g++ to build the kernels for the host")
+def test_emulated_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(tmp_path):
+    """The same on the GPU backend's code over an emulated CuPy (tests/emulated_cupy.py): its
+    set_state, sorting and graphs resume bit for bit, where no GPU is."""
+    scene = tmp_path / "gpu.toml"
+    scene.write_text(small_scene_text(steps=STEPS).replace('backend = "cpu"', 'backend = "gpu"'))
+    reference = tmp_path / "ref.h5"
+    proc = pbf_process("run", scene, "-o", reference, "-q", module=EMULATED)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    with h5py.File(reference, "r") as f:
+        assert f["pbf"].attrs["backend"] == "gpu"
+    seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=5, seed=11,
+                                      module=EMULATED)
     assert len({s for s in seen if s > 0}) >= 3, seen
 
 
