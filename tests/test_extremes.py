@@ -6,6 +6,8 @@ import pytest
 
 from pbfcli import Simulation, loads_scene
 from pbfcli.backends import gpu_available
+from tests.emulated_cupy import install as install_emulated_cupy
+from tests.host_kernels import GXX
 
 BASE = """
 [simulation]
@@ -88,12 +90,17 @@ def check_stable(sim: Simulation, steps: int):
 
 
 BACKENDS = ["cpu", pytest.param("gpu", marks=[pytest.mark.gpu, pytest.mark.skipif(
-    not gpu_available()[0], reason="no GPU")])]
+    not gpu_available()[0], reason="no GPU")]),
+    # the GPU backend's code and kernels over an emulated CuPy (tests/emulated_cupy.py)
+    pytest.param("emulated-gpu", marks=pytest.mark.skipif(GXX is None, reason="no g++"))]
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_extreme_case_stays_finite_and_inside(case, backend):
+def test_extreme_case_stays_finite_and_inside(case, backend, monkeypatch):
+    if backend == "emulated-gpu":
+        install_emulated_cupy(monkeypatch)
+        backend = "gpu"
     sim = build(case, backend)
     check_stable(sim, 40 if case != "hundred_iterations" else 10)
 
