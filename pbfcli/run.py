@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import tempfile
 import threading
 import time
@@ -192,8 +191,9 @@ def _recover(scene: Scene, path: Path, backend: str | None) -> None:
     """Check the trajectory and cut it to its complete frames in a child process first, so that
     a file whose damage crashes the HDF5 library is reported, not the crash of this process."""
     def recover():
-        if _resume_point(scene, path, backend)[0]:
-            cut_to_complete_frames(path)
+        frames, state = _resume_point(scene, path, backend)
+        if frames:
+            cut_to_complete_frames(path, frames, len(state[1]))
 
     crash = hdf5_crash_signal(recover)
     if crash is not None:
@@ -217,8 +217,7 @@ def _resume_point(scene: Scene, path: Path, backend: str | None):
         attrs = traj.attrs
         # only a writer known alive is refused: one on another host cannot be told from a job
         # killed there and resubmitted here, the usual way a batch run is resumed
-        if (traj.status == "running" and attrs.get("writer_host") == socket.gethostname()
-                and writer_alive(attrs)):
+        if traj.status == "running" and writer_alive(attrs, elsewhere=False):
             raise InputError(f"--resume: {str(path)!r} is being written by a run that is still "
                              f"going (pid {attrs.get('writer_pid', '?')} on "
                              f"{attrs.get('writer_host', '?')}); let it finish or stop it first")

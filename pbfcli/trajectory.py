@@ -615,21 +615,13 @@ def _truncate(file: h5py.File, frames: int, n_particles: int, path: Path) -> Non
     file["VTKHDF/Steps"].attrs["NSteps"] = np.int64(frames)
 
 
-def cut_to_complete_frames(path: str | Path) -> int:
-    """Clear a killed writer's flags and cut off the rows of the frame it was writing.
-
-    What :meth:`TrajectoryWriter.reopen` does first, without touching anything that counts:
-    returns the number of complete frames kept.
-    """
+def cut_to_complete_frames(path: str | Path, frames: int, n_particles: int) -> None:
+    """Clear a killed writer's flags and cut off the rows of the frame it was writing: what
+    :meth:`TrajectoryWriter.reopen` does first, without touching anything that counts."""
     path = Path(path)
-    with Trajectory(path) as traj:
-        frames, n = traj.n_frames, traj.n_particles
-        if frames:
-            traj.resume_state()  # read what a resume reads, while nothing has changed yet
     clear_write_flags(path)
     with h5py.File(path, "r+", libver="latest") as file:
-        _truncate(file, frames, n, path)
-    return frames
+        _truncate(file, frames, n_particles, path)
 
 
 def hdf5_crash_signal(work) -> int | None:
@@ -661,11 +653,12 @@ def hdf5_crash_signal(work) -> int | None:
     return os.WTERMSIG(status) if os.WIFSIGNALED(status) else None
 
 
-def writer_alive(attrs: dict) -> bool:
-    """Whether the process that last wrote the file still runs (same host only)."""
+def writer_alive(attrs: dict, elsewhere: bool = True) -> bool:
+    """Whether the process that last wrote the file still runs. Its processes are seen on this
+    host only: a writer on another host is taken to run if ``elsewhere``."""
     pid, host = attrs.get("writer_pid"), attrs.get("writer_host")
     if pid is None or host != socket.gethostname():
-        return host is not None and host != socket.gethostname()  # elsewhere: assume running
+        return elsewhere and host is not None and host != socket.gethostname()
     try:
         os.kill(int(pid), 0)
     except ProcessLookupError:

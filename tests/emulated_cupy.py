@@ -17,18 +17,14 @@ backend. What it cannot show: races, a device's memory, fused multiply-adds, NVR
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
 import re
 import subprocess
 import sys
-import tempfile
 import types
-from pathlib import Path
 
 import numpy as np
 
-from tests.host_kernels import GXX, PRELUDE
+from tests.host_kernels import GXX, PRELUDE, compile_library
 
 GRID_PRELUDE = r"""
 #define __shared__ static
@@ -90,10 +86,9 @@ class _Library:
         wrappers = [f'extern "C" void pbf_host_launch_{name}(int threads, void** args) '
                     f"{{ pbf_run_grid({name}, threads, args); }}" for name in self.names]
         source = "\n".join([PRELUDE, GRID_PRELUDE, LAUNCHER, code, *wrappers])
-        tag = hashlib.sha1(source.encode()).hexdigest()[:16]
-        if tag not in self._built:
-            self._built[tag] = ctypes.CDLL(str(_compile(source, tag)))
-        self.lib = self._built[tag]
+        if source not in self._built:
+            self._built[source] = ctypes.CDLL(str(compile_library(source, "emulated", ("-w",))))
+        self.lib = self._built[source]
 
 
 def _preprocessed(code: str) -> str:
@@ -102,22 +97,6 @@ def _preprocessed(code: str) -> str:
     if result.returncode != 0:
         raise RuntimeError(result.stderr[-4000:])
     return result.stdout
-
-
-def _compile(source: str, tag: str) -> Path:
-    folder = Path(tempfile.gettempdir()) / "pbf_emulated_cupy"
-    folder.mkdir(exist_ok=True)
-    lib = folder / f"{tag}.so"
-    if not lib.exists():
-        src, partial = (folder / f"{tag}.{os.getpid()}.cpp", folder / f"{tag}.{os.getpid()}.so")
-        src.write_text(source)
-        result = subprocess.run([GXX, "-std=c++17", "-O2", "-fPIC", "-shared", "-ffp-contract=off",
-                                 "-w", str(src), "-o", str(partial)],
-                                capture_output=True, text=True, timeout=300)
-        if result.returncode != 0:
-            raise RuntimeError(result.stderr[-4000:])
-        os.replace(partial, lib)  # another test process never loads a half-written library
-    return lib
 
 
 def _holder(value):
@@ -236,9 +215,6 @@ class Device:
     def __init__(self, id: int = 0):
         self.id = id
 
-    def synchronize(self):
-        pass
-
 
 class MemoryPool:
     def used_bytes(self):
@@ -254,14 +230,11 @@ class MemoryPool:
 def _module() -> types.ModuleType:
     cupy = types.ModuleType("cupy")
     cupy.__emulated__ = True
-    cupy.ndarray = DeviceArray
     cupy.zeros = lambda shape, dtype=float: _device(np.zeros(shape, dtype=dtype))
     cupy.empty = lambda shape, dtype=float: _device(np.empty(shape, dtype=dtype))
     cupy.arange = lambda *a, dtype=None: _device(np.arange(*a, dtype=dtype))
     cupy.asarray = lambda a, dtype=None: _device(np.array(a, dtype=dtype))
-    cupy.asnumpy = lambda a, stream=None: np.array(a)
     cupy.RawModule = RawModule
-    cupy.RawKernel = RawKernel
     pool = MemoryPool()
     cupy.get_default_memory_pool = lambda: pool
     runtime = types.SimpleNamespace(

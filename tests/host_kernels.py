@@ -61,28 +61,34 @@ def host_source(variant: KernelVariant) -> str:
     return "\n".join(parts)
 
 
-def build(variant: KernelVariant) -> ctypes.CDLL:
-    """The variant's kernels as a host shared library (built once per variant and source)."""
-    if variant in _BUILT:
-        return _BUILT[variant]
-    source = host_source(variant)
-    tag = hashlib.sha1(source.encode()).hexdigest()[:12]
+def compile_library(source: str, name: str, flags: tuple[str, ...] = ()) -> Path:
+    """``source`` built by g++ into a shared library named by ``name`` and the source's hash
+    (built once: every later call, in any test process, finds it)."""
+    tag = hashlib.sha1(" ".join((source, *flags)).encode()).hexdigest()[:12]
     folder = Path(tempfile.gettempdir()) / "pbf_host_kernels"
     folder.mkdir(exist_ok=True)
-    lib = folder / f"{variant.tag}-{tag}.so"
+    lib = folder / f"{name}-{tag}.so"
     if not lib.exists():
-        src = folder / f"{variant.tag}-{tag}.{os.getpid()}.cpp"
+        src = folder / f"{name}-{tag}.{os.getpid()}.cpp"
         src.write_text(source)
+        partial = folder / f"{name}-{tag}.{os.getpid()}.so"
         # no contraction into fused multiply-adds: the NumPy reference rounds every operation
-        partial = folder / f"{variant.tag}-{tag}.{os.getpid()}.so"
         result = subprocess.run([GXX, "-std=c++17", "-O2", "-fPIC", "-shared", "-ffp-contract=off",
-                                 "-Wall", "-Wno-unknown-pragmas", "-Wno-unused-function",
-                                 "-Wno-unused-variable", str(src), "-o", str(partial)],
+                                 *flags, str(src), "-o", str(partial)],
                                 capture_output=True, text=True, timeout=300)
         if result.returncode != 0:
             raise RuntimeError(result.stderr[-4000:])
         os.replace(partial, lib)  # another test process never loads a half-written library
-    _BUILT[variant] = ctypes.CDLL(str(lib))
+    return lib
+
+
+def build(variant: KernelVariant) -> ctypes.CDLL:
+    """The variant's kernels as a host shared library (built once per variant and source)."""
+    if variant not in _BUILT:
+        lib = compile_library(host_source(variant), variant.tag,
+                              ("-Wall", "-Wno-unknown-pragmas", "-Wno-unused-function",
+                               "-Wno-unused-variable"))
+        _BUILT[variant] = ctypes.CDLL(str(lib))
     return _BUILT[variant]
 
 

@@ -197,7 +197,7 @@ def test_a_crash_of_the_hdf5_library_is_taken_by_a_child():
 CRASHING_RESUME = """
 import os, signal, sys
 import pbfcli.run
-pbfcli.run.cut_to_complete_frames = lambda path: os.kill(os.getpid(), signal.SIGSEGV)
+pbfcli.run.cut_to_complete_frames = lambda *args: os.kill(os.getpid(), signal.SIGSEGV)
 from pbfcli.cli import main
 sys.argv = ["pbf", *sys.argv[1:]]
 main()
