@@ -3,7 +3,7 @@
 # `pbf bench` in float32 and float64, the GPU sweep. Each step's output is $OUT/STEP.log as it
 # runs (kept if the call is cut short), its other files $OUT/STEP.tgz once the step ends
 # (the device returns at most 8 files). Usage: scripts/gpu_check.sh [env] [test] [bench] [bench10M] [sweep]
-# [lanes] [profile] [divergence]  (default: env test bench bench10M; PBF_COUNTS defaults to 2k,12k,27k,80k,1M).
+# [lanes] [lanes-patched] [profile] [divergence]  (default: env test bench bench10M; PBF_COUNTS defaults to 2k,12k,27k,80k,1M).
 # Run scripts/fetch_device_wheels.sh here first and carry .whl (dask for the sweep).
 set -u -o pipefail
 export PYTHONUNBUFFERED=1
@@ -56,6 +56,17 @@ lanes)
     # needs patches/gpu-lane-groups.patch applied
     (cd /tmp && timeout ${PBF_LANES_TIMEOUT:-240} python3 "$REPO/scripts/lanes_sweep.py" \
         ${PBF_LANE_COUNTS:-2k,12k,27k,80k,250k,1M} float32) 2>&1 ;;
+lanes-patched)
+    # the same, on a copy of the checkout with patches/gpu-lane-groups.patch applied, so one warm
+    # machine tests the patch beside main: its gpu parity tests, then the bench and the lane sweep
+    rm -rf /tmp/pbf_lanes && cp -r "$REPO" /tmp/pbf_lanes && \
+        (cd /tmp/pbf_lanes && patch -p1 -s < patches/gpu-lane-groups.patch) && \
+    (cd /tmp/pbf_lanes && PYTHONPATH=/tmp/pbf_lanes:${PYTHONPATH#$REPO:} timeout ${PBF_TEST_TIMEOUT:-300} \
+        python3 -m pytest -q --tb=short -rfEs -p no:cacheprovider -m gpu tests/test_gpu_parity.py \
+        && cd /tmp && PYTHONPATH=/tmp/pbf_lanes:${PYTHONPATH#$REPO:} python3 -m pbfcli.cli bench \
+        --counts "$COUNTS" --backend gpu --json "$OUT/bench_lanes_float32.json" \
+        && PYTHONPATH=/tmp/pbf_lanes:${PYTHONPATH#$REPO:} timeout ${PBF_LANES_TIMEOUT:-240} \
+        python3 /tmp/pbf_lanes/scripts/lanes_sweep.py ${PBF_LANE_COUNTS:-2k,12k,27k,80k,250k,1M} float32) 2>&1 ;;
 profile)
     for count in 2k 80k 1M; do
         (cd /tmp && python3 "$REPO/scripts/stage_profile.py" $count float32) 2>&1
