@@ -34,6 +34,14 @@ def test_every_config_20_steps(emulated_gpu, path):
     parity.test_every_config_20_steps(path)
 
 
+@pytest.mark.slow
+def test_dam_break_500_steps_metrics_match(emulated_gpu):
+    """The run that collapsed on an H200 before the wall-density terms (BENCHMARKS.md): 500
+    float64 steps of the dam break through the GPU backend's code, density error and energy
+    within 2 % of the NumPy backend's (about 80 s here)."""
+    parity.test_dam_break_500_steps_metrics_match()
+
+
 def test_two_runs_bitwise_identical_and_graph_equals_eager(emulated_gpu):
     parity.test_two_runs_bitwise_identical_and_graph_equals_eager()
 
