@@ -22,7 +22,7 @@ fi
 export PYTHONPATH=$REPO${PYTHONPATH:+:$PYTHONPATH}
 
 for step in $steps; do
-OUT=/tmp/pbf_logs/$step
+OUT=${PBF_LOGS:-/tmp/pbf_logs}/$step
 mkdir -p "$OUT"
 exec 3>&1 1> >(tee -a "$FINAL_OUT/$step.log" >&3) 2>&1
 case $step in
@@ -57,16 +57,12 @@ lanes)
     (cd /tmp && timeout ${PBF_LANES_TIMEOUT:-240} python3 "$REPO/scripts/lanes_sweep.py" \
         ${PBF_LANE_COUNTS:-2k,12k,27k,80k,250k,1M} float32) 2>&1 ;;
 lanes-patched)
-    # the same, on a copy of the checkout with patches/gpu-lane-groups.patch applied, so one warm
-    # machine tests the patch beside main: its gpu parity tests, then the bench and the lane sweep
-    rm -rf /tmp/pbf_lanes && cp -r "$REPO" /tmp/pbf_lanes && \
-        (cd /tmp/pbf_lanes && patch -p1 -s < patches/gpu-lane-groups.patch) && \
-    (cd /tmp/pbf_lanes && PYTHONPATH=/tmp/pbf_lanes:${PYTHONPATH#$REPO:} timeout ${PBF_TEST_TIMEOUT:-300} \
-        python3 -m pytest -q --tb=short -rfEs -p no:cacheprovider -m gpu tests/test_gpu_parity.py \
-        && cd /tmp && PYTHONPATH=/tmp/pbf_lanes:${PYTHONPATH#$REPO:} python3 -m pbfcli.cli bench \
-        --counts "$COUNTS" --backend gpu --json "$OUT/bench_lanes_float32.json" \
-        && PYTHONPATH=/tmp/pbf_lanes:${PYTHONPATH#$REPO:} timeout ${PBF_LANES_TIMEOUT:-240} \
-        python3 /tmp/pbf_lanes/scripts/lanes_sweep.py ${PBF_LANE_COUNTS:-2k,12k,27k,80k,250k,1M} float32) 2>&1 ;;
+    # test, bench and lanes of this script, run on a copy of the checkout with
+    # patches/gpu-lane-groups.patch applied: one warm machine tests the patch beside main
+    rm -rf /tmp/pbf_lanes && cp -r "$REPO" /tmp/pbf_lanes \
+        && (cd /tmp/pbf_lanes && patch -p1 -s < patches/gpu-lane-groups.patch) \
+        && OUT="$OUT" PBF_LOGS="$OUT/steps" PBF_BENCH_PRECISIONS=float32 \
+            bash /tmp/pbf_lanes/scripts/gpu_check.sh test bench lanes 2>&1 ;;
 profile)
     for count in 2k 80k 1M; do
         (cd /tmp && python3 "$REPO/scripts/stage_profile.py" $count float32) 2>&1
@@ -78,7 +74,7 @@ divergence)
     echo "unknown step $step" ;;
 esac
 if [ -n "$(ls -A "$OUT")" ]; then  # files beside the log (JSON, CSV, plots)
-    tar -czf "$FINAL_OUT/$step.tgz" -C /tmp/pbf_logs "$step"
+    tar -czf "$FINAL_OUT/$step.tgz" -C "${PBF_LOGS:-/tmp/pbf_logs}" "$step"
 fi
 exec 1>&3 2>&3 3>&-
 done
