@@ -16,7 +16,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from pbfcli.validation import MARTIN_MOYCE_T, MARTIN_MOYCE_Z, simulate_dam_break_front  # noqa: E402
 
