@@ -1,4 +1,5 @@
-"""Every kernel variant compiles for sm_90 with nvcc (issue 3, item 6): no GPU needed.
+"""Every kernel variant compiles for sm_90 with nvcc, and through NVRTC with the options the GPU
+backend uses (issue 3, item 6): no GPU needed.
 
 The ptxas resource report (registers, stack, spills per kernel) of each variant is written to
 ``<pytest tmp>/ptxas/<variant>.txt`` and checked against a small bound. Seen with nvcc 13.0: most
@@ -17,9 +18,13 @@ import subprocess
 
 import pytest
 
-from pbfcli.backends.kernels import all_variants, variant_source
+from pbfcli.backends.kernels import NVRTC_OPTIONS, all_variants, variant_source
+from tests import nvrtc
 
 NVCC = shutil.which("nvcc")
+NVRTC_LIBRARY = nvrtc.find_library()
+#: What CuPy's RawModule appends to the loader's options on an H100 (cupy.cuda.compiler).
+CUPY_ADDED_OPTIONS = ("-arch=compute_90", "-ftz=true")
 MAX_SPILL_BYTES = 64
 _PROPS = re.compile(r"Function properties for (\w+)\s*\n\s*(\d+) bytes stack frame, "
                     r"(\d+) bytes spill stores, (\d+) bytes spill loads")
@@ -55,3 +60,28 @@ def test_variant_compiles_for_sm90(variant, tmp_path_factory):
     assert not set(props) - exported, "a disabled term's kernel was compiled"
     for name, (stack, spill_st, spill_ld) in props.items():
         assert spill_st <= MAX_SPILL_BYTES and spill_ld <= MAX_SPILL_BYTES, (name, report)
+
+
+@pytest.mark.skipif(NVRTC_LIBRARY is None, reason="libnvrtc not found (nvidia-cuda-nvrtc wheel)")
+def test_every_variant_compiles_through_nvrtc():
+    """The GPU backend compiles with NVRTC, not nvcc: NVRTC has no host headers (no math.h
+    macros, no <cstdint>) and its own option set, so each variant goes through it too, with the
+    loader's options and the ones CuPy adds, and must compile without a warning."""
+    compiler = nvrtc.Nvrtc(NVRTC_LIBRARY)
+    assert compiler.version() >= (12, 0)
+    options = (*NVRTC_OPTIONS, *CUPY_ADDED_OPTIONS)
+    for variant in all_variants():
+        rc, log, ptx_bytes = compiler.compile(variant_source(variant), options,
+                                              name=f"{variant.tag}.cu")
+        assert rc == 0, (variant.tag, log[-3000:])
+        assert not log, (variant.tag, log[-3000:])  # NVRTC logs only warnings and errors
+        assert ptx_bytes > 1000, variant.tag
+
+
+@pytest.mark.skipif(NVRTC_LIBRARY is None, reason="libnvrtc not found (nvidia-cuda-nvrtc wheel)")
+def test_nvrtc_reports_a_broken_kernel():
+    """The check above can fail: a source NVRTC rejects gives a non-zero code and a log."""
+    compiler = nvrtc.Nvrtc(NVRTC_LIBRARY)
+    rc, log, _ = compiler.compile('extern "C" __global__ void k(float* a) { a[0] = INFINITY; }',
+                                  (*NVRTC_OPTIONS, *CUPY_ADDED_OPTIONS))
+    assert rc != 0 and "INFINITY" in log

@@ -23,6 +23,9 @@ STAGE_SOURCES = ("predict.cu", "grid.cu", "lambda.cu", "delta.cu", "velocity.cu"
                  "vorticity.cu", "viscosity.cu", "density.cu")
 HEADER = "common.cuh"
 DEFAULT_BLOCK = 128
+#: NVRTC options of every module (CuPy adds the device's ``-arch`` and ``-ftz=true``); CI compiles
+#: each variant with these through NVRTC as well as with nvcc (tests/test_kernel_compile.py).
+NVRTC_OPTIONS = ("--std=c++17", "-default-device")
 _INCLUDE = re.compile(r'^\s*#\s*include\s+"common\.cuh"\s*$', re.MULTILINE)
 
 
@@ -121,7 +124,7 @@ def load_module(variant: KernelVariant):
     module = _MODULES.get(key)
     if module is None:
         module = cupy.RawModule(code=variant_source(variant), backend="nvrtc",
-                                options=("--std=c++17", "-default-device"))
+                                options=NVRTC_OPTIONS)
         module.compile()
         _MODULES[key] = module
     return module
