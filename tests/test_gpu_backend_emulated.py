@@ -55,7 +55,7 @@ def test_coincident_particles_finite_and_match(emulated_gpu):
     parity.test_coincident_particles_finite_and_match()
 
 
-@pytest.mark.parametrize("knob", ["simulation.dt=\"auto\"", "simulation.max_density_error=0.5"])
+@pytest.mark.parametrize("knob", sorted(parity.HOST_KNOBS))
 def test_cfl_and_adaptive_solve_match_numpy(emulated_gpu, knob):
     parity.test_cfl_and_adaptive_solve_match_numpy(knob)
 

@@ -274,18 +274,46 @@ def test_coincident_particles_finite_and_match():
     assert rel_err(vg, vc) < 1e-8
 
 
-@pytest.mark.parametrize("knob", ["simulation.dt=\"auto\"", "simulation.max_density_error=0.5"])
+#: The two knobs that need the host between intervals or iterations, with what they need set.
+HOST_KNOBS = {
+    "cfl": ['simulation.dt="auto"', "simulation.cfl=0.05"],
+    "adaptive": ["simulation.max_density_error=0.5"],
+}
+
+
+@pytest.mark.parametrize("knob", sorted(HOST_KNOBS))
 def test_cfl_and_adaptive_solve_match_numpy(knob):
-    """dt = "auto" rewrites the GPU constants in place; the adaptive solve reads the density
-    error back between iterations: both must follow the NumPy backend."""
-    overrides = [knob, "fluid.spacing=0.06", "simulation.duration=0.1",
+    """dt = "auto" rewrites the GPU constants in place, and a graph captured before a change
+    replays with the new dt; the adaptive solve reads the density error back between
+    iterations: both must follow the NumPy backend.
+
+    The lattice is jittered. On an exact lattice many pairs sit at |p_i - p_j| = h and round-off
+    flips them (test_every_config_20_steps): there, a 1e-13 nudge of the positions moved this
+    scene by 4e-5 m in 3 steps (NumPy against NumPy), and an H100 differed from NumPy by 7e-5.
+    Jittered, the same nudge moves it by 5e-12 after 53 steps, so the bound below is tight.
+    """
+    overrides = [*HOST_KNOBS[knob], "fluid.spacing=0.06", "simulation.duration=0.2",
                  "simulation.precision=float64"]
+    path = next(p for p in CONFIGS if p.stem == "dam_break")
     runs = {}
     for backend in ("cpu", "gpu"):
-        path = next(p for p in CONFIGS if p.stem == "dam_break")
         sim = Simulation(load_scene(path, overrides), backend=backend)
+        x, v = sim.state()
+        jitter = np.random.default_rng(7).uniform(-0.05, 0.05, size=x.shape) * 0.06
+        sim.set_state(x + jitter, v)
+        steps = []
         for _ in range(sim.params.n_frames):
+            before = sim.step_count
             sim.advance_frame()
-        runs[backend] = (sim.step_count, sim.time, sim.state()[0])
+            steps.append(sim.step_count - before)
+        if knob == "cfl":
+            # three intervals of 3 steps: the third replays the first one's graph (same count,
+            # same buffers after an even number of swaps) with a dt of its own
+            for dt in (1e-3, 2e-3, 1.5e-3):
+                sim.backend.set_time_step(dt)
+                sim.advance(3)
+        runs[backend] = (steps, sim.time, sim.state()[0])
+    if knob == "cfl":
+        assert len(set(runs["cpu"][0])) > 2 and min(runs["cpu"][0]) >= 2  # dt changes, graphs
     assert runs["cpu"][0] == runs["gpu"][0] and runs["cpu"][1] == pytest.approx(runs["gpu"][1])
-    np.testing.assert_allclose(runs["gpu"][2], runs["cpu"][2], atol=1e-6)
+    assert rel_err(runs["gpu"][2], runs["cpu"][2]) < 1e-9
