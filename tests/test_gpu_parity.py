@@ -14,7 +14,6 @@ import pytest
 
 from pbfcli.backends import gpu_available
 from pbfcli.emitters import estimate_particle_count
-from pbfcli.metrics import kinetic_energy, potential_energy
 from pbfcli.params import SimParams
 from pbfcli.scene import load_scene, loads_scene
 from pbfcli.simulation import Simulation
@@ -181,26 +180,31 @@ def params_dt(sim) -> float:
     return sim.params.dt
 
 
-def _energy(sim) -> float:
-    x, v = sim.state()
-    return (kinetic_energy(v, sim.params.mass)
-            + potential_energy(x, sim.params.mass, sim.params.gravity))
-
-
 @pytest.mark.slow
 def test_dam_break_500_steps_metrics_match():
+    """500 steps of the dam break: the run's density error and energy within 2 % of NumPy's.
+
+    Compared as means over the run (every 10 steps), not at step 500 alone: the splash is
+    chaotic, and four NumPy runs whose start differed by 1e-13 m ended 2.4 % apart in step 500's
+    average density error (1.2 % in energy) but within 0.5 % in the run's mean (2026-12-15);
+    an H100 run with other summation orders ended 4 % from one of them at step 500.
+    """
     path = next(p for p in CONFIGS if p.stem == "dam_break")
     scene = load_scene(path, ["simulation.precision=float64"])
     _, gpu, cpu = pair(scene)
-    gpu.advance(500)
-    for _ in range(500):
-        cpu.step()
-    mg, mc = gpu.metrics(), cpu.metrics()
-    assert mg.outside_domain == 0
-    assert abs(mg.avg_density_error - mc.avg_density_error) <= 0.02 * max(
-        mc.avg_density_error, 1e-3)
-    eg, ec = _energy(gpu), _energy(cpu)
-    assert abs(eg - ec) <= 0.02 * abs(ec)
+    series = {}
+    for name, sim in (("gpu", gpu), ("cpu", cpu)):
+        errors, energies = [], []
+        for _ in range(50):
+            sim.advance(10)
+            metrics = sim.metrics()
+            errors.append(metrics.avg_density_error)
+            energies.append(metrics.kinetic_energy + metrics.potential_energy)
+        assert metrics.outside_domain == 0
+        series[name] = (np.mean(errors), np.mean(energies))
+    (error_gpu, energy_gpu), (error_cpu, energy_cpu) = series["gpu"], series["cpu"]
+    assert abs(error_gpu - error_cpu) <= 0.02 * max(error_cpu, 1e-3)
+    assert abs(energy_gpu - energy_cpu) <= 0.02 * abs(energy_cpu)
 
 
 def test_two_runs_bitwise_identical_and_graph_equals_eager():
