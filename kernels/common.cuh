@@ -9,6 +9,7 @@
 //   PBF_OBSTACLES   1: static obstacles are compiled into pbf_delta and pbf_update_velocity
 //   PBF_HASHED_GRID 1: cell keys are a hash of the cell coordinates (domain large relative to h)
 //   PBF_BLOCK       threads per block of every kernel
+//   PBF_LANES       threads that share one particle in the neighbour loops (1, 2, 4, ..., 32)
 #ifndef PBF_COMMON_CUH
 #define PBF_COMMON_CUH
 
@@ -32,6 +33,12 @@
 #endif
 #ifndef PBF_BLOCK
 #define PBF_BLOCK 128
+#endif
+#ifndef PBF_LANES
+#define PBF_LANES 1
+#endif
+#if PBF_LANES < 1 || PBF_LANES > 32 || (PBF_LANES & (PBF_LANES - 1)) != 0
+#error "PBF_LANES must be a power of two from 1 to 32"
 #endif
 
 #if PBF_DOUBLE
@@ -113,6 +120,39 @@ __device__ __forceinline__ real3 limit_speed(real limit, real3 v) {
 
 __device__ __forceinline__ int thread_index() { return blockIdx.x * blockDim.x + threadIdx.x; }
 
+// ---------------------------------------------------------------------------------- lane groups
+// The neighbour-loop kernels give each particle a group of PBF_LANES consecutive threads of one
+// warp: the lanes split its candidates (for_each_pair) and add their partial sums (group_sum).
+// One thread walking ~216 candidates one dependent load after another leaves a small scene
+// latency-bound; the loader picks more lanes the fewer particles there are.
+__device__ __forceinline__ int particle_index() { return thread_index() / PBF_LANES; }
+__device__ __forceinline__ int lane_index() { return PBF_LANES == 1 ? 0 : threadIdx.x % PBF_LANES; }
+
+// The lanes of this thread's group as a shuffle mask (groups never straddle a warp).
+__device__ __forceinline__ unsigned int group_mask() {
+#if PBF_LANES == 32
+    return 0xffffffffu;
+#else
+    return ((1u << PBF_LANES) - 1u) << ((threadIdx.x & 31u) & ~(unsigned int)(PBF_LANES - 1));
+#endif
+}
+
+// Sum over the group by a butterfly: every lane ends with the same bits (a + b == b + a), and the
+// order of the additions is fixed by the lane numbers, so runs stay bitwise reproducible.
+__device__ __forceinline__ real group_sum(real value) {
+#if PBF_LANES > 1
+    const unsigned int mask = group_mask();
+#pragma unroll
+    for (int offset = PBF_LANES / 2; offset > 0; offset >>= 1)
+        value += __shfl_xor_sync(mask, value, offset, PBF_LANES);
+#endif
+    return value;
+}
+
+__device__ __forceinline__ real3 group_sum(real3 v) {
+    return make3(group_sum(v.x), group_sum(v.y), group_sum(v.z));
+}
+
 // ---------------------------------------------------------------------------------- SPH kernels
 // K1 poly6: W = 315/(64 pi h^9) (h^2 - r^2)^3 for r <= h, else 0 (of r^2, like NumPy's PairKernels).
 __device__ __forceinline__ real poly6(const PbfConsts& c, real r2) {
@@ -184,7 +224,8 @@ __device__ __forceinline__ int cell_key(const PbfConsts& c, int x, int y, int z)
 #endif
 }
 
-// Call f(j) for every j != i with |p0_i - p0_j| <= h (the step's pair set), j in sorted order.
+// Call f(j) for every j != i with |p0_i - p0_j| <= h (the step's pair set), j in sorted order;
+// with PBF_LANES > 1 each lane of i's group takes every PBF_LANES-th candidate of each range.
 // start[k] .. start[k+1] is the range of cell key k in the sorted arrays (n_buckets + 1 entries).
 // Dense grid: the three cells of a row along x are contiguous, so 9 ranges cover the 27 cells.
 // Hashed grid: 27 buckets, each particle checked to really lie in the visited cell, so a bucket
@@ -194,13 +235,14 @@ __device__ __forceinline__ void for_each_pair(const PbfConsts& c, const real4* _
                                               const int* __restrict__ start, int i, real4 p0i,
                                               F&& f) {
     const int3 ci = cell_of(c, p0i);
+    const int lane = lane_index();
     for (int z = max(ci.z - 1, 0); z <= min(ci.z + 1, c.nz - 1); ++z) {
         for (int y = max(ci.y - 1, 0); y <= min(ci.y + 1, c.ny - 1); ++y) {
 #if PBF_HASHED_GRID
             for (int x = max(ci.x - 1, 0); x <= min(ci.x + 1, c.nx - 1); ++x) {
                 const int k = cell_key(c, x, y, z);
                 const int e = start[k + 1];
-                for (int j = start[k]; j < e; ++j) {
+                for (int j = start[k] + lane; j < e; j += PBF_LANES) {
                     if (j == i) continue;
                     const real4 p0j = p0[j];
                     const int3 cj = cell_of(c, p0j);
@@ -212,7 +254,7 @@ __device__ __forceinline__ void for_each_pair(const PbfConsts& c, const real4* _
             const int row = (z * c.ny + y) * c.nx;
             const int b = start[row + max(ci.x - 1, 0)];
             const int e = start[row + min(ci.x + 1, c.nx - 1) + 1];
-            for (int j = b; j < e; ++j) {
+            for (int j = b + lane; j < e; j += PBF_LANES) {
                 if (j == i) continue;
                 if (is_pair(c, p0i, p0[j])) f(j);
             }

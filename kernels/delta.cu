@@ -10,12 +10,13 @@
 // Every dp is computed from the same positions p (Jacobi), so p_out must not alias p.
 // p0, p: [n] real4; start: [n_buckets + 1]; lambda: [n] real; obstacles: [n_obstacles * 8] real;
 // p_out: [n] real4 or null (only dp wanted); delta_out: [n] real4 or null (dp not kept).
+// Launched with n * PBF_LANES threads (a lane group per particle, common.cuh).
 extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
 pbf_delta(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
           const real4* __restrict__ p0, const real4* __restrict__ p,
           const int* __restrict__ start, const real* __restrict__ lambda,
           real4* __restrict__ p_out, real4* __restrict__ delta_out) {
-    const int i = thread_index();
+    const int i = particle_index();
     if (i >= n) return;
     const PbfConsts& c = *cp;
     const real3 pi = xyz(p[i]);
@@ -33,6 +34,8 @@ pbf_delta(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obst
 #endif
         sum += weight * spiky_grad(c, d, r2);
     });
+    sum = group_sum(sum);
+    if (lane_index() != 0) return;
     real wall_rho;
     real3 wall_grad;
     wall_terms(c, obstacles, pi, wall_rho, wall_grad);

@@ -3,12 +3,12 @@
 
 // pbf_density: rho_i = m (W(0) + sum_{j: |x_i - x_j| <= h} W(x_i - x_j)) + walls  (E1, K1)
 // pos: [n] real4 positions in the sorted order of their own grid (start: [n_buckets + 1]);
-// rho_out: [n] real, same order.
+// rho_out: [n] real, same order. Launched with n * PBF_LANES threads (common.cuh).
 extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
 pbf_density(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
             const real4* __restrict__ pos,
             const int* __restrict__ start, real* __restrict__ rho_out) {
-    const int i = thread_index();
+    const int i = particle_index();
     if (i >= n) return;
     const PbfConsts& c = *cp;
     const real4 xi4 = pos[i];
@@ -18,6 +18,8 @@ pbf_density(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ ob
         const real3 d = xi - xyz(pos[j]);
         w_sum += poly6(c, dot(d, d));
     });
+    w_sum = group_sum(w_sum);
+    if (lane_index() != 0) return;
     real wall_rho;
     real3 wall_grad;
     wall_terms(c, obstacles, xi, wall_rho, wall_grad);

@@ -10,12 +10,13 @@
 // (wall_terms in common.cuh, as NumpyBackend._wall_terms).
 // p0: [n] real4 predicted positions (pair set); p: [n] real4 current positions;
 // start: [n_buckets + 1] int cell ranges; lambda_out, rho_out: [n] real.
+// Launched with n * PBF_LANES threads (a lane group per particle, common.cuh).
 extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
 pbf_lambda(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
            const real4* __restrict__ p0,
            const real4* __restrict__ p, const int* __restrict__ start,
            real* __restrict__ lambda_out, real* __restrict__ rho_out) {
-    const int i = thread_index();
+    const int i = particle_index();
     if (i >= n) return;
     const PbfConsts& c = *cp;
     const real3 pi = xyz(p[i]);
@@ -29,6 +30,10 @@ pbf_lambda(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obs
         grad_i += g;
         grad_sq += dot(g, g);
     });
+    w_sum = group_sum(w_sum);
+    grad_sq = group_sum(grad_sq);
+    grad_i = group_sum(grad_i);
+    if (lane_index() != 0) return;
     real wall_rho;
     real3 wall_grad;
     wall_terms(c, obstacles, pi, wall_rho, wall_grad);

@@ -5,11 +5,12 @@
 // pbf_viscosity: v_out_i = v_i + c (m/rho0) sum_j (v_j - v_i) W(p_i - p_j)            (E8)
 //   then |v_out_i| limited to speed_limit = h / dt
 // p0, p, v, v_out: [n] real4 (v_out must not alias v); start: [n_buckets + 1].
+// Launched with n * PBF_LANES threads (a lane group per particle, common.cuh).
 extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
 pbf_viscosity(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ p0,
               const real4* __restrict__ p, const int* __restrict__ start,
               const real4* __restrict__ v, real4* __restrict__ v_out) {
-    const int i = thread_index();
+    const int i = particle_index();
     if (i >= n) return;
     const PbfConsts& c = *cp;
     const real3 pi = xyz(p[i]);
@@ -19,6 +20,8 @@ pbf_viscosity(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__
         const real3 d = pi - xyz(p[j]);
         sum += poly6(c, dot(d, d)) * (xyz(v[j]) - vi);
     });
+    sum = group_sum(sum);
+    if (lane_index() != 0) return;
     v_out[i] = pack4(limit_speed(c.speed_limit, vi + c.xsph_scale * sum));
 }
 

@@ -5,11 +5,12 @@
 
 // pbf_vorticity_omega: omega_i = (m/rho0) sum_j gradW(p_i - p_j) x (v_j - v_i)     (E7)
 // omega_out.w = |omega_i|.  p0, p, v, omega_out: [n] real4; start: [n_buckets + 1].
+// Both vorticity kernels are launched with n * PBF_LANES threads (common.cuh).
 extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
 pbf_vorticity_omega(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ p0,
                     const real4* __restrict__ p, const int* __restrict__ start,
                     const real4* __restrict__ v, real4* __restrict__ omega_out) {
-    const int i = thread_index();
+    const int i = particle_index();
     if (i >= n) return;
     const PbfConsts& c = *cp;
     const real3 pi = xyz(p[i]);
@@ -19,6 +20,8 @@ pbf_vorticity_omega(int n, const PbfConsts* __restrict__ cp, const real4* __rest
         const real3 d = pi - xyz(p[j]);
         sum += cross(spiky_grad(c, d, dot(d, d)), xyz(v[j]) - vi);
     });
+    sum = group_sum(sum);
+    if (lane_index() != 0) return;
     const real3 omega = c.volume * sum;
     real4 out = pack4(omega);
     out.w = sqrt(dot(omega, omega));
@@ -34,7 +37,7 @@ extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
 pbf_vorticity_apply(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ p0,
                     const real4* __restrict__ p, const int* __restrict__ start,
                     const real4* __restrict__ omega, real4* __restrict__ v) {
-    const int i = thread_index();
+    const int i = particle_index();
     if (i >= n) return;
     const PbfConsts& c = *cp;
     const real3 pi = xyz(p[i]);
@@ -44,6 +47,8 @@ pbf_vorticity_apply(int n, const PbfConsts* __restrict__ cp, const real4* __rest
         const real3 d = pi - xyz(p[j]);
         sum += (omega[j].w - omega_i.w) * spiky_grad(c, d, dot(d, d));
     });
+    sum = group_sum(sum);
+    if (lane_index() != 0) return;
     const real3 eta = c.volume * sum;
     const real eta_len = sqrt(dot(eta, eta));
     const real floor_mag = omega_i.w > real(1) ? omega_i.w : real(1);

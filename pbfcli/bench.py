@@ -102,6 +102,19 @@ def bench_one(scene, backend: str, steps: int, interval: int) -> BenchRow:
 
     sim = Simulation(scene, backend=backend)
     params = sim.params
+    ms, peak, timed = time_steps(sim, steps, interval)
+    avg_error, _ = density_error(sim.backend.frame_density(), params.rest_density)
+    return BenchRow(particles=sim.n_particles, ms_per_step=ms, steps_per_s=1e3 / ms,
+                    avg_density_error=avg_error, backend=sim.backend_name,
+                    precision=params.precision, card=sim.backend.device,
+                    iterations=params.iterations, timed_steps=timed,
+                    bytes_per_particle=peak / max(1, sim.n_particles))
+
+
+def time_steps(sim, steps: int, interval: int) -> tuple[float, int, int]:
+    """(median ms per step, peak GPU pool bytes, steps timed) of ``sim`` after a warm-up.
+
+    GPU: CUDA events around ``advance(interval)`` (a CUDA-graph replay); CPU: wall clock."""
     interval = max(1, min(interval, steps))
     rounds = max(1, math.ceil(steps / interval))
     times: list[float] = []
@@ -127,13 +140,7 @@ def bench_one(scene, backend: str, steps: int, interval: int) -> BenchRow:
             t0 = time.perf_counter()
             sim.advance(interval)
             times.append(1e3 * (time.perf_counter() - t0) / interval)
-    avg_error, _ = density_error(sim.backend.frame_density(), params.rest_density)
-    ms = statistics.median(times)
-    return BenchRow(particles=sim.n_particles, ms_per_step=ms, steps_per_s=1e3 / ms,
-                    avg_density_error=avg_error, backend=sim.backend_name,
-                    precision=params.precision, card=sim.backend.device,
-                    iterations=params.iterations, timed_steps=rounds * interval,
-                    bytes_per_particle=peak / max(1, sim.n_particles))
+    return statistics.median(times), peak, rounds * interval
 
 
 def run_bench(counts: list[int], backend: str = "auto", precision: str = "float32",

@@ -3,7 +3,7 @@
 # `pbf bench` in float32 and float64, the GPU sweep. Each step's output is $OUT/STEP.log as it
 # runs (kept if the call is cut short), its other files $OUT/STEP.tgz once the step ends
 # (the device returns at most 8 files). Usage: scripts/gpu_check.sh [env] [test] [bench] [bench10M] [sweep]
-# [lanes] [lanes-patched] [profile] [divergence]  (default: env test bench bench10M; PBF_COUNTS defaults to 2k,12k,27k,80k,1M).
+# [lanes] [patched] [profile] [divergence]  (default: env test bench bench10M; PBF_COUNTS defaults to 2k,12k,27k,80k,1M).
 # Run scripts/fetch_device_wheels.sh here first and carry .whl (dask for the sweep).
 set -u -o pipefail
 export PYTHONUNBUFFERED=1
@@ -52,17 +52,16 @@ sweep)
         "$REPO/configs/sweeps/dam_break_gpu.toml" --gpus 0 -o /tmp/gpu_sweep -q) 2>&1
     cp /tmp/gpu_sweep/*.csv /tmp/gpu_sweep/*.json /tmp/gpu_sweep/*.png "$OUT"/ 2>/dev/null ;;
 lanes)
-    # ms/step for every lane count of the neighbour loops against the rule (kernels.lanes_for);
-    # needs patches/gpu-lane-groups.patch applied
+    # ms/step for every lane count of the neighbour loops against the rule (kernels.lanes_for)
     (cd /tmp && timeout ${PBF_LANES_TIMEOUT:-240} python3 "$REPO/scripts/lanes_sweep.py" \
         ${PBF_LANE_COUNTS:-2k,12k,27k,80k,250k,1M} float32) 2>&1 ;;
-lanes-patched)
-    # test, bench and lanes of this script, run on a copy of the checkout with
-    # patches/gpu-lane-groups.patch applied: one warm machine tests the patch beside main
-    rm -rf /tmp/pbf_lanes && cp -r "$REPO" /tmp/pbf_lanes \
-        && (cd /tmp/pbf_lanes && patch -p1 -s < patches/gpu-lane-groups.patch) \
+patched)
+    # test and bench of this script on a copy of the checkout with every patches/*.patch
+    # applied: one warm machine tests a waiting kernel change beside main (patches/README.md)
+    rm -rf /tmp/pbf_patched && cp -r "$REPO" /tmp/pbf_patched \
+        && (cd /tmp/pbf_patched && for f in patches/*.patch; do patch -p1 -s < "$f" || exit 1; done) \
         && OUT="$OUT" PBF_LOGS="$OUT/steps" PBF_BENCH_PRECISIONS=float32 \
-            bash /tmp/pbf_lanes/scripts/gpu_check.sh test bench lanes 2>&1 ;;
+            bash /tmp/pbf_patched/scripts/gpu_check.sh test bench 2>&1 ;;
 profile)
     for count in 2k 80k 1M; do
         (cd /tmp && python3 "$REPO/scripts/stage_profile.py" $count float32) 2>&1

@@ -3,7 +3,8 @@
 ``cupy.RawModule`` compiles the very translation unit the backend hands NVRTC
 (:func:`pbfcli.backends.kernels.variant_source`) as C++ with g++ (the prelude of
 :mod:`tests.host_kernels`, plus what grid.cu needs), and a launch runs every thread of the grid
-in turn, through one exported C wrapper per kernel that takes CUDA's own argument array
+in turn (the lanes of a lane group together, as std::threads), through one exported C wrapper
+per kernel that takes CUDA's own argument array
 (``void** kernelParams``). The two block-cooperative scans of grid.cu, whose threads exchange
 values through shuffles and barriers, are done here in NumPy exactly as their comments define
 them. Streams run launches at once, or record them while capturing; a captured graph replays the
@@ -24,6 +25,7 @@ import types
 
 import numpy as np
 
+from pbfcli.backends.kernels import PAIR_KERNELS
 from tests.host_kernels import GXX, PRELUDE, compile_library
 
 GRID_PRELUDE = r"""
@@ -33,7 +35,8 @@ inline int __shfl_up_sync(unsigned, int value, int) { return value; }  // scans 
 inline int atomicSub(int* address, int value) { const int old = *address; *address -= value; return old; }
 """
 
-# Every thread of a launch in turn, the arguments given as CUDA passes them (one pointer each).
+# Every thread of a launch, through host_launch of tests.host_kernels (lane groups together,
+# as std::threads), the arguments given as CUDA passes them (one pointer each).
 LAUNCHER = r"""
 #include <cstddef>
 #include <type_traits>
@@ -43,11 +46,8 @@ static void pbf_call(void (*kernel)(A...), void** args, std::index_sequence<I...
     kernel(*static_cast<typename std::remove_reference<A>::type*>(args[I])...);
 }
 template <typename... A>
-static void pbf_run_grid(void (*kernel)(A...), int threads, void** args) {
-    for (int t = 0; t < threads; ++t) {
-        threadIdx.x = (unsigned int)t;
-        pbf_call(kernel, args, std::index_sequence_for<A...>{});
-    }
+static void pbf_run_grid(void (*kernel)(A...), int threads, int lanes, void** args) {
+    host_launch(threads, lanes, [&] { pbf_call(kernel, args, std::index_sequence_for<A...>{}); });
 }
 """
 
@@ -83,8 +83,10 @@ class _Library:
 
     def __init__(self, code: str):
         self.names = KERNEL_NAME.findall(_preprocessed(code))  # a variant's kernels only
+        lanes = {name: "PBF_LANES" if name in PAIR_KERNELS else "1" for name in self.names}
         wrappers = [f'extern "C" void pbf_host_launch_{name}(int threads, void** args) '
-                    f"{{ pbf_run_grid({name}, threads, args); }}" for name in self.names]
+                    f"{{ pbf_run_grid({name}, threads, {lanes[name]}, args); }}"
+                    for name in self.names]
         source = "\n".join([PRELUDE, GRID_PRELUDE, LAUNCHER, code, *wrappers])
         if source not in self._built:
             self._built[source] = ctypes.CDLL(str(compile_library(source, "emulated", ("-w",))))
@@ -240,7 +242,12 @@ def _module() -> types.ModuleType:
     runtime = types.SimpleNamespace(
         getDeviceCount=lambda: 1,
         memGetInfo=lambda: (DEVICE_BYTES, DEVICE_BYTES),
-        getDeviceProperties=lambda i: {"name": b"emulated CUDA device (host C++)"})
+        getDeviceProperties=lambda i: {"name": b"emulated CUDA device (host C++)",
+                                       # 32 resident threads: lanes_for picks 1 lane (lane
+                                       # groups are std::threads here, slow; tests that want
+                                       # them ask CupyBackend(lanes=...))
+                                       "multiProcessorCount": 1,
+                                       "maxThreadsPerMultiProcessor": 32})
     cupy.cuda = types.SimpleNamespace(
         Stream=Stream, Device=Device, Event=Event, runtime=runtime,
         get_elapsed_time=lambda a, b: 1e3 * (b.at - a.at))

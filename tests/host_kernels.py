@@ -1,11 +1,13 @@
 """The CUDA stage kernels compiled as plain C++ for the CPU, to check their arithmetic without a GPU.
 
-The per-particle kernels (kernels/*.cu except the grid build, whose scan needs shuffles and
-block barriers) are straight-line C++ once the CUDA keywords are defined away. A small prelude
-supplies what CUDA's headers would (vector types, the rounding intrinsics, a sequential
-atomicAdd, threadIdx); g++ builds a shared library of one KernelVariant, and ctypes runs each
-kernel once per particle. The cell table and the sorted order, which the GPU builds with
-grid.cu, are built here in NumPy the way grid.cu defines them (stable by cell key, then id).
+The per-particle kernels (kernels/*.cu except the grid build, whose scan needs block-wide
+barriers) are plain C++ once the CUDA keywords are defined away. A small prelude supplies what
+CUDA's headers would (vector types, the rounding intrinsics, a sequential atomicAdd, threadIdx)
+and, for lane groups (PBF_LANES > 1), the warp shuffle: each lane of a group is a std::thread,
+and a shuffle is a store, a std::barrier and a load. g++ builds a shared library of one
+KernelVariant with a generated launcher per kernel; the cell table and the sorted order, which
+the GPU builds with grid.cu, are built here in NumPy the way grid.cu defines them (stable by
+cell key, then id).
 
 This checks the kernels' formulas (the wall terms, collision response, every optional term)
 against the NumPy backend in CI. It does not replace the GPU tests: no races, no memory
@@ -17,6 +19,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -24,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pbfcli.backends.kernels import HEADER, KernelVariant, read_source, stage_source
+from pbfcli.backends.kernels import (HEADER, PAIR_KERNELS, KernelVariant, read_source,
+                                     stage_source)
 
 GXX = shutil.which("g++")
 HOST_SOURCES = ("predict.cu", "lambda.cu", "delta.cu", "velocity.cu", "commit.cu",
@@ -32,7 +36,11 @@ HOST_SOURCES = ("predict.cu", "lambda.cu", "delta.cu", "velocity.cu", "commit.cu
 
 PRELUDE = r"""
 #include <algorithm>
+#include <barrier>
 #include <cmath>
+#include <cstring>
+#include <thread>
+#include <vector>
 #define __global__
 #define __device__
 #define __host__
@@ -48,16 +56,66 @@ inline double __dadd_rn(double a, double b) { return a + b; }
 inline double __dmul_rn(double a, double b) { return a * b; }
 inline int atomicAdd(int* address, int value) { const int old = *address; *address += value; return old; }
 struct HostDim { unsigned int x, y, z; };
-static HostDim threadIdx = {0, 0, 0}, blockIdx = {0, 0, 0}, blockDim = {1, 1, 1};
-extern "C" void pbf_host_thread(int i) { threadIdx.x = (unsigned int)i; }
+static thread_local HostDim threadIdx = {0, 0, 0};
+static HostDim blockIdx = {0, 0, 0}, blockDim = {1, 1, 1};  // thread_index() = threadIdx.x
+
+// One lane group at a time: its lanes are threads that meet at host_barrier in every shuffle.
+static std::barrier<>* host_barrier = nullptr;
+static unsigned char host_slots[32][8];
+template <class T>
+inline T __shfl_xor_sync(unsigned int, T value, int lane_mask, int) {
+    const unsigned int slot = threadIdx.x & 31u;
+    std::memcpy(host_slots[slot], &value, sizeof(T));
+    host_barrier->arrive_and_wait();
+    T other;
+    std::memcpy(&other, host_slots[slot ^ (unsigned int)lane_mask], sizeof(T));
+    host_barrier->arrive_and_wait();
+    return other;
+}
+
+// Run f as threads 0 .. threads-1. Lane groups (lanes > 1): the lanes of each group run
+// together, one std::thread each; the groups run one after another.
+template <class F>
+void host_launch(int threads, int lanes, F f) {
+    if (lanes == 1) {
+        for (int t = 0; t < threads; ++t) { threadIdx.x = (unsigned int)t; f(); }
+        return;
+    }
+    std::barrier<> group_start(lanes);
+    std::barrier<> shuffle(lanes);
+    host_barrier = &shuffle;
+    std::vector<std::thread> pool;
+    for (int lane = 0; lane < lanes; ++lane) {
+        pool.emplace_back([&, lane] {
+            for (int base = 0; base < threads; base += lanes) {
+                group_start.arrive_and_wait();
+                threadIdx.x = (unsigned int)(base + lane);
+                f();
+            }
+        });
+    }
+    for (auto& t : pool) t.join();
+}
 """
 
+_SIGNATURE = re.compile(r'extern "C" __global__ void __launch_bounds__\(PBF_BLOCK\)\s*(\w+)\(([^)]*)\)')
 _BUILT: dict[KernelVariant, ctypes.CDLL] = {}
 
 
 def host_source(variant: KernelVariant) -> str:
+    """Defines, prelude, common.cuh, the stage files, and ``host_<kernel>(threads, args...)``
+    for every kernel the variant exports."""
     parts = [variant.defines(), PRELUDE, read_source(HEADER)]
-    parts += [stage_source(name) for name in HOST_SOURCES]
+    stages = [stage_source(name) for name in HOST_SOURCES]
+    parts += stages
+    exported = set(variant.kernel_names())
+    for name, params in _SIGNATURE.findall("\n".join(stages)):
+        if name not in exported:
+            continue
+        names = [re.findall(r"\w+", p)[-1] for p in params.split(",")]
+        lanes = variant.lanes if name in PAIR_KERNELS else 1
+        parts.append(f'extern "C" void host_{name}(int threads, {params}) {{\n'
+                     f'    host_launch(threads, {lanes}, [&] {{ {name}({", ".join(names)}); }});\n}}')
     return "\n".join(parts)
 
 
@@ -73,8 +131,8 @@ def compile_library(source: str, name: str, flags: tuple[str, ...] = ()) -> Path
         src.write_text(source)
         partial = folder / f"{name}-{tag}.{os.getpid()}.so"
         # no contraction into fused multiply-adds: the NumPy reference rounds every operation
-        result = subprocess.run([GXX, "-std=c++17", "-O2", "-fPIC", "-shared", "-ffp-contract=off",
-                                 *flags, str(src), "-o", str(partial)],
+        result = subprocess.run([GXX, "-std=c++20", "-pthread", "-O2", "-fPIC", "-shared",
+                                 "-ffp-contract=off", *flags, str(src), "-o", str(partial)],
                                 capture_output=True, text=True, timeout=300)
         if result.returncode != 0:
             raise RuntimeError(result.stderr[-4000:])
@@ -101,19 +159,18 @@ def _arg(value):
 
 
 class HostKernels:
-    """Launch a kernel of the variant over ``threads`` threads, one after another."""
+    """Launch a kernel of the variant on the host, as the GPU backend launches it: ``n`` is the
+    particle count; a neighbour-loop kernel gets n * lanes threads, the others n."""
 
     def __init__(self, variant: KernelVariant):
+        self.variant = variant
         self.lib = build(variant)
 
-    def launch(self, name: str, threads: int, *args) -> None:
-        kernel = getattr(self.lib, name)
+    def launch(self, name: str, n: int, *args) -> None:
+        kernel = getattr(self.lib, f"host_{name}")
         kernel.restype = None
-        cargs = [_arg(a) for a in args]
-        set_thread = self.lib.pbf_host_thread
-        for t in range(threads):
-            set_thread(t)
-            kernel(*cargs)
+        threads = n * (self.variant.lanes if name in PAIR_KERNELS else 1)
+        kernel(ctypes.c_int(threads), *[_arg(a) for a in args])
 
 
 def cell_keys(positions: np.ndarray, dims, n_buckets: int, hashed: bool,

@@ -25,8 +25,9 @@ def emulated_gpu(monkeypatch):
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("size", [1.0, 3000.0], ids=["dense-grid", "hashed-grid"])
-def test_each_stage_matches_numpy(emulated_gpu, precision, size):
-    parity.test_each_stage_matches_numpy(precision, size)
+@pytest.mark.parametrize("lanes", [1, 4, 32])
+def test_each_stage_matches_numpy(emulated_gpu, precision, size, lanes):
+    parity.test_each_stage_matches_numpy(precision, size, lanes)
 
 
 @pytest.mark.parametrize("path", parity.CONFIGS, ids=lambda p: p.name)

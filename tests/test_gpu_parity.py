@@ -107,10 +107,16 @@ def random_cloud(params, n: int, seed: int):
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("size", [1.0, 3000.0], ids=["dense-grid", "hashed-grid"])
-def test_each_stage_matches_numpy(precision, size):
+@pytest.mark.parametrize("lanes", [1, 4, 8, 32])
+def test_each_stage_matches_numpy(precision, size, lanes):
+    """Every stage, with one thread per particle and with lane groups splitting the loops."""
+    from pbfcli.backends.cupy_backend import CupyBackend
+
     scene = all_terms_scene(precision, size)
-    params, gpu_sim, cpu_sim = pair(scene)
-    gpu, cpu = gpu_sim.backend, cpu_sim.backend
+    params, _, cpu_sim = pair(scene)
+    cpu = cpu_sim.backend
+    gpu = CupyBackend(params, cpu.n, lanes=lanes)
+    assert gpu.variant.lanes == lanes
     if size > 1.0:
         assert gpu.variant.hashed_grid
     tol = STAGE_TOL[precision]

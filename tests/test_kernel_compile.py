@@ -18,7 +18,8 @@ import subprocess
 
 import pytest
 
-from pbfcli.backends.kernels import NVRTC_OPTIONS, all_variants, variant_source
+from pbfcli.backends.kernels import (LANE_CHOICES, NVRTC_OPTIONS, KernelVariant, all_variants,
+                                     lanes_for, variant_source)
 from tests import nvrtc
 
 NVCC = shutil.which("nvcc")
@@ -38,8 +39,30 @@ def test_variant_sources_exclude_disabled_terms():
     assert "pbf_vorticity_omega" not in variant.kernel_names()
 
 
+# every switch combination with one thread per particle, and lane groups (their shuffles and
+# strided loops) with everything off and everything on, dense and hashed
+VARIANTS = all_variants() + [
+    KernelVariant(lanes=lanes, **dict.fromkeys(switches, True))
+    for lanes in (4, 8, 32)
+    for switches in ((), ("hashed_grid",), ("double", "tensile", "vorticity", "viscosity",
+                                            "obstacles"))]
+
+
+def test_lanes_follow_the_measured_steps():
+    resident = 132 * 2048  # an H100 SXM: 132 SMs of 2048 threads
+    measured_best = {2_057: 32, 12_800: 8, 27_716: 4, 80_771: 4, 250_776: 1, 989_825: 1}
+    for n, lanes in measured_best.items():  # the lane sweep, BENCHMARKS.md 2026-12-15
+        assert lanes_for(n, resident) == lanes, n
+    previous = 32
+    for n in range(1, 400_000, 997):
+        lanes = lanes_for(n, resident)
+        assert lanes in LANE_CHOICES and lanes <= previous  # fewer lanes as the count grows
+        previous = lanes
+    assert lanes_for(1, 32) == 8 and lanes_for(100, 32) == 1  # a tiny (emulated) card
+
+
 @pytest.mark.skipif(NVCC is None, reason="nvcc not on PATH")
-@pytest.mark.parametrize("variant", all_variants(), ids=lambda v: v.tag)
+@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: v.tag)
 def test_variant_compiles_for_sm90(variant, tmp_path_factory):
     folder = tmp_path_factory.mktemp("ptxas", numbered=False) if not hasattr(
         test_variant_compiles_for_sm90, "folder") else test_variant_compiles_for_sm90.folder
@@ -70,7 +93,7 @@ def test_every_variant_compiles_through_nvrtc():
     compiler = nvrtc.Nvrtc(NVRTC_LIBRARY)
     assert compiler.version() >= (12, 0)
     options = (*NVRTC_OPTIONS, *CUPY_ADDED_OPTIONS)
-    for variant in all_variants():
+    for variant in VARIANTS:
         rc, log, ptx_bytes = compiler.compile(variant_source(variant), options,
                                               name=f"{variant.tag}.cu")
         assert rc == 0, (variant.tag, log[-3000:])

@@ -26,14 +26,16 @@ pytestmark = pytest.mark.skipif(GXX is None, reason="g++ not on PATH")
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("size", [1.0, 3000.0], ids=["dense-grid", "hashed-grid"])
-def test_every_kernel_matches_the_numpy_stage(precision, size):
+@pytest.mark.parametrize("lanes", [1, 4, 32])
+def test_every_kernel_matches_the_numpy_stage(precision, size, lanes):
+    """One thread per particle, and lane groups splitting the neighbour loops."""
     scene = all_terms_scene(precision, size)
     params = SimParams.from_scene(scene)
     cpu = Simulation(scene, backend="cpu", params=params).backend
     n, dt, tol = cpu.n, params.dtype, STAGE_TOL[precision]
     dims, n_buckets, hashed, inv_cell = grid_layout(params, n)
     assert hashed == (size > 1.0)
-    variant = KernelVariant.for_params(params, hashed_grid=hashed)
+    variant = KernelVariant.for_params(params, hashed_grid=hashed, lanes=lanes)
     kernels = HostKernels(variant)
     consts = consts_array(params, dims, n_buckets, inv_cell)
     obstacles = obstacles_array(params)

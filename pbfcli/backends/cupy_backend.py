@@ -25,7 +25,7 @@ import numpy as np
 from ..errors import InputError
 from ..params import SimParams
 from .base import READABLE, Backend
-from .kernels import DEFAULT_BLOCK, KernelVariant, load_kernels
+from .kernels import DEFAULT_BLOCK, PAIR_KERNELS, KernelVariant, lanes_for, load_kernels
 
 #: Relative margin of the cell size over h: a pair at distance <= h is always in adjacent cells,
 #: whatever the rounding of p / cell (computed in double).
@@ -136,7 +136,10 @@ class CupyBackend(Backend):
 
     name = "gpu"
 
-    def __init__(self, params: SimParams, n_particles: int, block: int = DEFAULT_BLOCK):
+    def __init__(self, params: SimParams, n_particles: int, block: int = DEFAULT_BLOCK,
+                 lanes: int | None = None):
+        """``lanes``: threads per particle in the neighbour loops; None picks them from the
+        particle count and the card (kernels.lanes_for)."""
         super().__init__(params, n_particles)
         import cupy
 
@@ -151,7 +154,12 @@ class CupyBackend(Backend):
                 f"({need / max(1, self.n):.0f} B/particle), more than the "
                 f"{free / 2**30:.2f} GiB free of {total / 2**30:.1f} GiB on {self.device}; "
                 "use a larger fluid.spacing")
-        self.variant = KernelVariant.for_params(params, hashed_grid=hashed, block=block)
+        if lanes is None:
+            props = cupy.cuda.runtime.getDeviceProperties(cupy.cuda.Device().id)
+            lanes = lanes_for(self.n, props["multiProcessorCount"]
+                              * props["maxThreadsPerMultiProcessor"])
+        self.variant = KernelVariant.for_params(params, hashed_grid=hashed, block=block,
+                                                lanes=lanes)
         self._kernels = load_kernels(self.variant)  # compiled and loaded before any capture
         self.block = block
         self.stream = cupy.cuda.Stream(non_blocking=True)
@@ -183,6 +191,7 @@ class CupyBackend(Backend):
         self._nullptr = np.uint64(0)
         self._n32 = np.int32(n)
         self._blocks = max(1, -(-n // block))
+        self._pair_blocks = max(1, -(-n * self.variant.lanes // block))
         self.stream.synchronize()
 
     # ------------------------------------------------------------------ description
@@ -205,7 +214,10 @@ class CupyBackend(Backend):
 
     # ------------------------------------------------------------------ launching
     def _launch(self, name: str, count: int | None, *args) -> None:
-        blocks = self._blocks if count is None else max(1, -(-count // self.block))
+        if count is None:
+            blocks = self._pair_blocks if name in PAIR_KERNELS else self._blocks
+        else:
+            blocks = max(1, -(-count // self.block))
         with self.stream:
             self._kernels[name]((blocks,), (self.block,), args)
 

@@ -1,7 +1,8 @@
 """The CUDA kernel loader: reads ``kernels/*.cu``, prepends the variant's ``#define``s, compiles.
 
 One :class:`KernelVariant` names what a scene enables (precision, tensile, vorticity, viscosity,
-obstacles, hashed grid, block size). :func:`variant_source` assembles its translation unit (the
+obstacles, hashed grid) and how it is launched (block size, lanes per particle).
+:func:`variant_source` assembles its translation unit (the
 generated switches, ``common.cuh`` once, then every stage's ``.cu``); :func:`load_module` compiles
 it through NVRTC (``cupy.RawModule``) and caches one module per variant and device. A stage whose
 term is off is preprocessed away, so a scene without vorticity has no vorticity code at all.
@@ -26,6 +27,10 @@ DEFAULT_BLOCK = 128
 #: NVRTC options of every module (CuPy adds the device's ``-arch`` and ``-ftz=true``); CI compiles
 #: each variant with these through NVRTC as well as with nvcc (tests/test_kernel_compile.py).
 NVRTC_OPTIONS = ("--std=c++17", "-default-device")
+LANE_CHOICES = (1, 2, 4, 8, 16, 32)
+#: Kernels that walk the neighbour loop: launched with n * lanes threads (a lane group each).
+PAIR_KERNELS = frozenset({"pbf_lambda", "pbf_delta", "pbf_density", "pbf_viscosity",
+                          "pbf_vorticity_omega", "pbf_vorticity_apply"})
 _INCLUDE = re.compile(r'^\s*#\s*include\s+"common\.cuh"\s*$', re.MULTILINE)
 
 
@@ -40,21 +45,30 @@ class KernelVariant:
     obstacles: bool = False
     hashed_grid: bool = False
     block: int = DEFAULT_BLOCK
+    lanes: int = 1  # threads per particle in the neighbour loops (common.cuh, lane groups)
 
     @classmethod
-    def for_params(cls, params, hashed_grid: bool, block: int = DEFAULT_BLOCK) -> "KernelVariant":
+    def for_params(cls, params, hashed_grid: bool, block: int = DEFAULT_BLOCK,
+                   lanes: int = 1) -> "KernelVariant":
         """The variant a scene needs (its SimParams), chosen once when the backend is built."""
         return cls(double=params.precision == "float64",
                    tensile=params.tensile is not None,
                    vorticity=params.vorticity_epsilon is not None,
                    viscosity=params.xsph is not None,
                    obstacles=bool(params.obstacles),
-                   hashed_grid=hashed_grid, block=block)
+                   hashed_grid=hashed_grid, block=block, lanes=lanes)
+
+    def __post_init__(self):
+        if self.lanes not in LANE_CHOICES:
+            raise ValueError(f"lanes = {self.lanes}: one of {', '.join(map(str, LANE_CHOICES))}")
+        if self.block % 32:
+            raise ValueError(f"block = {self.block}: a multiple of 32 (whole warps)")
 
     def defines(self) -> str:
         lines = [f"#define PBF_{f.name.upper()} {int(getattr(self, f.name))}"
-                 for f in fields(self) if f.name != "block"]
+                 for f in fields(self) if f.name not in ("block", "lanes")]
         lines.append(f"#define PBF_BLOCK {int(self.block)}")
+        lines.append(f"#define PBF_LANES {int(self.lanes)}")
         return "\n".join(lines) + "\n"
 
     def kernel_names(self) -> tuple[str, ...]:
@@ -71,16 +85,37 @@ class KernelVariant:
 
     @property
     def tag(self) -> str:
-        on = [f.name for f in fields(self) if f.name not in ("double", "block")
+        on = [f.name for f in fields(self) if f.name not in ("double", "block", "lanes")
               and getattr(self, f.name)]
-        return "-".join(["f64" if self.double else "f32", *on, f"b{self.block}"])
+        return "-".join(["f64" if self.double else "f32", *on, f"b{self.block}", f"l{self.lanes}"])
 
 
-def all_variants(block: int = DEFAULT_BLOCK) -> list[KernelVariant]:
+def all_variants(block: int = DEFAULT_BLOCK, lanes: int = 1) -> list[KernelVariant]:
     """Every combination of the switches (what the compile check in CI builds)."""
     names = ("double", "tensile", "vorticity", "viscosity", "obstacles", "hashed_grid")
-    return [KernelVariant(**dict(zip(names, bits)), block=block)
+    return [KernelVariant(**dict(zip(names, bits)), block=block, lanes=lanes)
             for bits in itertools.product((False, True), repeat=len(names))]
+
+
+#: (largest particle count as a fraction of the card's resident threads, lanes), from the lane
+#: sweep on an H100 (BENCHMARKS.md, 2026-12-15: best 32 lanes at 2k, 8 at 12.8k, 4 at 27.7k and
+#: 80.8k, 1 from 250k up); 2 and 16 lanes were never the fastest.
+LANE_STEPS = ((1 / 64, 32), (1 / 16, 8), (1 / 2, 4))
+
+
+def lanes_for(n_particles: int, resident_threads: int) -> int:
+    """Threads per particle for the neighbour loops, from the particle count relative to the
+    GPU's ``resident_threads`` (SMs x threads per SM).
+
+    One thread per particle is the cheapest per candidate, so large counts keep it; below that
+    the card would sit mostly idle while each thread walks its ~216 candidates in a dependent
+    chain, and splitting the walk over lanes turns latency into parallelism. Filling the card
+    exactly is not the optimum: the shuffle reduction and the short per-lane walks cost more
+    than the idle threads save, so the steps are measured ones (LANE_STEPS)."""
+    for fraction, lanes in LANE_STEPS:
+        if n_particles <= fraction * resident_threads:
+            return lanes
+    return 1
 
 
 def read_source(name: str) -> str:
