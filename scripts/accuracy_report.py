@@ -45,7 +45,8 @@ def front_figure(spacing: float, backend: str, iterations=(1, 2, 4, 8)) -> str:
     return "\n".join(lines)
 
 
-def trade_table(folder: Path) -> str:
+def trade_table(folder: Path, figure: str = "accuracy_pareto.png") -> str:
+    """The sweep's results as a markdown table; its Pareto plot is copied to docs/FIGURE."""
     rows = json.loads((folder / "results.json").read_text())
     out = ["| variant | ms/step | s per simulated s | position error (mm) | avg density error | energy error | "
            "front error (mm) |", "| --- | --- | --- | --- | --- | --- | --- |"]
@@ -58,7 +59,7 @@ def trade_table(folder: Path) -> str:
                    f"{1e3 * r['position_error']:.1f} | {100 * r['density_error']:.2f} % | "
                    f"{100 * r['energy_error']:.2f} % | {1e3 * r['front_error']:.1f} |")
     if (folder / "pareto.png").exists():
-        shutil.copy(folder / "pareto.png", REPO / "docs/accuracy_pareto.png")
+        shutil.copy(folder / "pareto.png", REPO / "docs" / figure)
     return "\n".join(out)
 
 
@@ -67,8 +68,13 @@ def main() -> None:
     parser.add_argument("sweep_folder", type=Path)
     parser.add_argument("--spacing", type=float, default=0.03)
     parser.add_argument("--backend", default="cpu")
+    parser.add_argument("--figure", default="accuracy_pareto.png",
+                        help="name under docs/ for the sweep's Pareto plot")
+    parser.add_argument("--table-only", action="store_true", help="skip the front comparison")
     args = parser.parse_args()
-    print(trade_table(args.sweep_folder))
+    print(trade_table(args.sweep_folder, args.figure))
+    if args.table_only:
+        return
     print()
     print(front_figure(args.spacing, args.backend))
 
