@@ -102,6 +102,12 @@ _SIGNATURE = re.compile(r'extern "C" __global__ void __launch_bounds__\(PBF_BLOC
 _BUILT: dict[KernelVariant, ctypes.CDLL] = {}
 
 
+def threads_per_particle(variant: KernelVariant, kernel: str) -> int:
+    """A lane group per particle for the neighbour loops, one thread for every other kernel
+    (as the GPU backend launches them)."""
+    return variant.lanes if kernel in PAIR_KERNELS else 1
+
+
 def host_source(variant: KernelVariant) -> str:
     """Defines, prelude, common.cuh, the stage files, and ``host_<kernel>(threads, args...)``
     for every kernel the variant exports."""
@@ -113,7 +119,7 @@ def host_source(variant: KernelVariant) -> str:
         if name not in exported:
             continue
         names = [re.findall(r"\w+", p)[-1] for p in params.split(",")]
-        lanes = variant.lanes if name in PAIR_KERNELS else 1
+        lanes = threads_per_particle(variant, name)
         parts.append(f'extern "C" void host_{name}(int threads, {params}) {{\n'
                      f'    host_launch(threads, {lanes}, [&] {{ {name}({", ".join(names)}); }});\n}}')
     return "\n".join(parts)
@@ -169,7 +175,7 @@ class HostKernels:
     def launch(self, name: str, n: int, *args) -> None:
         kernel = getattr(self.lib, f"host_{name}")
         kernel.restype = None
-        threads = n * (self.variant.lanes if name in PAIR_KERNELS else 1)
+        threads = n * threads_per_particle(self.variant, name)
         kernel(ctypes.c_int(threads), *[_arg(a) for a in args])
 
 
