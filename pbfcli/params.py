@@ -54,11 +54,12 @@ class SimParams:
     relaxation: float  # epsilon of E4 in 1/m^2: the scene's relative relaxation x D0
     resting_gradient_sum: float  # D0 = sum_k |grad_pk C_i|^2 of an interior lattice particle
     wall_scale: float  # lattice / continuum ratio of a wall's density at spacing / 2 (see below)
-    dt: float  # one solver step: scene dt / substeps
+    dt: float  # one solver step: scene dt / substeps; under dt = "auto" the step of the last frame
     substeps: int
     iterations: int
     steps_per_frame: int  # solver steps between two written frames
     n_frames: int  # frames after the initial one
+    frame_dt: float  # simulated time between two written frames (fixed, also under dt = "auto")
     gravity: tuple[float, float, float]
     restitution: float
     friction: float
@@ -101,11 +102,6 @@ class SimParams:
         """Cells of size h covering the domain (at least one per axis)."""
         return tuple(max(1, int(math.ceil(s / self.h))) for s in self.domain_size)
 
-    @property
-    def frame_dt(self) -> float:
-        """Simulated time between two written frames."""
-        return self.dt * self.steps_per_frame
-
     def stages(self) -> list[str]:
         """The stages one step runs, in order (what ``pbf run --explain`` lists)."""
         out = ["predict", "find_neighbors"]
@@ -138,7 +134,7 @@ class SimParams:
         cfl = None
         if dt == "auto":  # the frame interval is fixed; its steps are chosen per frame (CFL)
             cfl = g("simulation.cfl")
-            dt = 1.0 / g("output.fps")
+            dt = 1.0 / g("output.fps")  # until the first frame chooses its steps
             dt_per_frame = 1
             n_frames = math.ceil(g("simulation.duration") * g("output.fps") - 1e-9)
         else:
@@ -185,6 +181,7 @@ class SimParams:
             iterations=g("simulation.iterations"),
             steps_per_frame=dt_per_frame * substeps,
             n_frames=n_frames,
+            frame_dt=dt / substeps * (dt_per_frame * substeps),
             gravity=_vec(g("physics.gravity")),
             restitution=g("domain.restitution"),
             friction=g("domain.friction"),

@@ -17,12 +17,12 @@ class Simulation:
     def __init__(self, scene: Scene, backend: str | None = None,
                  params: SimParams | None = None):
         self.scene = scene
-        self.params = params or SimParams.from_scene(scene)
+        params = params or SimParams.from_scene(scene)
         self.backend_name, self.backend_reason = resolve_backend_name(
             backend or scene.get("simulation.backend"))
-        positions, velocities = initial_particles(scene, self.params, self.backend_name)
+        positions, velocities = initial_particles(scene, params, self.backend_name)
         self.n_particles = len(positions)
-        self.backend = create_backend(self.backend_name, self.params, self.n_particles)
+        self.backend = create_backend(self.backend_name, params, self.n_particles)
         self.backend.set_state(positions, velocities)
         self.step_count = 0
         self.time = 0.0  # simulated seconds (kept apart from steps: dt may vary, see "auto")
@@ -31,6 +31,12 @@ class Simulation:
         self._viscosity = self.params.xsph is not None
         self._adaptive = self.params.target_density_error is not None
         self.iterations_used: list[int] = []  # per step, since the last frame (adaptive solve)
+
+    @property
+    def params(self) -> SimParams:
+        """The parameters the backend steps with: the one place the step's dt lives (under
+        dt = "auto", the step the last frame took; ``frame_dt`` is the fixed frame interval)."""
+        return self.backend.params
 
     def step(self) -> None:
         """One PBF solver step (Macklin & Müller 2013, Algorithm 1)."""
@@ -93,7 +99,7 @@ class Simulation:
         else:
             self.backend.run_steps(steps, self.step)
         self.step_count += steps
-        self.time += steps * self.backend.params.dt
+        self.time += steps * self.params.dt
 
     def mean_iterations(self) -> float:
         """Iterations per step since the last call (the fixed count unless adaptive)."""
@@ -104,7 +110,11 @@ class Simulation:
 
     def set_state(self, positions: np.ndarray, velocities: np.ndarray, step: int = 0,
                   time: float | None = None) -> None:
-        """Replace the particle state (solver coordinates), e.g. to resume a run."""
+        """Replace the particle state (solver coordinates), e.g. to resume a run.
+
+        ``time`` is the simulated time of that state; without it, ``step`` steps of the present
+        dt (exact only for a fixed dt: under dt = "auto" pass the time, as a resume does).
+        """
         self.backend.set_state(positions, velocities)
         self.step_count = int(step)
         self.time = float(time) if time is not None else step * self.params.dt
@@ -123,5 +133,5 @@ class Simulation:
         """Density error, energies, particles outside the domain, of the current state."""
         x, v = state if state is not None else self.state()
         rho = density if density is not None else self.backend.frame_density()
-        return frame_metrics(self.backend.params, self.step_count, x, v, rho, time=self.time,
+        return frame_metrics(self.params, self.step_count, x, v, rho, time=self.time,
                              iterations=self.mean_iterations())
