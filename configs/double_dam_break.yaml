@@ -1,7 +1,7 @@
 # Two water columns released from opposite ends of a tank collide in the middle,
 # around a box obstacle on the floor.
 simulation:
-  duration: 1.5
+  duration: 1.6
   dt: 0.004
   iterations: 4
   precision: float32
@@ -35,7 +35,7 @@ obstacle:
 
 output:
   path: double_dam_break.h5
-  fps: 30
+  fps: 25
 
 render:
   color_by: speed

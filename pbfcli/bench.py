@@ -1,4 +1,4 @@
-"""``pbf bench``: ms per step of configs/bench.toml scaled to each particle count (DESIGN §6, §8).
+"""``pbf bench``: ms per step of the shipped bench scene (configs/bench.toml) scaled to each particle count (DESIGN §6, §8).
 
 The scene's geometry is kept and ``fluid.spacing`` chosen so that the fluid block holds about the
 asked count; where the spacing shrinks, ``dt`` shrinks with it so that the CFL number
@@ -25,8 +25,6 @@ from .metrics import density_error
 #: reported on an RTX 3070 Ti, in ms (DESIGN §8).
 REFERENCE_MS = {2_000: 6.0, 12_000: 10.0, 27_000: 21.0, 80_000: 64.0}
 REFERENCE_CARD = "RTX 3070 Ti (Qie & Su, CSC417 2021)"
-DEFAULT_COUNTS = "2k,12k,27k,80k"
-DEFAULT_SCENE = Path(__file__).resolve().parent.parent / "configs" / "bench.toml"
 _COUNT = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([kKmM]?)\s*$")
 
 
@@ -152,10 +150,7 @@ def run_bench(counts: list[int], backend: str = "auto", precision: str = "float3
 
     if steps < 1:
         raise InputError(f"--steps {steps}: at least 1")
-    path = Path(scene_path) if scene_path else DEFAULT_SCENE
-    if not path.is_file():
-        raise InputError(f"bench scene {str(path)!r} not found; pass --scene")
-    base = load_scene(path, [f"simulation.precision={precision}",
+    base = load_scene(scene_path or "bench", [f"simulation.precision={precision}",
                              f"simulation.iterations={iterations}"])
     names = ["cpu", "gpu"] if backend == "both" else [resolve_backend_name(backend)[0]]
     if "gpu" in names:

@@ -3,7 +3,7 @@
 A sweep file (TOML) names a base scene, base overrides, a grid of scene keys and values, and the
 overrides that make the converged reference run (many iterations, small steps, float64)::
 
-    scene = "../configs/dam_break.toml"        # relative to the sweep file
+    scene = "../dam_break.toml"                # relative to the sweep file
     set = ["fluid.spacing=0.03", "simulation.duration=1.0"]
     [grid]
     "simulation.iterations" = [1, 2, 4, 8]
@@ -11,9 +11,9 @@ overrides that make the converged reference run (many iterations, small steps, f
     [reference]
     set = ["simulation.iterations=40", "simulation.substeps=4", "simulation.precision=float64"]
     [output]
-    folder = "dam_break_sweep"                 # relative to the sweep file
+    folder = "dam_break_sweep"                 # relative to the current folder
 
-Every variant runs as one task on Dask (an embedded cluster: one worker per GPU, each seeing only
+A shipped sweep file is found by name (``pbf sweep dam_break``). Every variant runs as one task on Dask (an embedded cluster: one worker per GPU, each seeing only
 its GPU through CUDA_VISIBLE_DEVICES, else one per core; or a running scheduler). Results are
 written to ``results.csv`` and ``results.json`` as they arrive; a rerun skips the variants already
 done; ``pareto.png`` plots time per step against error with the frontier marked.
@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .extras import require
 
 RESULT_COLUMNS = ("variant", "status", "backend", "device", "precision", "particles", "steps",
                   "ms_per_step", "s_per_simulated_s", "position_error", "density_error", "density_error_ref",
@@ -70,8 +71,10 @@ def _toml_value(value) -> str:
 
 
 def load_sweep(path: str | Path, output: str | Path | None = None) -> SweepSpec:
-    """Read and check a sweep file; errors are one line (InputError)."""
-    path = Path(path)
+    """Read and check a sweep file (or a shipped one by name); errors are one line."""
+    from .examples import scene_file
+
+    path = scene_file(path, "sweep")
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -98,13 +101,41 @@ def load_sweep(path: str | Path, output: str | Path | None = None) -> SweepSpec:
     for key, value in (("set", base), ("reference.set", ref)):
         if not isinstance(value, list) or not all(isinstance(s, str) for s in value):
             raise InputError(f"{path}: {key} = {value!r}: a list of \"KEY=VALUE\" strings")
-    folder = Path(output) if output else path.parent / doc.get("output", {}).get(
-        "folder", f"{path.stem}_results")
+    folder = Path(output) if output else Path(doc.get("output", {}).get(
+        "folder", f"{path.stem}_results"))
     scene = (path.parent / doc["scene"]).resolve()
     from .scene import load_scene
     load_scene(scene, base)  # the base scene itself must be valid
     return SweepSpec(source=path, scene=scene, base=tuple(base), grid=dict(grid),
                      reference=tuple(ref), folder=folder)
+
+
+def is_sweep_file(path: str | Path) -> bool:
+    """Whether ``path`` (a file or a shipped name) is a sweep file rather than a scene."""
+    from .examples import find_example
+
+    path = Path(path)
+    if not path.exists():
+        return find_example(str(path), "sweep") is not None and \
+            find_example(str(path)) is None
+    if path.suffix != ".toml":
+        return False
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return False  # the scene loader says what is wrong with it
+    return isinstance(doc.get("scene"), str) and "grid" in doc
+
+
+def check_sweep(path: str | Path) -> SweepSpec:
+    """Every scene a sweep would run (each variant and the reference) validates; else one line."""
+    from .scene import load_scene
+
+    spec = load_sweep(path)
+    for label, sets in spec.variants():
+        load_scene(spec.scene, spec.base + sets)
+    load_scene(spec.scene, spec.base + spec.reference)
+    return spec
 
 
 # --------------------------------------------------------------------------- one run (a task)
@@ -280,6 +311,7 @@ def run_sweep(path: str | Path, *, scheduler: str | None = None, workers: int | 
               gpus: list[int] | None = None, output: str | Path | None = None,
               progress: bool = False) -> SweepResult:
     """Run every variant of a sweep file not already done; see the module docstring."""
+    require("distributed", "pbf sweep")
     from distributed import Client, Scheduler, SpecCluster, as_completed
 
     spec = load_sweep(path, output)
@@ -351,7 +383,7 @@ def pareto_plot(rows: list[dict], path: Path, error: str = "position_error") -> 
     ok = [r for r in rows if r.get("status") == "ok"]
     if not ok:
         return None
-    import matplotlib
+    matplotlib = require("matplotlib", "the sweep's Pareto plot")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

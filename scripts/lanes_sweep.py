@@ -13,7 +13,7 @@ import cupy
 
 from pbfcli.backends.cupy_backend import CupyBackend
 from pbfcli.backends.kernels import LANE_CHOICES, lanes_for
-from pbfcli.bench import DEFAULT_SCENE, parse_counts, scaled_overrides, scene_with, time_steps
+from pbfcli.bench import parse_counts, scaled_overrides, scene_with, time_steps
 from pbfcli.scene import load_scene
 from pbfcli.simulation import Simulation
 
@@ -21,7 +21,7 @@ from pbfcli.simulation import Simulation
 def main() -> None:
     counts = parse_counts(sys.argv[1] if len(sys.argv) > 1 else "2k,12k,27k,80k,250k,1M")
     precision = sys.argv[2] if len(sys.argv) > 2 else "float32"
-    base = load_scene(DEFAULT_SCENE, [f"simulation.precision={precision}"])
+    base = load_scene("bench", [f"simulation.precision={precision}"])
     props = cupy.cuda.runtime.getDeviceProperties(cupy.cuda.Device().id)
     resident = props["multiProcessorCount"] * props["maxThreadsPerMultiProcessor"]
     name = props["name"].decode() if isinstance(props["name"], bytes) else props["name"]

@@ -2,16 +2,39 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
+import pbfcli
+from pbfcli.examples import examples_folder
+
 REPO = Path(__file__).resolve().parents[1]
-CONFIGS = REPO / "configs"
+#: the example scenes of the pbfcli under test (the installed package's, when it is installed)
+CONFIGS = examples_folder()
+# Child processes (python -m pbfcli.cli, python -c ...) must import the pbfcli under test too,
+# not the checkout's pbfcli/ that a current folder on sys.path would put first.
+os.environ["PYTHONSAFEPATH"] = "1"
+#: `python -c LAUNCH MODULE ARGS...` runs MODULE as __main__ with this checkout's tests/
+#: importable, appended to sys.path so that pbfcli stays the package under test
+LAUNCH = ("import runpy, sys; sys.path.append({!r}); sys.argv = sys.argv[1:]; "
+          "runpy.run_module(sys.argv[0], run_name='__main__', alter_sys=True)").format(str(REPO))
+
+
+def installed_package() -> bool:
+    """Whether the pbfcli under test is an installed copy (not this checkout's source)."""
+    return REPO not in Path(pbfcli.__file__).resolve().parents
+
+
+def pytest_report_header(config):
+    where = "installed copy" if installed_package() else "this checkout's source"
+    return f"pbfcli {pbfcli.__version__} from {Path(pbfcli.__file__).parent} ({where})"
 
 SMALL_BLOCK = """
 [simulation]
@@ -63,8 +86,9 @@ def cli():
 def pbf_process(*args, module: str = "pbfcli.cli", **kwargs) -> subprocess.Popen:
     """`pbf ARGS...` as a real process (for signals and readers alongside), output captured;
     ``module="tests.emulated_cupy"`` runs it on the emulated GPU."""
-    return subprocess.Popen([sys.executable, "-m", module, *map(str, args)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+    return subprocess.Popen([sys.executable, "-c", LAUNCH, module, *map(str, args)],
+                            cwd=tempfile.gettempdir(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kwargs)
 
 
 def frames_now(path) -> int:

@@ -1,0 +1,1 @@
+"""The example scenes (installed as package data of pbfcli.configs; see pbfcli/examples.py)."""
