@@ -10,6 +10,7 @@ import click
 
 from . import __version__
 from .errors import PbfError
+from .extras import EXTRA_OF, MissingDependency
 
 _DEBUG = {"on": False}
 
@@ -30,8 +31,15 @@ def handled(func):
             if _DEBUG["on"]:
                 traceback.print_exc()
             _fail(str(exc), exc.exit_code)
-        except KeyboardInterrupt:
-            _fail("interrupted; complete frames are kept", 130)
+        except ModuleNotFoundError as exc:
+            if _DEBUG["on"]:
+                traceback.print_exc()
+            if (exc.name or "").split(".")[0] not in EXTRA_OF:
+                _fail(f"internal error: {type(exc).__name__}: {exc} (rerun with --debug)", 1)
+            missing = MissingDependency(exc.name, f"pbf {func.__name__}")
+            _fail(str(missing), missing.exit_code)
+        except KeyboardInterrupt as exc:
+            _fail(f"{exc or 'interrupted (SIGINT)'}; complete frames are kept", 130)
         except MemoryError:
             if _DEBUG["on"]:
                 traceback.print_exc()
@@ -88,7 +96,8 @@ def run(scene, output, overrides, backend, overwrite, resume, explain, quiet):
         from .errors import InputError
         raise InputError("--resume and --overwrite exclude each other")
     summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
-                        progress=not quiet, resume=resume)
+                        progress=not quiet, resume=resume,
+                        on_warning=lambda line: click.echo(f"pbf: warning: {line}", err=True))
     click.echo(summary.backend_reason, err=True)
     click.echo(format_summary(summary))
 
@@ -98,15 +107,20 @@ def run(scene, output, overrides, backend, overwrite, resume, explain, quiet):
 @_set_opt
 @handled
 def validate(scene, overrides):
-    """Check SCENE as `pbf run` would, without simulating."""
-    from .backends import resolve_backend_name
-    from .emitters import initial_particles
-    from .params import SimParams
+    """Check SCENE (or a sweep file) as `pbf run` (or `pbf sweep`) would, without simulating."""
+    from .run import particle_count
     from .scene import load_scene
+    from .sweep import check_sweep, is_sweep_file
 
-    loaded = load_scene(scene, overrides)
-    backend, _ = resolve_backend_name(loaded.get("simulation.backend"))
-    count = len(initial_particles(loaded, SimParams.from_scene(loaded), backend)[0])
+    if is_sweep_file(scene):
+        if overrides:
+            from .errors import InputError
+            raise InputError(f"--set: {scene!r} is a sweep file; put overrides in its set list")
+        spec = check_sweep(scene)
+        click.echo(f"{scene}: valid sweep ({len(spec.variants())} variants and a reference of "
+                   f"{spec.scene.name})")
+        return
+    count = particle_count(load_scene(scene, overrides))
     click.echo(f"{scene}: valid ({count:,} particles)")
 
 
@@ -145,8 +159,8 @@ def render(trajectory, output, frames, color_by, size, fps, camera, quiet):
               help="Timed steps per count (after an untimed warm-up).")
 @click.option("--precision", type=click.Choice(["float32", "float64"]), default="float32",
               show_default=True)
-@click.option("--scene", "scene_path", type=click.Path(dir_okay=False, path_type=str),
-              default=None, help="Scene to scale (default: configs/bench.toml).")
+@click.option("--scene", "scene_path", type=str,
+              default=None, help="Scene to scale (default: the shipped bench scene, `pbf examples bench`).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str),
               default=None, help="Also write the rows as JSON to this file.")
 @handled
@@ -202,6 +216,16 @@ def sweep(sweep_file, scheduler, workers, gpus, output, quiet):
 
 
 @main.command()
+@click.argument("name", required=False)
+@handled
+def examples(name):
+    """List the shipped example scenes, or print the one called NAME."""
+    from .examples import example_text, format_examples
+
+    click.echo(example_text(name) if name else format_examples(), nl=not name)
+
+
+@main.command()
 @click.argument("trajectory", type=click.Path(path_type=str))
 @click.option("--json", "as_json", is_flag=True, help="Print the information as JSON.")
 @handled
@@ -213,6 +237,17 @@ def info(trajectory, as_json):
 
     described = trajectory_info(trajectory)
     click.echo(json.dumps(described, indent=2) if as_json else format_info(described))
+
+
+def _debug_on(ctx, param, value):
+    if value:
+        _DEBUG["on"] = True
+
+
+for _command in main.commands.values():  # --debug after the subcommand too: pbf run ... --debug
+    _command.params.append(click.Option(["--debug"], is_flag=True, expose_value=False,
+                                        is_eager=True, callback=_debug_on,
+                                        help="Show tracebacks of errors."))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -148,7 +148,8 @@ def format_info(info: dict) -> str:
         for name, m in info["metrics"].items():
             if name in ("time", "step"):
                 continue
-            vals = " / ".join("-" if m[k] is None else f"{m[k]:.4g}"
-                              for k in ("first", "last", "min", "max"))
+            percent = name.endswith("density_error")  # a fraction, shown as pbf run shows it
+            vals = " / ".join("-" if m[k] is None else f"{100 * m[k]:.3g} %" if percent
+                              else f"{m[k]:.4g}" for k in ("first", "last", "min", "max"))
             lines.append(f"  {name:<20} {vals}")
     return "\n".join(lines)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import tempfile
 import threading
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +25,10 @@ from .trajectory import (Trajectory, TrajectoryWriter, cut_to_complete_frames, h
                          writer_alive)
 
 
+class RunWarning(UserWarning):
+    """A run whose settings cannot be accurate (see :func:`run_warnings`)."""
+
+
 @dataclass(frozen=True)
 class RunSummary:
     """What a finished run did."""
@@ -36,6 +42,9 @@ class RunSummary:
     device: str
     backend_reason: str
     final: FrameMetrics
+    mean_density_error: float = 0.0  # the frames' average density error, averaged over the run
+    accuracy_warning: str | None = None  # set when mean_density_error is above the scene's limit
+    already_complete: bool = False  # a --resume of a file that held every frame: nothing run
 
     @property
     def ms_per_step(self) -> float:
@@ -84,6 +93,84 @@ def check_output_path(path: Path, overwrite: bool) -> Path:
     return path
 
 
+def particle_count(scene: Scene, backend: str | None = None) -> int:
+    """The particles the scene starts with on the backend that would run it."""
+    from .backends import resolve_backend_name
+    from .emitters import initial_particles
+
+    name, _ = resolve_backend_name(backend or scene.get("simulation.backend"))
+    return len(initial_particles(scene, SimParams.from_scene(scene), name)[0])
+
+
+def expected_speed(scene: Scene, params: SimParams) -> float:
+    """An upper estimate of the fastest speed the run reaches, m/s.
+
+    Energy: a particle starting at speed v0 and falling the whole height it can fall in the
+    tank (from the fluid's highest point to the domain's lowest, along gravity) reaches
+    sqrt(v0^2 + 2 g H); it cannot exceed v0 + g T in the run's simulated time T either.
+    """
+    g = np.asarray(params.gravity, dtype=np.float64)
+    g_norm = float(np.linalg.norm(g))
+    v0, near = 0.0, math.inf  # fastest initial speed; the fluid's least depth along gravity
+    down = g / g_norm if g_norm else np.zeros(3)
+    for block in scene.get("fluid.block") or []:
+        v0 = max(v0, float(np.linalg.norm(block["velocity"])))
+        corners = np.array(np.meshgrid(*zip(block["min"], block["max"]))).reshape(3, -1).T
+        near = min(near, float((corners @ down).min()))
+    for ball in scene.get("fluid.sphere") or []:
+        v0 = max(v0, float(np.linalg.norm(ball["velocity"])))
+        near = min(near, float(np.asarray(ball["center"]) @ down) - ball["radius"])
+    lo, hi = scene.get("domain.min"), scene.get("domain.max")
+    domain = np.array(np.meshgrid(*zip(lo, hi))).reshape(3, -1).T
+    drop = max(0.0, float((domain @ down).max()) - near) if math.isfinite(near) else 0.0
+    duration = params.n_frames * params.frame_dt
+    return min(math.sqrt(v0 * v0 + 2.0 * g_norm * drop), v0 + g_norm * duration)
+
+
+def run_warnings(scene: Scene, backend: str | None = None) -> list[str]:
+    """What makes a run's numbers worth less, said before it starts (one line each)."""
+    from .backends import gpu_fallback_warning
+
+    params = SimParams.from_scene(scene)
+    lines = []
+    fallback = gpu_fallback_warning(backend or scene.get("simulation.backend"))
+    if fallback:
+        lines.append(fallback)
+    if params.cfl is None:
+        speed = expected_speed(scene, params)
+        courant = speed * params.dt / params.h
+        if courant > 1.0:
+            lines.append(
+                f"expected CFL number {courant:.2g} > 1 (fastest expected speed {speed:.3g} m/s "
+                f"x step {params.dt:g} s / h {params.h:g} m): particles would cross a smoothing "
+                "radius per step and the density error grows; lower simulation.dt, raise "
+                "simulation.substeps, or set simulation.dt = \"auto\"")
+        fps = scene.get("output.fps")
+        if abs(params.frame_dt * fps - 1.0) > 1e-9:
+            lines.append(
+                f"output.fps = {fps:g} is not a whole number of steps of dt = "
+                f"{params.dt * params.substeps:g} s: a frame every {params.steps_per_frame} "
+                f"step(s), {1 / params.frame_dt:g} frames/s in the file")
+        asked = scene.get("simulation.duration")
+        simulated = params.n_frames * params.frame_dt
+        if scene.get("simulation.steps") is None and abs(simulated - asked) > 1e-9 * asked:
+            lines.append(
+                f"simulation.duration = {asked:g} s is not a whole number of frames: the run "
+                f"simulates {params.n_frames} frames of {params.frame_dt:g} s = {simulated:g} s")
+    return lines
+
+
+def accuracy_warning(scene: Scene, mean_density_error: float) -> str | None:
+    """After the run: the line that says its average density error was high, and what lowers it."""
+    limit = scene.get("simulation.density_error_warning") / 100.0
+    if not mean_density_error > limit:
+        return None
+    return (f"the average density error over the run was {100 * mean_density_error:.2f} % "
+            f"(above simulation.density_error_warning = {100 * limit:g} %); more "
+            "simulation.iterations, more simulation.substeps, a smaller simulation.dt or "
+            "dt = \"auto\" lower it")
+
+
 def explain(scene: Scene, backend: str | None = None) -> str:
     """The resolved scene in words: particle count, h, mass, dt, memory, stages."""
     from .backends import resolve_backend_name
@@ -97,7 +184,6 @@ def explain(scene: Scene, backend: str | None = None) -> str:
     else:  # the GPU backend's own allocation plan (no CuPy import needed)
         from .backends.cupy_backend import bytes_needed
         per_particle = round(bytes_needed(params, count) / max(1, count))
-    total_steps = params.steps_per_frame * params.n_frames
     lines = [
         f"scene        {scene.source}",
         f"backend      {name} ({reason})",
@@ -106,10 +192,8 @@ def explain(scene: Scene, backend: str | None = None) -> str:
         f"spacing      {params.spacing:g} m, h = {params.h:g} m, mass = {params.mass:.6g} kg",
         f"rest density {params.rest_density:g} kg/m^3, relaxation epsilon = {params.relaxation:.4g} 1/m^2 "
         f"({params.relaxation / params.resting_gradient_sum:g} of D0 = {params.resting_gradient_sum:.4g})",
-        f"time step    {params.dt:g} s ({params.substeps} substep(s) of dt), "
-        f"{params.iterations} iteration(s)",
-        f"frames       {params.n_frames} + initial, every {params.steps_per_frame} step(s) "
-        f"= {params.frame_dt:g} s; {total_steps} steps, {total_steps * params.dt:g} s simulated",
+        f"time step    {_time_step_text(params)}, {params.iterations} iteration(s)",
+        f"frames       {_frames_text(params)}",
         f"grid         {params.grid_dims[0]} x {params.grid_dims[1]} x {params.grid_dims[2]} "
         f"cells of {params.h:g} m",
         f"memory       about {count * per_particle / 2**20:.1f} MiB ({per_particle} B/particle)",
@@ -119,15 +203,35 @@ def explain(scene: Scene, backend: str | None = None) -> str:
     return "\n".join(lines)
 
 
+def _time_step_text(params: SimParams) -> str:
+    if params.cfl is not None:
+        return (f"auto: CFL {params.cfl:g} (dt = {params.cfl:g} h / v_max, chosen per frame, "
+                f"at least {params.substeps} step(s) a frame)")
+    return f"{params.dt:g} s ({params.substeps} substep(s) of dt)"
+
+
+def _frames_text(params: SimParams) -> str:
+    simulated = params.n_frames * params.frame_dt
+    if params.cfl is not None:
+        return (f"{params.n_frames} + initial, every {params.frame_dt:g} s; "
+                f"{simulated:g} s simulated")
+    total_steps = params.steps_per_frame * params.n_frames
+    return (f"{params.n_frames} + initial, every {params.steps_per_frame} step(s) "
+            f"= {params.frame_dt:g} s ({1 / params.frame_dt:g} frames/s); {total_steps} steps, "
+            f"{simulated:g} s simulated")
+
+
 def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool = False,
               backend: str | None = None, progress: bool = False,
-              resume: bool = False) -> RunSummary:
+              resume: bool = False, on_warning=None) -> RunSummary:
     """Simulate ``scene`` and stream its trajectory to ``output`` (see :func:`output_path`).
 
     With ``resume``, an existing trajectory of the same scene is continued from its last complete
     frame, giving the file an uninterrupted run gives (a missing file, or one without a complete
     frame, is started afresh). Every failure mid-run is a :class:`RunError` naming the step and the
-    likely cause; the complete frames stay readable and the file is marked interrupted.
+    likely cause; the complete frames stay readable and the file is marked interrupted. What
+    makes the run's numbers worth less (:func:`run_warnings`) goes to ``on_warning(line)`` before
+    the first step, or to Python's warnings as a :class:`RunWarning`.
     """
     path = output_path(scene, output)
     start_frame, state = 0, None
@@ -139,6 +243,11 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
     if state is None:
         path = check_output_path(path, overwrite)
     sim = _build(scene, backend)
+    for warning in run_warnings(scene, backend):  # the scene runs: now say what it is worth
+        if on_warning is not None:
+            on_warning(warning)
+        else:
+            warnings.warn(warning, RunWarning, stacklevel=2)
     params = sim.params
     frames_total = params.n_frames + 1  # frame 0 is the initial state
     if state is not None:
@@ -179,12 +288,19 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
         finally:
             if bar is not None:
                 bar.close()
-    if final is None:  # resumed a file that was already complete
+    already_complete = final is None  # resumed a file that held every frame
+    if already_complete:
         final = sim.metrics()
+    with Trajectory(path) as traj:
+        errors = traj.metrics()["avg_density_error"]
+    mean_error = float(np.mean(errors)) if len(errors) else 0.0
     return RunSummary(path=path, frames=writer.frames, steps=sim.step_count,
                       n_particles=sim.n_particles, wall_time=time.perf_counter() - start,
                       backend=sim.backend_name, device=sim.backend.device,
-                      backend_reason=sim.backend_reason, final=final)
+                      backend_reason=sim.backend_reason, final=final,
+                      mean_density_error=mean_error,
+                      accuracy_warning=accuracy_warning(scene, mean_error),
+                      already_complete=already_complete)
 
 
 def _recover(scene: Scene, path: Path, backend: str | None) -> None:
@@ -301,7 +417,8 @@ def _advance(sim: Simulation) -> None:
         raise
 
 
-#: a frame step moving a particle farther than this many smoothing lengths is a blow-up
+#: a solver step moving a particle farther than this many smoothing lengths is a blow-up
+#: (checked at every frame: the fastest particle's speed times the dt of the steps taken)
 RUNAWAY_H_PER_STEP = 10.0
 
 
@@ -351,7 +468,7 @@ class _sigterm_interrupts:
     def check(self) -> None:
         """Stop (as an interrupt) if SIGTERM has arrived."""
         if self.requested:
-            raise KeyboardInterrupt
+            raise KeyboardInterrupt("interrupted (SIGTERM)")
 
     def __exit__(self, *exc):
         if self.old is not None:
@@ -361,7 +478,14 @@ class _sigterm_interrupts:
 
 def format_summary(summary: RunSummary) -> str:
     f = summary.final
-    return (f"wrote {summary.frames} frames of {summary.n_particles:,} particles to "
+    if summary.already_complete:
+        return (f"{summary.path} is already complete ({summary.frames} frames of "
+                f"{summary.n_particles:,} particles); nothing to resume")
+    text = (f"wrote {summary.frames} frames of {summary.n_particles:,} particles to "
             f"{summary.path} in {summary.wall_time:.1f} s ({summary.ms_per_step:.2f} ms/step, "
-            f"{summary.backend} on {summary.device}); final density error avg "
-            f"{100 * f.avg_density_error:.2f} % max {100 * f.max_density_error:.2f} %")
+            f"{summary.backend} on {summary.device}); density error avg "
+            f"{100 * f.avg_density_error:.2f} % max {100 * f.max_density_error:.2f} % at the end, "
+            f"avg {100 * summary.mean_density_error:.2f} % over the run")
+    if summary.accuracy_warning:
+        text += f"\nwarning: {summary.accuracy_warning}"
+    return text

@@ -108,6 +108,8 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
     Param("simulation.max_density_error", "float", None, "%", "adaptive solve: iterate until "
           "the average density error is below this (iterations is then ignored)", 0.0, 100.0,
           low_open=True),
+    Param("simulation.density_error_warning", "float", 1.0, "%", "after the run, warn when "
+          "the average density error over the run exceeds this", 0.0, 100.0),
     Param("simulation.max_iterations", "int", 100, "", "adaptive solve: most iterations per "
           "step", 1, 10000),
     Param("simulation.precision", "str", "float32", "", "floating-point precision of the state",
@@ -182,8 +184,13 @@ OBSTACLE_KEYS = {"sphere": ("center", "radius"), "box": ("min", "max"), "plane":
 # --------------------------------------------------------------------------- loading
 
 def read_document(path: str | Path) -> tuple[dict, str, str]:
-    """Read a TOML or YAML scene file: (document, text, format). Errors are one line."""
-    path = Path(path)
+    """Read a TOML or YAML scene file: (document, text, format). Errors are one line.
+
+    A bare name that is no file here (``dam_break``) is the shipped example of that name.
+    """
+    from .examples import scene_file
+
+    path = scene_file(path)
     if path.is_dir():
         raise InputError(f"scene file {str(path)!r} is a folder, not a file")
     fmt = _format_of(path)
@@ -208,6 +215,25 @@ def _format_of(path: Path) -> str:
                      "use .toml, .yaml or .yml")
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """YAML's safe loader that refuses a key given twice in one mapping, as TOML does."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                duplicate = key in seen
+                seen.add(key)
+            except TypeError:  # an unhashable key: construct_mapping says so below
+                continue
+            if duplicate:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping", node.start_mark,
+                    f"duplicate key {key!r}", key_node.start_mark)
+        return super().construct_mapping(node, deep=deep)
+
+
 def parse_document(text: str, fmt: str, source: str = "<scene>") -> dict:
     """Parse scene text; malformed input gives one line with its line number."""
     if fmt == "toml":
@@ -217,7 +243,7 @@ def parse_document(text: str, fmt: str, source: str = "<scene>") -> dict:
             raise InputError(f"{source}: malformed TOML: {exc}") from None
     else:
         try:
-            doc = yaml.safe_load(text)
+            doc = yaml.load(text, Loader=_StrictLoader)
         except yaml.MarkedYAMLError as exc:
             mark = exc.problem_mark or exc.context_mark
             line = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown line"
@@ -499,7 +525,10 @@ class Scene:
 
 
 def load_scene(path: str | Path, overrides: Iterable[str] = ()) -> Scene:
-    """Load, override and validate a scene file (TOML or YAML)."""
+    """Load, override and validate a scene file (TOML or YAML), or a shipped example by name."""
+    from .examples import scene_file
+
+    path = scene_file(path)
     doc, text, fmt = read_document(path)
     return scene_from_document(doc, text=text, fmt=fmt, source=str(path), overrides=overrides)
 

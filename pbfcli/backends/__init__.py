@@ -28,6 +28,26 @@ def gpu_available() -> tuple[bool, str]:
     return True, ""
 
 
+def nvidia_driver_present() -> bool:
+    """Whether this machine has an NVIDIA driver (a GPU that CuPy could use once installed)."""
+    import os
+    import shutil
+
+    return os.path.exists("/proc/driver/nvidia/version") or shutil.which("nvidia-smi") is not None
+
+
+def gpu_fallback_warning(requested: str) -> str | None:
+    """For ``auto`` on a machine with an NVIDIA driver but no usable CuPy: the line that says
+    the run will take the CPU, and what gives it the GPU."""
+    if requested != "auto" or not nvidia_driver_present():
+        return None
+    ok, why = gpu_available()
+    if ok:
+        return None
+    return (f"this machine has an NVIDIA driver but the run takes the CPU: {why}; for the GPU: "
+            "pip install 'pbfcli[gpu]' (in a checkout: pip install '.[gpu]')")
+
+
 def resolve_backend_name(requested: str) -> tuple[str, str]:
     """Map auto|gpu|cpu to the backend that will run, and a line saying why."""
     if requested not in BACKEND_NAMES:
