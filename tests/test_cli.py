@@ -1,0 +1,93 @@
+"""The CLI's own promises: shipped examples by name, sweep files validated, missing extras named,
+--debug anywhere, one-line errors."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+from pbfcli.examples import list_examples
+from tests.conftest import CONFIGS, assert_one_line_error, small_scene_text
+
+
+def test_examples_lists_every_shipped_scene_and_prints_one(cli):
+    listed = cli("examples")
+    assert listed.exit_code == 0
+    for name in list_examples():
+        assert f"  {name} " in listed.output
+    assert "16,000 particles" in listed.output  # the dam break as shipped
+    text = cli("examples", "resting_tank")
+    assert text.exit_code == 0
+    assert text.output == (CONFIGS / "resting_tank.toml").read_text()
+    assert_one_line_error(cli("examples", "no_such"), "not a shipped example", code=2)
+
+
+def test_a_shipped_scene_runs_by_name_from_any_folder(cli, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = cli("run", "dam_break", "-q", "--backend", "cpu", "--set", "fluid.spacing=0.06",
+                 "--set", "simulation.steps=20")
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "dam_break.h5").exists()  # the scene's output.path, in this folder
+    assert_one_line_error(cli("run", "dam_brake"), "does not exist", "dam_break", code=2)
+
+
+@pytest.mark.parametrize("sweep", sorted(list_examples("sweep").values()), ids=lambda p: p.stem)
+def test_validate_accepts_the_shipped_sweep_files(cli, sweep):
+    result = cli("validate", sweep)
+    assert result.exit_code == 0, result.output
+    assert "valid sweep (8 variants" in result.output
+
+
+def test_validate_names_the_bad_variant_of_a_sweep(cli, tmp_path):
+    sweep = tmp_path / "bad.toml"
+    sweep.write_text(f'scene = "{CONFIGS / "dam_break.toml"}"\n'
+                     '[grid]\n"simulation.substeps" = [1, 0]\n')
+    assert_one_line_error(cli("validate", sweep), "simulation.substeps = 0", code=2)
+
+
+def test_a_yaml_key_given_twice_is_refused(cli, tmp_path):
+    scene = tmp_path / "twice.yaml"
+    scene.write_text("simulation:\n  dt: 0.004\n  dt: 0.002\ndomain:\n  max: [1, 1, 1]\n")
+    assert_one_line_error(cli("validate", scene), "duplicate key 'dt'", "line 3", code=2)
+
+
+def test_debug_after_the_subcommand_shows_the_traceback(cli, tmp_path):
+    result = cli("validate", tmp_path / "missing.toml", "--debug")
+    assert result.exit_code == 2
+    assert "Traceback" in result.stderr and "does not exist" in result.stderr
+
+
+@pytest.mark.parametrize("module, command", [
+    ("distributed", ["sweep", "dam_break", "-q"]),
+    ("matplotlib", ["sweep", "dam_break", "-q"]),
+])
+def test_a_missing_extra_is_exit_2_with_the_line_that_installs_it(cli, tmp_path, monkeypatch,
+                                                                    module, command):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setitem(sys.modules, module, None)  # import raises ModuleNotFoundError
+    if module == "matplotlib":  # reached only after the variants ran: fail at once instead
+        import pbfcli.sweep
+        monkeypatch.setattr(pbfcli.sweep, "run_sweep",
+                            lambda *a, **k: pbfcli.sweep.pareto_plot([{"status": "ok"}], None))
+    assert_one_line_error(cli(*command), f"needs {module}", "pip install 'pbfcli[dist]'",
+                          code=2)
+
+
+def test_resuming_a_complete_file_says_it_is_complete(cli, tmp_path):
+    scene = tmp_path / "block.toml"
+    scene.write_text(small_scene_text(steps=4))
+    out = tmp_path / "out.h5"
+    assert cli("run", scene, "-o", out, "-q").exit_code == 0
+    again = cli("run", scene, "-o", out, "-q", "--resume")
+    assert again.exit_code == 0
+    assert "already complete (3 frames" in again.output and "wrote" not in again.output
+
+
+def test_info_prints_density_errors_in_percent(cli, tmp_path):
+    scene = tmp_path / "block.toml"
+    scene.write_text(small_scene_text(steps=4))
+    out = tmp_path / "out.h5"
+    assert cli("run", scene, "-o", out, "-q").exit_code == 0
+    line = next(x for x in cli("info", out).output.splitlines() if "avg_density_error" in x)
+    assert line.count(" %") == 4
