@@ -10,13 +10,8 @@ pairs where a particle is the first index, ``U.T @ x`` for those where it is the
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse import csr_matrix
 from scipy.spatial import cKDTree
-
-try:  # SciPy's compiled CSR/CSC kernels, called without building a matrix object per sum
-    from scipy.sparse._sparsetools import csc_matvec, csr_matvec
-except ImportError:  # pragma: no cover - layout of a future SciPy
-    csc_matvec = csr_matvec = None
-    from scipy.sparse import csc_matrix, csr_matrix
 
 
 class NeighborPairs:
@@ -36,6 +31,10 @@ class NeighborPairs:
         self.indptr = np.zeros(self.n + 1, dtype=index)
         np.cumsum(np.bincount(self.first, minlength=self.n), out=self.indptr[1:])
         self._ones: dict[np.dtype, np.ndarray] = {}
+        # U (rows = first index) and its transpose, built once: a sum only swaps in its data
+        self._upper = csr_matrix((np.zeros(len(self.second)), self.second, self.indptr),
+                                 shape=(self.n, self.n))
+        self._lower = self._upper.T
 
     def __len__(self) -> int:
         return len(self.first)
@@ -51,15 +50,8 @@ class NeighborPairs:
         """(U @ x, U.T @ x) for the pair matrix U with entries data (one per pair i < j)."""
         data = np.ascontiguousarray(data)
         x = self._vector(x, data.dtype)
-        if csr_matvec is None:  # pragma: no cover
-            shape = (self.n, self.n)
-            return (csr_matrix((data, self.second, self.indptr), shape=shape) @ x,
-                    csc_matrix((data, self.second, self.indptr), shape=shape) @ x)
-        upper = np.zeros(self.n, dtype=data.dtype)
-        lower = np.zeros(self.n, dtype=data.dtype)
-        csr_matvec(self.n, self.n, self.indptr, self.second, data, x, upper)
-        csc_matvec(self.n, self.n, self.indptr, self.second, data, x, lower)
-        return upper, lower
+        self._upper.data = self._lower.data = data
+        return self._upper @ x, self._lower @ x
 
     def symmetric_sum(self, data: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
         """out_i = sum over neighbours j of a_ij x_j for a symmetric pair quantity a_ij = a_ji."""
