@@ -63,7 +63,7 @@ def parse_counts(text: str) -> list[int]:
 
 def scaled_overrides(scene, count: int) -> list[str]:
     """--set overrides giving the bench scene about ``count`` particles."""
-    from .emitters import estimate_particle_count
+    from .lattice import estimate_particle_count
 
     spacing = scene.get("fluid.spacing")
     current = estimate_particle_count(scene)

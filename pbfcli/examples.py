@@ -76,7 +76,7 @@ def scene_file(name: str | Path, kind: str = "scene") -> Path:
 
 def format_examples() -> str:
     """The shipped scenes and sweep files, a line each: name, particles, what it shows."""
-    from .emitters import estimate_particle_count
+    from .lattice import estimate_particle_count
     from .scene import load_scene
 
     lines = ["scenes (pbf run NAME; pbf examples NAME > my.toml to edit a copy):"]

@@ -86,8 +86,3 @@ def surge_front(positions: np.ndarray, spacing: float) -> float:
     floor = x[:, 1] <= x[:, 1].min() + 2.0 * spacing
     return float(x[floor, 0].max())
 
-
-def energy_drift(kinetic: np.ndarray, potential: np.ndarray) -> np.ndarray:
-    """Total energy relative to the first frame's, (E - E0) / |E0| per frame."""
-    total = np.asarray(kinetic, dtype=np.float64) + np.asarray(potential, dtype=np.float64)
-    return (total - total[0]) / (abs(total[0]) or 1.0)

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .emitters import CPU_BYTES_PER_PARTICLE, estimate_particle_count
+from .lattice import estimate_particle_count
+from .memory import CPU_BYTES_PER_PARTICLE
 from .errors import InputError, PbfError, RunError
 from .metrics import FrameMetrics
 from .params import SimParams
@@ -96,7 +97,7 @@ def check_output_path(path: Path, overwrite: bool) -> Path:
 def particle_count(scene: Scene, backend: str | None = None) -> int:
     """The particles the scene starts with on the backend that would run it."""
     from .backends import resolve_backend_name
-    from .emitters import initial_particles
+    from .lattice import initial_particles
 
     name, _ = resolve_backend_name(backend or scene.get("simulation.backend"))
     return len(initial_particles(scene, SimParams.from_scene(scene), name)[0])
@@ -174,7 +175,7 @@ def accuracy_warning(scene: Scene, mean_density_error: float) -> str | None:
 def explain(scene: Scene, backend: str | None = None) -> str:
     """The resolved scene in words: particle count, h, mass, dt, memory, stages."""
     from .backends import resolve_backend_name
-    from .emitters import initial_particles
+    from .lattice import initial_particles
 
     params = SimParams.from_scene(scene)
     name, reason = resolve_backend_name(backend or scene.get("simulation.backend"))

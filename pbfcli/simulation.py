@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .backends import create_backend, resolve_backend_name
-from .emitters import initial_particles
+from .lattice import initial_particles
 from .metrics import FrameMetrics, frame_metrics
 from .params import SimParams
 from .scene import Scene

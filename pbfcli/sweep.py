@@ -140,12 +140,6 @@ def check_sweep(path: str | Path) -> SweepSpec:
 
 # --------------------------------------------------------------------------- one run (a task)
 
-def dam_break_column(scene) -> float:
-    """Width a of the first fluid block along x (the dam-break column), in metres."""
-    blocks = scene.get("fluid.block") or []
-    return float(blocks[0]["max"][0] - blocks[0]["min"][0]) if blocks else float("nan")
-
-
 def simulate(scene_path: str, overrides: tuple[str, ...]) -> dict:
     """Run one scene without writing a trajectory; per-frame state and timings (a Dask task)."""
     from .metrics import surge_front

@@ -17,7 +17,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from pbfcli.validation import MARTIN_MOYCE_T, MARTIN_MOYCE_Z, simulate_dam_break_front  # noqa: E402
+from pbfcli.martin_moyce import MARTIN_MOYCE_T, MARTIN_MOYCE_Z, simulate_dam_break_front  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -33,7 +33,7 @@ def scene_or_input_error(text: str, fmt: str):
         assert str(exc), exc
         return None
     from pbfcli.backends import resolve_backend_name
-    from pbfcli.emitters import initial_particles
+    from pbfcli.lattice import initial_particles
     from pbfcli.params import SimParams
     try:  # what `pbf validate` does after loading
         params = SimParams.from_scene(scene)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from pbfcli.backends import gpu_available
-from pbfcli.emitters import estimate_particle_count
+from pbfcli.lattice import estimate_particle_count
 from pbfcli.params import SimParams
 from pbfcli.scene import load_scene, loads_scene
 from pbfcli.simulation import Simulation

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from pbfcli.validation import MARTIN_MOYCE_T, MARTIN_MOYCE_Z, simulate_dam_break_front
+from pbfcli.martin_moyce import MARTIN_MOYCE_T, MARTIN_MOYCE_Z, simulate_dam_break_front
 from tests.conftest import CONFIGS
 
 # Why 15 %: at spacing 0.05 the column is 6 particles wide, so the lattice's front starts half a

@@ -1,4 +1,4 @@
-"""Validation against laboratory data: the dam-break surge front of Martin & Moyce (1952).
+"""The dam break against laboratory data: the surge front of Martin & Moyce (1952).
 
 Martin, J. C. and Moyce, W. J. (1952), "An experimental study of the collapse of liquid columns
 on a rigid horizontal plane", Phil. Trans. R. Soc. Lond. A 244, 312-324. A column of width a and

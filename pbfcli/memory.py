@@ -1,0 +1,44 @@
+"""Host memory: what a scene's particles need on each backend, refused before any work."""
+
+from __future__ import annotations
+
+import os
+
+from .errors import SceneError
+from .scene import Scene
+
+# Host bytes one particle needs on the NumPy backend: ~20 per-particle float64 arrays of 3 and
+# ~40 neighbour pairs of (two int64 indices + distance + W + 3 gradient components + scratch).
+CPU_BYTES_PER_PARTICLE = 20 * 3 * 8 + 40 * 120
+# Host bytes to build the initial lattice and hand it to any backend (float64 temporaries).
+SETUP_BYTES_PER_PARTICLE = 200
+
+
+def available_memory() -> int:
+    """Bytes of host memory available now (MemAvailable), or total physical memory."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_memory(scene: Scene, backend: str = "cpu") -> int:
+    """Refuse a scene whose particle count needs more host memory than the machine has.
+
+    ``backend`` is the resolved one ("cpu" or "gpu"); the GPU backend checks device memory itself.
+    """
+    from .lattice import estimate_particle_count
+
+    count = estimate_particle_count(scene)
+    per_particle = CPU_BYTES_PER_PARTICLE if backend == "cpu" else SETUP_BYTES_PER_PARTICLE
+    need, have = count * per_particle, available_memory()
+    if need > have:
+        raise SceneError("fluid.spacing", scene.get("fluid.spacing"),
+                         f"{count:,} particles need about {need / 2**30:,.1f} GiB of host memory "
+                         f"on the {backend} backend, more than the {have / 2**30:.1f} GiB "
+                         "available; use a larger spacing", scene.source)
+    return count
