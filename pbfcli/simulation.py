@@ -15,14 +15,16 @@ class Simulation:
     """One PBF simulation of a scene on one backend (``"auto"``, ``"gpu"`` or ``"cpu"``)."""
 
     def __init__(self, scene: Scene, backend: str | None = None,
-                 params: SimParams | None = None):
+                 params: SimParams | None = None, backend_options: dict | None = None):
+        """``backend_options`` go to the backend as keywords (the GPU backend's ``lanes``)."""
         self.scene = scene
         params = params or SimParams.from_scene(scene)
         self.backend_name, self.backend_reason = resolve_backend_name(
             backend or scene.get("simulation.backend"))
         positions, velocities = initial_particles(scene, params, self.backend_name)
         self.n_particles = len(positions)
-        self.backend = create_backend(self.backend_name, params, self.n_particles)
+        self.backend = create_backend(self.backend_name, params, self.n_particles,
+                                      **(backend_options or {}))
         self.backend.set_state(positions, velocities)
         self.step_count = 0
         self.time = 0.0  # simulated seconds (kept apart from steps: dt may vary, see "auto")

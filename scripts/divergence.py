@@ -17,22 +17,17 @@ def main() -> None:
     path, steps, every = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
     overrides = [a for a in sys.argv[4:] if "=" in a]
     scene = load_scene(path, overrides)
-    sims = {"gpu-graph": Simulation(scene, backend="gpu"),
-            "gpu-eager": Simulation(scene, backend="gpu"),
-            "cpu": Simulation(scene, backend="cpu")}
+    sims = {"gpu": Simulation(scene, backend="gpu"), "cpu": Simulation(scene, backend="cpu")}
     print(f"{sims['cpu'].n_particles} particles; h={sims['cpu'].params.h:g}")
     for done in range(every, steps + 1, every):
-        sims["gpu-graph"].advance(every)
-        for name in ("gpu-eager", "cpu"):
-            for _ in range(every):
-                sims[name].step()
-            sims[name].step_count = done
+        for sim in sims.values():
+            sim.advance(every)
         xc, _ = sims["cpu"].state()
         for name, sim in sims.items():
             m = sim.metrics()
             x, _ = sim.state()
             err = np.linalg.norm(x - xc) / np.linalg.norm(xc)
-            print(f"{done:5d} {name:9s} dens_err={m.avg_density_error:.4e} "
+            print(f"{done:5d} {name:4s} dens_err={m.avg_density_error:.4e} "
                   f"max={m.max_density_error:.3e} KE={m.kinetic_energy:.4f} "
                   f"PE={m.potential_energy:.4f} vmax={m.max_speed:.3f} x_rel_vs_cpu={err:.2e}",
                   flush=True)

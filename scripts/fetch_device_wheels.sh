@@ -1,12 +1,10 @@
 #!/usr/bin/env bash
-# Download, on this (CPU) machine, the wheels the GPU machine's Python 3.12 lacks, into .whl/
-# (git-ignored); the device call carries .whl and scripts/gpu_check.sh installs them.
-# The device image has CuPy, NumPy, SciPy, h5py, click, PyYAML, tqdm, pytest, hypothesis and
-# matplotlib; `pbf sweep` also needs dask.distributed, which it lacks, and the gpu tests run under
-# pytest-timeout (one hang must not eat the call), which it may lack.
+# Download the wheels a GPU machine without internet lacks into .whl/ (git-ignored), for
+# Python 3.12 on x86-64 Linux; scripts/gpu_check.sh installs them there. pbf's own needs (NumPy,
+# SciPy, h5py, click, PyYAML, tqdm) and CuPy are expected on that machine; `pbf sweep` also needs
+# dask.distributed, and the gpu tests run under pytest-timeout.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-grep -qx '/.whl/' .git/info/exclude 2>/dev/null || echo '/.whl/' >> .git/info/exclude
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
     --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
     --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d .whl \

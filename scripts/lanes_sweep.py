@@ -11,7 +11,6 @@ import sys
 
 import cupy
 
-from pbfcli.backends.cupy_backend import CupyBackend
 from pbfcli.backends.kernels import LANE_CHOICES, lanes_for
 from pbfcli.bench import parse_counts, scaled_overrides, scene_with, time_steps
 from pbfcli.scene import load_scene
@@ -31,10 +30,7 @@ def main() -> None:
         scene = scene_with(base, scaled_overrides(base, count))
         row = []
         for lanes in LANE_CHOICES:
-            sim = Simulation(scene, backend="gpu")
-            state = sim.backend.get_state()
-            sim.backend = CupyBackend(sim.params, sim.n_particles, lanes=lanes)
-            sim.backend.set_state(*state)
+            sim = Simulation(scene, backend="gpu", backend_options={"lanes": lanes})
             n = sim.n_particles
             row.append(time_steps(sim, 100, 10)[0])
             del sim

@@ -64,12 +64,13 @@ def resolve_backend_name(requested: str) -> tuple[str, str]:
     return "cpu", f"auto: took the cpu backend ({why})"
 
 
-def create_backend(name: str, params: SimParams, n_particles: int) -> Backend:
-    """Build the backend called ``name`` ("cpu" or "gpu") for ``n_particles`` particles."""
+def create_backend(name: str, params: SimParams, n_particles: int, **options) -> Backend:
+    """Build the backend called ``name`` ("cpu" or "gpu") for ``n_particles`` particles;
+    ``options`` are the backend's own keywords (the GPU backend's ``lanes``)."""
     if name == "cpu":
         from .numpy_backend import NumpyBackend
-        return NumpyBackend(params, n_particles)
+        return NumpyBackend(params, n_particles, **options)
     if name == "gpu":
         from .cupy_backend import CupyBackend
-        return CupyBackend(params, n_particles)
+        return CupyBackend(params, n_particles, **options)
     raise BackendUnavailable(f"backend = {name!r}: one of cpu, gpu")
