@@ -82,8 +82,8 @@ def scaled_overrides(scene, count: int) -> list[str]:
     overrides = [f"fluid.spacing={best!r}"]
     if best < spacing:
         # Keep the scene's CFL number (speed x dt / h): the fall speed does not depend on the
-        # resolution, so dt shrinks with the spacing. A fixed dt at 1M particles moves particles
-        # about h per step, where PBF collapses (seen on an H200: 3800 % density error at 1M).
+        # resolution, so dt shrinks with the spacing. A fixed dt at 1M particles would move
+        # particles about h per step, where PBF's density error runs away.
         overrides.append(f"simulation.dt={scene.get('simulation.dt') * best / spacing!r}")
     return overrides
 
