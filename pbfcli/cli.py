@@ -9,14 +9,14 @@ import traceback
 import click
 
 from . import __version__
-from .errors import PbfError
+from .errors import PbfError, one_line
 from .extras import EXTRA_OF, MissingDependency
 
 _DEBUG = {"on": False}
 
 
 def _fail(message: str, code: int) -> None:
-    click.echo(f"pbf: error: {message}", err=True)
+    click.echo(f"pbf: error: {one_line(message)}", err=True)
     sys.exit(code)
 
 

@@ -23,9 +23,9 @@ class SceneError(InputError):
 
     def __init__(self, key: str, value: object, allowed: str, source: str | None = None):
         self.key, self.value, self.allowed, self.source = key, value, allowed, source
-        where = f"{source}: " if source else ""
+        where = f"{one_line(source)}: " if source else ""
         shown = _short(value)
-        super().__init__(f"{where}{key} = {shown}: {allowed}")
+        super().__init__(f"{where}{one_line(key)} = {shown}: {allowed}")
 
 
 class RunError(PbfError):
@@ -39,5 +39,15 @@ class BackendUnavailable(InputError):
 
 
 def _short(value: object, limit: int = 60) -> str:
-    text = repr(value)
+    try:
+        text = repr(value)
+    except RecursionError:
+        return "<nested too deeply>"
+    except ValueError:  # an integer of more digits than Python prints
+        return "<a number too long to print>"
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def one_line(text: str) -> str:
+    """``text`` as one printable line: control characters (newlines, terminal escapes) escaped."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))

@@ -25,6 +25,7 @@ import yaml
 from .errors import InputError, SceneError
 
 REQUIRED = object()  # sentinel default: the key must be given
+MAX_STEPS = 10**12  # most solver steps a run may ask for (a run of years on any machine)
 
 
 @dataclass(frozen=True)
@@ -97,7 +98,7 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
     Param("simulation.duration", "float", 2.0, "s", "simulated time (ignored when steps is given)",
           0.0, None, low_open=True),
     Param("simulation.steps", "int", None, "", "number of dt steps to run instead of duration",
-          1, None),
+          1, MAX_STEPS),
     Param("simulation.dt", "float_or_auto", 0.004, "s", "time per step (each split into "
           "substeps); \"auto\": CFL-limited, dt = cfl h / v_max, chosen per frame", 0.0, 1.0,
           low_open=True),
@@ -117,7 +118,7 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
     Param("simulation.backend", "str", "auto", "", "where the stages run; auto takes a GPU if "
           "CuPy sees one", choices=("auto", "gpu", "cpu")),
     Param("simulation.seed", "int", 0, "", "seed of the initial lattice jitter (1 % of spacing); "
-          "0 = no jitter", 0, None),
+          "0 = no jitter", 0, 2**63 - 1),
     # fluid
     Param("fluid.spacing", "float", 0.02, "m", "initial particle spacing s", 0.0, None,
           low_open=True),
@@ -165,8 +166,8 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
     # output
     Param("output.path", "str", None, "", "trajectory file (default: the scene's name + .h5 "
           "in the current folder); -o overrides"),
-    Param("output.fps", "float", 60.0, "1/s", "frames written per simulated second", 0.0, 10000.0,
-          low_open=True),
+    Param("output.fps", "float", 60.0, "1/s", "frames written per simulated second", 1e-6,
+          10000.0),
     Param("output.fields", "fields", ["position", "velocity", "density"], "",
           "point fields written per frame (position is always written)",
           choices=("position", "velocity", "density")),
@@ -195,6 +196,9 @@ def read_document(path: str | Path) -> tuple[dict, str, str]:
         raise InputError(f"scene file {str(path)!r} is a folder, not a file")
     fmt = _format_of(path)
     try:
+        if path.stat().st_size > MAX_SCENE_BYTES:
+            raise InputError(f"scene file {str(path)!r} is larger than {MAX_SCENE_BYTES:,} "
+                             "bytes; a scene is a few hundred")
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise InputError(f"scene file {str(path)!r} does not exist") from None
@@ -215,8 +219,38 @@ def _format_of(path: Path) -> str:
                      "use .toml, .yaml or .yml")
 
 
+#: most values a YAML scene may expand to with its aliases ("billion laughs" stop here)
+MAX_YAML_NODES = 100_000
+#: largest scene file read, in bytes
+MAX_SCENE_BYTES = 1_000_000
+
+
 class _StrictLoader(yaml.SafeLoader):
-    """YAML's safe loader that refuses a key given twice in one mapping, as TOML does."""
+    """YAML's safe loader that refuses a key given twice in one mapping, as TOML does, and a
+    document whose aliases expand to more than :data:`MAX_YAML_NODES` values."""
+
+    def construct_document(self, node):
+        sizes: dict[int, int] = {}
+
+        def expanded(n, depth=0) -> int:  # the node count with every alias expanded
+            if id(n) in sizes:
+                return sizes[id(n)]
+            if depth > 200:
+                raise yaml.constructor.ConstructorError(None, None, "nested too deeply",
+                                                        n.start_mark)
+            children = n.value if isinstance(n.value, list) else []
+            total = 1
+            for child in children:
+                for part in (child if isinstance(child, tuple) else (child,)):
+                    total += expanded(part, depth + 1)
+            sizes[id(n)] = total
+            return total
+
+        if expanded(node) > MAX_YAML_NODES:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"the document expands to more than {MAX_YAML_NODES:,} values "
+                "(aliases repeated inside aliases)", node.start_mark)
+        return super().construct_document(node)
 
     def construct_mapping(self, node, deep=False):
         seen = set()
@@ -241,6 +275,10 @@ def parse_document(text: str, fmt: str, source: str = "<scene>") -> dict:
             doc = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"{source}: malformed TOML: {exc}") from None
+        except RecursionError:
+            raise InputError(f"{source}: malformed TOML: nested too deeply") from None
+        except ValueError as exc:  # e.g. an integer of more digits than Python converts
+            raise InputError(f"{source}: malformed TOML: {str(exc).split(';')[0]}") from None
     else:
         try:
             doc = yaml.load(text, Loader=_StrictLoader)
@@ -250,6 +288,8 @@ def parse_document(text: str, fmt: str, source: str = "<scene>") -> dict:
             raise InputError(f"{source}: malformed YAML at {line}: {exc.problem or exc}") from None
         except yaml.YAMLError as exc:
             raise InputError(f"{source}: malformed YAML: {exc}") from None
+        except ValueError as exc:
+            raise InputError(f"{source}: malformed YAML: {str(exc).split(';')[0]}") from None
         except RecursionError:
             raise InputError(f"{source}: malformed YAML: nested too deeply") from None
         if doc is None:
@@ -284,7 +324,7 @@ def parse_value(text: str) -> Any:
     """Type a --set value as TOML would (numbers, booleans, lists, quoted strings); else a string."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
+    except (ValueError, RecursionError):  # not a TOML value (or one Python cannot hold)
         return text
 
 
@@ -344,6 +384,14 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _finite(x: float | int) -> bool:
+    """A finite number that a float holds (an integer of 400 digits does not)."""
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
 def _check_value(p: Param, value: Any, shown: str, source: str) -> Any:
     def fail(allowed: str | None = None):
         raise SceneError(shown, value, allowed or p.allowed(), source)
@@ -351,7 +399,7 @@ def _check_value(p: Param, value: Any, shown: str, source: str) -> Any:
     if p.kind == "float_or_auto" and value == "auto":
         return "auto"
     if p.kind in ("float", "float_or_auto"):
-        if not _is_number(value) or not math.isfinite(value):
+        if not _is_number(value) or not _finite(value):
             fail()
         value = float(value)
     elif p.kind == "int":
@@ -369,7 +417,7 @@ def _check_value(p: Param, value: Any, shown: str, source: str) -> Any:
         return value
     elif p.kind == "vec3":
         if (not isinstance(value, list) or len(value) != 3
-                or not all(_is_number(x) and math.isfinite(x) for x in value)):
+                or not all(_is_number(x) and _finite(x) for x in value)):
             fail()
         return [float(x) for x in value]
     elif p.kind == "size2":
@@ -398,6 +446,10 @@ def _validate_table(table: Any, path: str, indices: list[int], source: str) -> d
     for key, value in table.items():
         key = str(key)
         rpath = f"{path}.{key}" if path else key
+        if "." in key or "[" in key or "]" in key:  # a quoted "fluid.spacing" is no path
+            shown = _display(path, indices) + "." + key if path else key
+            raise SceneError(shown, value, "unknown key (a key holds no dots or brackets: "
+                             "write the table, e.g. [fluid] spacing = ...)", source)
         shown = _display(rpath, indices)
         if rpath + "[]" in SECTIONS:
             if isinstance(value, dict):  # YAML users may give one table for a list of one
@@ -434,7 +486,58 @@ def validate_document(doc: dict, source: str = "<scene>") -> dict:
         raise SceneError("domain", None, "missing; required (the tank: [domain] with max = "
                          "[x, y, z])", source)
     _check_geometry(resolved, source)
+    _check_magnitudes(resolved, source)
     return resolved
+
+
+def _check_magnitudes(doc: dict, source: str) -> None:
+    """Numbers the solver cannot hold: beyond the precision, kernels that overflow, runs of
+    more steps than any machine finishes."""
+    import numpy as np
+
+    precision = doc["simulation"]["precision"]
+    largest, tiny = float(np.finfo(precision).max), float(np.finfo(precision).tiny)
+
+    def held(x) -> bool:  # a float the precision holds as a normal number (or zero)
+        return not isinstance(x, float) or x == 0.0 or tiny <= abs(x) <= largest
+
+    def walk(node, path):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                walk(value, f"{path}.{key}" if path else key)
+        elif isinstance(node, list):
+            if not all(held(x) for x in node):
+                raise SceneError(path, node, f"outside what {precision} holds ({tiny:.3g} to "
+                                 f"{largest:.3g} in magnitude, or 0)", source)
+            for i, value in enumerate(node):
+                if isinstance(value, dict):
+                    walk(value, f"{path}[{i}]")
+        elif not held(node):
+            raise SceneError(path, node, f"outside what {precision} holds ({tiny:.3g} to "
+                             f"{largest:.3g} in magnitude, or 0)", source)
+
+    walk(doc, "")
+    fluid = doc["fluid"]
+    h = fluid["spacing"] * fluid["smoothing_ratio"]
+    try:  # K1 and K2's normalisations, 315 / (64 pi h^9) and 45 / (pi h^6)
+        coefficients = (315.0 / (64.0 * math.pi * h**9), 45.0 / (math.pi * h**6))
+    except (OverflowError, ZeroDivisionError):
+        coefficients = (math.inf,)
+    if not all(tiny < c < largest for c in coefficients):
+        raise SceneError("fluid.spacing", fluid["spacing"], f"h = {h:.3g} m makes the kernel "
+                         f"constant 315 / (64 pi h^9) leave {precision}'s range; use a spacing "
+                         "between about 1e-4 m and 1e3 m", source)
+    sim = doc["simulation"]
+    if sim["dt"] == "auto":
+        frames = sim["duration"] * doc["output"]["fps"]
+        if frames > MAX_STEPS:
+            raise SceneError("simulation.duration", sim["duration"], f"{frames:.3g} frames at "
+                             f"output.fps; at most {MAX_STEPS:.0e}", source)
+    elif sim.get("steps") is None:
+        steps = sim["duration"] / sim["dt"] * sim["substeps"]
+        if steps > MAX_STEPS:
+            raise SceneError("simulation.duration", sim["duration"], f"{steps:.3g} steps of "
+                             f"simulation.dt; at most {MAX_STEPS:.0e}", source)
 
 
 def _check_geometry(doc: dict, source: str) -> None:
@@ -537,11 +640,14 @@ def scene_from_document(doc: dict, text: str = "", fmt: str = "toml", source: st
                         overrides: Iterable[str] = ()) -> Scene:
     """Validate an already parsed document (a dict, as from TOML) into a :class:`Scene`."""
     overrides = tuple(overrides)
-    doc = apply_overrides(doc, overrides)
-    resolved = validate_document(doc, source)
-    if not text:
-        text = json.dumps(doc)
-        fmt = "json"
+    try:
+        doc = apply_overrides(doc, overrides)
+        resolved = validate_document(doc, source)
+        if not text:
+            text = json.dumps(doc)
+            fmt = "json"
+    except RecursionError:
+        raise InputError(f"{source}: the scene is nested too deeply") from None
     return Scene(resolved=resolved, given_text=text, given_format=fmt, source=source,
                  overrides=overrides)
 

@@ -83,6 +83,10 @@ def load_sweep(path: str | Path, output: str | Path | None = None) -> SweepSpec:
         raise InputError(f"sweep file {str(path)!r} cannot be read: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: malformed TOML: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # an integer too long, nesting too deep
+        reason = "nested too deeply" if isinstance(exc, RecursionError) else \
+            str(exc).split(";")[0]
+        raise InputError(f"{path}: malformed TOML: {reason}") from None
     allowed = {"scene", "set", "grid", "reference", "output"}
     for key in doc:
         if key not in allowed:
@@ -122,7 +126,7 @@ def is_sweep_file(path: str | Path) -> bool:
         return False
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return False  # the scene loader says what is wrong with it
     return isinstance(doc.get("scene"), str) and "grid" in doc
 

@@ -43,7 +43,7 @@ def test_errors_name_key_value_and_allowed():
     with pytest.raises(SceneError) as err:
         loads_scene(small_scene_text(), overrides=["output.fps=-3"])
     assert err.value.key == "output.fps" and err.value.value == -3
-    assert "> 0" in str(err.value)
+    assert ">= 1e-06" in str(err.value)
     with pytest.raises(InputError):
         apply_overrides({}, ["novalue"])
 
