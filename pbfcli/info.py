@@ -7,11 +7,12 @@ Reads only (never writes, not even beside the file), and works on a file a run i
 from __future__ import annotations
 
 import math
+import shlex
 from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, one_line
 from .metrics import FRAME_METRICS
 from .trajectory import Trajectory, writer_alive
 
@@ -127,11 +128,13 @@ def format_info(info: dict) -> str:
         state = f"interrupted at frame {info['interrupted_at_frame']}"
         if info["message"]:
             state += f": {info['message']}"
-    if info["resumable"]:
-        overrides = "".join(f" --set {o}" for o in info["scene_overrides"])
-        scene = info["scene_source"] or "SCENE"
-        state += (f"\n             resumable: pbf run --resume -o {info['path']} {scene}"
-                  f"{overrides}")
+    resumable = None
+    if info["resumable"]:  # a command to paste: every word quoted for the shell
+        command = ["pbf", "run", "--resume", "-o", str(info["path"]),
+                   info["scene_source"] or "SCENE"]
+        for override in info["scene_overrides"]:
+            command += ["--set", override]
+        resumable = "             resumable: " + " ".join(shlex.quote(w) for w in command)
     t = info["time"]
     lines = [
         f"trajectory   {info['path']}",
@@ -143,6 +146,8 @@ def format_info(info: dict) -> str:
         f"frames       {frames}" + (f", t = {t:g} s" if t is not None else ""),
         f"state        {state}",
     ]
+    if resumable:
+        lines.append(resumable)
     if info["metrics"]:
         lines.append("metrics      " + "first / last / min / max")
         for name, m in info["metrics"].items():
@@ -152,4 +157,4 @@ def format_info(info: dict) -> str:
             vals = " / ".join("-" if m[k] is None else f"{100 * m[k]:.3g} %" if percent
                               else f"{m[k]:.4g}" for k in ("first", "last", "min", "max"))
             lines.append(f"  {name:<20} {vals}")
-    return "\n".join(lines)
+    return "\n".join(one_line(line) for line in lines)  # the file's text printed, never run

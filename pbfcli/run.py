@@ -61,17 +61,32 @@ def output_path(scene: Scene, output: str | Path | None = None) -> Path:
     scene's folder, so a scene cannot make pbf write outside where it is run.
     """
     if output:
-        return Path(output)
+        return _no_nul(Path(output), "-o")
     chosen = scene.get("output.path")
     if chosen:
         from_user = any(o.split("=", 1)[0].strip() == "output.path" for o in scene.overrides)
-        path = Path(chosen)
-        if not from_user and (path.is_absolute() or ".." in path.parts):
-            raise InputError(f"output.path = {chosen!r}: a scene may only name a file inside "
-                             "the current folder (no absolute path, no '..'); pass -o to write "
-                             "elsewhere")
+        path = _no_nul(Path(chosen), "output.path")
+        if not from_user:
+            inside_current_folder(path, f"output.path = {chosen!r}", "pass -o to write "
+                                  "elsewhere")
         return path
     return Path(f"{scene.name}.h5")
+
+
+def _no_nul(path: Path, what: str) -> Path:
+    if "\0" in str(path):
+        raise InputError(f"{what} {str(path)!r}: a path may not hold a NUL byte")
+    return path
+
+
+def inside_current_folder(path: Path, what: str, hint: str) -> Path:
+    """Refuse a path, named by a file's content (a scene, a sweep), that leads outside the
+    current folder: absolute, through '..', or through a symbolic link that points away."""
+    here = Path.cwd().resolve()
+    if path.is_absolute() or ".." in path.parts or here not in (here / path).resolve().parents:
+        raise InputError(f"{what}: a file may only name a path inside the current folder (no "
+                         f"absolute path, no '..', no link out of it); {hint}")
+    return path
 
 
 def check_output_path(path: Path, overwrite: bool) -> Path:
@@ -89,6 +104,9 @@ def check_output_path(path: Path, overwrite: bool) -> Path:
         raise InputError(f"output {str(path)!r} is a folder; give a file name such as out.h5")
     if path.exists() and not overwrite:
         raise InputError(f"output {str(path)!r} exists; pass --overwrite to replace it")
+    if path.is_symlink():  # --overwrite replaces this file, never the one a link points to
+        raise InputError(f"output {str(path)!r} is a symbolic link (to "
+                         f"{str(path.resolve())!r}); name the file itself")
     if path.exists() and not os.access(path, os.W_OK):
         raise InputError(f"output {str(path)!r} exists and is not writable")
     return path

@@ -105,8 +105,16 @@ def load_sweep(path: str | Path, output: str | Path | None = None) -> SweepSpec:
     for key, value in (("set", base), ("reference.set", ref)):
         if not isinstance(value, list) or not all(isinstance(s, str) for s in value):
             raise InputError(f"{path}: {key} = {value!r}: a list of \"KEY=VALUE\" strings")
-    folder = Path(output) if output else Path(doc.get("output", {}).get(
-        "folder", f"{path.stem}_results"))
+    if output:
+        folder = Path(output)
+    else:
+        from .run import inside_current_folder
+
+        named = doc.get("output", {}).get("folder", f"{path.stem}_results")
+        if not isinstance(named, str) or not named or "\0" in named:
+            raise InputError(f"{path}: output.folder = {named!r}: a folder name")
+        folder = inside_current_folder(Path(named), f"{path}: output.folder = {named!r}",
+                                       "pass -o to write elsewhere")
     scene = (path.parent / doc["scene"]).resolve()
     from .scene import load_scene
     load_scene(scene, base)  # the base scene itself must be valid

@@ -91,3 +91,55 @@ def test_info_prints_density_errors_in_percent(cli, tmp_path):
     assert cli("run", scene, "-o", out, "-q").exit_code == 0
     line = next(x for x in cli("info", out).output.splitlines() if "avg_density_error" in x)
     assert line.count(" %") == 4
+
+
+def test_a_scene_cannot_write_through_a_link_out_of_the_folder(cli, tmp_path, monkeypatch):
+    here, away = tmp_path / "here", tmp_path / "away"
+    here.mkdir(), away.mkdir()
+    (here / "out").symlink_to(away)
+    monkeypatch.chdir(here)
+    scene = here / "block.toml"
+    scene.write_text(small_scene_text(steps=2) + 'path = "out/run.h5"\n')
+    assert_one_line_error(cli("run", scene, "-q"), "output.path", "no link out of it", code=2)
+    assert not list(away.iterdir())
+
+
+def test_overwrite_never_replaces_the_file_a_link_points_to(cli, tmp_path):
+    scene = tmp_path / "block.toml"
+    scene.write_text(small_scene_text(steps=2))
+    target = tmp_path / "precious.h5"
+    target.write_bytes(b"keep me")
+    (tmp_path / "link.h5").symlink_to(target)
+    result = cli("run", scene, "-o", tmp_path / "link.h5", "--overwrite", "-q")
+    assert_one_line_error(result, "symbolic link", code=2)
+    assert target.read_bytes() == b"keep me"
+
+
+def test_a_nul_byte_in_a_path_is_refused(cli, tmp_path):
+    scene = tmp_path / "block.toml"
+    scene.write_text(small_scene_text(steps=2) + 'path = "a\\u0000b.h5"\n')
+    assert_one_line_error(cli("run", scene, "-q"), "NUL", code=2)
+
+
+def test_a_sweep_file_cannot_send_its_results_elsewhere(cli, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    sweep = tmp_path / "far.toml"
+    sweep.write_text(f'scene = "{CONFIGS / "dam_break.toml"}"\n[grid]\n'
+                     f'"simulation.iterations" = [1]\n[output]\nfolder = "{tmp_path.parent}"\n')
+    assert_one_line_error(cli("validate", sweep), "output.folder", "current folder", code=2)
+
+
+def test_info_escapes_the_file_s_text_and_quotes_the_command(cli, tmp_path):
+    import h5py
+
+    scene = tmp_path / "block.toml"
+    scene.write_text(small_scene_text(steps=4))
+    out = tmp_path / "out.h5"
+    assert cli("run", scene, "-o", out, "-q").exit_code == 0
+    with h5py.File(out, "r+") as f:  # as a hostile file would hold them
+        f["pbf"].attrs["scene_source"] = "x; rm -rf ~ \x1b[31m"
+        f["pbf"].attrs["status"] = "interrupted"
+    text = cli("info", out).output
+    assert "\x1b" not in text and "\\x1b[31m" in text
+    line = next(x for x in text.splitlines() if "resumable:" in x)
+    assert "'x; rm -rf ~ \\x1b[31m'" in line
