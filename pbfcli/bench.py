@@ -42,6 +42,7 @@ class BenchRow:
     iterations: int
     timed_steps: int
     bytes_per_particle: float  # peak device (GPU) or 0 (CPU) memory per particle
+    end_to_end_ms: float | None = None  # ms per step of `pbf run` with a frame every 10 steps
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -94,19 +95,47 @@ def scene_with(scene, overrides: list[str]):
     return load_scene(scene.source, list(scene.overrides) + overrides)
 
 
-def bench_one(scene, backend: str, steps: int, interval: int) -> BenchRow:
-    """Time one scene on one backend ("cpu" or "gpu")."""
+def bench_one(scene, backend: str, steps: int, interval: int,
+              end_to_end: bool = False) -> BenchRow:
+    """Time one scene on one backend ("cpu" or "gpu"); with ``end_to_end``, also
+    :func:`end_to_end_ms`."""
     from .simulation import Simulation
 
     sim = Simulation(scene, backend=backend)
     params = sim.params
     ms, peak, timed = time_steps(sim, steps, interval)
     avg_error, _ = density_error(sim.backend.frame_density(), params.rest_density)
-    return BenchRow(particles=sim.n_particles, ms_per_step=ms, steps_per_s=1e3 / ms,
-                    avg_density_error=avg_error, backend=sim.backend_name,
-                    precision=params.precision, card=sim.backend.device,
+    n, name, card = sim.n_particles, sim.backend_name, sim.backend.device
+    del sim  # its memory back to the pool before the end-to-end run
+    return BenchRow(particles=n, ms_per_step=ms, steps_per_s=1e3 / ms,
+                    avg_density_error=avg_error, backend=name,
+                    precision=params.precision, card=card,
                     iterations=params.iterations, timed_steps=timed,
-                    bytes_per_particle=peak / max(1, sim.n_particles))
+                    bytes_per_particle=peak / max(1, n),
+                    end_to_end_ms=end_to_end_ms(scene, backend, steps) if end_to_end else None)
+
+
+#: steps between two frames of the end-to-end run (DESIGN §8: what users run)
+END_TO_END_FRAME_STEPS = 10
+
+
+def end_to_end_ms(scene, backend: str, steps: int) -> float:
+    """ms per step of ``pbf run``'s own path: the scene written to a trajectory (position,
+    velocity and density) with a frame every 10 steps, frames and their metrics included."""
+    import tempfile
+
+    from .run import run_scene
+
+    steps = max(steps, 10 * END_TO_END_FRAME_STEPS)
+    dt = scene.get("simulation.dt")
+    overrides = [f"simulation.steps={steps}", "simulation.substeps=1",
+                 f"output.fps={1.0 / (END_TO_END_FRAME_STEPS * dt)!r}",
+                 'output.fields=["position", "velocity", "density"]']
+    timed = scene_with(scene, overrides)
+    with tempfile.TemporaryDirectory(prefix="pbf-bench-") as folder:
+        summary = run_scene(timed, Path(folder) / "bench.h5", backend=backend,
+                            on_warning=lambda line: None)
+    return summary.ms_per_step
 
 
 def time_steps(sim, steps: int, interval: int) -> tuple[float, int, int]:
@@ -143,7 +172,8 @@ def time_steps(sim, steps: int, interval: int) -> tuple[float, int, int]:
 
 def run_bench(counts: list[int], backend: str = "auto", precision: str = "float32",
               iterations: int = 4, steps: int = 100, interval: int = 10,
-              scene_path: str | Path | None = None, progress=None) -> list[BenchRow]:
+              scene_path: str | Path | None = None, progress=None,
+              end_to_end: bool = False) -> list[BenchRow]:
     """The bench table: every count on every asked backend ("cpu", "gpu", "both", "auto")."""
     from .backends import resolve_backend_name
     from .scene import load_scene
@@ -159,7 +189,7 @@ def run_bench(counts: list[int], backend: str = "auto", precision: str = "float3
     for count in counts:
         scene = scene_with(base, scaled_overrides(base, count))
         for name in names:
-            row = bench_one(scene, name, steps, interval)
+            row = bench_one(scene, name, steps, interval, end_to_end)
             rows.append(row)
             if progress:
                 progress(row)
@@ -179,11 +209,18 @@ def _release_gpu_memory(name: str) -> None:
 
 HEADER = (f"{'particles':>10} {'ms/step':>9} {'steps/s':>9} {'density err':>11} "
           f"{'B/particle':>10} {'backend':>7} {'precision':>9}  card")
+#: the header with the end-to-end columns (`pbf bench --end-to-end`)
+HEADER_END_TO_END = (f"{'particles':>10} {'ms/step':>9} {'run ms/step':>11} {'run/bench':>9} "
+                     f"{'steps/s':>9} {'density err':>11} {'B/particle':>10} {'backend':>7} "
+                     f"{'precision':>9}  card")
 
 
 def format_row(row: BenchRow) -> str:
     mem = f"{row.bytes_per_particle:10.0f}" if row.bytes_per_particle else f"{'-':>10}"
-    return (f"{row.particles:>10,} {row.ms_per_step:9.3f} {row.steps_per_s:9.1f} "
+    run = ""
+    if row.end_to_end_ms is not None:
+        run = f" {row.end_to_end_ms:11.3f} {row.end_to_end_ms / row.ms_per_step:8.2f}x"
+    return (f"{row.particles:>10,} {row.ms_per_step:9.3f}{run} {row.steps_per_s:9.1f} "
             f"{100 * row.avg_density_error:10.3f}% {mem} {row.backend:>7} {row.precision:>9}  "
             f"{row.card}")
 
@@ -195,4 +232,5 @@ def format_reference() -> str:
 
 
 def format_table(rows: list[BenchRow]) -> str:
-    return "\n".join([HEADER, *(format_row(r) for r in rows), "", format_reference()])
+    header = HEADER_END_TO_END if rows and rows[0].end_to_end_ms is not None else HEADER
+    return "\n".join([header, *(format_row(r) for r in rows), "", format_reference()])

@@ -163,23 +163,27 @@ def render(trajectory, output, frames, color_by, size, fps, camera, quiet):
               default=None, help="Scene to scale (default: the shipped bench scene, `pbf examples bench`).")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str),
               default=None, help="Also write the rows as JSON to this file.")
+@click.option("--end-to-end", is_flag=True, help="Also time `pbf run`'s path: the scene "
+              "written with a frame every 10 steps (position, velocity, density).")
 @handled
-def bench(counts, backend, iterations, steps, precision, scene_path, json_path):
+def bench(counts, backend, iterations, steps, precision, scene_path, json_path, end_to_end):
     """Time steps of the bench scene scaled to each particle count."""
     import json
 
-    from .bench import HEADER, format_reference, format_row, parse_counts, run_bench
+    from .bench import HEADER, HEADER_END_TO_END, format_reference, format_row, parse_counts, \
+        run_bench
 
     printed = []
 
     def show(row):
         if not printed:
-            click.echo(HEADER)
+            click.echo(HEADER_END_TO_END if end_to_end else HEADER)
         printed.append(row)
         click.echo(format_row(row))
 
     rows = run_bench(parse_counts(counts), backend=backend, precision=precision,
-                     iterations=iterations, steps=steps, scene_path=scene_path, progress=show)
+                     iterations=iterations, steps=steps, scene_path=scene_path, progress=show,
+                     end_to_end=end_to_end)
     click.echo("\n" + format_reference())
     if json_path:
         with open(json_path, "w", encoding="utf-8") as fh:

@@ -143,3 +143,14 @@ def test_info_escapes_the_file_s_text_and_quotes_the_command(cli, tmp_path):
     assert "\x1b" not in text and "\\x1b[31m" in text
     line = next(x for x in text.splitlines() if "resumable:" in x)
     assert "'x; rm -rf ~ \\x1b[31m'" in line
+
+
+def test_bench_end_to_end_times_pbf_runs_own_path(cli, tmp_path):
+    import json
+
+    result = cli("bench", "--counts", "1k", "--steps", "10", "--backend", "cpu", "--end-to-end",
+                 "--json", tmp_path / "rows.json")
+    assert result.exit_code == 0, result.output
+    assert "run ms/step" in result.output.splitlines()[0]
+    (row,) = json.loads((tmp_path / "rows.json").read_text())
+    assert row["end_to_end_ms"] > 0 and row["ms_per_step"] > 0
