@@ -13,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 
-import pbfcli.trajectory as trajectory_module
+import pbfcli.trajectory.layout as layout_module
 from pbfcli import Simulation, Trajectory
 from pbfcli.errors import InputError
 from pbfcli.info import trajectory_info
@@ -46,7 +46,7 @@ def check_kept(path, frames):
 
 
 def test_write_error_keeps_every_complete_frame(cli, scene, tmp_path, monkeypatch):
-    real_append, calls = trajectory_module._append, {"n": 0}
+    real_append, calls = layout_module.append_rows, {"n": 0}
 
     def failing_append(dataset, rows):  # frame 7 dies half written
         if dataset.name == "/VTKHDF/Steps/PointOffsets" and dataset.shape[0] == 7:
@@ -54,13 +54,13 @@ def test_write_error_keeps_every_complete_frame(cli, scene, tmp_path, monkeypatc
         calls["n"] += 1
         return real_append(dataset, rows)
 
-    monkeypatch.setattr(trajectory_module, "_append", failing_append)
+    monkeypatch.setattr(layout_module, "append_rows", failing_append)
     out = tmp_path / "out.h5"
     err = one_line_failure(cli("run", scene, "-o", out, "-q"), "step 14", "writing frame 7",
                            "No space left on device", "disk is full")
     info = check_kept(out, 7)
     assert "No space left" in info["message"]
-    monkeypatch.setattr(trajectory_module, "_append", real_append)
+    monkeypatch.setattr(layout_module, "append_rows", real_append)
     assert cli("run", "--resume", scene, "-o", out, "-q").exit_code == 0  # and it resumes
     ref = tmp_path / "ref.h5"
     assert cli("run", scene, "-o", ref, "-q").exit_code == 0

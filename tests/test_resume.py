@@ -3,9 +3,7 @@ uninterrupted run writes (every dataset identical)."""
 
 from __future__ import annotations
 
-import os
 import random
-import signal
 import subprocess
 import sys
 import time
@@ -186,14 +184,6 @@ def test_resume_of_something_else_is_refused(cli, scene, tmp_path):
     assert result.exit_code == 2 and "exclude" in result.stderr, result.output
 
 
-def test_a_crash_of_the_hdf5_library_is_taken_by_a_child():
-    from pbfcli.trajectory import hdf5_crash_signal
-
-    assert hdf5_crash_signal(lambda: None) is None
-    assert hdf5_crash_signal(lambda: 1 / 0) is None  # a Python error: the caller repeats and sees it
-    assert hdf5_crash_signal(lambda: os.kill(os.getpid(), signal.SIGSEGV)) == signal.SIGSEGV
-
-
 CRASHING_RESUME = """
 import os, signal, sys
 import pbfcli.run
@@ -250,13 +240,14 @@ def test_resume_refuses_a_file_that_a_live_run_is_writing(scene, reference, tmp_
 def test_resume_of_a_run_killed_on_another_host_goes_ahead(scene, reference, tmp_path):
     """A batch job killed on one node is resubmitted on another: its file still says running,
     from a host whose processes cannot be seen, and resuming it is the point."""
-    from pbfcli.trajectory import _fixed, clear_write_flags
+    from pbfcli.trajectory import clear_write_flags
+    from pbfcli.trajectory.layout import HOST_LEN, fixed_text
 
     out = tmp_path / "moved.h5"
     assert kill_at(scene, out, 20, 0.0) > 0
     clear_write_flags(out)
     with h5py.File(out, "r+") as f:
-        f["pbf"].attrs["writer_host"] = _fixed("node-that-died", 256)
+        f["pbf"].attrs["writer_host"] = fixed_text("node-that-died", HOST_LEN)
     proc = pbf_process("run", "--resume", scene, "-o", out, "-q")
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err

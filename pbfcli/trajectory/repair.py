@@ -1,0 +1,206 @@
+"""Recovery of a trajectory whose writer was killed: what ``--resume`` and the readers need.
+
+Why each mechanism exists:
+
+- **Superblock write flags cleared by hand** (:func:`clear_write_flags`, with :func:`lookup3`).
+  A writer killed in SWMR mode leaves the "open for (SWMR) write" flags set in the superblock,
+  and HDF5 then refuses to open the file for writing ("file is already open for write/SWMR
+  write (may use <h5clear file> to clear file consistency flags)"). Neither h5py nor HDF5's
+  public API clears them, and ``h5clear`` is a separate tool that h5py's wheels do not ship. The
+  flags are one byte of the version 2/3 superblock, which is covered by a lookup3 checksum, so
+  the byte is cleared and the checksum recomputed here, as ``h5clear -s`` does.
+- **Reading the superblock before HDF5 does** (:func:`superblock_state`). The flags tell whether
+  a writer has (or had) the file open: only then is it opened in SWMR mode, because a SWMR
+  reader skips HDF5's end-of-file check and retries bad reads, which on a truncated file means a
+  hang. A closed file whose superblock promises more bytes than it has is refused as truncated.
+- **Cutting to complete frames** (:func:`cut_to_complete_frames`). The frame in flight when the
+  writer died may have some of its rows appended but is not counted; its rows are cut off so
+  that appending continues the file exactly as an uninterrupted run would have written it.
+- **Crash isolation by fork** (:func:`hdf5_crash_signal`). HDF5's C library can crash (SIGSEGV)
+  on a file that a writer killed mid-flush left behind, and no Python handler survives that. The
+  recovery runs first in a forked child, which takes the crash instead of the user's process;
+  the child ends with ``os._exit`` so that it never runs the parent's cleanup (atexit, HDF5's
+  shutdown, buffered output) on state it only holds a copy of.
+- **Writer-alive check through /proc** (:func:`writer_alive`). A file marked "running" is either
+  being written right now or was left by a killed run; only the second may be resumed. The
+  writer's pid and host are in the file; ``kill(pid, 0)`` says whether the pid exists, and
+  ``/proc/<pid>/stat`` tells a killed but unreaped process (a zombie) from a live one.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import h5py
+
+from ..errors import InputError
+from . import layout
+
+_M32 = 0xFFFFFFFF
+SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+# --------------------------------------------------------------------------- superblock
+def _rot(x: int, k: int) -> int:
+    return ((x << k) | (x >> (32 - k))) & _M32
+
+
+def lookup3(data: bytes, initval: int = 0) -> int:
+    """Bob Jenkins' lookup3 ``hashlittle``: the checksum HDF5 puts on its metadata."""
+    length, i = len(data), 0
+    a = b = c = (0xDEADBEEF + length + initval) & _M32
+    while length > 12:
+        a = (a + int.from_bytes(data[i:i + 4], "little")) & _M32
+        b = (b + int.from_bytes(data[i + 4:i + 8], "little")) & _M32
+        c = (c + int.from_bytes(data[i + 8:i + 12], "little")) & _M32
+        a = (a - c) & _M32; a ^= _rot(c, 4); c = (c + b) & _M32  # noqa: E702 (mix)
+        b = (b - a) & _M32; b ^= _rot(a, 6); a = (a + c) & _M32  # noqa: E702
+        c = (c - b) & _M32; c ^= _rot(b, 8); b = (b + a) & _M32  # noqa: E702
+        a = (a - c) & _M32; a ^= _rot(c, 16); c = (c + b) & _M32  # noqa: E702
+        b = (b - a) & _M32; b ^= _rot(a, 19); a = (a + c) & _M32  # noqa: E702
+        c = (c - b) & _M32; c ^= _rot(b, 4); b = (b + a) & _M32  # noqa: E702
+        length -= 12
+        i += 12
+    if length == 0:
+        return c
+    tail = data[i:i + length] + bytes(12 - length)
+    a = (a + int.from_bytes(tail[0:4], "little")) & _M32
+    b = (b + int.from_bytes(tail[4:8], "little")) & _M32
+    c = (c + int.from_bytes(tail[8:12], "little")) & _M32
+    c ^= b; c = (c - _rot(b, 14)) & _M32  # noqa: E702 (final)
+    a ^= c; a = (a - _rot(c, 11)) & _M32  # noqa: E702
+    b ^= a; b = (b - _rot(a, 25)) & _M32  # noqa: E702
+    c ^= b; c = (c - _rot(b, 16)) & _M32  # noqa: E702
+    a ^= c; a = (a - _rot(c, 4)) & _M32  # noqa: E702
+    b ^= a; b = (b - _rot(a, 14)) & _M32  # noqa: E702
+    c ^= b; c = (c - _rot(b, 24)) & _M32  # noqa: E702
+    return c
+
+
+def clear_write_flags(path: str | Path) -> bool:
+    """Clear the "open for (SWMR) write" flags a killed writer leaves (``h5clear -s``).
+
+    Only superblock versions 2 and 3 (``libver="latest"`` files, which pbf writes) carry the
+    flags; the superblock checksum is recomputed. Returns whether anything was changed.
+    """
+    with open(path, "r+b") as fh:
+        head = fh.read(64)
+        if head[:8] != SIGNATURE or len(head) < 12 or head[8] not in (2, 3):
+            return False
+        size = head[9]
+        end = 12 + 4 * size
+        if size not in (2, 4, 8) or len(head) < end + 4 or head[11] == 0:
+            return False
+        if lookup3(head[:end]) != int.from_bytes(head[end:end + 4], "little"):
+            raise InputError(f"{str(path)!r}: damaged HDF5 superblock (bad checksum)")
+        block = head[:11] + b"\x00" + head[12:end]
+        fh.seek(0)
+        fh.write(block + lookup3(block).to_bytes(4, "little"))
+        fh.flush()
+        os.fsync(fh.fileno())
+    return True
+
+
+def superblock_state(path: Path) -> tuple[int, bool]:
+    """(write flags, truncated?) of a version 2/3 superblock at offset 0; (0, False) otherwise."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(64)
+            size = os.fstat(fh.fileno()).st_size
+    except OSError:
+        return 0, False
+    if head[:8] != SIGNATURE or len(head) < 12 or head[8] not in (2, 3) or \
+            head[9] not in (2, 4, 8):
+        return 0, False
+    o = head[9]
+    end = 12 + 4 * o
+    if len(head) < end + 4 or lookup3(head[:end]) != int.from_bytes(head[end:end + 4], "little"):
+        return 0, False  # let HDF5 report the damaged superblock
+    base = int.from_bytes(head[12:12 + o], "little")
+    eof = int.from_bytes(head[12 + 2 * o:12 + 3 * o], "little")
+    return head[11], head[11] == 0 and base + eof > size  # a live writer may run ahead
+
+
+def has_hdf5_signature(path: Path) -> bool:
+    """The HDF5 signature at 0, 512, 1024, 2048, ... (a user block may come first)."""
+    with open(path, "rb") as fh:
+        offset = 0
+        while True:
+            fh.seek(offset)
+            head = fh.read(8)
+            if len(head) < 8:
+                return False
+            if head == SIGNATURE:
+                return True
+            offset = 512 if offset == 0 else offset * 2
+
+
+# --------------------------------------------------------------------------- frames
+def cut_rows(file: h5py.File, frames: int, n_particles: int, path: Path) -> None:
+    """Cut every growing dataset of an open trajectory back to its first ``frames`` frames."""
+    for dataset, rows in layout.growing_datasets(file, n_particles):
+        if dataset.shape[0] < frames * rows:
+            raise InputError(f"{str(path)!r}: {dataset.name} holds fewer rows than "
+                             f"its {frames} complete frames; the file is damaged")
+        dataset.resize(frames * rows, axis=0)
+    layout.set_frame_count(file, frames)
+
+
+def cut_to_complete_frames(path: str | Path, frames: int, n_particles: int) -> None:
+    """Clear a killed writer's flags and cut off the rows of the frame it was writing: what
+    :meth:`TrajectoryWriter.reopen` does first, without touching anything that counts."""
+    path = Path(path)
+    clear_write_flags(path)
+    with h5py.File(path, "r+", libver="latest") as file:
+        cut_rows(file, frames, n_particles, path)
+
+
+# --------------------------------------------------------------------------- processes
+def hdf5_crash_signal(work) -> int | None:
+    """Run ``work()`` in a forked child; the number of the signal that killed it, or None.
+
+    HDF5's C library can crash (SIGSEGV) on a file that a writer killed mid-flush left behind,
+    and no Python handler survives that: a child takes the crash instead of the user's process,
+    which then reports the file as damaged. Where forking is unsafe (other threads run, or no
+    fork) the work is left to the caller.
+    """
+    import faulthandler
+    import threading
+
+    if not hasattr(os, "fork") or threading.active_count() > 1:
+        return None
+    pid = os.fork()
+    if pid == 0:  # the child: quiet (the parent reports), no cleanup of the parent's state
+        code = 1
+        try:
+            faulthandler.disable()
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
+            work()
+            code = 0
+        except BaseException:
+            pass  # the caller repeats the work and reports what goes wrong
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    return os.WTERMSIG(status) if os.WIFSIGNALED(status) else None
+
+
+def writer_alive(attrs: dict, elsewhere: bool = True) -> bool:
+    """Whether the process that last wrote the file still runs. Its processes are seen on this
+    host only: a writer on another host is taken to run if ``elsewhere``."""
+    pid, host = attrs.get("writer_pid"), attrs.get("writer_host")
+    if pid is None or host != socket.gethostname():
+        return elsewhere and host is not None and host != socket.gethostname()
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    try:  # a killed process not yet reaped is a zombie: gone all the same
+        with open(f"/proc/{int(pid)}/stat") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
