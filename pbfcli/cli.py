@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import sys
 import traceback
 
@@ -10,12 +11,17 @@ import click
 
 from . import __version__
 from .errors import PbfError
+from .trajectory import abandoned_files, quiet_abandoned_file_errors
 
 _DEBUG = {"on": False}
 
 
 def _fail(message: str, code: int) -> None:
     click.echo(f"pbf: error: {message}", err=True)
+    if abandoned_files():  # HDF5's shutdown would repeat the write errors or crash on them
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     sys.exit(code)
 
 
@@ -23,6 +29,7 @@ def handled(func):
     """Turn every error into one line on stderr and an exit code (2 input, 1 runtime)."""
 
     @functools.wraps(func)
+    @quiet_abandoned_file_errors()  # a failed write is reported once, by its own line
     def wrapper(*args, **kwargs):
         try:
             return func(*args, **kwargs)

@@ -10,8 +10,9 @@ from .layout import FORMAT_VERSION, MESSAGE_LEN, POINT_FIELDS, STATUS_LEN
 from .reader import Trajectory
 from .repair import (clear_write_flags, cut_to_complete_frames, hdf5_crash_signal, lookup3,
                      writer_alive)
-from .writer import TrajectoryWriter
+from .writer import TrajectoryWriter, abandoned_files, quiet_abandoned_file_errors
 
 __all__ = ["FORMAT_VERSION", "MESSAGE_LEN", "POINT_FIELDS", "STATUS_LEN", "Trajectory",
            "TrajectoryWriter", "clear_write_flags", "cut_to_complete_frames",
-           "hdf5_crash_signal", "lookup3", "writer_alive"]
+           "abandoned_files", "hdf5_crash_signal", "lookup3", "quiet_abandoned_file_errors",
+           "writer_alive"]

@@ -3,7 +3,10 @@ order that keeps every counted frame readable (see :mod:`.layout` for what goes 
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import os
+import sys
 from pathlib import Path
 
 import h5py
@@ -31,7 +34,6 @@ class TrajectoryWriter:
         self.dtype = np.dtype(params.precision)
         self.origin = np.asarray(params.origin, dtype=np.float64)
         self.frames = 0
-        _quiet_dealloc_errors(True)
         if _reopen:
             return
         self.file = h5py.File(self.path, "w" if overwrite else "w-", libver="latest")
@@ -122,9 +124,23 @@ class TrajectoryWriter:
             failed = True
         if not failed:
             self.file.close()
-            _quiet_dealloc_errors(False)
             return
-        _abandon(self.file)
+        self._abandon()
+
+    def _abandon(self) -> None:
+        """Give up a file HDF5 can no longer write (disk full, file too large).
+
+        Its complete frames are already on disk; what HDF5 still holds dirty cannot be written,
+        and closing it again (now, or when the interpreter ends) only repeats the write error.
+        So: close what can be closed, free what the failed writes left now, and keep the file
+        referenced (see :func:`abandoned_files`).
+        """
+        try:
+            self.file.close()
+        except Exception:
+            pass  # the write error it repeats was reported already
+        gc.collect()
+        _ABANDONED.append((self.path, self.file))
 
     def __enter__(self):
         return self
@@ -138,65 +154,45 @@ class TrajectoryWriter:
         return False
 
 
-_HOOK: dict = {}
+#: (path, file) of every trajectory this process gave up writing, kept referenced so that
+#: Python makes no further attempts to free what HDF5 cannot write
+_ABANDONED: list[tuple[Path, h5py.File]] = []
 
 
-def _quiet_dealloc_errors(on: bool) -> None:
-    """While a writer is open, h5py's "Can't decrement id ref count" reports (objects freed
-    after HDF5 failed to write, e.g. a full disk) are dropped: the failure itself is reported
-    once, as a RunError. Everything else still reaches the usual hook."""
-    import sys
+def abandoned_files() -> tuple[Path, ...]:
+    """The trajectories this process gave up writing (HDF5 failed to write them: a full disk,
+    a file too large). Their complete frames are on disk.
 
-    if on and "old" not in _HOOK:
-        old = _HOOK["old"] = sys.unraisablehook
-
-        def hook(unraisable):
-            if "decrement id ref count" in str(unraisable.exc_value):
-                return
-            old(unraisable)
-        sys.unraisablehook = hook
-        old_except = _HOOK["old_except"] = sys.excepthook
-
-        def excepthook(kind, value, tb):  # Cython prints unraisables through this one
-            if "decrement id ref count" in str(value):
-                return
-            old_except(kind, value, tb)
-        sys.excepthook = excepthook
-    elif not on and "old" in _HOOK:
-        sys.unraisablehook = _HOOK.pop("old")
-        sys.excepthook = _HOOK.pop("old_except")
-
-
-def _abandon(file: h5py.File) -> None:
-    """Give up a file HDF5 can no longer write (disk full, file too large).
-
-    Its complete frames are already on disk; what HDF5 still holds dirty cannot be written, and
-    closing it (now, or when the interpreter ends) only repeats the write error, or crashes in
-    HDF5's own shutdown. So: close what can be closed, silence the repeats, and end the process
-    at exit (status 1, a failed run's) without running HDF5's shutdown.
+    HDF5 still holds data of such a file that it cannot write, and its own shutdown at
+    interpreter exit repeats the write errors and can crash on it (SIGSEGV). A program that owns
+    its process, as the ``pbf`` command does, ends with ``os._exit`` while this is not empty; the
+    library leaves that choice to it.
     """
-    import atexit
-    import gc
-    import sys
+    return tuple(path for path, _ in _ABANDONED)
 
-    hook = sys.unraisablehook
-    sys.unraisablehook = lambda unraisable: None
+
+@contextlib.contextmanager
+def quiet_abandoned_file_errors():
+    """Within: h5py's "Can't decrement id ref count" reports are dropped.
+
+    h5py reports one for every object freed after HDF5 failed to write its file (a full disk):
+    the failure itself is reported once, as a RunError, so these only repeat it. Everything else
+    still reaches the hooks in place before. Swaps ``sys.unraisablehook`` and ``sys.excepthook``
+    (Cython prints unraisable errors through the latter) for the duration, so it is for a
+    program that owns its process, such as the ``pbf`` command; the library never calls it.
+    """
+    old_unraisable, old_except = sys.unraisablehook, sys.excepthook
+
+    def unraisable(report):
+        if "decrement id ref count" not in str(report.exc_value):
+            old_unraisable(report)
+
+    def excepthook(kind, value, tb):
+        if "decrement id ref count" not in str(value):
+            old_except(kind, value, tb)
+
+    sys.unraisablehook, sys.excepthook = unraisable, excepthook
     try:
-        try:
-            file.close()
-        except Exception:
-            pass
-        gc.collect()
+        yield
     finally:
-        sys.unraisablehook = hook
-    _ABANDONED.append(file)  # keep it referenced: no more dealloc attempts
-
-    if len(_ABANDONED) == 1:
-        def leave_quietly():  # only a failed run abandons a file: its exit status is 1
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(1)
-        atexit.register(leave_quietly)
-
-
-_ABANDONED: list = []
+        sys.unraisablehook, sys.excepthook = old_unraisable, old_except
