@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import functools
 import os
+import signal
 import sys
+import threading
 import traceback
 
 import click
@@ -56,6 +58,37 @@ def handled(func):
     return wrapper
 
 
+class _SigtermStops:
+    """``run_scene``'s ``stop`` for ``pbf run``: SIGTERM (a batch system's kill) stops the run
+    like Ctrl-C, the file marked interrupted.
+
+    The handler only records the signal; the run stops at its next frame boundary. Raising from
+    the handler itself could land inside an interpreter callback (a weakref's), where the
+    exception is printed and dropped and the run would go on to exit 0. A plain flag, not a
+    threading.Event: a second signal arriving while Event.set holds its lock would deadlock.
+    """
+
+    def __init__(self):
+        self.requested = False
+        self.old = None
+
+    def is_set(self) -> bool:
+        return self.requested
+
+    def _handler(self, signum, frame):
+        self.requested = True
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():  # only it may set handlers
+            self.old = signal.signal(signal.SIGTERM, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            signal.signal(signal.SIGTERM, self.old)
+        return False
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="pbf")
 @click.option("--debug", is_flag=True, help="Show tracebacks of errors.")
@@ -94,8 +127,9 @@ def run(scene, output, overrides, backend, overwrite, resume, explain, quiet):
     if resume and overwrite:
         from .errors import InputError
         raise InputError("--resume and --overwrite exclude each other")
-    summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
-                        progress=not quiet, resume=resume)
+    with _SigtermStops() as stop:
+        summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
+                            progress=not quiet, resume=resume, stop=stop)
     click.echo(summary.backend_reason, err=True)
     click.echo(format_summary(summary))
 

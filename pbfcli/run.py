@@ -121,13 +121,18 @@ def explain(scene: Scene, backend: str | None = None) -> str:
 
 def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool = False,
               backend: str | None = None, progress: bool = False,
-              resume: bool = False) -> RunSummary:
+              resume: bool = False, stop: threading.Event | None = None) -> RunSummary:
     """Simulate ``scene`` and stream its trajectory to ``output`` (see :func:`output_path`).
 
     With ``resume``, an existing trajectory of the same scene is continued from its last complete
     frame, giving the file an uninterrupted run gives (a missing file, or one without a complete
     frame, is started afresh). Every failure mid-run is a :class:`RunError` naming the step and the
     likely cause; the complete frames stay readable and the file is marked interrupted.
+
+    ``stop`` (a :class:`threading.Event`, or anything with ``is_set()``) asks the run to stop:
+    once it is set, the run ends at the next frame boundary as Ctrl-C ends it, with
+    KeyboardInterrupt, the file marked interrupted and resumable. Installs no signal handler:
+    a program that owns its process (``pbf run`` does, for SIGTERM) sets ``stop`` from its own.
     """
     path = output_path(scene, output)
     start_frame, state = 0, None
@@ -145,6 +150,7 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
         _check_same_run(path, sim)
         step, x, v, t = state
         sim.set_state(x, v, step, time=t)
+    _check_stop(stop)  # asked to stop while setting up: nothing written yet
     bar = None
     if progress:
         from tqdm import tqdm
@@ -163,14 +169,14 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
         writer = TrajectoryWriter(path, overwrite=overwrite, frames_expected=frames_total,
                                   **common)
     final: FrameMetrics | None = None
-    with writer, _sigterm_interrupts() as terminate:
+    with writer:
         try:
             if writer.frames == 0:
                 final = _write_frame(sim, writer)
             while writer.frames < frames_total:
-                terminate.check()
+                _check_stop(stop)
                 _advance(sim)
-                terminate.check()
+                _check_stop(stop)
                 final = _write_frame(sim, writer)
                 if bar is not None:
                     bar.update(params.steps_per_frame)
@@ -331,32 +337,10 @@ def _write_frame(sim: Simulation, writer: TrajectoryWriter) -> FrameMetrics:
     return metrics
 
 
-class _sigterm_interrupts:
-    """SIGTERM (a batch system's kill) stops the run like Ctrl-C: the file is marked.
-
-    The handler only records the signal; the run loop stops at the next frame boundary. Raising
-    from the handler itself could land inside an interpreter callback (a weakref's), where the
-    exception is printed and dropped and the run would go on to exit 0.
-    """
-
-    def __enter__(self):
-        self.old = None
-        self.requested = False
-        if threading.current_thread() is threading.main_thread():
-            def handler(signum, frame):
-                self.requested = True
-            self.old = signal.signal(signal.SIGTERM, handler)
-        return self
-
-    def check(self) -> None:
-        """Stop (as an interrupt) if SIGTERM has arrived."""
-        if self.requested:
-            raise KeyboardInterrupt
-
-    def __exit__(self, *exc):
-        if self.old is not None:
-            signal.signal(signal.SIGTERM, self.old)
-        return False
+def _check_stop(stop) -> None:
+    """Stop (as an interrupt: the writer marks the file) once ``stop`` is set."""
+    if stop is not None and stop.is_set():
+        raise KeyboardInterrupt
 
 
 def format_summary(summary: RunSummary) -> str:
