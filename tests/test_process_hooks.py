@@ -1,0 +1,141 @@
+"""The library has no process-wide side effects; the CLI owns the process (its hooks, SIGTERM,
+its exit status) and gives back what it borrowed."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+import types
+
+import pytest
+
+from pbfcli import Trajectory, loads_scene, run_scene
+from pbfcli.trajectory import quiet_abandoned_file_errors
+from tests.conftest import (REPO, assert_same_datasets, frames_now, pbf_process,
+                            small_scene_text)
+
+API_RUNS = r"""
+import atexit, resource, signal, sys
+import click, h5py, numpy, scipy, yaml  # what pbfcli imports: their effects are not its own
+
+
+def hooks():
+    return (sys.excepthook, sys.unraisablehook, signal.getsignal(signal.SIGTERM),
+            signal.getsignal(signal.SIGINT), atexit._ncallbacks())
+
+
+before = hooks()
+import pbfcli
+from pbfcli.errors import RunError
+from pbfcli.trajectory import abandoned_files
+assert hooks() == before, "importing pbfcli"
+text = sys.argv[2]
+during = []
+advance_frame = pbfcli.Simulation.advance_frame
+pbfcli.Simulation.advance_frame = lambda sim: (during.append(hooks()), advance_frame(sim))[1]
+pbfcli.run_scene(pbfcli.loads_scene(text), sys.argv[1] + "/ok.h5")
+assert during and all(seen == before for seen in during), "while run_scene runs"
+assert hooks() == before, "after a run through run_scene"
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a full file system: EFBIG, not a kill
+before = hooks()
+resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, 300_000))
+try:
+    pbfcli.run_scene(pbfcli.loads_scene(text), sys.argv[1] + "/full.h5")
+except RunError as exc:
+    assert "writing frame" in str(exc), exc
+else:
+    raise AssertionError("the run should have failed writing")
+assert hooks() == before, "a run that gave up its file"
+assert abandoned_files(), "the failed file is reported to the program that owns the process"
+print("unchanged", flush=True)
+import os
+os._exit(0)  # the owner's choice after an abandoned file, as `pbf` makes it
+"""
+
+
+def test_importing_pbfcli_and_run_scene_leave_the_process_hooks_alone(tmp_path):
+    proc = subprocess.run([sys.executable, "-c", API_RUNS, str(tmp_path),
+                           small_scene_text(steps=40)],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "unchanged", proc.stdout + proc.stderr
+
+
+def test_the_cli_gives_back_the_hooks_and_sigterm_handler_it_sets(cli, tmp_path):
+    scene = tmp_path / "block.toml"
+    scene.write_text(small_scene_text(steps=8))
+    before = (sys.excepthook, sys.unraisablehook, signal.getsignal(signal.SIGTERM))
+    assert cli("run", scene, "-o", tmp_path / "out.h5", "-q").exit_code == 0
+    assert (sys.excepthook, sys.unraisablehook, signal.getsignal(signal.SIGTERM)) == before
+
+
+class StopAfter:
+    """A ``stop`` that is set after ``checks`` looks (run_scene looks once before its first
+    frame, then twice per frame)."""
+
+    def __init__(self, checks: int):
+        self.checks = checks
+
+    def is_set(self) -> bool:
+        self.checks -= 1
+        return self.checks < 0
+
+
+def test_a_stop_ends_run_scene_like_ctrl_c_and_the_file_resumes(tmp_path):
+    scene = loads_scene(small_scene_text(steps=20))  # 11 frames
+    reference = tmp_path / "ref.h5"
+    run_scene(scene, reference)
+    out = tmp_path / "out.h5"
+    with pytest.raises(KeyboardInterrupt):
+        run_scene(scene, out, stop=StopAfter(1 + 2 * 4))
+    with Trajectory(out) as traj:
+        assert traj.status == "interrupted" and traj.n_frames == 5
+    with pytest.raises(KeyboardInterrupt):  # asked to stop before it starts: nothing written
+        run_scene(scene, tmp_path / "never.h5", stop=StopAfter(0))
+    assert not (tmp_path / "never.h5").exists()
+    summary = run_scene(scene, out, resume=True)
+    assert summary.frames == 11
+    assert_same_datasets(reference, out)
+
+
+def test_sigterm_mid_run_is_exit_130_and_the_file_resumes(tmp_path):
+    scene = tmp_path / "block.toml"
+    scene.write_text(small_scene_text(steps=300))  # 151 frames
+    reference = tmp_path / "ref.h5"
+    proc = pbf_process("run", scene, "-o", reference, "-q")
+    assert proc.wait(timeout=120) == 0
+    out = tmp_path / "out.h5"
+    proc = pbf_process("run", scene, "-o", out, "-q")
+    deadline = time.monotonic() + 60
+    while frames_now(out) < 5 and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.002)
+    if proc.poll() is not None:
+        pytest.skip("the run finished before it could be stopped")
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err.strip() == "pbf: error: interrupted; complete frames are kept", err
+    with Trajectory(out) as traj:
+        assert traj.status == "interrupted" and 5 <= traj.n_frames < 151
+    proc = pbf_process("run", "--resume", scene, "-o", out, "-q")
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert_same_datasets(reference, out)
+
+
+def test_quiet_abandoned_file_errors_drops_only_h5pys_dealloc_reports(monkeypatch):
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda report: seen.append(str(report.exc_value)))
+    monkeypatch.setattr(sys, "excepthook", lambda kind, value, tb: seen.append(str(value)))
+    before = (sys.unraisablehook, sys.excepthook)
+    dealloc = RuntimeError("Can't decrement id ref count (file write failed: errno = 28)")
+    with quiet_abandoned_file_errors():
+        sys.unraisablehook(types.SimpleNamespace(exc_value=dealloc))
+        sys.excepthook(RuntimeError, dealloc, None)
+        sys.unraisablehook(types.SimpleNamespace(exc_value=ValueError("something else")))
+        sys.excepthook(KeyError, KeyError("a bug"), None)
+    assert (sys.unraisablehook, sys.excepthook) == before
+    assert seen == ["something else", "'a bug'"]
