@@ -174,11 +174,10 @@ def mark_status(file: h5py.File, status: str, message: str) -> None:
 
 
 def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
-                 world: np.ndarray, values: dict, metrics: FrameMetrics,
-                 positions: np.ndarray, velocities: np.ndarray) -> None:
-    """Append frame ``frame``'s rows (points in world coordinates, the ``fields`` taken from
-    ``values``, VTK's step rows, the metrics) and its resume state; it counts only once
-    :func:`count_frame` marks it, after a flush."""
+                 world: np.ndarray, values: dict, metrics: FrameMetrics) -> None:
+    """Append frame ``frame``'s rows: points in world coordinates, the ``fields`` taken from
+    ``values``, VTK's step rows and the metrics. It counts only once :func:`count_frame` marks
+    it, after a flush."""
     root, k, n = file[VTKHDF], frame, n_particles
     append_rows(root["Points"], world)
     for name in fields:
@@ -192,12 +191,16 @@ def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
     append_rows(steps["ConnectivityIdOffsets"], np.zeros(4))
     for name in fields:
         append_rows(steps["PointDataOffsets"][name], k * n)
-    pbf = file[PBF]
     for name, value in metrics.as_dict().items():
-        append_rows(pbf["metrics"][name], value)
-    x_name, v_name = resume_names(k)
-    pbf["resume"][x_name][...] = positions
-    pbf["resume"][v_name][...] = velocities
+        append_rows(file[METRICS][name], value)
+
+
+def write_resume_state(file: h5py.File, frame: int, positions: np.ndarray,
+                       velocities: np.ndarray) -> None:
+    """Store frame ``frame``'s exact solver state (solver coordinates) in its resume slot."""
+    x_name, v_name = resume_names(frame)
+    file[RESUME][x_name][...] = positions
+    file[RESUME][v_name][...] = velocities
 
 
 def count_frame(file: h5py.File, frame: int, step: int) -> None:

@@ -99,8 +99,8 @@ class TrajectoryWriter:
         k = self.frames
         world = (np.asarray(positions, dtype=np.float64) + self.origin).astype(self.dtype)
         layout.append_frame(self.file, k, self.n, self.fields, world,
-                            {"velocity": velocities, "density": density}, metrics,
-                            positions, velocities)
+                            {"velocity": velocities, "density": density}, metrics)
+        layout.write_resume_state(self.file, k, positions, velocities)
         self.file.flush()  # the frame's data is on disk before it is counted
         layout.count_frame(self.file, k, metrics.step)
         self.frames = k + 1
