@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
 import sys
+import threading
 
 import h5py
 import numpy as np
@@ -17,7 +17,7 @@ from pbfcli.trajectory import layout
 from pbfcli.trajectory.repair import (clear_write_flags, cut_to_complete_frames,
                                       hdf5_crash_signal, lookup3, superblock_state,
                                       writer_alive)
-from tests.conftest import small_scene_text
+from tests.conftest import REPO, small_scene_text
 
 KILLED_WRITER = """
 import os, sys, h5py
@@ -93,10 +93,35 @@ def test_cut_to_complete_frames_drops_the_frame_in_flight(tmp_path):
         assert int(f[layout.STEPS].attrs["NSteps"]) == frames - 1
 
 
+CRASHES_IN_A_CHILD = """
+import os, signal, threading
+from pbfcli.trajectory.repair import hdf5_crash_signal
+assert threading.active_count() == 1
+assert hdf5_crash_signal(lambda: None) is None
+assert hdf5_crash_signal(lambda: 1 / 0) is None  # a Python error: the caller repeats and sees it
+assert hdf5_crash_signal(lambda: os.kill(os.getpid(), signal.SIGSEGV)) == signal.SIGSEGV
+print("survived", flush=True)
+"""
+
+
 def test_a_crash_of_the_hdf5_library_is_taken_by_a_child():
-    assert hdf5_crash_signal(lambda: None) is None
-    assert hdf5_crash_signal(lambda: 1 / 0) is None  # a Python error: the caller repeats and sees it
-    assert hdf5_crash_signal(lambda: os.kill(os.getpid(), signal.SIGSEGV)) == signal.SIGSEGV
+    # a fresh interpreter: the tests before this one may have left threads in this process
+    proc = subprocess.run([sys.executable, "-c", CRASHES_IN_A_CHILD], cwd=REPO,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.strip() == "survived", proc.stderr
+
+
+def test_no_fork_while_other_threads_run():
+    release = threading.Event()
+    other = threading.Thread(target=release.wait)
+    other.start()
+    try:
+        ran = []
+        assert hdf5_crash_signal(lambda: ran.append(os.getpid())) is None
+        assert ran == []  # left to the caller, which runs it itself
+    finally:
+        release.set()
+        other.join()
 
 
 def test_writer_alive_tells_live_gone_and_zombie_writers_apart():
