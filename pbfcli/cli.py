@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import functools
+import os
+import signal
 import sys
+import threading
 import traceback
 
 import click
@@ -11,12 +14,17 @@ import click
 from . import __version__
 from .errors import PbfError, one_line
 from .extras import EXTRA_OF, MissingDependency
+from .trajectory import abandoned_files, quiet_abandoned_file_errors
 
 _DEBUG = {"on": False}
 
 
 def _fail(message: str, code: int) -> None:
     click.echo(f"pbf: error: {one_line(message)}", err=True)
+    if abandoned_files():  # HDF5's shutdown would repeat the write errors or crash on them
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     sys.exit(code)
 
 
@@ -24,6 +32,7 @@ def handled(func):
     """Turn every error into one line on stderr and an exit code (2 input, 1 runtime)."""
 
     @functools.wraps(func)
+    @quiet_abandoned_file_errors()  # a failed write is reported once, by its own line
     def wrapper(*args, **kwargs):
         try:
             return func(*args, **kwargs)
@@ -55,6 +64,39 @@ def handled(func):
             _fail(f"internal error: {type(exc).__name__}: {exc} (rerun with --debug)", 1)
 
     return wrapper
+
+
+class _SigtermStops:
+    """``run_scene``'s ``stop`` for ``pbf run``: SIGTERM (a batch system's kill) stops the run
+    like Ctrl-C, the file marked interrupted.
+
+    The handler only records the signal; the run stops at its next frame boundary. Raising from
+    the handler itself could land inside an interpreter callback (a weakref's), where the
+    exception is printed and dropped and the run would go on to exit 0. A plain flag, not a
+    threading.Event: a second signal arriving while Event.set holds its lock would deadlock.
+    """
+
+    reason = "interrupted (SIGTERM)"  # the file's message and the error line
+
+    def __init__(self):
+        self.requested = False
+        self.old = None
+
+    def is_set(self) -> bool:
+        return self.requested
+
+    def _handler(self, signum, frame):
+        self.requested = True
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():  # only it may set handlers
+            self.old = signal.signal(signal.SIGTERM, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            signal.signal(signal.SIGTERM, self.old)
+        return False
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -95,9 +137,11 @@ def run(scene, output, overrides, backend, overwrite, resume, explain, quiet):
     if resume and overwrite:
         from .errors import InputError
         raise InputError("--resume and --overwrite exclude each other")
-    summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
-                        progress=not quiet, resume=resume,
-                        on_warning=lambda line: click.echo(f"pbf: warning: {line}", err=True))
+    with _SigtermStops() as stop:
+        summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
+                            progress=not quiet, resume=resume, stop=stop,
+                            on_warning=lambda line: click.echo(f"pbf: warning: {line}",
+                                                               err=True))
     click.echo(summary.backend_reason, err=True)
     click.echo(format_summary(summary))
 
