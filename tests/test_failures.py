@@ -186,9 +186,10 @@ def test_sigterm_marks_the_file_interrupted(tmp_path):
     # Interpreter shutdown after SIGTERM may add an "Exception ignored in ..." warning of its
     # own under load (seen in CI); pbf itself must say exactly one line.
     ours = [line for line in err.strip().splitlines() if line.startswith("pbf:")]
-    assert len(ours) == 1 and "complete frames are kept" in ours[0], err
+    assert len(ours) == 1 and "interrupted (SIGTERM); complete frames are kept" in ours[0], err
     with Trajectory(out) as traj:
         assert traj.status == "interrupted" and traj.n_frames >= 3
+        assert traj.attrs["message"].strip() == "interrupted (SIGTERM)"
 
 
 def test_a_real_full_disk_counts_only_frames_that_reached_it(tmp_path):

@@ -117,7 +117,7 @@ def test_sigterm_mid_run_is_exit_130_and_the_file_resumes(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert err.strip() == "pbf: error: interrupted; complete frames are kept", err
+    assert err.strip() == "pbf: error: interrupted (SIGTERM); complete frames are kept", err
     with Trajectory(out) as traj:
         assert traj.status == "interrupted" and 5 <= traj.n_frames < 151
     proc = pbf_process("run", "--resume", scene, "-o", out, "-q")
