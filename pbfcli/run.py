@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import queue
 import signal
 import tempfile
 import threading
@@ -15,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError, PbfError, RunError
 from .lattice import estimate_particle_count
 from .memory import CPU_BYTES_PER_PARTICLE
-from .errors import InputError, PbfError, RunError
-from .metrics import FrameMetrics
+from .metrics import FrameMetrics, frame_metrics
 from .params import SimParams
 from .scene import Scene
 from .simulation import Simulation
@@ -298,22 +299,31 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
         writer = TrajectoryWriter(path, overwrite=overwrite, frames_expected=frames_total,
                                   **common)
     final: FrameMetrics | None = None
-    with writer:
+    with writer, FramePipeline(writer) as frames:
         try:
-            if writer.frames == 0:
-                final = _write_frame(sim, writer)
-            while writer.frames < frames_total:
+            submitted = writer.frames
+            if submitted == 0:
+                frames.put(take_frame(sim))
+                submitted = 1
+            while submitted < frames_total:
                 _check_stop(stop)
-                _advance(sim)
+                try:
+                    _advance(sim)
+                except Exception:  # a frame already queued may have failed first (NaN)
+                    frames.drain()
+                    raise
                 _check_stop(stop)
-                final = _write_frame(sim, writer)
+                frames.put(take_frame(sim))  # waits while the pipeline is full
+                submitted += 1
                 if bar is not None:
                     bar.update(params.steps_per_frame)
-                    bar.set_postfix(density_err=f"{100 * final.avg_density_error:.2f}%",
-                                    refresh=False)
+                    if frames.last is not None:
+                        bar.set_postfix(refresh=False, density_err=f"{100 * frames.last.avg_density_error:.2f}%")
+            frames.drain()
         finally:
             if bar is not None:
                 bar.close()
+        final = frames.last
     already_complete = final is None  # resumed a file that held every frame
     if already_complete:
         final = sim.metrics()
@@ -448,30 +458,111 @@ def _advance(sim: Simulation) -> None:
 RUNAWAY_H_PER_STEP = 10.0
 
 
-def _write_frame(sim: Simulation, writer: TrajectoryWriter) -> FrameMetrics:
+@dataclass(frozen=True)
+class FrameRecord:
+    """One frame as taken from the solver: the state on the host and what its metrics need."""
+
+    x: np.ndarray
+    v: np.ndarray
+    density: np.ndarray
+    step: int
+    time: float
+    iterations: float
+    params: SimParams  # the step's parameters at this frame (dt varies under dt = "auto")
+
+
+def take_frame(sim: Simulation) -> FrameRecord:
+    """The frame's arrays on the host (fresh copies: the solver goes on while they are written)."""
     x, v = sim.state()
     density = sim.backend.frame_density()
+    return FrameRecord(x=x, v=v, density=density, step=sim.step_count, time=sim.time,
+                       iterations=sim.mean_iterations(), params=sim.params)
+
+
+def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
+    """Check one frame (NaN, runaway speed), compute its metrics and append it to the file."""
+    x, v, params = frame.x, frame.v, frame.params
     if not (np.isfinite(x).all() and np.isfinite(v).all()):
-        raise RunError(f"step {sim.step_count}: NaN or Inf in the particle state; likely cause: "
+        raise RunError(f"step {frame.step}: NaN or Inf in the particle state; likely cause: "
                        "dt too large for the speeds reached, or relaxation too small; "
                        f"the {writer.frames} complete frames are kept")
-    metrics = sim.metrics(density=density, state=(x, v))
-    params = sim.params
+    metrics = frame_metrics(params, frame.step, x, v, frame.density, time=frame.time,
+                            iterations=frame.iterations)
     if metrics.max_speed * params.dt > RUNAWAY_H_PER_STEP * params.h:
-        raise RunError(f"step {sim.step_count}: runaway velocity ({metrics.max_speed:.3g} m/s, "
+        raise RunError(f"step {frame.step}: runaway velocity ({metrics.max_speed:.3g} m/s, "
                        f"{metrics.max_speed * params.dt / params.h:.0f} h per step); likely "
                        "cause: dt too large, or relaxation too small; "
                        f"the {writer.frames} complete frames are kept")
     try:
-        writer.write_frame(x, v, density, metrics)
+        writer.write_frame(x, v, frame.density, metrics)
     except (OSError, RuntimeError) as exc:
         errno_text = getattr(exc, "strerror", None) or str(exc).splitlines()[0] or \
             type(exc).__name__
-        raise RunError(f"step {sim.step_count}: writing frame {writer.frames} to "
+        raise RunError(f"step {frame.step}: writing frame {writer.frames} to "
                        f"{str(writer.path)!r} failed ({errno_text}); likely cause: the disk is "
                        f"full or the file system failed; the {writer.frames} complete frames are "
                        "kept") from None
     return metrics
+
+
+class FramePipeline:
+    """Frames checked, measured and written on a thread of their own, in order, while the
+    solver computes the next ones.
+
+    At most ``depth`` frames wait (host memory stays bounded; a slow disk slows the run, never
+    drops or reorders a frame). The first failure of a frame (NaN, runaway, a write error) is
+    raised in the solver's thread at its next :meth:`put` or at :meth:`drain`; no frame after it
+    is written. Leaving the ``with`` block writes what is queued, so an interrupt keeps every
+    frame taken before it.
+    """
+
+    def __init__(self, writer: TrajectoryWriter, depth: int = 2):
+        self.writer = writer
+        self.last: FrameMetrics | None = None  # the metrics of the newest frame written
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None  # a failure not yet raised to the solver
+        self._failed = False  # once a frame failed, none after it is written
+        self._thread = threading.Thread(target=self._work, name="pbf-frame-writer",
+                                        daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def _work(self) -> None:
+        while True:
+            frame = self._queue.get()
+            try:
+                if frame is None:
+                    return
+                if not self._failed:
+                    self.last = write_frame(frame, self.writer)
+            except BaseException as exc:  # handed to the solver's thread
+                self._failed, self._error = True, exc
+            finally:
+                self._queue.task_done()
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def put(self, frame: FrameRecord) -> None:
+        """Queue a frame (waits while ``depth`` frames are queued); raises an earlier failure."""
+        self._raise()
+        self._queue.put(frame)
+
+    def drain(self) -> None:
+        """Wait until every queued frame is written; raises a failure of one of them."""
+        self._queue.join()
+        self._raise()
+
+    def __exit__(self, exc_type, exc, tb):
+        self._queue.put(None)
+        self._thread.join()
+        if exc_type is None:
+            self._raise()
+        return False
 
 
 def _check_stop(stop) -> None:

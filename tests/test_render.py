@@ -332,7 +332,7 @@ def test_renders_complete_frames_of_a_cut_short_run(falling, tmp_path):
 
 _WRITER = """
 import os, sys, time
-from pbfcli.run import _write_frame
+from pbfcli.run import take_frame, write_frame
 from pbfcli.scene import loads_scene
 from pbfcli.simulation import Simulation
 from pbfcli.trajectory import TrajectoryWriter
@@ -340,9 +340,9 @@ scene = loads_scene(sys.argv[2])
 sim = Simulation(scene, backend="cpu")
 w = TrajectoryWriter(sys.argv[1], scene=scene, params=sim.params, n_particles=sim.n_particles,
                      backend="cpu", device="test", overwrite=True)
-_write_frame(sim, w)
+write_frame(take_frame(sim), w)
 sim.advance(sim.params.steps_per_frame)
-_write_frame(sim, w)
+write_frame(take_frame(sim), w)
 print("2 frames", flush=True)
 if sys.argv[3] == "crash":
     os._exit(9)  # killed: the file is never closed
