@@ -1,7 +1,11 @@
-// common.cuh: shared __device__ helpers of every pbf stage (precision, constants, SPH kernels,
-// the sorted uniform grid and its neighbour loop, collision response).
+// common.cuh: shared __device__ helpers of every pbf stage (vector arithmetic, SPH kernels, lane
+// groups, the sorted uniform grid and its neighbour loop, wall terms, collision response).
 //
-// The loader (pbfcli/backends/kernels.py) prepends the variant's switches before this header:
+// The loader (pbfcli/backends/kernels.py) puts two things ahead of this header: the variant's
+// switches (below), then the declarations generated from pbfcli/backends/abi.py, the one
+// description of the kernels' contract that the host reads too: the precision types real and
+// real4, struct PbfConsts, the obstacle record, the scan's tile sizes, and PBF_KERNEL(name), each
+// kernel's signature (its parameters' names, types and order). The switches:
 //   PBF_DOUBLE      1: real = double, 0: real = float
 //   PBF_TENSILE     1: s_corr (E5) is compiled into pbf_delta
 //   PBF_VORTICITY   1: pbf_vorticity_* kernels exist (E7)
@@ -13,80 +17,12 @@
 #ifndef PBF_COMMON_CUH
 #define PBF_COMMON_CUH
 
-#ifndef PBF_DOUBLE
-#define PBF_DOUBLE 0
-#endif
-#ifndef PBF_TENSILE
-#define PBF_TENSILE 0
-#endif
-#ifndef PBF_VORTICITY
-#define PBF_VORTICITY 0
-#endif
-#ifndef PBF_VISCOSITY
-#define PBF_VISCOSITY 0
-#endif
-#ifndef PBF_OBSTACLES
-#define PBF_OBSTACLES 0
-#endif
-#ifndef PBF_HASHED_GRID
-#define PBF_HASHED_GRID 0
-#endif
-#ifndef PBF_BLOCK
-#define PBF_BLOCK 128
-#endif
-#ifndef PBF_LANES
-#define PBF_LANES 1
+#ifndef PBF_ABI
+#error "compile through pbfcli/backends/kernels.py (variant_source): it prepends the switches and the declarations generated from pbfcli/backends/abi.py"
 #endif
 #if PBF_LANES < 1 || PBF_LANES > 32 || (PBF_LANES & (PBF_LANES - 1)) != 0
 #error "PBF_LANES must be a power of two from 1 to 32"
 #endif
-
-#if PBF_DOUBLE
-typedef double real;
-#if defined(__CUDACC_VER_MAJOR__) && __CUDACC_VER_MAJOR__ >= 13
-typedef double4_32a real4;  // xyz used, w padding: one 32-byte access per particle
-#else
-typedef double4 real4;
-#endif
-#else
-typedef float real;
-typedef float4 real4;  // xyz used, w padding: one 16-byte access per particle
-#endif
-
-// Everything a kernel needs that is derived once per scene (SimParams), uploaded once into
-// device memory and read through one pointer. Doubles first, then reals, then ints, so that the
-// host's numpy dtype (pbfcli/backends/cupy_backend.py, CONSTS_FIELDS) has the same layout.
-struct PbfConsts {
-    double pair_h2;       // h*h in double: the pair test |p0_i - p0_j|^2 <= h^2 (as cKDTree)
-    double inv_cell;      // 1 / cell size; cell size = h (1 + 1e-6), so a pair <= h is adjacent
-    real h;               // smoothing radius
-    real h2;              // h*h in the working precision (K1)
-    real poly6;           // 315 / (64 pi h^9)      (K1)
-    real spiky;           // -45 / (pi h^6)         (K2)
-    real mass;            // particle mass m        (E1)
-    real rest_density;    // rho0                   (E2)
-    real volume;          // m / rho0               (E3, E6, E7, E8)
-    real relaxation;      // epsilon of E4
-    real w_self;          // W(0, h): the particle's own term of E1
-    real dt;              // solver step
-    real gravity_x, gravity_y, gravity_z;
-    real upper_x, upper_y, upper_z;  // domain size: the box is [0, upper] in solver coordinates
-    real keep_normal;     // -restitution: normal velocity kept (reflected) at a contact
-    real keep_tangent;    // 1 - friction
-    real contact_tol;     // distance within which a particle touches a wall
-    real tensile_k;       // E5 k
-    real tensile_inv_wdq; // E5 1 / W(dq, h)
-    real vort_scale;      // dt * epsilon_vorticity (E7, velocity change dt f)
-    real xsph_scale;      // c * m / rho0 (E8)
-    real eta_floor;       // 1e-12: |eta| below this (times max(1, |omega|)) means no direction
-    real speed_limit;     // h / dt: faster velocities are scaled down to it (SimParams.speed_limit)
-    real wall_density;    // rho0 * wall_scale: density of the fluid continued beyond a wall
-    real wall_number;     // rho0 / m * wall_scale: its number density (sum_j grad W -> integral)
-    int tensile_n;        // E5 n
-    int n_obstacles;
-    int nx, ny, nz;       // cells per axis (clamped)
-    int n_buckets;        // cell-table size: nx*ny*nz, or a power of two when hashed
-};
 
 struct real3 {
     real x, y, z;
@@ -264,24 +200,24 @@ __device__ __forceinline__ void for_each_pair(const PbfConsts& c, const real4* _
 }
 
 // ---------------------------------------------------------------------------------- collisions
-// Obstacles are uploaded as 8 reals each: kind (0 sphere, 1 box, 2 plane), a[3], b[3], pad.
-// sphere: a = centre, b.x = radius; box: a = centre, b = half extent (both computed on the host
-// as NumPy does); plane: a = point, b = unit normal (towards the fluid).
-#define PBF_OBSTACLE_STRIDE 8
+// Obstacles are uploaded as records of PBF_OBSTACLE_STRIDE reals: kind, a[3], b[3], pad (the
+// layout and kind codes are generated from abi.py). sphere: a = centre, b.x = radius; box: a =
+// centre, b = half extent (both computed on the host as NumPy does); plane: a = point, b = unit
+// normal (towards the fluid).
 
 // Signed distance (negative inside) and outward unit normal of obstacle o at p (as NumPy's
 // obstacle_distance).
 __device__ __forceinline__ real obstacle_distance(const real* __restrict__ o, real3 p, real3& normal) {
-    const int kind = int(o[0]);
-    const real3 a = make3(o[1], o[2], o[3]);
-    const real3 b = make3(o[4], o[5], o[6]);
-    if (kind == 0) {
+    const int kind = int(o[PBF_OBSTACLE_KIND]);
+    const real3 a = make3(o[PBF_OBSTACLE_A], o[PBF_OBSTACLE_A + 1], o[PBF_OBSTACLE_A + 2]);
+    const real3 b = make3(o[PBF_OBSTACLE_B], o[PBF_OBSTACLE_B + 1], o[PBF_OBSTACLE_B + 2]);
+    if (kind == PBF_OBSTACLE_SPHERE) {
         const real3 rel = p - a;
         const real dist = sqrt(dot(rel, rel));
         normal = dist > real(0) ? make3(rel.x / dist, rel.y / dist, rel.z / dist) : make3(0, 1, 0);
         return dist - b.x;
     }
-    if (kind == 2) {
+    if (kind == PBF_OBSTACLE_PLANE) {
         normal = b;
         const real3 rel = p - a;
         return rel.x * b.x + rel.y * b.y + rel.z * b.z;

@@ -8,24 +8,20 @@
 //   (the walls and obstacles push with lambda_i alone: wall_terms in common.cuh)
 //   p_out_i = collide(p_i + dp_i): obstacles in scene order, then the domain box
 // Every dp is computed from the same positions p (Jacobi), so p_out must not alias p.
-// p0, p: [n] real4; start: [n_buckets + 1]; lambda: [n] real; obstacles: [n_obstacles * 8] real;
+// p0, p: [n] real4; start: [n_buckets + 1]; lambdas: [n] real; obstacles: [n_obstacles * 8] real;
 // p_out: [n] real4 or null (only dp wanted); delta_out: [n] real4 or null (dp not kept).
 // Launched with n * PBF_LANES threads (a lane group per particle, common.cuh).
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_delta(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
-          const real4* __restrict__ p0, const real4* __restrict__ p,
-          const int* __restrict__ start, const real* __restrict__ lambda,
-          real4* __restrict__ p_out, real4* __restrict__ delta_out) {
+PBF_KERNEL(pbf_delta) {
     const int i = particle_index();
     if (i >= n) return;
-    const PbfConsts& c = *cp;
+    const PbfConsts& c = *consts;
     const real3 pi = xyz(p[i]);
-    const real lambda_i = lambda[i];
+    const real lambda_i = lambdas[i];
     real3 sum = make3(0, 0, 0);
     for_each_pair(c, p0, start, i, p0[i], [&](int j) {
         const real3 d = pi - xyz(p[j]);
         const real r2 = dot(d, d);
-        real weight = lambda_i + lambda[j];
+        real weight = lambda_i + lambdas[j];
 #if PBF_TENSILE
         const real ratio = poly6(c, r2) * c.tensile_inv_wdq;
         real power = real(1);
@@ -47,10 +43,8 @@ pbf_delta(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obst
 
 // pbf_collide: p_out_i = collide(p_i), the collision response alone (a step of zero iterations
 // still keeps the walls: Backend.enforce_boundaries).  p, p_out: [n] real4, not aliased.
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_collide(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
-            const real4* __restrict__ p, real4* __restrict__ p_out) {
+PBF_KERNEL(pbf_collide) {
     const int i = thread_index();
     if (i >= n) return;
-    p_out[i] = pack4(collide(*cp, obstacles, xyz(p[i])));
+    p_out[i] = pack4(collide(*consts, obstacles, xyz(p[i])));
 }

@@ -4,13 +4,10 @@
 // pbf_density: rho_i = m (W(0) + sum_{j: |x_i - x_j| <= h} W(x_i - x_j)) + walls  (E1, K1)
 // pos: [n] real4 positions in the sorted order of their own grid (start: [n_buckets + 1]);
 // rho_out: [n] real, same order. Launched with n * PBF_LANES threads (common.cuh).
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_density(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
-            const real4* __restrict__ pos,
-            const int* __restrict__ start, real* __restrict__ rho_out) {
+PBF_KERNEL(pbf_density) {
     const int i = particle_index();
     if (i >= n) return;
-    const PbfConsts& c = *cp;
+    const PbfConsts& c = *consts;
     const real4 xi4 = pos[i];
     const real3 xi = xyz(xi4);
     real w_sum = 0;

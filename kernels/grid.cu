@@ -9,11 +9,9 @@
 //         gives the same bits whatever order the particles were stored in (resume, frames).
 // Pass 5 (pbf_gather): particle data reordered into sorted order, neighbours close in memory.
 // No capacity anywhere: a cell may hold every particle (pbf_rank is then O(n) per particle).
+// The scan's tile sizes (PBF_SCAN_THREADS, PBF_SCAN_ITEMS, PBF_SCAN_TILE) are generated from
+// pbfcli/backends/abi.py, which the host's launches read too.
 #include "common.cuh"
-
-#define PBF_SCAN_THREADS 256
-#define PBF_SCAN_ITEMS 4
-#define PBF_SCAN_TILE (PBF_SCAN_THREADS * PBF_SCAN_ITEMS)
 
 // Exclusive scan of one int per thread across the block; *total gets the block's sum.
 // shared: [33] ints. Every thread of the block must call it.
@@ -45,9 +43,7 @@ __device__ __forceinline__ int block_exclusive_scan(int value, int* shared, int*
 
 // pbf_scan_tiles: start[k] = sum of count[k'] for k' < k within the tile of PBF_SCAN_TILE keys;
 // tile_sums[t] = the tile's total.  count: [m] int; start: [m + 1] int; tile_sums: [tiles] int.
-extern "C" __global__ void __launch_bounds__(PBF_SCAN_THREADS)
-pbf_scan_tiles(int m, const int* __restrict__ count, int* __restrict__ start,
-               int* __restrict__ tile_sums) {
+PBF_KERNEL(pbf_scan_tiles) {
     __shared__ int shared[33];
     const int base = blockIdx.x * PBF_SCAN_TILE + threadIdx.x * PBF_SCAN_ITEMS;
     int items[PBF_SCAN_ITEMS];
@@ -68,8 +64,7 @@ pbf_scan_tiles(int m, const int* __restrict__ count, int* __restrict__ start,
 }
 
 // pbf_scan_totals: one block; tile_sums becomes its own exclusive prefix sum, start[m] = total.
-extern "C" __global__ void __launch_bounds__(PBF_SCAN_THREADS)
-pbf_scan_totals(int tiles, int m, int* __restrict__ tile_sums, int* __restrict__ start) {
+PBF_KERNEL(pbf_scan_totals) {
     __shared__ int shared[33];
     int carry = 0;
     for (int b = 0; b < tiles; b += PBF_SCAN_THREADS) {
@@ -84,8 +79,7 @@ pbf_scan_totals(int tiles, int m, int* __restrict__ tile_sums, int* __restrict__
 }
 
 // pbf_scan_add: start[k] += tile_sums[k / PBF_SCAN_TILE] for k < m.
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_scan_add(int m, int* __restrict__ start, const int* __restrict__ tile_sums) {
+PBF_KERNEL(pbf_scan_add) {
     const int k = thread_index();
     if (k < m) start[k] += tile_sums[k / PBF_SCAN_TILE];
 }
@@ -93,9 +87,7 @@ pbf_scan_add(int m, int* __restrict__ start, const int* __restrict__ tile_sums) 
 // pbf_scatter: unsorted[start[key_i] + slot] = i, slot from an atomic decrement of count[key_i]
 // (which leaves count all zero again).  key: [n]; count: [n_buckets]; start: [n_buckets + 1];
 // unsorted: [n] int (storage indices grouped by cell, any order inside a cell).
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_scatter(int n, const int* __restrict__ key, int* __restrict__ count,
-            const int* __restrict__ start, int* __restrict__ unsorted) {
+PBF_KERNEL(pbf_scatter) {
     const int i = thread_index();
     if (i >= n) return;
     const int k = key[i];
@@ -106,9 +98,7 @@ pbf_scatter(int n, const int* __restrict__ key, int* __restrict__ count,
 // pbf_rank: order[start[k] + r] = i where r = number of particles of cell k with a smaller
 // original id (ids are unique): a stable sort by (cell key, id).  One thread per slot.
 // key, id: [n] (storage order); unsorted, order: [n] int.
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_rank(int n, const int* __restrict__ key, const int* __restrict__ id,
-         const int* __restrict__ start, const int* __restrict__ unsorted, int* __restrict__ order) {
+PBF_KERNEL(pbf_rank) {
     const int s = thread_index();
     if (s >= n) return;
     const int i = unsorted[s];
@@ -123,11 +113,7 @@ pbf_rank(int n, const int* __restrict__ key, const int* __restrict__ id,
 // pbf_gather: sorted copies, t = sorted slot, s = order[t]:
 //   x_out[t] = x[s]; v_out[t] = v[s]; p0_out[t] = p[s]; id_out[t] = id[s]
 // x, v, p, *_out: [n] real4; order, id, id_out: [n] int.
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_gather(int n, const int* __restrict__ order, const real4* __restrict__ x,
-           const real4* __restrict__ v, const real4* __restrict__ p, const int* __restrict__ id,
-           real4* __restrict__ x_out, real4* __restrict__ v_out, real4* __restrict__ p0_out,
-           int* __restrict__ id_out) {
+PBF_KERNEL(pbf_gather) {
     const int t = thread_index();
     if (t >= n) return;
     const int s = order[t];
@@ -138,10 +124,7 @@ pbf_gather(int n, const int* __restrict__ order, const real4* __restrict__ x,
 }
 
 // pbf_gather_positions: pos_out[t] = pos[order[t]], id_out[t] = id[order[t]] (frame density).
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_gather_positions(int n, const int* __restrict__ order, const real4* __restrict__ pos,
-                     const int* __restrict__ id, real4* __restrict__ pos_out,
-                     int* __restrict__ id_out) {
+PBF_KERNEL(pbf_gather_positions) {
     const int t = thread_index();
     if (t >= n) return;
     const int s = order[t];

@@ -11,14 +11,10 @@
 // p0: [n] real4 predicted positions (pair set); p: [n] real4 current positions;
 // start: [n_buckets + 1] int cell ranges; lambda_out, rho_out: [n] real.
 // Launched with n * PBF_LANES threads (a lane group per particle, common.cuh).
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_lambda(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
-           const real4* __restrict__ p0,
-           const real4* __restrict__ p, const int* __restrict__ start,
-           real* __restrict__ lambda_out, real* __restrict__ rho_out) {
+PBF_KERNEL(pbf_lambda) {
     const int i = particle_index();
     if (i >= n) return;
-    const PbfConsts& c = *cp;
+    const PbfConsts& c = *consts;
     const real3 pi = xyz(p[i]);
     real w_sum = 0, grad_sq = 0;
     real3 grad_i = make3(0, 0, 0);

@@ -6,13 +6,10 @@
 //   p_i  = x_i + dt v_i          (predicted position)
 //   key_i = cell key of p_i;  count[key_i] += 1   (integer atomics: the histogram is exact)
 // x, v, p: [n] real4 (xyz used); key: [n] int; count: [n_buckets] int, all zero on entry.
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_predict(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ x,
-            real4* __restrict__ v, real4* __restrict__ p, int* __restrict__ key,
-            int* __restrict__ count) {
+PBF_KERNEL(pbf_predict) {
     const int i = thread_index();
     if (i >= n) return;
-    const PbfConsts& c = *cp;
+    const PbfConsts& c = *consts;
     const real3 xi = xyz(x[i]);
     real3 vi = xyz(v[i]);
     vi += make3(c.dt * c.gravity_x, c.dt * c.gravity_y, c.dt * c.gravity_z);
@@ -27,12 +24,10 @@ pbf_predict(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ x
 
 // pbf_cell_keys: the same key and histogram for arbitrary positions (the frame density's own
 // neighbour search at x).  pos: [n] real4; key: [n] int; count: [n_buckets] int, zero on entry.
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_cell_keys(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ pos,
-              int* __restrict__ key, int* __restrict__ count) {
+PBF_KERNEL(pbf_cell_keys) {
     const int i = thread_index();
     if (i >= n) return;
-    const PbfConsts& c = *cp;
+    const PbfConsts& c = *consts;
     const int3 cell = cell_of(c, pos[i]);
     const int k = cell_key(c, cell.x, cell.y, cell.z);
     key[i] = k;

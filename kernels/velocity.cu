@@ -9,13 +9,10 @@
 //       v = (1 - friction) (v - (v.n) n) - restitution (v.n) n
 //   then |v| is limited to speed_limit = h / dt (direction kept)
 // x, p: [n] real4; v_out: [n] real4; obstacles: [n_obstacles * 8] real.
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_update_velocity(int n, const PbfConsts* __restrict__ cp, const real* __restrict__ obstacles,
-                    const real4* __restrict__ x, const real4* __restrict__ p,
-                    real4* __restrict__ v_out) {
+PBF_KERNEL(pbf_update_velocity) {
     const int i = thread_index();
     if (i >= n) return;
-    const PbfConsts& c = *cp;
+    const PbfConsts& c = *consts;
     const real3 pi = xyz(p[i]);
     const real3 xi = xyz(x[i]);
     real v[3] = {(pi.x - xi.x) / c.dt, (pi.y - xi.y) / c.dt, (pi.z - xi.z) / c.dt};

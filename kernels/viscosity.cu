@@ -6,13 +6,10 @@
 //   then |v_out_i| limited to speed_limit = h / dt
 // p0, p, v, v_out: [n] real4 (v_out must not alias v); start: [n_buckets + 1].
 // Launched with n * PBF_LANES threads (a lane group per particle, common.cuh).
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_viscosity(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ p0,
-              const real4* __restrict__ p, const int* __restrict__ start,
-              const real4* __restrict__ v, real4* __restrict__ v_out) {
+PBF_KERNEL(pbf_viscosity) {
     const int i = particle_index();
     if (i >= n) return;
-    const PbfConsts& c = *cp;
+    const PbfConsts& c = *consts;
     const real3 pi = xyz(p[i]);
     const real3 vi = xyz(v[i]);
     real3 sum = make3(0, 0, 0);

@@ -6,13 +6,10 @@
 // pbf_vorticity_omega: omega_i = (m/rho0) sum_j gradW(p_i - p_j) x (v_j - v_i)     (E7)
 // omega_out.w = |omega_i|.  p0, p, v, omega_out: [n] real4; start: [n_buckets + 1].
 // Both vorticity kernels are launched with n * PBF_LANES threads (common.cuh).
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_vorticity_omega(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ p0,
-                    const real4* __restrict__ p, const int* __restrict__ start,
-                    const real4* __restrict__ v, real4* __restrict__ omega_out) {
+PBF_KERNEL(pbf_vorticity_omega) {
     const int i = particle_index();
     if (i >= n) return;
-    const PbfConsts& c = *cp;
+    const PbfConsts& c = *consts;
     const real3 pi = xyz(p[i]);
     const real3 vi = xyz(v[i]);
     real3 sum = make3(0, 0, 0);
@@ -33,13 +30,10 @@ pbf_vorticity_omega(int n, const PbfConsts* __restrict__ cp, const real4* __rest
 //   i.e. below 1e-12 max(1, |omega_i|)); v_i += dt eps (N x omega_i)                  (E7)
 //   then |v_i| limited to speed_limit = h / dt
 // omega: [n] real4 from pbf_vorticity_omega; v: [n] real4, updated in place (only v_i is read).
-extern "C" __global__ void __launch_bounds__(PBF_BLOCK)
-pbf_vorticity_apply(int n, const PbfConsts* __restrict__ cp, const real4* __restrict__ p0,
-                    const real4* __restrict__ p, const int* __restrict__ start,
-                    const real4* __restrict__ omega, real4* __restrict__ v) {
+PBF_KERNEL(pbf_vorticity_apply) {
     const int i = particle_index();
     if (i >= n) return;
-    const PbfConsts& c = *cp;
+    const PbfConsts& c = *consts;
     const real3 pi = xyz(p[i]);
     const real4 omega_i = omega[i];
     real3 sum = make3(0, 0, 0);

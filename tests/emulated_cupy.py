@@ -25,7 +25,7 @@ import types
 
 import numpy as np
 
-from pbfcli.backends.kernels import PAIR_KERNELS
+from pbfcli.backends import abi
 from tests.host_kernels import GXX, PRELUDE, compile_library
 
 GRID_PRELUDE = r"""
@@ -53,7 +53,7 @@ static void pbf_run_grid(void (*kernel)(A...), int threads, int lanes, void** ar
 
 KERNEL_NAME = re.compile(r'extern "C" __global__ void(?:\s+__launch_bounds__\([^)]*\))?\s+(\w+)\s*\(')
 SCANS = ("pbf_scan_tiles", "pbf_scan_totals")
-SCAN_TILE = 1024  # PBF_SCAN_TILE of grid.cu
+SCAN_TILE = abi.SCAN_TILE
 DEVICE_BYTES = 80 << 30
 
 
@@ -83,7 +83,8 @@ class _Library:
 
     def __init__(self, code: str):
         self.names = KERNEL_NAME.findall(_preprocessed(code))  # a variant's kernels only
-        lanes = {name: "PBF_LANES" if name in PAIR_KERNELS else "1" for name in self.names}
+        lanes = {name: "PBF_LANES" if abi.KERNELS[name].shape.lanes else "1"
+                 for name in self.names}
         wrappers = [f'extern "C" void pbf_host_launch_{name}(int threads, void** args) '
                     f"{{ pbf_run_grid({name}, threads, {lanes[name]}, args); }}"
                     for name in self.names]

@@ -19,7 +19,6 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
-import re
 import shutil
 import subprocess
 import tempfile
@@ -27,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pbfcli.backends.kernels import (HEADER, PAIR_KERNELS, KernelVariant, read_source,
-                                     stage_source)
+from pbfcli.backends import abi
+from pbfcli.backends.kernels import HEADER, KernelVariant, read_source, stage_source
 
 GXX = shutil.which("g++")
 HOST_SOURCES = ("predict.cu", "lambda.cu", "delta.cu", "velocity.cu", "commit.cu",
@@ -98,27 +97,26 @@ void host_launch(int threads, int lanes, F f) {
 }
 """
 
-_SIGNATURE = re.compile(r'extern "C" __global__ void __launch_bounds__\(PBF_BLOCK\)\s*(\w+)\(([^)]*)\)')
 _BUILT: dict[KernelVariant, ctypes.CDLL] = {}
 
 
 def threads_per_particle(variant: KernelVariant, kernel: str) -> int:
     """A lane group per particle for the neighbour loops, one thread for every other kernel
     (as the GPU backend launches them)."""
-    return variant.lanes if kernel in PAIR_KERNELS else 1
+    return variant.threads_per_item(kernel)
 
 
 def host_source(variant: KernelVariant) -> str:
     """Defines, prelude, common.cuh, the stage files, and ``host_<kernel>(threads, args...)``
     for every kernel the variant exports."""
-    parts = [variant.defines(), PRELUDE, read_source(HEADER)]
-    stages = [stage_source(name) for name in HOST_SOURCES]
-    parts += stages
-    exported = set(variant.kernel_names())
-    for name, params in _SIGNATURE.findall("\n".join(stages)):
-        if name not in exported:
-            continue
-        names = [re.findall(r"\w+", p)[-1] for p in params.split(",")]
+    parts = [variant.defines(), PRELUDE, abi.cuda_header(), read_source(HEADER)]
+    parts += [stage_source(name) for name in HOST_SOURCES]
+    for kernel in abi.kernels_of(variant):
+        if kernel.name.startswith(("pbf_scan", "pbf_scatter", "pbf_rank", "pbf_gather")):
+            continue  # grid.cu's, not built here
+        name = kernel.name
+        params = ", ".join(a.c_decl() for a in kernel.args)
+        names = [a.name for a in kernel.args]
         lanes = threads_per_particle(variant, name)
         parts.append(f'extern "C" void host_{name}(int threads, {params}) {{\n'
                      f'    host_launch(threads, {lanes}, [&] {{ {name}({", ".join(names)}); }});\n}}')
@@ -213,13 +211,13 @@ class HostSimulation:
     the host kernels: a whole GPU run, on the CPU."""
 
     def __init__(self, params, positions: np.ndarray, velocities: np.ndarray):
-        from pbfcli.backends.cupy_backend import consts_array, grid_layout, obstacles_array
+        from pbfcli.backends.cupy_backend import grid_layout
 
         self.params, self.n = params, len(positions)
         self.dims, self.n_buckets, self.hashed, inv_cell = grid_layout(params, self.n)
         self.kernels = HostKernels(KernelVariant.for_params(params, hashed_grid=self.hashed))
-        self.consts = consts_array(params, self.dims, self.n_buckets, inv_cell)
-        self.obstacles = obstacles_array(params)
+        self.consts = abi.pack_consts(params, grid_layout(params, self.n))
+        self.obstacles = abi.pack_obstacles(params)
         self.x, self.v = as4(positions, params.dtype), as4(velocities, params.dtype)
         self.ids = np.arange(self.n)
 

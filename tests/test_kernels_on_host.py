@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pbfcli.backends.cupy_backend import consts_array, grid_layout, obstacles_array
+from pbfcli.backends.abi import pack_consts, pack_obstacles
+from pbfcli.backends.cupy_backend import grid_layout
 from pbfcli.backends.kernels import KernelVariant
 from pbfcli.params import SimParams
 from pbfcli.simulation import Simulation
@@ -37,8 +38,8 @@ def test_every_kernel_matches_the_numpy_stage(precision, size, lanes):
     assert hashed == (size > 1.0)
     variant = KernelVariant.for_params(params, hashed_grid=hashed, lanes=lanes)
     kernels = HostKernels(variant)
-    consts = consts_array(params, dims, n_buckets, inv_cell)
-    obstacles = obstacles_array(params)
+    consts = pack_consts(params, grid_layout(params, n))
+    obstacles = pack_obstacles(params)
     launch = kernels.launch
 
     x, v = random_cloud(params, n, seed=7)
@@ -113,8 +114,8 @@ def test_collide_keeps_every_particle_inside():
     rng = np.random.default_rng(1)
     p = as4(rng.uniform(-0.5, 1.5, size=(n, 3)), np.float64)
     out = np.zeros_like(p)
-    kernels.launch("pbf_collide", n, n, consts_array(params, dims, n_buckets, inv_cell),
-                   obstacles_array(params), p, out)
+    kernels.launch("pbf_collide", n, n, pack_consts(params, grid_layout(params, n)),
+                   pack_obstacles(params), p, out)
     assert (out[:, :3] >= 0).all() and (out[:, :3] <= np.asarray(params.domain_size)).all()
 
 

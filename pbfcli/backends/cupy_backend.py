@@ -25,7 +25,8 @@ import numpy as np
 from ..errors import InputError
 from ..params import SimParams
 from .base import READABLE, Backend
-from .kernels import DEFAULT_BLOCK, PAIR_KERNELS, KernelVariant, lanes_for, load_kernels
+from .abi import SCAN_TILE, Grid, pack_consts, pack_obstacles
+from .kernels import DEFAULT_BLOCK, KernelVariant, lanes_for, load_kernels
 
 #: Relative margin of the cell size over h: a pair at distance <= h is always in adjacent cells,
 #: whatever the rounding of p / cell (computed in double).
@@ -34,39 +35,21 @@ CELL_MARGIN = 1e-6
 #: beyond that (a domain large relative to h) cells are hashed into a power-of-two table.
 DENSE_CELLS_PER_PARTICLE = 2
 DENSE_CELLS_MIN = 1 << 18
-SCAN_TILE = 1024  # PBF_SCAN_TILE of grid.cu
-SCAN_THREADS = 256
 #: Fraction of the free device memory a simulation may take.
 MEMORY_FRACTION = 0.9
 #: Shortest interval worth capturing in a CUDA graph (a capture costs about one eager run).
 GRAPH_MIN_STEPS = 2
 
-# Fields of struct PbfConsts (kernels/common.cuh), in order; "d" double, "r" real, "i" int32.
-CONSTS_FIELDS = (
-    ("pair_h2", "d"), ("inv_cell", "d"),
-    ("h", "r"), ("h2", "r"), ("poly6", "r"), ("spiky", "r"), ("mass", "r"),
-    ("rest_density", "r"), ("volume", "r"), ("relaxation", "r"), ("w_self", "r"), ("dt", "r"),
-    ("gravity_x", "r"), ("gravity_y", "r"), ("gravity_z", "r"),
-    ("upper_x", "r"), ("upper_y", "r"), ("upper_z", "r"),
-    ("keep_normal", "r"), ("keep_tangent", "r"), ("contact_tol", "r"),
-    ("tensile_k", "r"), ("tensile_inv_wdq", "r"), ("vort_scale", "r"), ("xsph_scale", "r"),
-    ("eta_floor", "r"), ("speed_limit", "r"), ("wall_density", "r"), ("wall_number", "r"),
-    ("tensile_n", "i"), ("n_obstacles", "i"), ("nx", "i"), ("ny", "i"), ("nz", "i"),
-    ("n_buckets", "i"),
-)
-OBSTACLE_KINDS = {"sphere": 0, "box": 1, "plane": 2}
-OBSTACLE_STRIDE = 8
 
-
-def grid_layout(params: SimParams, n_particles: int) -> tuple[tuple[int, int, int], int, bool, float]:
-    """(cells per axis, cell-table size, hashed?, 1/cell size) for a scene and particle count."""
+def grid_layout(params: SimParams, n_particles: int) -> Grid:
+    """The cell table (cells per axis, size, hashed?, 1/cell size) for a scene and count."""
     cell = params.h * (1.0 + CELL_MARGIN)
     dims = tuple(int(min(max(1, math.ceil(s / cell)), 1 << 30)) for s in params.domain_size)
     cells = dims[0] * dims[1] * dims[2]
     if cells <= max(DENSE_CELLS_PER_PARTICLE * n_particles, DENSE_CELLS_MIN):
-        return dims, cells, False, 1.0 / cell
+        return Grid(dims, cells, False, 1.0 / cell)
     buckets = 1 << max(12, (max(1, n_particles) - 1).bit_length())
-    return dims, buckets, True, 1.0 / cell
+    return Grid(dims, buckets, True, 1.0 / cell)
 
 
 def bytes_needed(params: SimParams, n_particles: int) -> int:
@@ -79,56 +62,6 @@ def bytes_needed(params: SimParams, n_particles: int) -> int:
     tiles = -(-(buckets + 1) // SCAN_TILE)
     return (n_particles * (vectors * 4 * real + scalars_real * real + scalars_int * 4)
             + (2 * buckets + 1 + tiles) * 4 + (1 << 16))
-
-
-def consts_array(params: SimParams, dims, buckets: int, inv_cell: float) -> np.ndarray:
-    """struct PbfConsts as a one-element numpy record, with the values NumPy's stages use."""
-    dt = params.dtype
-    f = dt.type
-    kinds = {"d": np.float64, "r": dt, "i": np.int32}
-    record = np.zeros(1, dtype=np.dtype([(n, kinds[k]) for n, k in CONSTS_FIELDS], align=True))
-    h = f(params.h)
-    tensile = params.tensile
-    values = {
-        "pair_h2": params.h * params.h, "inv_cell": inv_cell,
-        "h": h, "h2": h * h, "poly6": f(params.poly6_coeff), "spiky": f(params.spiky_coeff),
-        "mass": f(params.mass), "rest_density": f(params.rest_density), "volume": f(params.volume),
-        "relaxation": f(params.relaxation), "w_self": f(params.poly6_coeff * params.h ** 6),
-        "dt": f(params.dt),
-        "gravity_x": params.gravity[0], "gravity_y": params.gravity[1],
-        "gravity_z": params.gravity[2],
-        "upper_x": params.domain_size[0], "upper_y": params.domain_size[1],
-        "upper_z": params.domain_size[2],
-        "keep_normal": f(-params.restitution), "keep_tangent": f(1 - params.friction),
-        "contact_tol": f(params.contact_tolerance),
-        "tensile_k": tensile.k if tensile else 0.0,
-        "tensile_inv_wdq": tensile.inv_w_dq if tensile else 0.0,
-        "vort_scale": params.dt * params.vorticity_epsilon
-        if params.vorticity_epsilon is not None else 0.0,
-        "xsph_scale": params.xsph * params.volume if params.xsph is not None else 0.0,
-        "eta_floor": 1e-12, "speed_limit": f(params.speed_limit),
-        "wall_density": f(params.rest_density * params.wall_scale),
-        "wall_number": f(params.rest_density / params.mass * params.wall_scale),
-        "tensile_n": tensile.n if tensile else 0, "n_obstacles": len(params.obstacles),
-        "nx": dims[0], "ny": dims[1], "nz": dims[2], "n_buckets": buckets,
-    }
-    for name, value in values.items():
-        record[name] = value
-    return record
-
-
-def obstacles_array(params: SimParams) -> np.ndarray:
-    """[n_obstacles * 8] reals: kind, a, b, pad (box as centre and half extent, as NumPy does)."""
-    dt = params.dtype
-    rows = []
-    for obs in params.obstacles:
-        a, b = np.asarray(obs.a, dtype=dt), np.asarray(obs.b, dtype=dt)
-        if obs.kind == "box":
-            a, b = (a + b) / 2, (b - a) / 2
-        rows.append(np.concatenate([[OBSTACLE_KINDS[obs.kind]], a, b, [0]]).astype(dt))
-    if not rows:
-        return np.zeros(OBSTACLE_STRIDE, dtype=dt)
-    return np.concatenate(rows)
 
 
 class CupyBackend(Backend):
@@ -144,8 +77,8 @@ class CupyBackend(Backend):
         import cupy
 
         self._cp = cupy
-        self.dims, self.n_buckets, hashed, inv_cell = grid_layout(params, self.n)
-        self._inv_cell = inv_cell
+        self.grid = grid_layout(params, self.n)
+        self.dims, self.n_buckets, hashed = self.grid.dims, self.grid.n_buckets, self.grid.hashed
         need = bytes_needed(params, self.n)
         free, total = cupy.cuda.runtime.memGetInfo()
         if need > MEMORY_FRACTION * free:
@@ -180,18 +113,19 @@ class CupyBackend(Backend):
             self.start = cupy.zeros(self.n_buckets + 1, dtype=np.int32)
             self.tiles = -(-self.n_buckets // SCAN_TILE)
             self.tile_sums = cupy.zeros(self.tiles, dtype=np.int32)
-            self.consts = cupy.asarray(consts_array(params, self.dims, self.n_buckets, inv_cell)
-                                       .view(np.uint8))
-            self.obstacles = cupy.asarray(obstacles_array(params))
+            self.consts = cupy.asarray(pack_consts(params, self.grid))
+            self.obstacles = cupy.asarray(pack_obstacles(params))
         self.frame_rho = None
         self.p = self.p0  # current predicted / corrected positions (one of p0, p_a, spare_x)
         self._delta_source = None  # positions the last apply_delta started from, while intact
         self._grid_valid = False
         self._graphs: dict[tuple, object] = {}
-        self._nullptr = np.uint64(0)
-        self._n32 = np.int32(n)
-        self._blocks = max(1, -(-n // block))
-        self._pair_blocks = max(1, -(-n * self.variant.lanes // block))
+        # argument checks and launch shapes, with the arguments every launch shares bound once
+        # (a launch names only those it adds)
+        self._bound = self.variant.bind(null=np.uint64(0), common={
+            "n": n, "consts": self.consts, "obstacles": self.obstacles, "start": self.start,
+            "count": self.count, "m": self.n_buckets, "tiles": self.tiles,
+            "tile_sums": self.tile_sums})
         self.stream.synchronize()
 
     # ------------------------------------------------------------------ description
@@ -213,13 +147,12 @@ class CupyBackend(Backend):
         return sum(a.nbytes for a in arrays if a is not None)
 
     # ------------------------------------------------------------------ launching
-    def _launch(self, name: str, count: int | None, *args) -> None:
-        if count is None:
-            blocks = self._pair_blocks if name in PAIR_KERNELS else self._blocks
-        else:
-            blocks = max(1, -(-count // self.block))
+    def _launch(self, name: str, **args) -> None:
+        """Launch a kernel with named arguments (abi.KERNELS), checked before they reach the
+        GPU."""
+        blocks, threads, values = self._bound[name].prepare(args)
         with self.stream:
-            self._kernels[name]((blocks,), (self.block,), args)
+            self._kernels[name]((blocks,), (threads,), values)
 
     def _buffer_state(self) -> tuple:
         return tuple(a.data.ptr for a in (self.x, self.v, self.spare_x, self.spare_v, self.id,
@@ -282,8 +215,8 @@ class CupyBackend(Backend):
         if self._delta_source is None or not self._grid_valid:
             raise RuntimeError("delta is readable only right after apply_delta")
         delta = self._cp.empty((self.n, 4), dtype=self.params.dtype)
-        self._launch("pbf_delta", None, self._n32, self.consts, self.obstacles, self.p0,
-                     self._delta_source, self.start, self.lam, self._nullptr, delta)
+        self._launch("pbf_delta", p0=self.p0, p=self._delta_source, lambdas=self.lam,
+                     p_out=None, delta_out=delta)
         return delta
 
     def frame_density(self):
@@ -293,12 +226,11 @@ class CupyBackend(Backend):
             with self.stream:
                 self.frame_rho = cp.empty(self.n, dtype=self.params.dtype)
         scratch = self.p_a if self.p is not self.p_a else self.spare_x
-        self._launch("pbf_cell_keys", None, self._n32, self.consts, self.x, self.key, self.count)
+        self._launch("pbf_cell_keys", pos=self.x, key=self.key)
         self._sort_by_key(self.id)
-        self._launch("pbf_gather_positions", None, self._n32, self.order, self.x, self.id,
-                     scratch, self.spare_id)
-        self._launch("pbf_density", None, self._n32, self.consts, self.obstacles, scratch, self.start,
-                     self.frame_rho)
+        self._launch("pbf_gather_positions", order=self.order, pos=self.x, id=self.id,
+                     pos_out=scratch, id_out=self.spare_id)
+        self._launch("pbf_density", pos=scratch, rho_out=self.frame_rho)
         self._grid_valid = False
         self._delta_source = None
         rho_sorted = self.frame_rho.get(stream=self.stream)
@@ -310,32 +242,25 @@ class CupyBackend(Backend):
 
     # ------------------------------------------------------------------ stages
     def predict(self):
-        self._launch("pbf_predict", None, self._n32, self.consts, self.x, self.v, self.p_a,
-                     self.key, self.count)
+        self._launch("pbf_predict", x=self.x, v=self.v, p=self.p_a, key=self.key)
         self.p = self.p_a
         self._grid_valid = False
         self._delta_source = None
 
     def _sort_by_key(self, ids) -> None:
         """start (cell ranges) and order (storage slot of each sorted slot) from key and count."""
-        m = np.int32(self.n_buckets)
-        with self.stream:
-            self._kernels["pbf_scan_tiles"]((self.tiles,), (SCAN_THREADS,),
-                                            (m, self.count, self.start, self.tile_sums))
-            self._kernels["pbf_scan_totals"]((1,), (SCAN_THREADS,),
-                                             (np.int32(self.tiles), m, self.tile_sums,
-                                              self.start))
-        self._launch("pbf_scan_add", self.n_buckets, m, self.start, self.tile_sums)
-        self._launch("pbf_scatter", None, self._n32, self.key, self.count, self.start,
-                     self.unsorted)
-        self._launch("pbf_rank", None, self._n32, self.key, ids, self.start, self.unsorted,
-                     self.order)
+        self._launch("pbf_scan_tiles")
+        self._launch("pbf_scan_totals")
+        self._launch("pbf_scan_add")
+        self._launch("pbf_scatter", key=self.key, unsorted=self.unsorted)
+        self._launch("pbf_rank", key=self.key, id=ids, unsorted=self.unsorted, order=self.order)
 
     def find_neighbors(self):
         # keys and the cell histogram were computed by pbf_predict at p (fused, DESIGN §2)
         self._sort_by_key(self.id)
-        self._launch("pbf_gather", None, self._n32, self.order, self.x, self.v, self.p,
-                     self.id, self.spare_x, self.spare_v, self.p0, self.spare_id)
+        self._launch("pbf_gather", order=self.order, x=self.x, v=self.v, p=self.p, id=self.id,
+                     x_out=self.spare_x, v_out=self.spare_v, p0_out=self.p0,
+                     id_out=self.spare_id)
         self.x, self.spare_x = self.spare_x, self.x
         self.v, self.spare_v = self.spare_v, self.v
         self.id, self.spare_id = self.spare_id, self.id
@@ -344,45 +269,40 @@ class CupyBackend(Backend):
 
     def compute_lambda(self):
         self._require_grid()
-        self._launch("pbf_lambda", None, self._n32, self.consts, self.obstacles, self.p0, self.p, self.start,
-                     self.lam, self.rho)
+        self._launch("pbf_lambda", p0=self.p0, p=self.p, lambda_out=self.lam, rho_out=self.rho)
 
     def apply_delta(self):
         self._require_grid()
         dest = self.p_a if self.p is not self.p_a else self.spare_x  # Jacobi: never in place
-        self._launch("pbf_delta", None, self._n32, self.consts, self.obstacles, self.p0, self.p,
-                     self.start, self.lam, dest, self._nullptr)
+        self._launch("pbf_delta", p0=self.p0, p=self.p, lambdas=self.lam, p_out=dest,
+                     delta_out=None)
         self._delta_source = self.p
         self.p = dest
 
     def enforce_boundaries(self):
         dest = self.p_a if self.p is not self.p_a else self.spare_x  # p0 keeps the pair set
-        self._launch("pbf_collide", None, self._n32, self.consts, self.obstacles, self.p, dest)
+        self._launch("pbf_collide", p=self.p, p_out=dest)
         self.p = dest
 
     def update_velocity(self):
-        self._launch("pbf_update_velocity", None, self._n32, self.consts, self.obstacles, self.x,
-                     self.p, self.v)
+        self._launch("pbf_update_velocity", x=self.x, p=self.p, v_out=self.v)
 
     def apply_vorticity(self):
         if self.omega is None:
             return  # the scene has no vorticity term: nothing compiled, nothing launched
         self._require_grid()
-        self._launch("pbf_vorticity_omega", None, self._n32, self.consts, self.p0, self.p,
-                     self.start, self.v, self.omega)
-        self._launch("pbf_vorticity_apply", None, self._n32, self.consts, self.p0, self.p,
-                     self.start, self.omega, self.v)
+        self._launch("pbf_vorticity_omega", p0=self.p0, p=self.p, v=self.v, omega_out=self.omega)
+        self._launch("pbf_vorticity_apply", p0=self.p0, p=self.p, omega=self.omega, v=self.v)
 
     def apply_viscosity(self):
         if not self.variant.viscosity:
             return
         self._require_grid()
-        self._launch("pbf_viscosity", None, self._n32, self.consts, self.p0, self.p, self.start,
-                     self.v, self.spare_v)
+        self._launch("pbf_viscosity", p0=self.p0, p=self.p, v=self.v, v_out=self.spare_v)
         self.v, self.spare_v = self.spare_v, self.v
 
     def commit_positions(self):
-        self._launch("pbf_commit", None, self._n32, self.x, self.p)
+        self._launch("pbf_commit", x=self.x, p=self.p)
 
     # ------------------------------------------------------------------ execution
     def set_time_step(self, dt):
@@ -392,7 +312,7 @@ class CupyBackend(Backend):
         dt on their next replay.
         """
         super().set_time_step(dt)
-        host = consts_array(self.params, self.dims, self.n_buckets, self._inv_cell).view(np.uint8)
+        host = pack_consts(self.params, self.grid)
         with self.stream:
             self.consts.set(host, stream=self.stream)
         self.stream.synchronize()
