@@ -20,6 +20,7 @@ from .scene import Scene
 POLY6 = 315.0 / (64.0 * math.pi)  # K1: W = POLY6 / h^9 * (h^2 - r^2)^3
 SPIKY = -45.0 / math.pi  # K2: grad W = SPIKY / h^6 * (h - r)^2 * r/|r|
 JITTER_FRACTION = 0.01  # initial lattice jitter, as a fraction of spacing, when seed != 0
+VORTICITY_ETA_FLOOR = 1e-12  # E7: |eta| / max(1, |omega|) below this is no direction
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,58 @@ class SimParams:
     def volume(self) -> float:
         """SPH particle volume m / rho0, used by E7 and E8 (the paper's unit-mass forms)."""
         return self.mass / self.rest_density
+
+    @property
+    def h2(self) -> float:
+        """h^2 in double: the bound of the pair test |p_i - p_j|^2 <= h^2 (as cKDTree's)."""
+        return self.h * self.h
+
+    @property
+    def kernel_h2(self) -> np.floating:
+        """h^2 as K1 evaluates it: h rounded to the working precision, squared in it."""
+        h = self.dtype.type(self.h)
+        return h * h
+
+    @property
+    def w_self(self) -> float:
+        """W(0, h) (K1): a particle's own term of the density sum E1."""
+        return self.poly6_coeff * self.h ** 6
+
+    @property
+    def wall_rest_density(self) -> float:
+        """rho0 x wall_scale: density of the fluid continued beyond a wall or obstacle (E1)."""
+        return self.rest_density * self.wall_scale
+
+    @property
+    def wall_number_density(self) -> float:
+        """rho0 / m x wall_scale: its number density, which turns sum_j grad W into the
+        integral of grad W beyond the wall (wall_gradient, E3)."""
+        return self.rest_density / self.mass * self.wall_scale
+
+    @property
+    def keep_normal(self) -> float:
+        """-restitution: the normal velocity kept (reflected) at a contact."""
+        return -self.restitution
+
+    @property
+    def keep_tangent(self) -> float:
+        """1 - friction: the tangential velocity kept at a contact."""
+        return 1 - self.friction
+
+    @property
+    def vorticity_scale(self) -> float | None:
+        """dt x epsilon of E7 (the force applied as a velocity change dt f); None when off."""
+        return None if self.vorticity_epsilon is None else self.dt * self.vorticity_epsilon
+
+    @property
+    def eta_floor(self) -> float:
+        """E7: |eta| below this times max(1, |omega|) has no direction (no force)."""
+        return VORTICITY_ETA_FLOOR
+
+    @property
+    def xsph_scale(self) -> float | None:
+        """c x m / rho0 of E8 (the particle volume in the XSPH sum); None when off."""
+        return None if self.xsph is None else self.xsph * self.volume
 
     @property
     def contact_tolerance(self) -> float:

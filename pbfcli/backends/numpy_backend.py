@@ -38,7 +38,7 @@ class PairKernels:
         # r_ij = p_i - p_j, [3, M]; np.take is several times faster than fancy indexing here
         self.d = np.take(p_rows, pairs.first, axis=1) - np.take(p_rows, pairs.second, axis=1)
         r2 = np.einsum("ij,ij->j", self.d, self.d)
-        q = np.maximum(h * h - r2, 0)
+        q = np.maximum(f(params.kernel_h2) - r2, 0)
         self.w = f(params.poly6_coeff) * q * q * q  # K1, zero beyond h
         r = np.sqrt(r2)
         reach = np.maximum(h - r, 0)
@@ -122,9 +122,8 @@ class NumpyBackend(Backend):
     def _density(self, pairs: NeighborPairs, p: np.ndarray) -> np.ndarray:
         prm, f = self.params, self._f
         k = PairKernels(prm, pairs, p)
-        w_self = f(prm.poly6_coeff * prm.h ** 6)  # W(0, h)
         wall_rho, _ = self._wall_terms(p)
-        return f(prm.mass) * (w_self + pairs.symmetric_sum(k.w)) + wall_rho  # E1
+        return f(prm.mass) * (f(prm.w_self) + pairs.symmetric_sum(k.w)) + wall_rho  # E1
 
     def _boundaries(self, p: np.ndarray):
         """(distance, unit normal into the fluid) of every wall and obstacle at points p.
@@ -160,12 +159,12 @@ class NumpyBackend(Backend):
             free[near] *= 1.0 - covered
             touching.append((near, covered, wall_gradient(d, prm.h),
                              normal if normal.shape[1] == 1 else normal[:, near]))
-        rho = (prm.rest_density * prm.wall_scale * (1.0 - free)).astype(p.dtype)
+        rho = (prm.wall_rest_density * (1.0 - free)).astype(p.dtype)
         grad = np.zeros_like(p)
-        number_density = prm.rest_density / prm.mass * prm.wall_scale
         for near, covered, strength, normal in touching:
             others = free[near] / (1.0 - covered)  # F <= 1/2: never a division by zero
-            grad[:, near] -= (number_density * strength * others).astype(p.dtype) * normal
+            grad[:, near] -= (prm.wall_number_density * strength * others).astype(p.dtype) \
+                * normal
         return rho, grad
 
     # ------------------------------------------------------------------ stages
@@ -180,9 +179,8 @@ class NumpyBackend(Backend):
     def compute_lambda(self):
         prm, f, pairs = self.params, self._f, self.pairs
         k = PairKernels(prm, pairs, self.p)
-        w_self = f(prm.poly6_coeff * prm.h ** 6)
         wall_rho, wall_grad = self._wall_terms(self.p)
-        self.rho = f(prm.mass) * (w_self + pairs.symmetric_sum(k.w)) + wall_rho  # E1 + walls
+        self.rho = f(prm.mass) * (f(prm.w_self) + pairs.symmetric_sum(k.w)) + wall_rho  # E1
         constraint = np.maximum(self.rho / f(prm.rest_density) - 1, 0)  # E2, unilateral
         scale = f(prm.volume)  # grad_pk C_i = (m / rho0) grad W (E3 with E1's mass)
         grad_i = np.stack([pairs.antisymmetric_sum(k.grad[a]) for a in range(3)]) + wall_grad
@@ -223,7 +221,7 @@ class NumpyBackend(Backend):
     def update_velocity(self):
         prm, f = self.params, self._f
         v = (self.p - self.x) / f(prm.dt)
-        keep_normal, keep_tangent = f(-prm.restitution), f(1 - prm.friction)
+        keep_normal, keep_tangent = f(prm.keep_normal), f(prm.keep_tangent)
         tol = f(prm.contact_tolerance)
         for a in range(3):  # domain walls, normal +e_a at the lower wall, -e_a at the upper
             others = [b for b in range(3) if b != a]
@@ -266,10 +264,10 @@ class NumpyBackend(Backend):
         diff = (mag[pairs.second] - mag[pairs.first]) * k.grad
         eta = vol * np.stack([pairs.symmetric_sum(diff[a]) for a in range(3)])
         eta_len = _norm(eta)
-        has_dir = eta_len > f(1e-12) * np.maximum(f(1), mag)  # |eta| = 0: no force
+        has_dir = eta_len > f(prm.eta_floor) * np.maximum(f(1), mag)  # |eta| = 0: no force
         direction = np.where(has_dir, eta / np.where(has_dir, eta_len, 1), 0)
         self.v = self._limit_speed(
-            self.v + f(prm.dt * prm.vorticity_epsilon) * _cross(direction, omega))
+            self.v + f(prm.vorticity_scale) * _cross(direction, omega))
 
     def apply_viscosity(self):
         prm, f, pairs = self.params, self._f, self.pairs
@@ -277,7 +275,7 @@ class NumpyBackend(Backend):
         # E8: v_i += c sum_j (m / rho0) (v_j - v_i) W_ij; the pair term flips sign for j.
         rel_v = (np.take(self.v, pairs.second, axis=1) - np.take(self.v, pairs.first, axis=1)) * k.w
         change = np.stack([pairs.antisymmetric_sum(rel_v[a]) for a in range(3)])
-        self.v = self._limit_speed(self.v + f(prm.xsph * prm.volume) * change)
+        self.v = self._limit_speed(self.v + f(prm.xsph_scale) * change)
 
     def commit_positions(self):
         self.x[:] = self.p
