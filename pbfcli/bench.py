@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import re
 import statistics
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -120,20 +121,17 @@ def time_steps(sim, steps: int, interval: int) -> tuple[float, int, int]:
     times: list[float] = []
     peak = 0
     if sim.backend_name == "gpu":
-        import cupy
-
-        pool = cupy.get_default_memory_pool()
-        stream = sim.backend.stream
+        device = sim.backend.dev
         sim.advance(interval)  # warm-up: compile, capture the graph, run it once
         sim.backend.synchronize()
-        begin, end = cupy.cuda.Event(), cupy.cuda.Event()
+        begin, end = device.event(), device.event()
         for _ in range(rounds):
-            begin.record(stream)
+            begin.record()
             sim.advance(interval)
-            end.record(stream)
+            end.record()
             end.synchronize()
-            times.append(cupy.cuda.get_elapsed_time(begin, end) / interval)
-        peak = pool.total_bytes()
+            times.append(device.elapsed_ms(begin, end) / interval)
+        peak = device.pool_bytes()
     else:
         sim.advance(1)  # warm-up
         for _ in range(rounds):
@@ -173,10 +171,9 @@ def run_bench(counts: list[int], backend: str = "auto", precision: str = "float3
 
 
 def _release_gpu_memory(name: str) -> None:
-    if name == "gpu":
+    cupy = sys.modules.get("cupy")  # not imported: no CuPy pool to release
+    if name == "gpu" and cupy is not None:
         import gc
-
-        import cupy
 
         gc.collect()
         cupy.get_default_memory_pool().free_all_blocks()

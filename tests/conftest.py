@@ -10,8 +10,51 @@ import h5py
 import numpy as np
 import pytest
 
+from pbfcli import backends
+from tests.host_device import GXX, HostDevice
+
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
+
+GPU_OK, GPU_WHY = backends.gpu_available()
+#: Where the gpu backend's kernels run in the tests: built for the host with g++ (everywhere),
+#: and on a CUDA GPU through CuPy (where there is one).
+KERNEL_DEVICES = {
+    "host": pytest.mark.skipif(GXX is None, reason="no g++ to build the kernels for the host"),
+    "cupy": [pytest.mark.gpu, pytest.mark.skipif(not GPU_OK, reason=f"no GPU: {GPU_WHY}")],
+}
+
+
+def kernel_device_param(device: str, *values, id: str | None = None):
+    """A pytest.param for a test parametrized over (kernel_backend, ...), with the device's
+    marks."""
+    return pytest.param(device, *values, marks=KERNEL_DEVICES[device],
+                        id=id or "-".join(map(str, (device, *values))))
+
+
+def _use_kernel_device(device: str, monkeypatch) -> None:
+    from pbfcli.backends.device import CupyDevice
+
+    monkeypatch.setattr(backends, "_device_factory",
+                        HostDevice if device == "host" else CupyDevice)
+
+
+@pytest.fixture(params=[kernel_device_param(d) for d in KERNEL_DEVICES])
+def kernel_backend(request, monkeypatch) -> str:
+    """The gpu backend, its kernels on the host ("host") or a CUDA GPU ("cupy"): what
+    ``Simulation(backend="gpu")`` and ``CupyBackend`` get during the test. Returns "gpu"."""
+    _use_kernel_device(request.param, monkeypatch)
+    return "gpu"
+
+
+@pytest.fixture(params=["cpu", *(kernel_device_param(d) for d in KERNEL_DEVICES)])
+def any_backend(request, monkeypatch) -> str:
+    """Every backend: NumPy ("cpu"), and the gpu backend on each kernel device. Returns the
+    backend name Simulation takes."""
+    if request.param == "cpu":
+        return "cpu"
+    _use_kernel_device(request.param, monkeypatch)
+    return "gpu"
 
 SMALL_BLOCK = """
 [simulation]
@@ -62,7 +105,7 @@ def cli():
 
 def pbf_process(*args, module: str = "pbfcli.cli", **kwargs) -> subprocess.Popen:
     """`pbf ARGS...` as a real process (for signals and readers alongside), output captured;
-    ``module="tests.emulated_cupy"`` runs it on the emulated GPU."""
+    ``module="tests.host_device"`` runs it with the gpu backend on the host-built kernels."""
     return subprocess.Popen([sys.executable, "-m", module, *map(str, args)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
 

@@ -5,9 +5,6 @@ import numpy as np
 import pytest
 
 from pbfcli import Simulation, loads_scene
-from pbfcli.backends import gpu_available
-from tests.emulated_cupy import install as install_emulated_cupy
-from tests.host_kernels import GXX
 
 BASE = """
 [simulation]
@@ -89,19 +86,10 @@ def check_stable(sim: Simulation, steps: int):
     assert np.isfinite(rho).all()
 
 
-BACKENDS = ["cpu", pytest.param("gpu", marks=[pytest.mark.gpu, pytest.mark.skipif(
-    not gpu_available()[0], reason="no GPU")]),
-    # the GPU backend's code and kernels over an emulated CuPy (tests/emulated_cupy.py)
-    pytest.param("emulated-gpu", marks=pytest.mark.skipif(GXX is None, reason="no g++"))]
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_extreme_case_stays_finite_and_inside(case, backend, monkeypatch):
-    if backend == "emulated-gpu":
-        install_emulated_cupy(monkeypatch)
-        backend = "gpu"
-    sim = build(case, backend)
+def test_extreme_case_stays_finite_and_inside(case, any_backend):
+    """On NumPy and on the gpu backend (its kernels on the host and on a GPU, conftest.py)."""
+    sim = build(case, any_backend)
     check_stable(sim, 40 if case != "hundred_iterations" else 10)
 
 

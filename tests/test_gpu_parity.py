@@ -1,25 +1,25 @@
-"""The GPU backend against the NumPy reference (issue 3, item 5). Skipped where there is no GPU.
+"""The GPU backend against the NumPy reference, its kernels on every kernel device.
 
-Errors are norm-wise, ||gpu - cpu|| / ||cpu||, with tolerances keyed by precision. Velocities
-come from (p - x) / dt, a difference that loses digits in float32, so they are compared on the
-scale they are computed from: ||dt (v_gpu - v_cpu)|| / ||p||.
+``kernel_backend`` (tests/conftest.py) runs the gpu backend's own code with its kernels built for
+the host (everywhere) and on a CUDA GPU (where there is one): the same tests, the same
+``Simulation.step``. Errors are norm-wise, ||gpu - cpu|| / ||cpu||, with tolerances keyed by
+precision. Velocities come from (p - x) / dt, a difference that loses digits in float32, so they
+are compared on the scale they are computed from: ||dt (v_gpu - v_cpu)|| / ||p||.
 """
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pbfcli.backends import gpu_available
 from pbfcli.emitters import estimate_particle_count
 from pbfcli.params import SimParams
 from pbfcli.scene import load_scene, loads_scene
 from pbfcli.simulation import Simulation
-
-GPU_OK, GPU_WHY = gpu_available()
-pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not GPU_OK, reason=f"no GPU: {GPU_WHY}")]
+from tests.conftest import kernel_device_param
 
 CONFIGS = sorted(p for p in (Path(__file__).resolve().parent.parent / "configs").iterdir()
                  if p.suffix in (".toml", ".yaml", ".yml"))
@@ -90,9 +90,9 @@ def all_terms_scene(precision: str, size: float = 1.0):
     return loads_scene(ALL_TERMS.format(precision=precision, size=size, relaxation=relaxation))
 
 
-def pair(scene, n_override=None):
+def pair(scene, backend="gpu"):
     params = SimParams.from_scene(scene)
-    gpu = Simulation(scene, backend="gpu", params=params)
+    gpu = Simulation(scene, backend=backend, params=params)
     cpu = Simulation(scene, backend="cpu", params=params)
     return params, gpu, cpu
 
@@ -105,54 +105,69 @@ def random_cloud(params, n: int, seed: int):
     return x, v
 
 
+class Lockstep:
+    """Stands in for a simulation's backend: every stage ``Simulation.step`` calls runs on the
+    backend under test and on the NumPy reference, and what the stage changed is compared
+    (``CHECKS``) before the next one. The step's order stays Simulation.step's own."""
+
+    #: stage -> the arrays it changes, each with its tolerance factor
+    CHECKS = {"predict": (("predicted", 1), ("velocity", 1)), "find_neighbors": (),
+              "compute_lambda": (("density", 1), ("lambda", 10)),
+              "apply_delta": (("delta", 10), ("predicted", 1)),
+              "update_velocity": (("velocity", 1),), "apply_vorticity": (("velocity", 1),),
+              "apply_viscosity": (("velocity", 1),), "commit_positions": (("position", 1),)}
+
+    def __init__(self, subject, reference, tol: float):
+        self.subject, self.reference, self.tol = subject, reference, tol
+        self.stages: list[str] = []
+        self._p_scale = np.linalg.norm(reference.read("position"))
+
+    def __getattr__(self, stage):
+        checks = self.CHECKS[stage]
+
+        def run():
+            getattr(self.subject, stage)()
+            getattr(self.reference, stage)()
+            self.stages.append(stage)
+            for name, factor in checks:
+                err = self.error(name)
+                assert err < self.tol * factor, f"{stage}, step stage {len(self.stages)}: " \
+                                                f"{name} error {err:.2e}"
+        return run
+
+    def error(self, name: str) -> float:
+        mine, theirs = self.subject.read(name), self.reference.read(name)
+        if name == "velocity":  # on the scale velocities are computed from (dt v ~ dp)
+            dt = self.reference.params.dt
+            return float(dt * np.linalg.norm(mine - theirs) / self._p_scale)
+        return rel_err(mine, theirs)
+
+
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("size", [1.0, 3000.0], ids=["dense-grid", "hashed-grid"])
-@pytest.mark.parametrize("lanes", [1, 4, 8, 32])
-def test_each_stage_matches_numpy(precision, size, lanes):
-    """Every stage, with one thread per particle and with lane groups splitting the loops."""
+@pytest.mark.parametrize("kernel_backend, lanes", [
+    *(kernel_device_param("host", lanes) for lanes in (1, 4, 32)),
+    *(kernel_device_param("cupy", lanes) for lanes in (1, 4, 8, 32))], indirect=["kernel_backend"])
+def test_each_stage_matches_numpy(kernel_backend, precision, size, lanes):
+    """Every stage of one all-terms step, with one thread per particle and with lane groups
+    splitting the neighbour loops, against the NumPy stage."""
     from pbfcli.backends.cupy_backend import CupyBackend
 
     scene = all_terms_scene(precision, size)
-    params, _, cpu_sim = pair(scene)
-    cpu = cpu_sim.backend
+    params, _, sim = pair(scene, "cpu")
+    cpu = sim.backend
     gpu = CupyBackend(params, cpu.n, lanes=lanes)
-    assert gpu.variant.lanes == lanes
-    if size > 1.0:
-        assert gpu.variant.hashed_grid
-    tol = STAGE_TOL[precision]
-    n = gpu.n
-    x, v = random_cloud(params, n, seed=7)
+    assert gpu.variant.lanes == lanes and gpu.variant.hashed_grid == (size > 1.0)
+    x, v = random_cloud(params, cpu.n, seed=7)
     for b in (gpu, cpu):
         b.set_state(x.astype(params.dtype), v.astype(params.dtype))
-    p_scale = np.linalg.norm(cpu.read("position"))
-
-    def check_velocity(stage):
-        err = params.dt * np.linalg.norm(gpu.read("velocity") - cpu.read("velocity")) / p_scale
-        assert err < tol, f"{stage}: velocity error {err:.2e}"
-
-    for b in (gpu, cpu):
-        b.predict()
-    assert rel_err(gpu.read("predicted"), cpu.read("predicted")) < tol
-    check_velocity("predict")
-    for b in (gpu, cpu):
-        b.find_neighbors()
-    for iteration in range(params.iterations):
-        for b in (gpu, cpu):
-            b.compute_lambda()
-        assert rel_err(gpu.read("density"), cpu.read("density")) < tol, iteration
-        assert rel_err(gpu.read("lambda"), cpu.read("lambda")) < tol * 10, iteration
-        for b in (gpu, cpu):
-            b.apply_delta()
-        assert rel_err(gpu.read("delta"), cpu.read("delta")) < tol * 10, iteration
-        assert rel_err(gpu.read("predicted"), cpu.read("predicted")) < tol, iteration
-    for stage in ("update_velocity", "apply_vorticity", "apply_viscosity"):
-        for b in (gpu, cpu):
-            getattr(b, stage)()
-        check_velocity(stage)
-    for b in (gpu, cpu):
-        b.commit_positions()
-    assert rel_err(gpu.read("position"), cpu.read("position")) < tol
-    assert rel_err(gpu.frame_density(), cpu.frame_density()) < tol
+    sim.backend = lockstep = Lockstep(gpu, cpu, STAGE_TOL[precision])
+    sim.step()
+    assert lockstep.stages == ["predict", "find_neighbors",
+                               *["compute_lambda", "apply_delta"] * params.iterations,
+                               "update_velocity", "apply_vorticity", "apply_viscosity",
+                               "commit_positions"]
+    assert rel_err(gpu.frame_density(), cpu.frame_density()) < STAGE_TOL[precision]
 
 
 def _small(path: Path, target: int = 2500) -> list[str]:
@@ -164,9 +179,9 @@ def _small(path: Path, target: int = 2500) -> list[str]:
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
-def test_every_config_20_steps(path):
+def test_every_config_20_steps(kernel_backend, path):
     scene = load_scene(path, _small(path))
-    _, gpu, cpu = pair(scene)
+    _, gpu, cpu = pair(scene, kernel_backend)
     for sim in (gpu, cpu):
         for _ in range(20):
             sim.step()
@@ -178,54 +193,57 @@ def test_every_config_20_steps(path):
     # after the first step (sums in another order), so ties flip; each flip changes a gradient by
     # ~(movement / h)^2. Seen on an H200: 2.5e-8 to 4.3e-6 after 20 steps (float64).
     assert rel_err(xg, xc) < 1e-4
-    assert params_dt(gpu) * np.linalg.norm(vg - vc) / np.linalg.norm(xc) < 1e-4
+    assert gpu.params.dt * np.linalg.norm(vg - vc) / np.linalg.norm(xc) < 1e-4
     assert rel_err(gpu.backend.frame_density(), cpu.backend.frame_density()) < 1e-3
 
 
-def params_dt(sim) -> float:
-    return sim.params.dt
+@functools.lru_cache(maxsize=None)
+def _dam_break_500_steps(backend: str) -> tuple[float, float]:
+    """(mean average density error, mean energy) of 500 float64 dam-break steps, every 10."""
+    path = next(p for p in CONFIGS if p.stem == "dam_break")
+    sim = Simulation(load_scene(path, ["simulation.precision=float64"]), backend=backend)
+    errors, energies = [], []
+    for _ in range(50):
+        sim.advance(10)
+        metrics = sim.metrics()
+        errors.append(metrics.avg_density_error)
+        energies.append(metrics.kinetic_energy + metrics.potential_energy)
+    assert metrics.outside_domain == 0
+    return float(np.mean(errors)), float(np.mean(energies))
 
 
 @pytest.mark.slow
-def test_dam_break_500_steps_metrics_match():
-    """500 steps of the dam break: the run's density error and energy within 2 % of NumPy's.
+def test_dam_break_500_steps_metrics_match(kernel_backend):
+    """500 steps of the dam break (16,000 particles, float64, graphs of 10 steps): the run's
+    density error and energy within 2 % of NumPy's. (The run that collapsed on an H200 before
+    the wall-density terms, BENCHMARKS.md.)
 
     Compared as means over the run (every 10 steps), not at step 500 alone: the splash is
     chaotic, and four NumPy runs whose start differed by 1e-13 m ended 2.4 % apart in step 500's
     average density error (1.2 % in energy) but within 0.5 % in the run's mean (2026-12-15);
-    an H100 run with other summation orders ended 4 % from one of them at step 500.
+    an H100 run with other summation orders ended 4 % from one of them at step 500. (Not at a
+    coarser resolution: with 2,000 particles two healthy runs differ by ~8 %, a sampling
+    effect.) The NumPy run is made once per session, whatever the devices.
     """
-    path = next(p for p in CONFIGS if p.stem == "dam_break")
-    scene = load_scene(path, ["simulation.precision=float64"])
-    _, gpu, cpu = pair(scene)
-    series = {}
-    for name, sim in (("gpu", gpu), ("cpu", cpu)):
-        errors, energies = [], []
-        for _ in range(50):
-            sim.advance(10)
-            metrics = sim.metrics()
-            errors.append(metrics.avg_density_error)
-            energies.append(metrics.kinetic_energy + metrics.potential_energy)
-        assert metrics.outside_domain == 0
-        series[name] = (np.mean(errors), np.mean(energies))
-    (error_gpu, energy_gpu), (error_cpu, energy_cpu) = series["gpu"], series["cpu"]
+    error_gpu, energy_gpu = _dam_break_500_steps(kernel_backend)
+    error_cpu, energy_cpu = _dam_break_500_steps("cpu")
     assert abs(error_gpu - error_cpu) <= 0.02 * max(error_cpu, 1e-3)
     assert abs(energy_gpu - energy_cpu) <= 0.02 * abs(energy_cpu)
 
 
-def test_two_runs_bitwise_identical_and_graph_equals_eager():
+def test_two_runs_bitwise_identical_and_graph_equals_eager(any_backend):
     path = next(p for p in CONFIGS if p.stem == "dam_break")
     scene = load_scene(path, _small(path, 4000)[:1])
     runs = []
     for _ in range(2):
-        sim = Simulation(scene, backend="gpu")
+        sim = Simulation(scene, backend=any_backend)
         sim.advance(30)  # graph capture of 30 steps
         sim.advance(30)  # replay
         sim.advance(7)  # odd interval: ends with the buffers swapped (capture A)
         sim.advance(7)  # from the swapped buffers: capture B, which swaps them back
         sim.advance(7)  # replay of A: must leave the host's buffer names swapped, as A did
         runs.append(sim.state())
-    eager = Simulation(scene, backend="gpu")
+    eager = Simulation(scene, backend=any_backend)
     for _ in range(81):
         eager.step()
     for (xa, va), (xb, vb) in zip(runs[1:] + [eager.state()], runs[:1] * 2):
@@ -249,9 +267,9 @@ max = [1.0, 1.0, 1.0]
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-def test_dense_cluster_all_in_one_cell(precision):
+def test_dense_cluster_all_in_one_cell(kernel_backend, precision):
     scene = _cluster_scene(precision)
-    params, gpu, cpu = pair(scene)
+    params, gpu, cpu = pair(scene, kernel_backend)
     rng = np.random.default_rng(3)
     n = gpu.n_particles
     x = 0.55 + rng.uniform(-0.1, 0.1, size=(n, 3)) * params.h  # all in the cell [0.5, 0.6)^3
@@ -266,9 +284,9 @@ def test_dense_cluster_all_in_one_cell(precision):
     assert rel_err(xg, xc) < STAGE_TOL[precision] * 10
 
 
-def test_coincident_particles_finite_and_match():
+def test_coincident_particles_finite_and_match(kernel_backend):
     scene = _cluster_scene()
-    params, gpu, cpu = pair(scene)
+    params, gpu, cpu = pair(scene, kernel_backend)
     n = gpu.n_particles
     x = np.full((n, 3), 0.5)
     x[: n // 2] += 0.3 * params.h  # two stacks of exactly coincident particles
@@ -292,7 +310,7 @@ HOST_KNOBS = {
 
 
 @pytest.mark.parametrize("knob", sorted(HOST_KNOBS))
-def test_cfl_and_adaptive_solve_match_numpy(knob):
+def test_cfl_and_adaptive_solve_match_numpy(kernel_backend, knob):
     """dt = "auto" rewrites the GPU constants in place, and a graph captured before a change
     replays with the new dt; the adaptive solve reads the density error back between
     iterations: both must follow the NumPy backend.
@@ -306,7 +324,7 @@ def test_cfl_and_adaptive_solve_match_numpy(knob):
                  "simulation.precision=float64"]
     path = next(p for p in CONFIGS if p.stem == "dam_break")
     runs = {}
-    for backend in ("cpu", "gpu"):
+    for backend in ("cpu", kernel_backend):
         sim = Simulation(load_scene(path, overrides), backend=backend)
         x, v = sim.state()
         jitter = np.random.default_rng(7).uniform(-0.05, 0.05, size=x.shape) * 0.06
@@ -327,3 +345,45 @@ def test_cfl_and_adaptive_solve_match_numpy(knob):
         assert len(set(runs["cpu"][0])) > 2 and min(runs["cpu"][0]) >= 2  # dt changes, graphs
     assert runs["cpu"][0] == runs["gpu"][0] and runs["cpu"][1] == pytest.approx(runs["gpu"][1])
     assert rel_err(runs["gpu"][2], runs["cpu"][2]) < 1e-9
+
+
+def test_collision_response_keeps_every_particle_inside(any_backend):
+    """Collision response alone (enforce_boundaries, a solve of zero iterations) puts particles
+    far outside the domain back inside it, past the three obstacles."""
+    scene = all_terms_scene("float64")
+    sim = Simulation(scene, backend=any_backend)
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-0.5, 1.5, size=(sim.n_particles, 3))
+    sim.set_state(x, np.zeros_like(x))
+    sim.backend.enforce_boundaries()
+    p = sim.backend.read("predicted")
+    assert (p >= 0).all() and (p <= np.asarray(sim.params.domain_size)).all()
+
+
+def test_the_run_command_on_the_gpu_backend(kernel_backend, cli, tmp_path,
+                                            small_scene_text_factory):
+    """`pbf run --backend gpu` end to end: the trajectory says gpu, and its frames follow the
+    cpu run's."""
+    from pbfcli import Trajectory
+
+    scene = tmp_path / "block.toml"
+    scene.write_text(small_scene_text_factory(steps=40))
+    frames = {}
+    for backend in ("gpu", "cpu"):
+        out = tmp_path / f"{backend}.h5"
+        result = cli("run", scene, "-o", out, "--backend", backend, "-q")
+        assert result.exit_code == 0, result.output
+        with Trajectory(out) as traj:
+            assert traj.attrs["backend"] == backend
+            frames[backend] = [traj.positions(k) for k in range(traj.n_frames)]
+    assert len(frames["gpu"]) == len(frames["cpu"]) == 21
+    for g, c in zip(frames["gpu"], frames["cpu"]):
+        assert rel_err(g, c) < 1e-8
+
+
+def test_the_bench_path_on_the_gpu_backend(kernel_backend):
+    from pbfcli.bench import run_bench
+
+    (row,) = run_bench([2000], backend="gpu", precision="float32", steps=20, interval=10)
+    assert row.backend == "gpu" and row.timed_steps == 20 and 1800 <= row.particles <= 2200
+    assert np.isfinite(row.avg_density_error) and row.avg_density_error < 0.05

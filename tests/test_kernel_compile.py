@@ -58,7 +58,7 @@ def test_lanes_follow_the_measured_steps():
         lanes = lanes_for(n, resident)
         assert lanes in LANE_CHOICES and lanes <= previous  # fewer lanes as the count grows
         previous = lanes
-    assert lanes_for(1, 32) == 8 and lanes_for(100, 32) == 1  # a tiny (emulated) card
+    assert lanes_for(1, 32) == 8 and lanes_for(100, 32) == 1  # a tiny card (tests/host_device.py)
 
 
 @pytest.mark.skipif(NVCC is None, reason="nvcc not on PATH")

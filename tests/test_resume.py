@@ -19,10 +19,10 @@ from pbfcli.backends import gpu_available
 from pbfcli.info import trajectory_info
 from tests.conftest import (assert_same_datasets, datasets, frames_now, pbf_process,
                             small_scene_text)
-from tests.host_kernels import GXX
+from tests.host_device import GXX
 
 GPU_OK, GPU_WHY = gpu_available()
-EMULATED = "tests.emulated_cupy"  # `pbf` on the GPU backend over an emulated CuPy
+EMULATED = "tests.host_device"  # `pbf` with the GPU backend's kernels built for the host
 STEPS = 300  # 151 frames of 216 particles: about a second of writing
 
 
@@ -115,8 +115,9 @@ def test_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(precision, t
 @pytest.mark.slow
 @pytest.mark.skipif(GXX is None, reason="no g++ to build the kernels for the host")
 def test_emulated_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(tmp_path):
-    """The same on the GPU backend's code over an emulated CuPy (tests/emulated_cupy.py): its
-    set_state, sorting and graphs resume bit for bit, where no GPU is."""
+    """The same on the GPU backend's code with its kernels built for the host
+    (tests/host_device.py): its set_state, sorting and graphs resume bit for bit, where no GPU
+    is."""
     scene = tmp_path / "gpu.toml"
     scene.write_text(small_scene_text(steps=STEPS).replace('backend = "cpu"', 'backend = "gpu"'))
     reference = tmp_path / "ref.h5"

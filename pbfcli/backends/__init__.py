@@ -1,10 +1,14 @@
 """Backends behind one stage interface (:class:`~pbfcli.backends.base.Backend`), chosen once.
 
 CuPy is imported only when the GPU backend is asked for or probed (``auto``), so a CPU machine
-does not need it installed.
+does not need it installed. The GPU backend's kernels run on a :class:`~pbfcli.backends.device.Device`:
+CuPy's CUDA device, unless :func:`set_kernel_device` swaps in another (the tests run the same
+kernels built for the host that way).
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 from ..errors import BackendUnavailable
 from ..params import SimParams
@@ -12,9 +16,30 @@ from .base import Backend
 
 BACKEND_NAMES = ("auto", "gpu", "cpu")
 
+_device_factory: Callable[[], object] | None = None
+
+
+def set_kernel_device(factory: Callable[[], object] | None):
+    """Run the gpu backend's kernels on the devices ``factory()`` builds (None: CuPy's CUDA
+    device again); returns the factory it replaces."""
+    global _device_factory
+    previous, _device_factory = _device_factory, factory
+    return previous
+
+
+def kernel_device():
+    """A device for the gpu backend's kernels (see :func:`set_kernel_device`)."""
+    if _device_factory is not None:
+        return _device_factory()
+    from .device import CupyDevice
+    return CupyDevice()
+
 
 def gpu_available() -> tuple[bool, str]:
-    """Whether CuPy is importable and sees a CUDA device; with the reason when it does not."""
+    """Whether the gpu backend can run: CuPy importable and seeing a CUDA device (or another
+    kernel device set); with the reason when not."""
+    if _device_factory is not None:
+        return True, ""
     try:
         import cupy
     except Exception as exc:  # ImportError, or a broken CUDA install raising at import

@@ -362,9 +362,12 @@ class BoundKernel:
         common = common or {}
         elem = {"real": np.dtype(real), "real4": np.dtype(real), "int": np.dtype(np.int32),
                 "PbfConsts": np.dtype(np.uint8)}
-        self._checks = tuple((a.name, common.get(a.name, _MISSING), a.access == "value",
-                              elem[a.elem], a.elem == "real4", a.per_particle, a.nullable)
-                             for a in kernel.args)
+        def shared(arg):  # a bound int is converted once
+            value = common.get(arg.name, _MISSING)
+            return np.int32(value) if arg.access == "value" and value is not _MISSING else value
+
+        self._checks = tuple((a.name, shared(a), a.access == "value", elem[a.elem],
+                              a.elem == "real4", a.per_particle, a.nullable) for a in kernel.args)
 
     def prepare(self, args: dict) -> tuple[int, int, tuple]:
         """(blocks, threads per block, arguments in order) of a launch, after checking them."""
@@ -376,7 +379,7 @@ class BoundKernel:
             if is_value:
                 if value is _MISSING:
                     self._wrong_names(args)
-                values.append(np.int32(value))
+                values.append(value if value is default else np.int32(value))
             elif value is None:
                 if not nullable:
                     raise LaunchError(f"{self.kernel.name}: argument {name!r} may not be None")

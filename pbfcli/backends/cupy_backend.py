@@ -1,4 +1,8 @@
-"""The GPU backend: every stage a CUDA kernel of ``kernels/``, launched through CuPy.
+"""The GPU backend: every stage a CUDA kernel of ``kernels/``, launched on a device.
+
+The device (:mod:`pbfcli.backends.device`) is CuPy's CUDA device; the tests swap in the same
+kernels built for the host. This module holds the stages only: which kernel each launches, on
+which buffers, and how the buffers rotate.
 
 All particle state lives on the GPU in ``params.dtype`` as [N, 4] arrays (xyz + padding, one
 16- or 32-byte access per particle). Each step sorts the particles by grid cell (cell size h,
@@ -12,8 +16,8 @@ every neighbour loop visits the 27 cells of ``p0_i`` and takes j when ``|p0_i - 
 positions: the same semantics as the NumPy reference (:mod:`pbfcli.backends.base`), without a
 neighbour list and its capacity. Sums are per-particle loops in registers: no float atomics.
 
-``run_steps`` captures the stage launches of a whole interval in a CUDA graph and replays it: no
-host round trip inside the interval, no per-kernel launch cost.
+``run_steps`` captures the stage launches of a whole interval in a graph and replays it: no host
+round trip inside the interval, no per-kernel launch cost.
 """
 
 from __future__ import annotations
@@ -26,7 +30,8 @@ from ..errors import InputError
 from ..params import SimParams
 from .base import READABLE, Backend
 from .abi import SCAN_TILE, Grid, pack_consts, pack_obstacles
-from .kernels import DEFAULT_BLOCK, KernelVariant, lanes_for, load_kernels
+from .device import Device
+from .kernels import DEFAULT_BLOCK, KernelVariant, lanes_for
 
 #: Relative margin of the cell size over h: a pair at distance <= h is always in adjacent cells,
 #: whatever the rounding of p / cell (computed in double).
@@ -65,22 +70,24 @@ def bytes_needed(params: SimParams, n_particles: int) -> int:
 
 
 class CupyBackend(Backend):
-    """All stages as CUDA kernels (kernels/*.cu) on one GPU, in float32 or float64."""
+    """All stages as CUDA kernels (kernels/*.cu) on one device, in float32 or float64."""
 
     name = "gpu"
 
     def __init__(self, params: SimParams, n_particles: int, block: int = DEFAULT_BLOCK,
-                 lanes: int | None = None):
+                 lanes: int | None = None, device: Device | None = None):
         """``lanes``: threads per particle in the neighbour loops; None picks them from the
-        particle count and the card (kernels.lanes_for)."""
+        particle count and the device (kernels.lanes_for). ``device``: where the kernels run
+        (None: the one :func:`pbfcli.backends.kernel_device` gives, CuPy's by default)."""
         super().__init__(params, n_particles)
-        import cupy
-
-        self._cp = cupy
+        if device is None:
+            from . import kernel_device
+            device = kernel_device()
+        self.dev = dev = device
         self.grid = grid_layout(params, self.n)
-        self.dims, self.n_buckets, hashed = self.grid.dims, self.grid.n_buckets, self.grid.hashed
+        self.dims, self.n_buckets = self.grid.dims, self.grid.n_buckets
         need = bytes_needed(params, self.n)
-        free, total = cupy.cuda.runtime.memGetInfo()
+        free, total = dev.memory()
         if need > MEMORY_FRACTION * free:
             raise InputError(
                 f"{self.n:,} particles need about {need / 2**30:.2f} GiB on the GPU "
@@ -88,33 +95,29 @@ class CupyBackend(Backend):
                 f"{free / 2**30:.2f} GiB free of {total / 2**30:.1f} GiB on {self.device}; "
                 "use a larger fluid.spacing")
         if lanes is None:
-            props = cupy.cuda.runtime.getDeviceProperties(cupy.cuda.Device().id)
-            lanes = lanes_for(self.n, props["multiProcessorCount"]
-                              * props["maxThreadsPerMultiProcessor"])
-        self.variant = KernelVariant.for_params(params, hashed_grid=hashed, block=block,
-                                                lanes=lanes)
-        self._kernels = load_kernels(self.variant)  # compiled and loaded before any capture
+            lanes = lanes_for(self.n, dev.resident_threads)
+        self.variant = KernelVariant.for_params(params, hashed_grid=self.grid.hashed,
+                                                block=block, lanes=lanes)
+        self._kernels = dev.load(self.variant)  # compiled and loaded before any capture
         self.block = block
-        self.stream = cupy.cuda.Stream(non_blocking=True)
         dt, n = params.dtype, self.n
-        with self.stream:
-            vec = lambda: cupy.zeros((n, 4), dtype=dt)  # noqa: E731
-            self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a = (
-                vec(), vec(), vec(), vec(), vec(), vec())
-            self.omega = vec() if params.vorticity_epsilon is not None else None
-            self.lam = cupy.zeros(n, dtype=dt)
-            self.rho = cupy.zeros(n, dtype=dt)
-            self.id = cupy.arange(n, dtype=np.int32)
-            self.spare_id = cupy.zeros(n, dtype=np.int32)
-            self.key = cupy.zeros(n, dtype=np.int32)
-            self.unsorted = cupy.zeros(n, dtype=np.int32)
-            self.order = cupy.zeros(n, dtype=np.int32)
-            self.count = cupy.zeros(self.n_buckets, dtype=np.int32)  # zero between uses
-            self.start = cupy.zeros(self.n_buckets + 1, dtype=np.int32)
-            self.tiles = -(-self.n_buckets // SCAN_TILE)
-            self.tile_sums = cupy.zeros(self.tiles, dtype=np.int32)
-            self.consts = cupy.asarray(pack_consts(params, self.grid))
-            self.obstacles = cupy.asarray(pack_obstacles(params))
+        vec = lambda: dev.zeros((n, 4), dt)  # noqa: E731
+        self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a = (
+            vec(), vec(), vec(), vec(), vec(), vec())
+        self.omega = vec() if params.vorticity_epsilon is not None else None
+        self.lam, self.rho = dev.zeros(n, dt), dev.zeros(n, dt)
+        self.id, self.spare_id = dev.zeros(n, np.int32), dev.zeros(n, np.int32)
+        self.key, self.unsorted, self.order = (dev.zeros(n, np.int32) for _ in range(3))
+        self.count = dev.zeros(self.n_buckets, np.int32)  # zero between uses
+        self.start = dev.zeros(self.n_buckets + 1, np.int32)
+        self.tiles = -(-self.n_buckets // SCAN_TILE)
+        self.tile_sums = dev.zeros(self.tiles, np.int32)
+        host_consts, host_obstacles = pack_consts(params, self.grid), pack_obstacles(params)
+        self.consts = dev.zeros(host_consts.shape, host_consts.dtype)
+        self.obstacles = dev.zeros(host_obstacles.shape, host_obstacles.dtype)
+        dev.upload(self.consts, host_consts)
+        dev.upload(self.obstacles, host_obstacles)
+        dev.upload(self.id, np.arange(n, dtype=np.int32))
         self.frame_rho = None
         self.p = self.p0  # current predicted / corrected positions (one of p0, p_a, spare_x)
         self._delta_source = None  # positions the last apply_delta started from, while intact
@@ -122,21 +125,21 @@ class CupyBackend(Backend):
         self._graphs: dict[tuple, object] = {}
         # argument checks and launch shapes, with the arguments every launch shares bound once
         # (a launch names only those it adds)
-        self._bound = self.variant.bind(null=np.uint64(0), common={
+        self._bound = self.variant.bind(null=dev.null, common={
             "n": n, "consts": self.consts, "obstacles": self.obstacles, "start": self.start,
             "count": self.count, "m": self.n_buckets, "tiles": self.tiles,
             "tile_sums": self.tile_sums})
-        self.stream.synchronize()
+        dev.synchronize()
 
     # ------------------------------------------------------------------ description
     @property
     def device(self) -> str:
-        cupy = self._cp
-        dev = cupy.cuda.Device()
-        props = cupy.cuda.runtime.getDeviceProperties(dev.id)
-        name = props["name"]
-        name = name.decode() if isinstance(name, bytes) else str(name)
-        return f"{name} (CUDA device {dev.id})"
+        return self.dev.name
+
+    @property
+    def stream(self):
+        """The CUDA stream every launch is queued on (CuPy's device; for tools and timing)."""
+        return self.dev.stream
 
     def memory_bytes(self) -> int:
         """Device bytes held by this backend's arrays."""
@@ -149,14 +152,12 @@ class CupyBackend(Backend):
     # ------------------------------------------------------------------ launching
     def _launch(self, name: str, **args) -> None:
         """Launch a kernel with named arguments (abi.KERNELS), checked before they reach the
-        GPU."""
-        blocks, threads, values = self._bound[name].prepare(args)
-        with self.stream:
-            self._kernels[name]((blocks,), (threads,), values)
+        device."""
+        self._kernels[name](*self._bound[name].prepare(args))
 
     def _buffer_state(self) -> tuple:
-        return tuple(a.data.ptr for a in (self.x, self.v, self.spare_x, self.spare_v, self.id,
-                                          self.spare_id, self.p))
+        return tuple(id(a) for a in (self.x, self.v, self.spare_x, self.spare_v, self.id,
+                                     self.spare_id, self.p))
 
     def _require_grid(self) -> None:
         if not self._grid_valid:
@@ -167,13 +168,13 @@ class CupyBackend(Backend):
     def _upload(self, dest, values: np.ndarray) -> None:
         host = np.zeros((self.n, 4), dtype=self.params.dtype)
         host[:, :3] = values
-        dest.set(host, stream=self.stream)
+        self.dev.upload(dest, host)
 
-    def _download(self, array, width: int | None = 3) -> np.ndarray:
-        """A storage-order device array on the host, in original particle order."""
-        sorted_host = array.get(stream=self.stream)
-        ids = self.id.get(stream=self.stream)
-        self.stream.synchronize()
+    def _download(self, array, width: int | None = 3, ids=None) -> np.ndarray:
+        """A storage-order device array on the host, in original particle order (``ids``: the
+        original index of each slot, ``id`` unless given)."""
+        sorted_host = self.dev.download(array)
+        ids = self.dev.download(self.id if ids is None else ids)
         if width is not None:
             sorted_host = sorted_host[:, :width]
         out = np.empty_like(sorted_host)
@@ -183,13 +184,12 @@ class CupyBackend(Backend):
     def set_state(self, positions, velocities):
         self._upload(self.x, positions)
         self._upload(self.v, velocities)
-        with self.stream:
-            self.id[...] = self._cp.arange(self.n, dtype=np.int32)
-            self.p0[...] = self.x
+        self.dev.upload(self.id, np.arange(self.n, dtype=np.int32))
+        self.dev.copy(self.p0, self.x)
         self.p = self.p0
         self._grid_valid = False
         self._delta_source = None
-        self.stream.synchronize()
+        self.dev.synchronize()
 
     def get_state(self):
         return self._download(self.x), self._download(self.v)
@@ -214,17 +214,15 @@ class CupyBackend(Backend):
         from the positions it started from; the step itself never stores Δp."""
         if self._delta_source is None or not self._grid_valid:
             raise RuntimeError("delta is readable only right after apply_delta")
-        delta = self._cp.empty((self.n, 4), dtype=self.params.dtype)
+        delta = self.dev.zeros((self.n, 4), self.params.dtype)
         self._launch("pbf_delta", p0=self.p0, p=self._delta_source, lambdas=self.lam,
                      p_out=None, delta_out=delta)
         return delta
 
     def frame_density(self):
         """rho (E1) at x with a grid of its own; the state's order is left as it is."""
-        cp = self._cp
         if self.frame_rho is None:
-            with self.stream:
-                self.frame_rho = cp.empty(self.n, dtype=self.params.dtype)
+            self.frame_rho = self.dev.zeros(self.n, self.params.dtype)
         scratch = self.p_a if self.p is not self.p_a else self.spare_x
         self._launch("pbf_cell_keys", pos=self.x, key=self.key)
         self._sort_by_key(self.id)
@@ -233,15 +231,11 @@ class CupyBackend(Backend):
         self._launch("pbf_density", pos=scratch, rho_out=self.frame_rho)
         self._grid_valid = False
         self._delta_source = None
-        rho_sorted = self.frame_rho.get(stream=self.stream)
-        ids = self.spare_id.get(stream=self.stream)
-        self.stream.synchronize()
-        out = np.empty_like(rho_sorted)
-        out[ids] = rho_sorted
-        return out
+        return self._download(self.frame_rho, None, ids=self.spare_id)
 
     # ------------------------------------------------------------------ stages
     def predict(self):
+        # v += dt g; p = x + dt v; cell keys and histogram of p (the grid's first pass, fused)
         self._launch("pbf_predict", x=self.x, v=self.v, p=self.p_a, key=self.key)
         self.p = self.p_a
         self._grid_valid = False
@@ -312,13 +306,11 @@ class CupyBackend(Backend):
         dt on their next replay.
         """
         super().set_time_step(dt)
-        host = pack_consts(self.params, self.grid)
-        with self.stream:
-            self.consts.set(host, stream=self.stream)
-        self.stream.synchronize()
+        self.dev.upload(self.consts, pack_consts(self.params, self.grid))
+        self.dev.synchronize()
 
     def run_steps(self, count, step):
-        """Run ``count`` steps as one CUDA graph (captured once per interval and buffer state)."""
+        """Run ``count`` steps as one graph (captured once per interval and buffer state)."""
         if count < GRAPH_MIN_STEPS:
             for _ in range(count):
                 step()
@@ -326,18 +318,16 @@ class CupyBackend(Backend):
         key = (count, self._buffer_state())
         entry = self._graphs.get(key)
         if entry is None:
-            self.stream.begin_capture()
-            try:
+            def steps():
                 for _ in range(count):
                     step()
-            finally:
-                graph = self.stream.end_capture()
+            graph = self.dev.capture(steps)
             after = self._host_state()
             self._graphs[key] = (graph, after)
         else:
             graph, after = entry
             self._set_host_state(after)
-        graph.launch(stream=self.stream)
+        self.dev.replay(graph)
 
     def _host_state(self) -> dict:
         names = ("x", "v", "spare_x", "spare_v", "id", "spare_id", "p", "_delta_source")
@@ -350,4 +340,4 @@ class CupyBackend(Backend):
             setattr(self, name, value)
 
     def synchronize(self):
-        self.stream.synchronize()
+        self.dev.synchronize()
