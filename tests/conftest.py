@@ -14,6 +14,8 @@ import pytest
 
 import pbfcli
 from pbfcli.examples import examples_folder
+from pbfcli import backends
+from tests.host_device import GXX, HostDevice
 
 REPO = Path(__file__).resolve().parents[1]
 #: the example scenes of the pbfcli under test (the installed package's, when it is installed)
@@ -35,6 +37,46 @@ def installed_package() -> bool:
 def pytest_report_header(config):
     where = "installed copy" if installed_package() else "this checkout's source"
     return f"pbfcli {pbfcli.__version__} from {Path(pbfcli.__file__).parent} ({where})"
+
+GPU_OK, GPU_WHY = backends.gpu_available()
+#: Where the gpu backend's kernels run in the tests: built for the host with g++ (everywhere),
+#: and on a CUDA GPU through CuPy (where there is one).
+KERNEL_DEVICES = {
+    "host": pytest.mark.skipif(GXX is None, reason="no g++ to build the kernels for the host"),
+    "cupy": [pytest.mark.gpu, pytest.mark.skipif(not GPU_OK, reason=f"no GPU: {GPU_WHY}")],
+}
+
+
+def kernel_device_param(device: str, *values, id: str | None = None):
+    """A pytest.param for a test parametrized over (kernel_backend, ...), with the device's
+    marks."""
+    return pytest.param(device, *values, marks=KERNEL_DEVICES[device],
+                        id=id or "-".join(map(str, (device, *values))))
+
+
+def _use_kernel_device(device: str, monkeypatch) -> None:
+    from pbfcli.backends.device import CupyDevice
+
+    monkeypatch.setattr(backends, "_device_factory",
+                        HostDevice if device == "host" else CupyDevice)
+
+
+@pytest.fixture(params=[kernel_device_param(d) for d in KERNEL_DEVICES])
+def kernel_backend(request, monkeypatch) -> str:
+    """The gpu backend, its kernels on the host ("host") or a CUDA GPU ("cupy"): what
+    ``Simulation(backend="gpu")`` and ``CupyBackend`` get during the test. Returns "gpu"."""
+    _use_kernel_device(request.param, monkeypatch)
+    return "gpu"
+
+
+@pytest.fixture(params=["cpu", *(kernel_device_param(d) for d in KERNEL_DEVICES)])
+def any_backend(request, monkeypatch) -> str:
+    """Every backend: NumPy ("cpu"), and the gpu backend on each kernel device. Returns the
+    backend name Simulation takes."""
+    if request.param == "cpu":
+        return "cpu"
+    _use_kernel_device(request.param, monkeypatch)
+    return "gpu"
 
 SMALL_BLOCK = """
 [simulation]
@@ -85,7 +127,7 @@ def cli():
 
 def pbf_process(*args, module: str = "pbfcli.cli", **kwargs) -> subprocess.Popen:
     """`pbf ARGS...` as a real process (for signals and readers alongside), output captured;
-    ``module="tests.emulated_cupy"`` runs it on the emulated GPU."""
+    ``module="tests.host_device"`` runs it with the gpu backend on the host-built kernels."""
     return subprocess.Popen([sys.executable, "-c", LAUNCH, module, *map(str, args)],
                             cwd=tempfile.gettempdir(), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kwargs)
