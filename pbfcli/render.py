@@ -1,31 +1,34 @@
 """Offscreen rendering of trajectories to MP4, GIF or PNG frames: the API under ``pbf render``.
 
-One frame at a time: a frame's positions and colour field are read from the trajectory, copied
-into the VTK buffers, rendered offscreen and handed to the writer (ffmpeg for MP4, Pillow for GIF
-and PNG), so memory does not grow with the trajectory's length (a GIF's palette frames excepted:
-Pillow assembles the file at the end, one byte per pixel per frame).
+The scene is a PyVista plotter, off screen: particles as points rendered as lit spheres (VTK's
+sphere impostors), coloured by speed (m/s), density (kg/m^3) or a single water blue through a
+lookup table with a labelled scalar bar; the domain as a floor with a grid and its twelve edges;
+obstacles as solid shapes (a plane as its cut through the domain); the simulated time in the top
+left corner; a camera that frames the domain (``iso``, ``front``, ``side``, ``top``). The colour
+range is fixed for the whole movie, from a sample of frames.
 
-The picture: particles as lit sphere sprites (a point sprite per particle, shaded in a fragment
-shader as a sphere, its size the particle spacing projected at the domain centre), coloured by
-speed (m/s), density (kg/m^3) or a single water blue, with a labelled colour bar; the domain as a
-floor and its twelve edges; obstacles as solid shapes (a plane as its cut through the domain);
-the simulated time in the top left corner; a camera that frames the domain (``iso``, ``front``,
-``side``, ``top``). The colour range is fixed for the whole movie, from a sample of frames.
+One frame at a time: a frame's positions and colour field are read from the trajectory, written
+into the plotter's point buffers, rendered and handed to the writer (imageio-ffmpeg's ffmpeg for
+MP4, Pillow for GIF and PNG), so memory does not grow with the trajectory's length (a GIF's
+palette frames excepted: Pillow assembles the file at the end, one byte per pixel per frame).
 
 Offscreen needs OpenGL through EGL (VTK's PyPI wheel; Mesa's llvmpipe on a machine without a
 GPU). Whether it is there is tested once per process in a child process, because VTK crashes
-the process that tries and fails; no OpenGL is one line, an :class:`InputError`.
+the process that tries and fails; no OpenGL is one line, an :class:`InputError`, and so is a
+missing PyVista, VTK, imageio-ffmpeg or Pillow. This module imports none of them at import
+time: ``MAX_IMAGE_SIDE`` and the argument checks are usable without them.
 """
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
 import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,16 +36,25 @@ import numpy as np
 from .errors import InputError
 from .trajectory import Trajectory
 
+# Image sides in pixels, for `pbf render` and the scene's render.size alike. VTK's EGL window on
+# Mesa's llvmpipe renders up to 16384 a side (16385 comes back as garbage, with no error); 8192
+# keeps a margin below that and bounds a frame to 192 MiB of RGB (seconds each on a CPU).
+MIN_IMAGE_SIDE = 16
+MAX_IMAGE_SIDE = 8192
+INSTALL_RENDER = "pip install 'pbfcli[render]'"
+_DISTRIBUTIONS = {"vtkmodules": "vtk", "PIL": "pillow", "imageio_ffmpeg": "imageio-ffmpeg"}
+
 COLOR_FIELDS = ("speed", "density", "none")
 CAMERAS = ("iso", "front", "side", "top")
 _FIELD_SOURCE = {"speed": "velocity", "density": "density"}
 _LABELS = {"speed": "speed (m/s)", "density": "density (kg/m\u00b3)"}
-MIN_SIZE, MAX_SIZE = 16, (7680, 4320)
-SPRITE_SCALE = 1.4  # sprite diameter / particle spacing
+SPHERE_SCALE = 1.4  # sphere diameter / particle spacing, at the domain centre
 ISO_VIEW = (1.0, 0.30, 0.50)  # the iso camera's direction: parts front, side and up
+KEY_LIGHT = (-0.45, 0.60, 0.85)  # where the key light shines from, in camera space: left, up, front
+FILL_LIGHT = 0.3  # intensity of a head light that keeps faces turned from the key light legible
 PNG_PATTERN = "frame_{:05d}.png"
 
-# Colours (linear RGB in 0..1): a dark slate studio, a pale floor, water blues.
+# Colours (RGB in 0..1): a dark slate studio, a pale floor, water blues.
 BACKGROUND_TOP = (0.22, 0.25, 0.30)
 BACKGROUND_BOTTOM = (0.05, 0.06, 0.08)
 FLOOR = (0.30, 0.32, 0.36)
@@ -50,6 +62,7 @@ EDGES = (0.78, 0.82, 0.88)
 GRID = (0.40, 0.43, 0.48)
 OBSTACLE = (0.80, 0.74, 0.66)
 TEXT = (0.93, 0.95, 0.97)
+CAPTION = (0.70, 0.74, 0.80)
 WATER = (0.13, 0.46, 0.86)
 # Sequential "water" map for speed: still water deep blue, fast water foaming white.
 SPEED_MAP = ((0.00, (0.03, 0.13, 0.42)), (0.30, (0.07, 0.36, 0.80)),
@@ -59,22 +72,6 @@ SPEED_MAP = ((0.00, (0.03, 0.13, 0.42)), (0.30, (0.07, 0.36, 0.80)),
 DENSITY_MAP = ((0.00, (0.19, 0.30, 0.75)), (0.25, (0.40, 0.60, 0.95)),
                (0.50, (0.93, 0.93, 0.93)), (0.75, (0.96, 0.55, 0.42)),
                (1.00, (0.70, 0.05, 0.15)))
-
-# The particle shader: a point sprite shaded as a sphere, lit by one key light from the upper
-# left and a white highlight; outside the unit disc the fragment is discarded.
-_SPHERE_SPRITE_GLSL = """//VTK::Light::Impl
-  vec2 pbfDisc = gl_PointCoord * 2.0 - 1.0;
-  float pbfR2 = dot(pbfDisc, pbfDisc);
-  if (pbfR2 > 1.0) { discard; }
-  vec3 pbfN = vec3(pbfDisc.x, -pbfDisc.y, sqrt(1.0 - pbfR2));
-  vec3 pbfL = normalize(vec3(-0.45, 0.60, 0.85));
-  float pbfDiffuse = max(dot(pbfN, pbfL), 0.0);
-  float pbfH = max(dot(pbfN, normalize(pbfL + vec3(0.0, 0.0, 1.0))), 0.0);
-  float pbfH4 = (pbfH * pbfH) * (pbfH * pbfH);
-  float pbfSpec = pbfH4 * pbfH4 * pbfH4 * pbfH4 * pbfH4 * pbfH4 * pbfH4 * pbfH4 * pbfH4;  // ^36
-  vec3 pbfBase = ambientColor + diffuseColor;
-  gl_FragData[0] = vec4(pbfBase * (0.42 + 0.62 * pbfDiffuse) + vec3(0.38 * pbfSpec), 1.0);
-"""
 
 
 @dataclass(frozen=True)
@@ -155,7 +152,7 @@ def parse_frames(spec, n_frames: int) -> range:
 
 
 def parse_size(size) -> tuple[int, int]:
-    """``(w, h)`` from ``"WxH"`` or a pair, each within 16..7680 x 16..4320."""
+    """``(w, h)`` from ``"WxH"`` or a pair, each side MIN_IMAGE_SIDE..MAX_IMAGE_SIDE pixels."""
     if isinstance(size, str):
         text = size.strip().lower().replace("\u00d7", "x")
         try:
@@ -168,9 +165,8 @@ def parse_size(size) -> tuple[int, int]:
             w, h = (int(v) for v in size)
         except (TypeError, ValueError):
             raise InputError(f"size {size!r}: expected [width, height] in pixels") from None
-    if not (MIN_SIZE <= w <= MAX_SIZE[0] and MIN_SIZE <= h <= MAX_SIZE[1]):
-        raise InputError(f"size {w}x{h}: each side from {MIN_SIZE} px, at most "
-                         f"{MAX_SIZE[0]}x{MAX_SIZE[1]}")
+    if not (MIN_IMAGE_SIDE <= w <= MAX_IMAGE_SIDE and MIN_IMAGE_SIDE <= h <= MAX_IMAGE_SIDE):
+        raise InputError(f"size {w}x{h}: each side from {MIN_IMAGE_SIDE} to {MAX_IMAGE_SIDE} px")
     return w, h
 
 
@@ -229,33 +225,40 @@ def _check_writable(path: Path, kind: str, trajectory: Path) -> None:
                          f"({exc.strerror or exc})") from None
 
 
+# --------------------------------------------------------------------------- optional dependencies
+def _require(module: str):
+    """Import ``module`` of the render extra; where it cannot be, one line naming the install."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        missing = (getattr(exc, "name", None) or module).split(".")[0]
+        why = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise InputError(f"rendering needs {_DISTRIBUTIONS.get(missing, missing)} and cannot "
+                         f"import it ({why}); install the render extra: {INSTALL_RENDER}") \
+            from None
+
+
+def _pyvista():
+    """PyVista, imported with VTK's EGL window chosen before any plotter exists."""
+    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+    return _require("pyvista")
+
+
 # --------------------------------------------------------------------------- OpenGL
-_OPENGL: dict[str, str | None] = {}
+_OPENGL: dict[str, str] = {}
 _PROBE = r"""
 import os, sys
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (the OpenGL factory)
-from vtkmodules.vtkRenderingCore import vtkRenderWindow, vtkRenderer
-from vtkmodules.vtkCommonCore import vtkUnsignedCharArray
-w = vtkRenderWindow()
-w.SetOffScreenRendering(1)
-w.SetSize(8, 8)
-r = vtkRenderer()
-r.SetBackground(1.0, 0.0, 0.0)
-w.AddRenderer(r)
-if not w.SupportsOpenGL():
+import pyvista as pv
+pl = pv.Plotter(off_screen=True, window_size=(8, 8))
+if not pl.render_window.SupportsOpenGL():
     sys.exit(3)
-w.Render()
-a = vtkUnsignedCharArray()
-w.GetPixelData(0, 0, 7, 7, 0, a, 0)
-if a.GetNumberOfTuples() != 64 or a.GetValue(0) < 200:
+pl.set_background((1.0, 0.0, 0.0))
+img = pl.screenshot()  # the plotter's first render
+if img.shape[:2] != (8, 8) or img[0, 0, 0] < 200:
     sys.exit(4)
-print(w.GetClassName())
+print(pl.render_window.GetClassName())
 """
-
-
-def _setup_environment() -> None:
-    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
 
 def check_opengl() -> str:
@@ -264,7 +267,7 @@ def check_opengl() -> str:
     The probe runs in a child process (a failed EGL context takes its process down with it) and
     its answer is kept for the rest of this process.
     """
-    _setup_environment()
+    _pyvista()
     if "window" in _OPENGL:
         return _OPENGL["window"]
     hint = ("install Mesa's EGL (Debian: apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri) "
@@ -304,6 +307,14 @@ class Coloring:
             v = np.asarray(traj.field("velocity", k), dtype=np.float32)
             return np.sqrt(np.einsum("ij,ij->i", v, v))
         return np.asarray(traj.field("density", k), dtype=np.float32)
+
+    def table(self, n: int = 256) -> np.ndarray:
+        """The map as n RGBA rows of uint8, the stops interpolated linearly."""
+        xs = np.array([s[0] for s in self.stops])
+        rgb = np.array([s[1] for s in self.stops])
+        t = np.linspace(0.0, 1.0, n)
+        table = np.stack([np.interp(t, xs, rgb[:, c]) for c in range(3)], axis=1)
+        return np.c_[np.round(255 * table), np.full(n, 255)].astype(np.uint8)
 
 
 def _nice_ceiling(x: float) -> float:
@@ -346,22 +357,6 @@ def choose_coloring(traj: Trajectory, color_by: str, frames: range) -> Coloring:
                     DENSITY_MAP)
 
 
-def _lookup_table(coloring: Coloring):
-    from vtkmodules.vtkCommonCore import vtkLookupTable
-
-    xs = np.array([s[0] for s in coloring.stops])
-    rgb = np.array([s[1] for s in coloring.stops])
-    t = np.linspace(0.0, 1.0, 256)
-    table = np.stack([np.interp(t, xs, rgb[:, c]) for c in range(3)], axis=1)
-    lut = vtkLookupTable()
-    lut.SetNumberOfTableValues(256)
-    for i, (r, g, b) in enumerate(table):
-        lut.SetTableValue(i, float(r), float(g), float(b), 1.0)
-    lut.SetTableRange(*coloring.range)
-    lut.Build()
-    return lut
-
-
 # --------------------------------------------------------------------------- camera
 @dataclass(frozen=True)
 class View:
@@ -392,6 +387,8 @@ def frame_domain(lo, hi, up, camera: str, aspect: float, box=(-0.94, 0.94, -0.92
 
     ``front`` looks along the narrowest horizontal axis of the domain, ``side`` along the other,
     ``top`` down against ``up``, ``iso`` from the front, a little from the side and above.
+    PyVista's ``reset_camera`` fits a bounding sphere into the whole window; this fits the box's
+    eight corners into a part of it (the colour bar keeps the rest), through an off-centre window.
     """
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     centre, ext = (lo + hi) / 2, np.maximum(hi - lo, 1e-9)
@@ -431,143 +428,110 @@ def frame_domain(lo, hi, up, camera: str, aspect: float, box=(-0.94, 0.94, -0.92
 
 
 # --------------------------------------------------------------------------- the renderer
-@dataclass
 class FrameRenderer:
-    """An offscreen VTK scene of one trajectory: draw(positions, values, time) -> RGB image.
+    """An offscreen PyVista scene of one trajectory: draw(positions, values, time) -> RGB image.
 
     Build it once, then draw each frame; the particle buffers are reused between frames.
+    ``plotter`` is the :class:`pyvista.Plotter`, for anything more.
     """
 
-    scene: dict
-    n_particles: int
-    size: tuple[int, int]
-    camera: str = "iso"
-    coloring: Coloring = field(default_factory=lambda: Coloring("none"))
-    caption: str = ""
-
-    def __post_init__(self):
+    def __init__(self, scene: dict, n_particles: int, size, camera: str = "iso",
+                 coloring: Coloring | None = None, caption: str = ""):
         check_opengl()
-        import pyvista as pv
-        from vtkmodules.util.numpy_support import numpy_to_vtk
-        from vtkmodules.vtkCommonCore import vtkPoints
-        from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
-        from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper
-
+        pv = _pyvista()
+        self.scene, self.size = scene, (int(size[0]), int(size[1]))
+        self.coloring = coloring or Coloring("none")
         w, h = self.size
-        dom = self.scene.get("domain", {})
+        dom = scene.get("domain", {})
         self.lo = np.asarray(dom.get("min", [0, 0, 0]), float)
         self.hi = np.asarray(dom.get("max", [1, 1, 1]), float)
-        self.up = scene_up(self.scene)
+        self.up = scene_up(scene)
         colored = self.coloring.name != "none"
         box = (-0.94, 0.66, -0.90, 0.84) if colored else (-0.94, 0.94, -0.90, 0.84)
-        self.view = frame_domain(self.lo, self.hi, self.up, self.camera, w / h, box=box)
+        self.view = frame_domain(self.lo, self.hi, self.up, camera, w / h, box=box)
 
-        pl = pv.Plotter(off_screen=True, window_size=(w, h), lighting="light_kit")
-        self.plotter = pl
-        self.window = pl.ren_win
-        self.window.SetMultiSamples(0)  # MSAA costs more than the whole frame on llvmpipe
-        self.renderer = pl.renderer
+        # No MSAA and no FXAA: either costs more than the whole frame on llvmpipe.
+        pl = pv.Plotter(off_screen=True, window_size=[w, h], lighting="none", line_smoothing=True)
+        pl.disable_anti_aliasing()
+        # A key light from the upper left of the camera, as a studio shot, and a faint fill.
+        pl.add_light(pv.Light(position=KEY_LIGHT, light_type="camera light"))
+        pl.add_light(pv.Light(light_type="headlight", intensity=FILL_LIGHT))
         pl.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
-        self.window.SetLineSmoothing(True)  # FXAA would double the frame's cost on llvmpipe
-
+        self.plotter = pl
         self._add_domain(pv)
         self._add_obstacles(pv)
 
-        # Particles: one vertex per particle, points and colour values in reused buffers.
-        n = self.n_particles
-        self._points = np.zeros((n, 3), dtype=np.float32)
-        self._values = np.zeros(n, dtype=np.float32)
-        pts = vtkPoints()
-        pts.SetData(numpy_to_vtk(self._points, deep=False))
-        self._vtk_points = pts
-        verts = vtkCellArray()
-        from vtkmodules.util.vtkConstants import VTK_ID_TYPE
-        verts.SetData(numpy_to_vtk(np.arange(n + 1, dtype=np.int64), deep=True,
-                                   array_type=VTK_ID_TYPE),
-                      numpy_to_vtk(np.arange(n, dtype=np.int64), deep=True,
-                                   array_type=VTK_ID_TYPE))
-        poly = vtkPolyData()
-        poly.SetPoints(pts)
-        poly.SetVerts(verts)
-        self._vtk_values = numpy_to_vtk(self._values, deep=False)
-        self._vtk_values.SetName(self.coloring.name)
-        poly.GetPointData().SetScalars(self._vtk_values)
-        self._poly = poly
-        mapper = vtkPolyDataMapper()
-        mapper.SetInputData(poly)
-        actor = vtkActor()
-        actor.SetMapper(mapper)
-        prop = actor.GetProperty()
-        prop.SetPointSize(self.point_size())
-        prop.SetAmbient(0.0)
-        prop.SetDiffuse(1.0)
-        actor.GetShaderProperty().AddFragmentShaderReplacement(
-            "//VTK::Light::Impl", True, _SPHERE_SPRITE_GLSL, False)
+        # The particles start at the domain centre, so that the clipping range PyVista derives
+        # from the scene's bounds below is the domain's.
+        centre = np.float32((self.lo + self.hi) / 2)
+        self.cloud = pv.PolyData(np.tile(centre, (n_particles, 1)))
+        style = dict(render_points_as_spheres=True, point_size=self.point_size(), ambient=0.3,
+                     diffuse=0.62, specular=0.38, specular_power=36, reset_camera=False,
+                     interpolate_before_map=False)  # one colour per point: no texture needed
         if colored:
-            lut = _lookup_table(self.coloring)
-            mapper.SetLookupTable(lut)
-            mapper.SetScalarRange(*self.coloring.range)
-            mapper.SetColorModeToMapScalars()
-            mapper.ScalarVisibilityOn()
-            self._add_scalar_bar(lut)
+            lo_c, hi_c = self.coloring.range
+            span = hi_c - lo_c
+            digits = max(0, min(4, 1 - int(math.floor(math.log10(span / 4))) if span > 0 else 2))
+            self.cloud[self.coloring.name] = np.zeros(n_particles, dtype=np.float32)
+            style.update(
+                scalars=self.coloring.name,
+                cmap=pv.LookupTable(values=self.coloring.table(), scalar_range=self.coloring.range),
+                scalar_bar_args=dict(
+                    title=self.coloring.label, n_labels=5, fmt=f"%.{digits}f", vertical=True,
+                    position_x=0.865, position_y=0.16, width=0.12, height=0.66, color=TEXT,
+                    title_font_size=self._font(0.026), label_font_size=self._font(0.022),
+                    unconstrained_font_size=True))
         else:
-            mapper.ScalarVisibilityOff()
-            prop.SetColor(*WATER)
-        self.renderer.AddActor(actor)
-        self.particles = actor
-        self._add_text()
+            style.update(color=WATER)
+        particles = pl.add_mesh(self.cloud, **style)
+        particles.prop.specular_color = (1.0, 1.0, 1.0)  # a white highlight, whatever the colour
+        if colored:  # what add_scalar_bar does not set: a slim bar, its title above, left, bold
+            bar = pl.scalar_bar
+            bar.SetBarRatio(0.22)
+            bar.SetTextPositionToSucceedScalarBar()
+            bar.SetVerticalTitleSeparation(max(4, self._font(0.012)))
+            bar.GetTitleTextProperty().SetJustificationToLeft()
+            bar.GetTitleTextProperty().SetBold(True)
 
-        cam = self.renderer.GetActiveCamera()
-        cam.SetPosition(*self.view.position)
-        cam.SetFocalPoint(*self.view.focal_point)
-        cam.SetViewUp(*self.view.view_up)
-        cam.SetViewAngle(self.view.view_angle)
-        cam.SetWindowCenter(*(-c for c in self.view.window_center))  # VTK shifts the other way
-        pad = 0.05 * float(np.linalg.norm(self.hi - self.lo))
-        self.renderer.ResetCameraClippingRange(*np.ravel(np.stack([self.lo - pad,
-                                                                     self.hi + pad], axis=1)))
-        from vtkmodules.vtkCommonCore import vtkUnsignedCharArray
-        self._pixels = vtkUnsignedCharArray()
-        self.window.Render()  # compile the shaders now, not in the first frame
+        margin = int(0.025 * h)
+        self.time_text = pl.add_text("", position=(margin, h - margin), color=TEXT)
+        self.time_text.prop.font_size = self._font(0.040)
+        self.time_text.prop.bold = True
+        self.time_text.prop.justification_vertical = "top"
+        if caption:
+            text = pl.add_text(caption, position=(margin, margin), color=CAPTION)
+            text.prop.font_size = self._font(0.022)
 
-    # ------------------------------------------------------------------ scene pieces
+        pl.camera_position = [self.view.position, self.view.focal_point, self.view.view_up]
+        pl.camera.view_angle = self.view.view_angle
+        # PyVista has no window centre; VTK's shifts the image the other way.
+        pl.camera.SetWindowCenter(*(-c for c in self.view.window_center))
+        # PyVista's render() does nothing before a plotter's first show() or screenshot(); this
+        # first screenshot also compiles the shaders now rather than in the first frame.
+        pl.screenshot(return_img=False)
+
     def _font(self, fraction: float) -> int:
         return max(9, int(round(self.size[1] * fraction)))
 
     def _add_domain(self, pv) -> None:
-        lo, hi = self.lo, self.hi
+        lo, hi, pl = self.lo, self.hi, self.plotter
         bounds = (lo[0], hi[0], lo[1], hi[1], lo[2], hi[2])
-        edges = pv.Box(bounds=bounds).extract_feature_edges(feature_angle=30, boundary_edges=False,
-                                                            non_manifold_edges=False,
-                                                            manifold_edges=False)
-        self.plotter.add_mesh(edges, color=EDGES, line_width=max(1.0, self.size[1] / 480),
-                              lighting=False, opacity=0.85)
-        # The floor: the face of the box that faces up.
+        pl.add_mesh(pv.Box(bounds=bounds).outline(), color=EDGES, lighting=False, opacity=0.85,
+                    line_width=max(1.0, self.size[1] / 480), reset_camera=False)
+        # The floor, the face of the box that faces up, with a faint grid of a nice step (0.1 m
+        # for a 1-2 m tank) for a sense of scale: cells of a rectilinear grid, edges shown.
         vertical = int(np.argmax(np.abs(self.up)))
         a, b = (i for i in range(3) if i != vertical)
-        level = lo[vertical] if self.up[vertical] > 0 else hi[vertical]
-        quad = np.zeros((4, 3))
-        quad[:, vertical] = level
-        quad[:, a] = [lo[a], hi[a], hi[a], lo[a]]
-        quad[:, b] = [lo[b], lo[b], hi[b], hi[b]]
-        floor = pv.PolyData(quad, faces=[4, 0, 1, 2, 3])
-        self.plotter.add_mesh(floor, color=FLOOR, ambient=0.35, diffuse=0.65, specular=0.0)
-        # A faint grid on the floor, a nice step (0.1 m for a 1-2 m tank) for a sense of scale.
         step = _nice_ceiling(max(hi[a] - lo[a], hi[b] - lo[b]) / 16)
-        lift = 1e-3 * float(np.linalg.norm(hi - lo)) * (1 if self.up[vertical] > 0 else -1)
-        points, lines = [], []
-        for axis, other in ((a, b), (b, a)):
-            first = math.floor(lo[axis] / step + 1e-6) + 1
-            for i in range(first, int(math.ceil(hi[axis] / step - 1e-6))):
-                p0, p1 = np.zeros(3), np.zeros(3)
-                p0[vertical] = p1[vertical] = level + lift
-                p0[axis] = p1[axis] = i * step
-                p0[other], p1[other] = lo[other], hi[other]
-                lines += [2, len(points), len(points) + 1]
-                points += [p0, p1]
-        if points:
-            grid = pv.PolyData(np.array(points), lines=np.array(lines))
-            self.plotter.add_mesh(grid, color=GRID, line_width=1.0, lighting=False)
+        coords = [None, None, None]
+        for i in (a, b):
+            inner = step * np.arange(math.floor(lo[i] / step + 1e-6) + 1,
+                                     math.ceil(hi[i] / step - 1e-6))
+            coords[i] = np.concatenate([[lo[i]], inner, [hi[i]]])
+        coords[vertical] = [lo[vertical] if self.up[vertical] > 0 else hi[vertical]]
+        floor = pv.RectilinearGrid(*coords).extract_surface(algorithm="dataset_surface")
+        pl.add_mesh(floor, color=FLOOR, ambient=0.35, diffuse=0.65, specular=0.0,
+                    show_edges=True, edge_color=GRID, line_width=1.0, reset_camera=False)
 
     def _add_obstacles(self, pv) -> None:
         lo, hi = self.lo, self.hi
@@ -575,7 +539,7 @@ class FrameRenderer:
         for ob in self.scene.get("obstacle", []) or []:
             kind = ob.get("type")
             style = dict(color=OBSTACLE, smooth_shading=True, specular=0.3, specular_power=20,
-                         ambient=0.25, diffuse=0.75)
+                         ambient=0.4, diffuse=0.7, reset_camera=False)
             if kind == "sphere":
                 mesh = pv.Sphere(radius=float(ob["radius"]), center=ob["center"],
                                  theta_resolution=64, phi_resolution=48)
@@ -587,7 +551,8 @@ class FrameRenderer:
                 big = 4.0 * float(np.linalg.norm(hi - lo))
                 plane = pv.Plane(center=ob["point"], direction=ob["normal"], i_size=big,
                                  j_size=big, i_resolution=1, j_resolution=1)
-                mesh = plane.clip_box(bounds, invert=False).extract_surface(algorithm="dataset_surface")
+                mesh = plane.clip_box(bounds, invert=False).extract_surface(
+                    algorithm="dataset_surface")
                 if mesh.n_points == 0:
                     continue
                 style.update(opacity=0.55, smooth_shading=False)
@@ -595,99 +560,22 @@ class FrameRenderer:
                 continue
             self.plotter.add_mesh(mesh, **style)
 
-    def _add_scalar_bar(self, lut) -> None:
-        from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
-
-        bar = vtkScalarBarActor()
-        bar.SetLookupTable(lut)
-        bar.SetTitle(self.coloring.label)
-        bar.SetNumberOfLabels(5)
-        lo, hi = self.coloring.range
-        span = hi - lo
-        digits = max(0, min(4, 1 - int(math.floor(math.log10(span / 4))) if span > 0 else 2))
-        bar.SetLabelFormat(f"%.{digits}f")
-        bar.SetOrientationToVertical()
-        bar.SetPosition(0.865, 0.16)
-        bar.SetWidth(0.12)
-        bar.SetHeight(0.66)
-        bar.SetBarRatio(0.22)
-        bar.SetTextPositionToSucceedScalarBar()
-        bar.UnconstrainedFontSizeOn()
-        bar.SetVerticalTitleSeparation(max(4, self._font(0.012)))
-        for prop, frac, bold in ((bar.GetTitleTextProperty(), 0.026, True),
-                                 (bar.GetLabelTextProperty(), 0.022, False)):
-            prop.SetColor(*TEXT)
-            prop.SetFontSize(self._font(frac))
-            prop.SetBold(bold)
-            prop.SetItalic(False)
-            prop.SetShadow(False)
-        bar.GetTitleTextProperty().SetJustificationToLeft()
-        self.renderer.AddViewProp(bar)
-        self.scalar_bar = bar
-
-    def _add_text(self) -> None:
-        from vtkmodules.vtkRenderingCore import vtkTextActor
-
-        w, h = self.size
-        time_text = vtkTextActor()
-        prop = time_text.GetTextProperty()
-        prop.SetFontSize(self._font(0.040))
-        prop.SetColor(*TEXT)
-        prop.SetBold(True)
-        prop.SetVerticalJustificationToTop()
-        time_text.SetDisplayPosition(int(0.025 * h), h - int(0.025 * h))
-        self.renderer.AddViewProp(time_text)
-        self.time_text = time_text
-        if self.caption:
-            cap = vtkTextActor()
-            cap.SetInput(self.caption)
-            p = cap.GetTextProperty()
-            p.SetFontSize(self._font(0.022))
-            p.SetColor(0.70, 0.74, 0.80)
-            cap.SetDisplayPosition(int(0.025 * h), int(0.025 * h))
-            self.renderer.AddViewProp(cap)
-
-    # ------------------------------------------------------------------ geometry
-    def pixels_per_metre(self) -> float:
-        """Screen pixels per metre at the domain centre."""
-        dist = float(np.linalg.norm(np.subtract(self.view.position, self.view.focal_point)))
-        return (self.size[1] / 2) / (dist * math.tan(math.radians(self.view.view_angle) / 2))
-
     def point_size(self) -> float:
-        """Sprite diameter in pixels: a little over the particle spacing, at the domain centre."""
+        """Sphere diameter in pixels: a little over the particle spacing, at the domain centre."""
+        dist = float(np.linalg.norm(np.subtract(self.view.position, self.view.focal_point)))
+        per_metre = (self.size[1] / 2) / (dist * math.tan(math.radians(self.view.view_angle) / 2))
         spacing = float(self.scene.get("fluid", {}).get("spacing", 0.02))
-        return float(max(2.0, SPRITE_SCALE * spacing * self.pixels_per_metre()))
+        return float(max(2.0, SPHERE_SCALE * spacing * per_metre))
 
-    def world_to_pixel(self, points) -> np.ndarray:
-        """Image coordinates [M, 2] (column, row from the top) of world points [M, 3]."""
-        w, h = self.size
-        cam = self.renderer.GetActiveCamera()
-        m = cam.GetCompositeProjectionTransformMatrix(w / h, -1, 1)
-        mat = np.array([[m.GetElement(i, j) for j in range(4)] for i in range(4)])
-        pts = np.atleast_2d(np.asarray(points, float))
-        hom = np.c_[pts, np.ones(len(pts))] @ mat.T
-        ndc = hom[:, :2] / hom[:, 3:4]
-        return np.c_[(ndc[:, 0] + 1) / 2 * w, (1 - ndc[:, 1]) / 2 * h]
-
-    # ------------------------------------------------------------------ drawing
     def draw(self, positions, values=None, time_s: float | None = None) -> np.ndarray:
         """Render one frame; the image as uint8 [height, width, 3], rows from the top."""
-        from vtkmodules.util.numpy_support import vtk_to_numpy
-
-        self._points[...] = positions
-        self._vtk_points.GetData().Modified()
-        self._vtk_points.Modified()
+        self.cloud.points[:] = positions
         if values is not None and self.coloring.name != "none":
-            self._values[...] = values
-            self._vtk_values.Modified()
-        self._poly.Modified()
+            self.cloud.point_data[self.coloring.name][:] = values
         if time_s is not None:
-            self.time_text.SetInput(f"t = {time_s:.3f} s")
-        self.window.Render()
-        w, h = self.size
-        self.window.GetPixelData(0, 0, w - 1, h - 1, 0, self._pixels, 0)
-        img = vtk_to_numpy(self._pixels).reshape(h, w, -1)[::-1, :, :3]
-        return np.ascontiguousarray(img)
+            self.time_text.input = f"t = {time_s:.3f} s"
+        self.plotter.render()  # screenshot() reads the window back, it does not render
+        return np.asarray(self.plotter.screenshot(return_img=True))
 
     def close(self) -> None:
         try:
@@ -699,8 +587,7 @@ class FrameRenderer:
 # --------------------------------------------------------------------------- writers
 class _Mp4Writer:
     def __init__(self, path: Path, size, fps: float):
-        import imageio_ffmpeg
-
+        imageio_ffmpeg = _require("imageio_ffmpeg")
         self.path, self.size = path, size
         self.tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
         self._gen = imageio_ffmpeg.write_frames(
@@ -733,8 +620,7 @@ class _GifWriter:
         self.tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
 
     def write(self, img: np.ndarray) -> None:
-        from PIL import Image
-
+        Image = _require("PIL.Image")
         self.frames.append(Image.fromarray(img).quantize(colors=255,
                                                          method=Image.Quantize.MEDIANCUT,
                                                          dither=Image.Dither.NONE))
@@ -762,8 +648,7 @@ class _PngWriter:
                 old.unlink()
 
     def write(self, img: np.ndarray) -> None:
-        from PIL import Image
-
+        Image = _require("PIL.Image")
         target = self.path if self.single else self.path / PNG_PATTERN.format(len(self.files))
         tmp = target.with_name(f".{target.name}.partial.png")
         Image.fromarray(img).save(tmp, format="PNG", compress_level=3)
@@ -779,17 +664,13 @@ class _PngWriter:
 
 # --------------------------------------------------------------------------- the API
 def _open(path: Path) -> Trajectory:
-    """Open for reading. A file that a live run holds locked is retried without HDF5's lock
-    where the reader offers that (``Trajectory(path, locking=False)``)."""
+    """Open for reading; a file that a live run holds locked is opened without HDF5's lock."""
     try:
         return Trajectory(path)
     except InputError as exc:
-        if "unable to lock" in str(exc).lower():
-            try:
-                return Trajectory(path, locking=False)
-            except TypeError:  # a reader without the option: its own message stands
-                raise exc from None
-        raise
+        if "unable to lock" not in str(exc).lower():
+            raise
+        return Trajectory(path, locking=False)
 
 
 def default_fps(traj: Trajectory, frames: range) -> float:
@@ -851,6 +732,7 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
             w, h = w + w % 2, h + h % 2
         _check_writable(out, kind, path)
         coloring = choose_coloring(traj, color_by, chosen)
+        _require("imageio_ffmpeg" if kind == "mp4" else "PIL.Image")
         check_opengl()
 
         source = str(traj.attrs.get("scene_source", "") or "")

@@ -19,7 +19,8 @@ from click.testing import CliRunner
 from PIL import Image
 
 from pbfcli.cli import main
-from pbfcli.render import Coloring, FrameRenderer, parse_frames, render
+from pbfcli.render import (INSTALL_RENDER, MAX_IMAGE_SIDE, Coloring, FrameRenderer, parse_frames,
+                           render)
 from pbfcli.errors import InputError
 from pbfcli.run import run_scene
 from pbfcli.scene import loads_scene
@@ -110,9 +111,26 @@ def block_corners(lo, hi) -> np.ndarray:
                      for z in (lo[2], hi[2])], dtype=float)
 
 
-def renderer_for(path: Path, size=(320, 240), camera="front") -> FrameRenderer:
+# A colour map of two stops: a coloured picture's layout (a colour bar on the right).
+BAR = Coloring("speed", "speed (m/s)", (0.0, 1.0), ((0.0, (0.0, 0.0, 1.0)), (1.0, (1.0, 1.0, 1.0))))
+
+
+def renderer_for(path: Path, size=(320, 240), camera="front", coloring=Coloring("none")):
     with Trajectory(path) as traj:
-        return FrameRenderer(traj.scene, traj.n_particles, size, camera, Coloring("none"))
+        return FrameRenderer(traj.scene, traj.n_particles, size, camera, coloring)
+
+
+def project(fr: FrameRenderer, points) -> np.ndarray:
+    """Image coordinates [M, 2] (column, row from the top) of world points [M, 3], through the
+    renderer's own VTK camera."""
+    ren, h = fr.plotter.renderer, fr.size[1]
+    out = []
+    for p in np.atleast_2d(np.asarray(points, float)):
+        ren.SetWorldPoint(*p, 1.0)
+        ren.WorldToDisplay()
+        x, y, _ = ren.GetDisplayPoint()
+        out.append((x, h - y))
+    return np.array(out)
 
 
 # --------------------------------------------------------------------------- pictures
@@ -127,7 +145,7 @@ def test_fluid_pixels_where_the_block_projects(resting, tmp_path, camera):
     assert mask.sum() > 500, "no fluid-coloured pixels"
     fr = renderer_for(resting, camera=camera)
     try:
-        expected = fr.world_to_pixel(block_corners([0.35, 0.0, 0.35], [0.65, 0.3, 0.65]))
+        expected = project(fr, block_corners([0.35, 0.0, 0.35], [0.65, 0.3, 0.65]))
         tol = fr.point_size() / 2 + 3
     finally:
         fr.close()
@@ -159,7 +177,7 @@ def test_falling_block_moves_down(falling, tmp_path):
     assert 0.15 < drop < 0.25
     fr = renderer_for(falling)
     try:
-        c0, c2 = fr.world_to_pixel([[0.5, 0.7, 0.5], [0.5, 0.7 - drop, 0.5]])
+        c0, c2 = project(fr, [[0.5, 0.7, 0.5], [0.5, 0.7 - drop, 0.5]])
     finally:
         fr.close()
     expected = c2[1] - c0[1]
@@ -177,6 +195,67 @@ def test_speed_colours_change_as_it_falls(falling, tmp_path):
     assert 1.9 <= result.color_range[1] <= 4.0  # ~1.96 m/s at t = 0.2 s
     a, b = (np.asarray(Image.open(f).convert("RGB")).astype(int) for f in result.files)
     assert np.abs(a - b).sum() > 0
+
+
+def bar_column(img: np.ndarray) -> np.ndarray | None:
+    """The rows of saturated colour in the right 15 % of the image, in the column that has most
+    of them (the colour bar's), as RGB [rows, 3] from the top; None where there are none."""
+    right = img[:, int(0.85 * img.shape[1]):].astype(int)
+    saturated = right.max(axis=2) - right.min(axis=2) > 60
+    counts = saturated.sum(axis=0)
+    if counts.max() == 0:
+        return None
+    x = int(np.argmax(counts))
+    return right[saturated[:, x], x]
+
+
+@needs_render
+def test_colours_follow_color_by(falling, tmp_path):
+    """Speed: still water deep blue, falling water pale; density: a blue-to-red bar; none: one
+    water blue and no bar. The same frame in each colouring is a different picture."""
+    with Trajectory(falling) as traj:
+        centres = [traj.positions(k).mean(axis=0) for k in (0, 2)]
+    images = {}
+    for color_by, frame in (("speed", 0), ("speed", 2), ("density", 2), ("none", 2)):
+        out = tmp_path / f"{color_by}{frame}.png"
+        render(falling, out, frames=str(frame), color_by=color_by)
+        images[color_by, frame] = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    fr = renderer_for(falling, coloring=BAR)  # the coloured pictures' camera
+    try:
+        (c0, r0), (c2, r2) = project(fr, centres).round().astype(int)
+    finally:
+        fr.close()
+    still = images["speed", 0][r0 - 2:r0 + 3, c0 - 2:c0 + 3].reshape(-1, 3).mean(axis=0)
+    fast = images["speed", 2][r2 - 2:r2 + 3, c2 - 2:c2 + 3].reshape(-1, 3).mean(axis=0)
+    assert still[2] > still[0] + 50 and still[0] < 80, still  # deep blue
+    assert fast[0] > 150 and fast[0] > still[0] + 100, fast     # pale, nearly white
+    speed_bar, density_bar = bar_column(images["speed", 2]), bar_column(images["density", 2])
+    assert speed_bar is not None and len(speed_bar) > 60
+    assert density_bar is not None and len(density_bar) > 60
+    top, bottom = density_bar[0], density_bar[-1]
+    assert top[0] > top[2] + 60 and bottom[2] > bottom[0] + 60, (top, bottom)  # red over blue
+    assert bar_column(images["none", 2]) is None
+    assert fluid_mask(images["none", 2].astype(np.uint8)).sum() > 100
+    for a, b in ((("speed", 2), ("density", 2)), (("speed", 2), ("none", 2))):
+        assert np.abs(images[a] - images[b]).sum() > 0
+
+
+@needs_render
+@pytest.mark.parametrize("camera", ["iso", "front", "side", "top"])
+def test_camera_frames_the_domain(resting, tmp_path, camera):
+    """The domain's eight corners project inside the image, left of the colour bar, and fill it."""
+    fr = renderer_for(resting, (320, 180), camera, BAR)
+    try:
+        corners = project(fr, block_corners([0.0, 0.0, 0.0], [1.0, 1.0, 1.0]))
+        img = fr.draw(np.full((fr.cloud.n_points, 3), 0.5), np.zeros(fr.cloud.n_points))
+    finally:
+        fr.close()
+    assert img.shape == (180, 320, 3)
+    x0, y0 = corners.min(axis=0)
+    x1, y1 = corners.max(axis=0)
+    assert 0 <= x0 and x1 <= 0.86 * 320 and 0 <= y0 and y1 <= 180, corners
+    # it fills the part of the picture left for it (80 % of the width, 87 % of the height)
+    assert max((x1 - x0) / (0.80 * 320), (y1 - y0) / (0.87 * 180)) > 0.97, corners
 
 
 OBSTACLES = """
@@ -216,7 +295,7 @@ def test_obstacles_are_drawn(tmp_path_factory, tmp_path):
     img = np.asarray(Image.open(out).convert("RGB")).astype(int)
     fr = renderer_for(path)
     try:
-        sphere, box = fr.world_to_pixel([[0.55, 0.3, 0.5], [0.85, 0.125, 0.6]]).round().astype(int)
+        sphere, box = project(fr, [[0.55, 0.3, 0.5], [0.85, 0.125, 0.6]]).round().astype(int)
     finally:
         fr.close()
     for col, row in (sphere, box):  # a warm stone colour: red above blue, unlike all else
@@ -457,7 +536,8 @@ def test_unwritable_output(resting, tmp_path):
 def test_bad_size_fps_camera(resting, tmp_path):
     out = ["-o", tmp_path / "x.mp4"]
     refused([resting, "--size", "1280", *out], "WIDTHxHEIGHT")
-    refused([resting, "--size", "8x8", *out], "from 16 px")
+    refused([resting, "--size", "8x8", *out], "from 16 to 8192 px")
+    refused([resting, "--size", f"{MAX_IMAGE_SIDE + 1}x64", *out], "from 16 to 8192 px")
     refused([resting, "--fps", "0", *out], "fps")
     refused([resting, "--fps", "fast", *out], "fps")
     refused([resting, "--camera", "bird", *out], "iso, front, side, top")
@@ -478,3 +558,44 @@ def test_no_opengl_is_one_line(resting, tmp_path):
     assert len(err.splitlines()) == 1 and "no OpenGL for offscreen rendering" in err, err
     assert "libegl-mesa0" in err
     assert not (tmp_path / "x.mp4").exists()
+
+
+@pytest.mark.parametrize("module, output, named", [
+    ("pyvista", "frames/", "pyvista"),
+    ("imageio_ffmpeg", "x.mp4", "imageio-ffmpeg"),
+    ("PIL.Image", "x.gif", "pillow"),
+])
+def test_missing_render_dependency_is_one_line(resting, tmp_path, monkeypatch, module, output,
+                                               named):
+    """Without the render extra: exit 2, one line that names the package and the install."""
+    monkeypatch.setitem(sys.modules, module, None)  # `import module` now raises ImportError
+    with pytest.raises(InputError) as caught:
+        render(resting, str(tmp_path) + "/" + output)
+    assert INSTALL_RENDER == "pip install 'pbfcli[render]'"
+    assert named in str(caught.value) and INSTALL_RENDER in str(caught.value)
+    refused([resting, "-o", str(tmp_path) + "/" + output], named, INSTALL_RENDER)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_missing_vtk_is_one_line(resting, tmp_path):
+    """VTK itself missing (PyVista's import fails inside): the same line, from the command."""
+    code = ("import sys; sys.modules['vtkmodules'] = None; from pbfcli.cli import main; "
+            "main(prog_name='pbf')")
+    proc = subprocess.run([sys.executable, "-c", code, "render", str(resting), "-q",
+                           "-o", str(tmp_path / "x.mp4")], capture_output=True, text=True,
+                          timeout=120)
+    err = proc.stderr.strip()
+    assert proc.returncode == 2, err
+    assert len(err.splitlines()) == 1 and "vtk" in err and INSTALL_RENDER in err, err
+    assert not (tmp_path / "x.mp4").exists()
+
+
+def test_image_limit_needs_no_vtk():
+    """MAX_IMAGE_SIDE (which scene validation shares) imports without VTK or PyVista."""
+    code = ("import sys; from pbfcli.render import MAX_IMAGE_SIDE, parse_size; "
+            "print(MAX_IMAGE_SIDE, parse_size('8192x16'), "
+            "any(m.split('.')[0] in ('vtkmodules', 'vtk', 'pyvista') for m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == [str(MAX_IMAGE_SIDE), "(8192,", "16)", "False"]
