@@ -51,7 +51,6 @@ _LABELS = {"speed": "speed (m/s)", "density": "density (kg/m\u00b3)"}
 SPHERE_SCALE = 1.4  # sphere diameter / particle spacing, at the domain centre
 ISO_VIEW = (1.0, 0.30, 0.50)  # the iso camera's direction: parts front, side and up
 KEY_LIGHT = (-0.45, 0.60, 0.85)  # where the key light shines from, in camera space: left, up, front
-FILL_LIGHT = 0.3  # intensity of a head light that keeps faces turned from the key light legible
 PNG_PATTERN = "frame_{:05d}.png"
 
 # Colours (RGB in 0..1): a dark slate studio, a pale floor, water blues.
@@ -246,18 +245,27 @@ def _pyvista():
 
 # --------------------------------------------------------------------------- OpenGL
 _OPENGL: dict[str, str] = {}
+# Plain VTK, not PyVista: importing PyVista costs the child 1-2 s more here, for an 8 x 8 test.
 _PROBE = r"""
 import os, sys
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-import pyvista as pv
-pl = pv.Plotter(off_screen=True, window_size=(8, 8))
-if not pl.render_window.SupportsOpenGL():
+import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (the OpenGL factory)
+from vtkmodules.vtkRenderingCore import vtkRenderWindow, vtkRenderer
+from vtkmodules.vtkCommonCore import vtkUnsignedCharArray
+w = vtkRenderWindow()
+w.SetOffScreenRendering(1)
+w.SetSize(8, 8)
+r = vtkRenderer()
+r.SetBackground(1.0, 0.0, 0.0)
+w.AddRenderer(r)
+if not w.SupportsOpenGL():
     sys.exit(3)
-pl.set_background((1.0, 0.0, 0.0))
-img = pl.screenshot()  # the plotter's first render
-if img.shape[:2] != (8, 8) or img[0, 0, 0] < 200:
+w.Render()
+a = vtkUnsignedCharArray()
+w.GetPixelData(0, 0, 7, 7, 0, a, 0)
+if a.GetNumberOfTuples() != 64 or a.GetValue(0) < 200:
     sys.exit(4)
-print(pl.render_window.GetClassName())
+print(w.GetClassName())
 """
 
 
@@ -453,9 +461,9 @@ class FrameRenderer:
         # No MSAA and no FXAA: either costs more than the whole frame on llvmpipe.
         pl = pv.Plotter(off_screen=True, window_size=[w, h], lighting="none", line_smoothing=True)
         pl.disable_anti_aliasing()
-        # A key light from the upper left of the camera, as a studio shot, and a faint fill.
+        # One key light from the upper left of the camera, as a studio shot (and cheaper per
+        # sphere fragment on llvmpipe than PyVista's light kit of five).
         pl.add_light(pv.Light(position=KEY_LIGHT, light_type="camera light"))
-        pl.add_light(pv.Light(light_type="headlight", intensity=FILL_LIGHT))
         pl.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
         self.plotter = pl
         self._add_domain(pv)
@@ -465,7 +473,7 @@ class FrameRenderer:
         # from the scene's bounds below is the domain's.
         centre = np.float32((self.lo + self.hi) / 2)
         self.cloud = pv.PolyData(np.tile(centre, (n_particles, 1)))
-        style = dict(render_points_as_spheres=True, point_size=self.point_size(), ambient=0.3,
+        style = dict(render_points_as_spheres=True, point_size=self.point_size(), ambient=0.42,
                      diffuse=0.62, specular=0.38, specular_power=36, reset_camera=False,
                      interpolate_before_map=False)  # one colour per point: no texture needed
         if colored:
@@ -539,7 +547,7 @@ class FrameRenderer:
         for ob in self.scene.get("obstacle", []) or []:
             kind = ob.get("type")
             style = dict(color=OBSTACLE, smooth_shading=True, specular=0.3, specular_power=20,
-                         ambient=0.4, diffuse=0.7, reset_camera=False)
+                         ambient=0.5, diffuse=0.6, reset_camera=False)
             if kind == "sphere":
                 mesh = pv.Sphere(radius=float(ob["radius"]), center=ob["center"],
                                  theta_resolution=64, phi_resolution=48)
