@@ -23,6 +23,7 @@ from typing import Any, Iterable
 import yaml
 
 from .errors import InputError, SceneError
+from .render import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
 
 REQUIRED = object()  # sentinel default: the key must be given
 MAX_STEPS = 10**12  # most solver steps a run may ask for (a run of years on any machine)
@@ -52,7 +53,8 @@ class Param:
         if self.kind == "vec3":
             return "a list of 3 finite numbers"
         if self.kind == "size2":
-            return "a list of 2 integers [width, height], each 16 to 8192"
+            return (f"a list of 2 integers [width, height], each {MIN_IMAGE_SIDE} to "
+                    f"{MAX_IMAGE_SIDE} (what the renderer draws)")
         if self.kind == "bool":
             return "true or false"
         noun = {"int": "an integer", "float": "a finite number",
@@ -422,7 +424,7 @@ def _check_value(p: Param, value: Any, shown: str, source: str) -> Any:
         return [float(x) for x in value]
     elif p.kind == "size2":
         if (not isinstance(value, list) or len(value) != 2
-                or not all(isinstance(x, int) and not isinstance(x, bool) and 16 <= x <= 8192
+                or not all(isinstance(x, int) and not isinstance(x, bool) and MIN_IMAGE_SIDE <= x <= MAX_IMAGE_SIDE
                            for x in value)):
             fail()
         return list(value)

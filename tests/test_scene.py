@@ -68,3 +68,13 @@ domain: {max: [0.4, 0.4, 0.4]}
 """
     scene = loads_scene(text, fmt="yaml")
     assert len(scene.get("fluid.block")) == 1
+
+
+def test_render_size_allows_what_the_renderer_draws():
+    from pbfcli.render import MAX_IMAGE_SIDE
+
+    ok = loads_scene(small_scene_text(), overrides=[f"render.size=[{MAX_IMAGE_SIDE}, 16]"])
+    assert ok.get("render.size") == [MAX_IMAGE_SIDE, 16]
+    with pytest.raises(SceneError) as err:
+        loads_scene(small_scene_text(), overrides=[f"render.size=[{MAX_IMAGE_SIDE + 1}, 720]"])
+    assert f"16 to {MAX_IMAGE_SIDE}" in str(err.value)
