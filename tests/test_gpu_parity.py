@@ -122,6 +122,10 @@ class Lockstep:
         self.stages: list[str] = []
         self._p_scale = np.linalg.norm(reference.read("position"))
 
+    @property
+    def params(self):  # Simulation reads the step's parameters from its backend
+        return self.subject.params
+
     def __getattr__(self, stage):
         checks = self.CHECKS[stage]
 

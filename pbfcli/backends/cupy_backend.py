@@ -170,11 +170,15 @@ class CupyBackend(Backend):
         host[:, :3] = values
         self.dev.upload(dest, host)
 
-    def _download(self, array, width: int | None = 3, ids=None) -> np.ndarray:
+    def _download(self, array, width: int | None = 3, ids=None,
+                  host_ids: np.ndarray | None = None) -> np.ndarray:
         """A storage-order device array on the host, in original particle order (``ids``: the
-        original index of each slot, ``id`` unless given)."""
+        original index of each slot, ``id`` unless given; ``host_ids``: those already
+        downloaded)."""
         sorted_host = self.dev.download(array)
-        ids = self.dev.download(self.id if ids is None else ids)
+        if host_ids is None:
+            host_ids = self.dev.download(self.id if ids is None else ids)
+        ids = host_ids
         if width is not None:
             sorted_host = sorted_host[:, :width]
         out = np.empty_like(sorted_host)
@@ -192,7 +196,8 @@ class CupyBackend(Backend):
         self.dev.synchronize()
 
     def get_state(self):
-        return self._download(self.x), self._download(self.v)
+        ids = self.dev.download(self.id)  # once for both arrays
+        return self._download(self.x, host_ids=ids), self._download(self.v, host_ids=ids)
 
     def read(self, name):
         if name == "position":
