@@ -9,30 +9,19 @@ import pytest
 
 from pbfcli import Simulation, Trajectory, load_scene, loads_scene, run_scene
 from pbfcli.run import RUNAWAY_H_PER_STEP, run_warnings
-from tests.conftest import CONFIGS, assert_same_datasets, frames_now, pbf_process
+from tests.conftest import (CONFIGS, assert_same_datasets, frames_now, pbf_process,
+                            small_scene_text)
 
 #: the dam break with one frame every 0.2 s: the flow (about 3.5 m/s) crosses about 18 h per
 #: frame interval, so a check that took the frame interval for the step would call it a runaway
 FAST_AUTO = ["fluid.spacing=0.03", "simulation.duration=0.8", "output.fps=5",
              'simulation.dt="auto"', "simulation.backend=cpu"]
 
-FALLING_AUTO = """
-[simulation]
-duration = 0.6
-dt = "auto"
-precision = "float32"
-backend = "cpu"
-[fluid]
-spacing = 0.05
-[[fluid.block]]
-min = [0.0, 0.0, 0.0]
-max = [0.3, 0.3, 0.3]
-velocity = [2.0, 0.0, 0.0]
-[domain]
-max = [0.6, 0.6, 0.3]
-[output]
-fps = 100
-"""
+#: conftest's small block, falling and thrown sideways, with dt = "auto" (61 frames)
+FALLING_AUTO = (small_scene_text(precision="float32")
+                .replace("steps = 10\ndt = 0.004", 'duration = 0.6\ndt = "auto"')
+                .replace("max = [0.3, 0.3, 0.3]", "max = [0.3, 0.3, 0.3]\nvelocity = [2.0, 0.0, 0.0]")
+                .replace("fps = 125", "fps = 100"))
 
 
 def test_auto_dt_runs_a_fast_flow_to_its_end(tmp_path):
