@@ -31,12 +31,16 @@ LAUNCH = ("import runpy, sys; sys.path.append({!r}); sys.argv = sys.argv[1:]; "
 
 def installed_package() -> bool:
     """Whether the pbfcli under test is an installed copy (not this checkout's source)."""
-    return REPO not in Path(pbfcli.__file__).resolve().parents
+    return Path(pbfcli.__file__).resolve().parent != REPO / "pbfcli"
 
 
-def pytest_report_header(config):
+def pytest_sessionstart(session):
+    """Say which pbfcli the suite tests, also under -q (CI's log shows it)."""
     where = "installed copy" if installed_package() else "this checkout's source"
-    return f"pbfcli {pbfcli.__version__} from {Path(pbfcli.__file__).parent} ({where})"
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None:
+        reporter.write_line(f"testing pbfcli {pbfcli.__version__} from "
+                            f"{Path(pbfcli.__file__).parent} ({where})")
 
 GPU_OK, GPU_WHY = backends.gpu_available()
 #: Where the gpu backend's kernels run in the tests: built for the host with g++ (everywhere),
