@@ -43,7 +43,7 @@ for step in $steps; do
         "$VENV/bin/pip" install -q --no-deps --no-build-isolation "$REPO" || exit 1
         PY=$VENV/bin/python
         nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
-        "$PY" -c "import pbfcli, cupy; print('pbfcli', pbfcli.__version__, pbfcli.__file__); print('cupy', cupy.__version__)"
+        (cd "$out" && "$PY" -P -c "import pbfcli, cupy; print('pbfcli', pbfcli.__version__, pbfcli.__file__); print('cupy', cupy.__version__)")
         (cd "$out" && "$VENV/bin/pbf" bench --counts 2k --steps 5 --backend gpu) ;;
     test)
         per_test=; "$PY" -c "import pytest_timeout" 2>/dev/null && per_test=--timeout=180
