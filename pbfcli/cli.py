@@ -281,10 +281,12 @@ def info(trajectory, as_json):
     """Describe TRAJECTORY: scene, backend, frames, complete or interrupted, metrics."""
     import json
 
-    from .info import format_info, trajectory_info
+    from .info import damage_error, format_info, trajectory_info
 
     described = trajectory_info(trajectory)
     click.echo(json.dumps(described, indent=2) if as_json else format_info(described))
+    if damage_error(described):  # described, and said on stderr: exit 2
+        raise damage_error(described)
 
 
 def _debug_on(ctx, param, value):

@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import InputError, one_line
 from .metrics import FRAME_METRICS
-from .trajectory import Trajectory, writer_alive
+from .trajectory import IsolationFailed, Trajectory, isolated, writer_alive
 
 
 def _number(value):
@@ -25,9 +25,26 @@ def _number(value):
 
 
 def trajectory_info(path: str | Path) -> dict:
-    """A JSON-ready description of the trajectory at ``path`` (see :func:`_describe`)."""
+    """A JSON-ready description of the trajectory at ``path`` (see :func:`_describe`), read in
+    a child process: a file whose damage crashes the HDF5 library or makes it loop is reported
+    as damaged, one line, within seconds."""
     try:
-        return _describe(path)
+        return isolated(lambda alive: _checked_describe(path, alive))
+    except IsolationFailed as exc:
+        raise InputError(f"{str(path)!r}: damaged pbf trajectory ({exc})") from None
+
+
+def damage_error(info: dict) -> InputError | None:
+    """The one-line error of a description whose file is damaged, None if it is not."""
+    if not info["damaged"]:
+        return None
+    return InputError(f"{str(info['path'])!r}: damaged pbf trajectory ({info['damaged']}; "
+                      f"{info['frames_verified']} of {info['frames']} frames verify)")
+
+
+def _checked_describe(path: str | Path, alive=None) -> dict:
+    try:
+        return _describe(path, alive)
     except InputError:
         raise
     except Exception as exc:  # a damaged value that the reader let through
@@ -35,14 +52,18 @@ def trajectory_info(path: str | Path) -> dict:
         raise InputError(f"{str(path)!r}: damaged pbf trajectory ({first})") from None
 
 
-def _describe(path: str | Path) -> dict:
+def _describe(path: str | Path, alive=None) -> dict:
     """A JSON-ready description of the trajectory at ``path``.
 
     ``state`` is one of ``complete``; ``running`` (a live writer); ``interrupted`` (the run
     stopped on an error, see ``message``, or was killed); ``resumable`` says whether
-    ``pbf run --resume`` can continue it (it has a complete frame and is not complete).
+    ``pbf run --resume`` can continue it (it has a complete frame, is not complete, and its
+    last frames and saved state verify). Every complete frame is read, which verifies its
+    checksums: ``frames_verified`` counts those that verify from the first, ``damaged`` says
+    what is wrong with the next one (None: nothing), and the metrics cover the verified ones.
     """
     with Trajectory(path) as traj:
+        check = traj.verify(alive)
         attrs = traj.attrs
         status = str(attrs.get("status", "unknown"))
         expected = traj.frames_expected
@@ -58,13 +79,17 @@ def _describe(path: str | Path) -> dict:
                 message = ("the writing process is gone (killed?) "
                            f"(pid {attrs.get('writer_pid', '?')})")
         scene = traj.scene
-        try:
-            metrics = traj.metrics()
-            times = traj.times
-        except InputError:
-            raise
+        verified = check.verified
+        resumable = state == "interrupted" and frames > 0
+        if resumable:
+            try:
+                resumable = traj.resume_point(check=check).frames > 0
+            except InputError:
+                resumable = False
+        metrics = traj.metrics(verified) if verified else {}
+        times = metrics["time"] if verified else []
         summary = {}
-        for name in FRAME_METRICS:
+        for name in FRAME_METRICS if verified else ():
             values = np.asarray(metrics[name])
             if len(values) == 0:
                 continue
@@ -88,6 +113,9 @@ def _describe(path: str | Path) -> dict:
             "created": str(attrs.get("created", "")),
             "n_particles": traj.n_particles,
             "frames": frames,
+            "frames_verified": verified,
+            "damaged": check.damage,
+            "checksums": check.checksums,
             "frames_expected": expected,
             "time": _number(float(times[-1])) if len(times) else None,
             "end_time": _end_time(scene),
@@ -95,11 +123,20 @@ def _describe(path: str | Path) -> dict:
             "state": state,
             "interrupted_at_frame": frames if state == "interrupted" else None,
             "message": message,
-            "resumable": state == "interrupted" and frames > 0,
+            "resumable": resumable,
             "resumed": int(attrs.get("resumed", 0) or 0),
             "fields": list(traj.fields),
             "metrics": summary,
         }
+
+
+def _verified_text(info: dict) -> str:
+    done = f"{info['frames_verified']} of {info['frames']} frames"
+    if info["damaged"]:
+        return f"{done}; damaged: {info['damaged']}"
+    if not info["checksums"]:
+        return f"{done} (read back; this file has no checksums: an earlier pbf wrote it)"
+    return f"{done} (checksums)"
 
 
 def _json_list(text) -> list:
@@ -144,6 +181,7 @@ def format_info(info: dict) -> str:
         f"backend      {info['backend']} on {info['device']}, {info['precision']}, "
         f"pbf {info['software_version']}",
         f"frames       {frames}" + (f", t = {t:g} s" if t is not None else ""),
+        f"verified     {_verified_text(info)}",
         f"state        {state}",
     ]
     if resumable:

@@ -22,8 +22,8 @@ from .metrics import FrameMetrics
 from .params import SimParams
 from .scene import Scene
 from .simulation import Simulation
-from .trajectory import (Trajectory, TrajectoryWriter, cut_to_complete_frames, hdf5_crash_signal,
-                         writer_alive)
+from .trajectory import (IsolationFailed, OutputLock, ResumePoint, Trajectory, TrajectoryWriter,
+                         isolated, writer_alive)
 
 
 class RunWarning(UserWarning):
@@ -91,15 +91,7 @@ def inside_current_folder(path: Path, what: str, hint: str) -> Path:
 
 def check_output_path(path: Path, overwrite: bool) -> Path:
     """Refuse, before any work, an output the run could not write or would clobber."""
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise InputError(f"output {str(path)!r}: folder {str(folder)!r} does not exist")
-    try:  # a real probe: os.access says yes to root even on a read-only file system
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as exc:
-        raise InputError(f"output {str(path)!r}: folder {str(folder)!r} is not writable "
-                         f"({exc.strerror or exc})") from None
+    check_output_folder(path)
     if path.is_dir():
         raise InputError(f"output {str(path)!r} is a folder; give a file name such as out.h5")
     if path.exists() and not overwrite:
@@ -110,6 +102,19 @@ def check_output_path(path: Path, overwrite: bool) -> Path:
     if path.exists() and not os.access(path, os.W_OK):
         raise InputError(f"output {str(path)!r} exists and is not writable")
     return path
+
+
+def check_output_folder(path: Path) -> None:
+    """Refuse an output whose folder is missing or not writable."""
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise InputError(f"output {str(path)!r}: folder {str(folder)!r} does not exist")
+    try:  # a real probe: os.access says yes to root even on a read-only file system
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise InputError(f"output {str(path)!r}: folder {str(folder)!r} is not writable "
+                         f"({exc.strerror or exc})") from None
 
 
 def particle_count(scene: Scene, backend: str | None = None) -> int:
@@ -240,10 +245,7 @@ def _frames_text(params: SimParams) -> str:
             f"{simulated:g} s simulated")
 
 
-def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool = False,
-              backend: str | None = None, progress: bool = False,
-              resume: bool = False, stop: threading.Event | None = None,
-              on_warning=None) -> RunSummary:
+def run_scene(scene: Scene, output: str | Path | None = None, **options) -> RunSummary:
     """Simulate ``scene`` and stream its trajectory to ``output`` (see :func:`output_path`).
 
     With ``resume``, an existing trajectory of the same scene is continued from its last complete
@@ -257,22 +259,30 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
     once it is set, the run ends at the next frame boundary as Ctrl-C ends it, with
     KeyboardInterrupt, the file marked interrupted and resumable. Installs no signal handler:
     a program that owns its process (``pbf run`` does, for SIGTERM) sets ``stop`` from its own.
+
+    Options: ``overwrite``, ``backend``, ``progress``, ``resume``, ``stop``, ``on_warning``. The
+    run holds its output's :class:`~.trajectory.OutputLock` from start to end: a second run
+    against the same file, with ``--overwrite`` or ``--resume`` or neither, is refused.
     """
     path = output_path(scene, output)
+    check_output_folder(path)
+    with OutputLock(path):
+        return _run_locked(scene, path, **options)
+
+
+def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
+                backend: str | None = None, progress: bool = False, resume: bool = False,
+                stop: threading.Event | None = None, on_warning=None) -> RunSummary:
     start_frame, state = 0, None
     if resume and path.exists():
-        _recover(scene, path, backend)
-        start_frame, state = _resume_point(scene, path, backend)
+        start_frame, state = _resume_point(path, _recover(scene, path), on_warning)
         if start_frame == 0:
             overwrite = True  # nothing complete to keep
     if state is None:
         path = check_output_path(path, overwrite)
     sim = _build(scene, backend)
     for warning in run_warnings(scene, backend):  # the scene runs: now say what it is worth
-        if on_warning is not None:
-            on_warning(warning)
-        else:
-            warnings.warn(warning, RunWarning, stacklevel=2)
+        _warn(on_warning, warning)
     params = sim.params
     frames_total = params.n_frames + 1  # frame 0 is the initial state
     if state is not None:
@@ -329,27 +339,27 @@ def run_scene(scene: Scene, output: str | Path | None = None, *, overwrite: bool
                       already_complete=already_complete)
 
 
-def _recover(scene: Scene, path: Path, backend: str | None) -> None:
-    """Check the trajectory and cut it to its complete frames in a child process first, so that
-    a file whose damage crashes the HDF5 library is reported, not the crash of this process."""
-    def recover():
-        frames, state = _resume_point(scene, path, backend)
-        if frames:
-            cut_to_complete_frames(path, frames, len(state[1]))
-
-    crash = hdf5_crash_signal(recover)
-    if crash is not None:
-        try:
-            name = signal.Signals(crash).name
-        except ValueError:
-            name = f"signal {crash}"
-        raise InputError(f"--resume: {str(path)!r} is damaged past repair (reading it crashed the "
-                         f"HDF5 library: {name}); pass --overwrite (without --resume) to start "
-                         "afresh")
+def _warn(on_warning, line: str) -> None:
+    if on_warning is not None:
+        on_warning(line)
+    else:
+        warnings.warn(line, RunWarning, stacklevel=3)
 
 
-def _resume_point(scene: Scene, path: Path, backend: str | None):
-    """(complete frames, (step, x, v) of the last one) of the trajectory at ``path``."""
+def _recover(scene: Scene, path: Path) -> ResumePoint:
+    """Where the trajectory at ``path`` continues, checked in a child process first (read
+    only), so that a file whose damage crashes the HDF5 library or makes it loop is reported,
+    not the crash or the hang of this process, and a refused file is left as it was."""
+    try:
+        return isolated(lambda alive: _check_resumable(scene, path, alive))
+    except IsolationFailed as exc:
+        raise InputError(f"--resume: {str(path)!r} is damaged past repair ({exc}); pass "
+                         "--overwrite (without --resume) to start afresh") from None
+
+
+def _check_resumable(scene: Scene, path: Path, alive=None) -> ResumePoint:
+    """Refuse a trajectory written from another scene, still being written, or damaged where
+    a resume would build on it; else where it continues (:meth:`Trajectory.resume_point`)."""
     try:
         traj = Trajectory(path)
     except InputError as exc:
@@ -371,9 +381,24 @@ def _resume_point(scene: Scene, path: Path, backend: str | None):
             raise InputError(f"--resume: {str(path)!r} was written from a different scene "
                              f"(differs in {shown}); give the same scene and --set overrides, or "
                              "another -o")
-        if traj.n_frames == 0:
-            return 0, None
-        return traj.n_frames, (*traj.resume_state(), traj.resume_time)
+        try:
+            return traj.resume_point(progress=alive)
+        except InputError as exc:
+            raise InputError(f"--resume: {exc}; pass --overwrite (without --resume) to start "
+                             "afresh") from None
+
+
+def _resume_point(path: Path, point: ResumePoint, on_warning):
+    """(complete frames kept, (step, x, v, time) of the last of them) of a checked trajectory."""
+    if point.dropped:
+        then = (f"continuing from frame {point.frames - 1} and writing frame {point.frames} "
+                "again") if point.frames else "starting afresh"
+        _warn(on_warning, f"--resume: {str(path)!r}: {point.dropped}; {then}")
+    if point.frames == 0:
+        return 0, None
+    with Trajectory(path) as traj:
+        k = point.frames - 1
+        return point.frames, (*traj.resume_state(k), float(traj.times[k]))
 
 
 def _check_same_run(path: Path, sim: Simulation) -> None:

@@ -46,21 +46,21 @@ def check_kept(path, frames):
 
 
 def test_write_error_keeps_every_complete_frame(cli, scene, tmp_path, monkeypatch):
-    real_append, calls = layout_module.append_rows, {"n": 0}
+    real_put, calls = layout_module.put_rows, {"n": 0}
 
-    def failing_append(dataset, rows):  # frame 7 dies half written
-        if dataset.name == "/VTKHDF/Steps/PointOffsets" and dataset.shape[0] == 7:
+    def failing_put(dataset, start, rows):  # frame 7 dies half written
+        if dataset.name == "/VTKHDF/Steps/PointOffsets" and start == 7:
             raise OSError(errno.ENOSPC, "No space left on device")
         calls["n"] += 1
-        return real_append(dataset, rows)
+        return real_put(dataset, start, rows)
 
-    monkeypatch.setattr(layout_module, "append_rows", failing_append)
+    monkeypatch.setattr(layout_module, "put_rows", failing_put)
     out = tmp_path / "out.h5"
     err = one_line_failure(cli("run", scene, "-o", out, "-q"), "step 14", "writing frame 7",
                            "No space left on device", "disk is full")
     info = check_kept(out, 7)
     assert "No space left" in info["message"]
-    monkeypatch.setattr(layout_module, "append_rows", real_append)
+    monkeypatch.setattr(layout_module, "put_rows", real_put)
     assert cli("run", "--resume", scene, "-o", out, "-q").exit_code == 0  # and it resumes
     ref = tmp_path / "ref.h5"
     assert cli("run", scene, "-o", ref, "-q").exit_code == 0
@@ -83,18 +83,19 @@ def test_a_file_system_too_small_keeps_every_complete_frame(scene, tmp_path):
     assert proc.returncode == 1, proc.stderr
     err = proc.stderr.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    assert "step" in err and "writing frame" in err, err
-    # Known limit: HDF5 may record an end of file beyond what the full disk took; such a file is
-    # then refused cleanly as truncated (a SWMR read would skip the check but can hang on truly
-    # truncated files). Either way: no traceback, no hang.
-    try:
-        with Trajectory(out) as traj:
-            frames = traj.n_frames
-            assert 0 < frames < 21
-            for k in range(frames):
-                assert np.isfinite(traj.positions(k)).all()
-    except InputError as exc:
-        assert "truncated" in str(exc)
+    assert "step" in err and "writing frame" in err and "File too large" in err, err
+    # the frame that would pass the limit is refused before HDF5 writes any of it: the file is
+    # closed cleanly, every complete frame verifies, and a run with room resumes it
+    info = trajectory_info(out)
+    assert 0 < info["frames"] == info["frames_verified"] < 21 and info["resumable"], info
+    proc = subprocess.run([sys.executable, "-m", "pbfcli.cli", "run", "--resume", scene, "-o",
+                           out, "-q"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    reference = tmp_path / "ref.h5"
+    proc = subprocess.run([sys.executable, "-m", "pbfcli.cli", "run", scene, "-o", reference,
+                           "-q"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert_same_datasets(reference, out)
 
 
 def _poison(monkeypatch, at_frame: int, value: float):

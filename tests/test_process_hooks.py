@@ -48,7 +48,7 @@ except RunError as exc:
 else:
     raise AssertionError("the run should have failed writing")
 assert hooks() == before, "a run that gave up its file"
-assert abandoned_files(), "the failed file is reported to the program that owns the process"
+assert not abandoned_files(), "the frame past the limit is refused before HDF5 writes it"
 print("unchanged", flush=True)
 import os
 os._exit(0)  # the owner's choice after an abandoned file, as `pbf` makes it
@@ -117,7 +117,7 @@ def test_sigterm_mid_run_is_exit_130_and_the_file_resumes(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert err.strip() == "pbf: error: interrupted; complete frames are kept", err
+    assert err.strip() == "pbf: error: interrupted (SIGTERM); complete frames are kept", err
     with Trajectory(out) as traj:
         assert traj.status == "interrupted" and 5 <= traj.n_frames < 151
     proc = pbf_process("run", "--resume", scene, "-o", out, "-q")

@@ -186,8 +186,8 @@ def test_resume_of_something_else_is_refused(cli, scene, tmp_path):
 
 CRASHING_RESUME = """
 import os, signal, sys
-import pbfcli.run
-pbfcli.run.cut_to_complete_frames = lambda *args: os.kill(os.getpid(), signal.SIGSEGV)
+from pbfcli.trajectory import Trajectory
+Trajectory.resume_point = lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV)
 from pbfcli.cli import main
 sys.argv = ["pbf", *sys.argv[1:]]
 main()

@@ -14,10 +14,9 @@ import pytest
 
 from pbfcli import loads_scene, run_scene
 from pbfcli.trajectory import layout
-from pbfcli.trajectory.repair import (clear_write_flags, cut_to_complete_frames,
-                                      hdf5_crash_signal, lookup3, superblock_state,
-                                      writer_alive)
-from tests.conftest import REPO, small_scene_text
+from pbfcli.trajectory.repair import (IsolationFailed, clear_write_flags, isolated, lookup3,
+                                      superblock_state, writer_alive)
+from tests.conftest import REPO, assert_same_datasets, small_scene_text
 
 KILLED_WRITER = """
 import os, sys, h5py
@@ -78,36 +77,63 @@ def test_a_closed_file_cut_short_is_seen_as_truncated(tmp_path):
     assert superblock_state(path) == (0, True)
 
 
-def test_cut_to_complete_frames_drops_the_frame_in_flight(tmp_path):
-    out = tmp_path / "run.h5"
-    summary = run_scene(loads_scene(small_scene_text(steps=6)), out)
-    frames, n = summary.frames, summary.n_particles
-    with h5py.File(out, "r+", libver="latest") as f:  # a frame half appended, never counted
-        for dataset, rows in layout.growing_datasets(f, n)[:3]:
-            layout.append_rows(dataset, dataset[-rows:])
-    cut_to_complete_frames(out, frames - 1, n)
-    with h5py.File(out, "r") as f:
-        for dataset, rows in layout.growing_datasets(f, n):
-            assert dataset.shape[0] == (frames - 1) * rows, dataset.name
-        assert int(f[layout.PBF][layout.FRAMES_COMPLETE][()]) == frames - 1
-        assert int(f[layout.STEPS].attrs["NSteps"]) == frames - 1
+def test_a_resume_writes_the_frame_in_flight_again_in_place(tmp_path):
+    """A writer killed after some rows of a frame were stored, before it counted: the resume
+    writes that frame again over them, nothing cut, and the file is the uninterrupted one."""
+    scene = loads_scene(small_scene_text(steps=6))  # 4 frames
+    reference, out = tmp_path / "ref.h5", tmp_path / "out.h5"
+    run_scene(scene, reference)
+    run_scene(scene, out)
+    with h5py.File(out, "r+", libver="latest") as f:  # frame 3 stored but no longer counted
+        layout.set_frame_count(f, 3)
+        for dataset, rows in layout.growing_datasets(f, 216)[:3]:
+            dataset[-rows:] = dataset[-rows:] * 0 + 7  # and half of its rows spoiled
+        f["pbf"].attrs.modify("status", layout.fixed_text("running", layout.STATUS_LEN))
+        f["pbf"].attrs.modify("writer_pid", np.int64(2 ** 22 + 1))  # a pid that is not running
+    summary = run_scene(scene, out, resume=True)
+    assert summary.frames == 4
+    assert_same_datasets(reference, out)
 
 
 CRASHES_IN_A_CHILD = """
-import os, signal, threading
-from pbfcli.trajectory.repair import hdf5_crash_signal
+import os, signal, threading, time
+from pbfcli.trajectory.repair import IsolationFailed, isolated
 assert threading.active_count() == 1
-assert hdf5_crash_signal(lambda: None) is None
-assert hdf5_crash_signal(lambda: 1 / 0) is None  # a Python error: the caller repeats and sees it
-assert hdf5_crash_signal(lambda: os.kill(os.getpid(), signal.SIGSEGV)) == signal.SIGSEGV
+assert isolated(lambda alive: os.getpid()) != os.getpid()  # it ran in a child
+assert isolated(lambda alive: {"big": b"x" * 3_000_000})["big"] == b"x" * 3_000_000
+try:
+    isolated(lambda alive: 1 / 0)
+except ZeroDivisionError:
+    pass  # what the work raised, raised here
+else:
+    raise AssertionError("the child's error was lost")
+try:
+    isolated(lambda alive: os.kill(os.getpid(), signal.SIGSEGV))
+except IsolationFailed as exc:
+    assert exc.signal_number == signal.SIGSEGV and "SIGSEGV" in str(exc), exc
+else:
+    raise AssertionError("the crash was not reported")
+start = time.monotonic()
+try:
+    isolated(lambda alive: time.sleep(30), stall=0.5)
+except IsolationFailed as exc:
+    assert "no progress" in str(exc) and time.monotonic() - start < 10, exc
+else:
+    raise AssertionError("the hang was not stopped")
+def steady(alive):  # slow but alive: not stopped
+    for _ in range(8):
+        time.sleep(0.15)
+        alive()
+    return "done"
+assert isolated(steady, stall=0.5) == "done"
 print("survived", flush=True)
 """
 
 
-def test_a_crash_of_the_hdf5_library_is_taken_by_a_child():
+def test_a_crash_or_hang_of_the_hdf5_library_is_taken_by_a_child():
     # a fresh interpreter: the tests before this one may have left threads in this process
     proc = subprocess.run([sys.executable, "-c", CRASHES_IN_A_CHILD], cwd=REPO,
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "survived", proc.stderr
 
 
@@ -116,12 +142,11 @@ def test_no_fork_while_other_threads_run():
     other = threading.Thread(target=release.wait)
     other.start()
     try:
-        ran = []
-        assert hdf5_crash_signal(lambda: ran.append(os.getpid())) is None
-        assert ran == []  # left to the caller, which runs it itself
+        assert isolated(lambda alive: os.getpid()) == os.getpid()  # run here, unguarded
     finally:
         release.set()
         other.join()
+    assert IsolationFailed("x").signal_number is None
 
 
 def test_writer_alive_tells_live_gone_and_zombie_writers_apart():

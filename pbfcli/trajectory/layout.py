@@ -16,11 +16,19 @@ dataset ``/pbf/frames_complete`` counts it: each frame's data is written (:func:
 and flushed first, then ``frames_complete`` and VTK's ``Steps`` attribute ``NSteps`` are set in
 place (:func:`count_frame`) and flushed again. A reader counts ``min(frames_complete, rows
 stored)``, so a frame in flight is never shown.
+
+Checksums: every dataset except the scalar ``frames_complete`` is chunked with HDF5's
+Fletcher-32 filter, so a damaged chunk fails its read instead of returning wrong numbers (the
+filter changes how values are stored, never the values); HDF5's own metadata carries checksums
+too. Rows are written at their frame's place (:func:`put_rows`), not after whatever is stored:
+``--resume`` writes the frame that was in flight again over its partial rows, and the file
+becomes the one an uninterrupted run writes without ever being cut.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import time
@@ -30,6 +38,7 @@ import numpy as np
 
 from .. import __version__
 from ..metrics import FRAME_METRICS, FrameMetrics
+from . import hdf5
 
 FORMAT_VERSION = 1
 POINT_FIELDS = ("velocity", "density")
@@ -70,19 +79,37 @@ def attr_value(value):
 
 
 def appendable(group: h5py.Group, name: str, shape_tail: tuple, dtype, chunk_rows: int):
-    """A dataset that grows by rows along its first axis, chunked ``chunk_rows`` rows at a time."""
+    """A dataset that grows by rows along its first axis, chunked ``chunk_rows`` rows at a time,
+    each chunk checksummed."""
     return group.create_dataset(name, shape=(0, *shape_tail), maxshape=(None, *shape_tail),
-                                dtype=dtype, chunks=(max(1, chunk_rows), *shape_tail))
+                                dtype=dtype, chunks=(max(1, chunk_rows), *shape_tail),
+                                fletcher32=True)
 
 
-def append_rows(dataset: h5py.Dataset, rows) -> None:
-    """Append one row (or several) to an :func:`appendable` dataset."""
+def checksummed(group: h5py.Group, name: str, data=None, *, shape=None, dtype=None):
+    """A dataset written once, stored as one checksummed chunk (an empty one holds nothing to
+    check, and HDF5 cannot chunk it). Its first axis is declared resizable, as the growing
+    datasets' are: HDF5 2 stores a fixed-size chunked dataset in a layout that the HDF5 inside
+    VTK 9 cannot read ("bad version number for layout message")."""
+    if data is not None:
+        data = np.asarray(data)
+        shape, dtype = data.shape, data.dtype
+    if 0 in shape:
+        return group.create_dataset(name, shape=shape, dtype=dtype, data=data)
+    return group.create_dataset(name, shape=shape, dtype=dtype, data=data, chunks=shape,
+                                maxshape=(None, *shape[1:]), fletcher32=True)
+
+
+def put_rows(dataset: h5py.Dataset, start: int, rows) -> None:
+    """Write one row (or several) of an :func:`appendable` dataset at row ``start``, growing it
+    to hold them (rows already there, of a frame a killed run left in flight, are replaced)."""
     rows = np.asarray(rows, dtype=dataset.dtype)
     if rows.ndim == len(dataset.shape) - 1:
         rows = rows[None]
-    start = dataset.shape[0]
-    dataset.resize(start + len(rows), axis=0)
-    dataset[start:] = rows
+    end = start + len(rows)
+    if dataset.shape[0] < end:
+        dataset.resize(end, axis=0)
+    dataset[start:end] = rows
 
 
 def resume_names(frame: int) -> tuple[str, str]:
@@ -102,15 +129,15 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     root = f.create_group(VTKHDF)
     root.attrs["Version"] = np.array([2, 2], dtype=np.int64)
     root.attrs["Type"] = ascii_text("PolyData")
-    root.create_dataset("NumberOfPoints", data=np.array([n], dtype=np.int64))
+    checksummed(root, "NumberOfPoints", np.array([n], dtype=np.int64))
     appendable(root, "Points", (3,), dtype, n)
     for topo in TOPOLOGIES:
         g = root.create_group(topo)
         cells = n if topo == "Vertices" else 0
-        g.create_dataset("NumberOfCells", data=np.array([cells], dtype=np.int64))
-        g.create_dataset("NumberOfConnectivityIds", data=np.array([cells], dtype=np.int64))
-        g.create_dataset("Offsets", data=np.arange(cells + 1, dtype=np.int64))
-        g.create_dataset("Connectivity", data=np.arange(cells, dtype=np.int64))
+        checksummed(g, "NumberOfCells", np.array([cells], dtype=np.int64))
+        checksummed(g, "NumberOfConnectivityIds", np.array([cells], dtype=np.int64))
+        checksummed(g, "Offsets", np.arange(cells + 1, dtype=np.int64))
+        checksummed(g, "Connectivity", np.arange(cells, dtype=np.int64))
     pdata = root.create_group("PointData")
     for name in fields:
         appendable(pdata, name, (3,) if name == "velocity" else (), dtype, n)
@@ -151,19 +178,21 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     resume = pbf.create_group("resume")
     for frame in (0, 1):
         for name in resume_names(frame):
-            resume.create_dataset(name, shape=(n, 3), dtype=dtype)
+            checksummed(resume, name, shape=(n, 3), dtype=dtype)
     resume.attrs["slot"] = np.int64(0)
     resume.attrs["step"] = np.int64(0)
     f.flush()
 
 
 def mark_running(pbf: h5py.Group, resumed: int) -> None:
-    """Record that this process writes the file now (fixed-size values, rewritable under SWMR)."""
-    pbf.attrs["status"] = fixed_text("running", STATUS_LEN)
-    pbf.attrs["message"] = fixed_text("", MESSAGE_LEN)
-    pbf.attrs["writer_pid"] = np.int64(os.getpid())
-    pbf.attrs["writer_host"] = fixed_text(socket.gethostname(), HOST_LEN)
-    pbf.attrs["resumed"] = np.int64(resumed)
+    """Record that this process writes the file now: fixed-size values, created with the layout
+    and rewritten in place (which SWMR allows) when a run resumes it."""
+    for name, value in (("status", fixed_text("running", STATUS_LEN)),
+                        ("message", fixed_text("", MESSAGE_LEN)),
+                        ("writer_pid", np.int64(os.getpid())),
+                        ("writer_host", fixed_text(socket.gethostname(), HOST_LEN)),
+                        ("resumed", np.int64(resumed))):
+        pbf.attrs.modify(name, value)
 
 
 def mark_status(file: h5py.File, status: str, message: str) -> None:
@@ -179,20 +208,20 @@ def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
     ``values``, VTK's step rows and the metrics. It counts only once :func:`count_frame` marks
     it, after a flush."""
     root, k, n = file[VTKHDF], frame, n_particles
-    append_rows(root["Points"], world)
+    put_rows(root["Points"], k * n, world)
     for name in fields:
-        append_rows(root["PointData"][name], values[name])
+        put_rows(root["PointData"][name], k * n, values[name])
     steps = root["Steps"]
-    append_rows(steps["Values"], metrics.time)
-    append_rows(steps["PartOffsets"], 0)
-    append_rows(steps["NumberOfParts"], 1)
-    append_rows(steps["PointOffsets"], k * n)
-    append_rows(steps["CellOffsets"], np.zeros(4))
-    append_rows(steps["ConnectivityIdOffsets"], np.zeros(4))
+    put_rows(steps["Values"], k, metrics.time)
+    put_rows(steps["PartOffsets"], k, 0)
+    put_rows(steps["NumberOfParts"], k, 1)
+    put_rows(steps["PointOffsets"], k, k * n)
+    put_rows(steps["CellOffsets"], k, np.zeros(4))
+    put_rows(steps["ConnectivityIdOffsets"], k, np.zeros(4))
     for name in fields:
-        append_rows(steps["PointDataOffsets"][name], k * n)
+        put_rows(steps["PointDataOffsets"][name], k, k * n)
     for name, value in metrics.as_dict().items():
-        append_rows(file[METRICS][name], value)
+        put_rows(file[METRICS][name], k, value)
 
 
 def write_resume_state(file: h5py.File, frame: int, positions: np.ndarray,
@@ -213,9 +242,25 @@ def count_frame(file: h5py.File, frame: int, step: int) -> None:
 
 
 def set_frame_count(file: h5py.File, frames: int) -> None:
-    """Set the complete-frame marker and VTK's step count (a file cut back to ``frames``)."""
+    """Set the complete-frame marker and VTK's step count in place (a resume that writes frame
+    ``frames`` again: it and those after it stop counting)."""
     file[PBF][FRAMES_COMPLETE][()] = np.int64(frames)
-    file[STEPS].attrs["NSteps"] = np.int64(frames)
+    file[STEPS].attrs.modify("NSteps", np.int64(frames))
+
+
+def frames_counted(file: h5py.File) -> int:
+    """The complete frames the file counts: the marker and VTK's step count, the smaller (a
+    writer killed while it counted a frame may have left only one of the two on disk). Both
+    are read afresh from a file a writer may be writing."""
+    if file.swmr_mode:
+        hdf5.refresh(file[STEPS])
+    steps = int(file[STEPS].attrs["NSteps"])
+    marker = file[PBF].get(FRAMES_COMPLETE)
+    if marker is None:  # files of the first layout
+        return steps
+    if file.swmr_mode:
+        marker.refresh()
+    return min(int(marker[()]), steps)
 
 
 def growing_datasets(file: h5py.File, n_particles: int) -> list[tuple[h5py.Dataset, int]]:
@@ -238,6 +283,127 @@ def counted_datasets(file: h5py.File, fields: tuple,
     out += [(file[POINT_DATA][name], n_particles) for name in fields]
     out += [(file[METRICS][m], 1) for m in FRAME_METRICS]
     return out
+
+
+#: what reading a damaged dataset raises (h5py and HDF5's errors of a failed read)
+READ_ERRORS = (OSError, RuntimeError, ValueError, KeyError, TypeError, IndexError)
+
+
+def read_problem(name: str, exc: BaseException) -> str:
+    """A failed read of ``name`` in words (a failed checksum is HDF5's filter failure)."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if "filter returned failure" in text:
+        return f"{name} fails its checksum"
+    return f"{name} does not read ({text})"
+
+
+def fixed_problem(file: h5py.File, n_particles: int) -> str | None:
+    """What is wrong with the datasets written once with the layout (VTK's point count and
+    topology), read whole so that their checksums are verified; None if nothing."""
+    root, n = file[VTKHDF], n_particles
+    want = {"NumberOfPoints": [n]}
+    for topo in TOPOLOGIES:
+        cells = n if topo == "Vertices" else 0
+        want.update({f"{topo}/NumberOfCells": [cells], f"{topo}/NumberOfConnectivityIds": [cells],
+                     f"{topo}/Offsets": np.arange(cells + 1), f"{topo}/Connectivity":
+                     np.arange(cells)})
+    for name, values in want.items():
+        try:
+            stored = hdf5.read(root[name])
+        except READ_ERRORS as exc:
+            return read_problem(f"/{VTKHDF}/{name}", exc)
+        if not np.array_equal(stored, values):
+            return f"/{VTKHDF}/{name} does not hold what the layout writes"
+    return None
+
+
+def frame_problem(file: h5py.File, frame: int, n_particles: int,
+                  before: tuple[float, int] | None,
+                  datasets: list | None = None) -> tuple[str | None, tuple[float, int]]:
+    """(what is wrong with frame ``frame``'s rows, None if nothing; its (time, step)).
+
+    Every row of the frame is read, which verifies its chunks' checksums; then what the writer
+    never writes is damage too: points or point fields not finite, a time not finite or not
+    after the frame ``before``'s, a step not after it, VTK step rows other than the layout's.
+    A failed read (a checksum that does not match) is damage, said with the dataset's name.
+    ``datasets``: what
+    :func:`growing_datasets` gives, when the caller has it already.
+    """
+    k, n = frame, n_particles
+    rows = {}
+    for dataset, per_frame in datasets or growing_datasets(file, n):
+        try:
+            got = hdf5.read(dataset, np.s_[k * per_frame:(k + 1) * per_frame])
+        except READ_ERRORS as exc:
+            return f"{read_problem(dataset.name, exc)} in frame {k}", (math.nan, -1)
+        if len(got) < per_frame:
+            return f"{dataset.name} holds no rows of frame {k}", (math.nan, -1)
+        rows[dataset.name] = got
+    root, steps, metrics = f"/{VTKHDF}", f"/{STEPS}", f"/{METRICS}"
+    time, step = float(rows[f"{metrics}/time"][0]), int(rows[f"{metrics}/step"][0])
+    point_data = [name for name in rows if name.startswith(f"{root}/PointData/")]
+    for name in [f"{root}/Points", *point_data]:
+        if not np.isfinite(rows[name]).all():
+            return f"{name} holds values that are not finite in frame {k}", (time, step)
+    expected = {f"{steps}/PartOffsets": 0, f"{steps}/NumberOfParts": 1,
+                f"{steps}/PointOffsets": k * n, f"{steps}/CellOffsets": 0,
+                f"{steps}/ConnectivityIdOffsets": 0}
+    expected.update({name: k * n for name in rows
+                     if name.startswith(f"{steps}/PointDataOffsets/")})
+    for name, value in expected.items():
+        if name in rows and not np.all(rows[name] == value):
+            return f"{name} of frame {k} is not the layout's", (time, step)
+    if not math.isfinite(time) or time != float(rows[f"{steps}/Values"][0]):
+        return f"the time of frame {k} is {time!r}, its step time " \
+               f"{float(rows[f'{steps}/Values'][0])!r}", (time, step)
+    if (before is not None and not (time > before[0] and step > before[1])) or step < 0:
+        return f"frame {k} (t = {time!r}, step {step}) does not come after the frame " \
+               "before it", (time, step)
+    return None, (time, step)
+
+
+def state_problem(file: h5py.File, frame: int, n_particles: int,
+                  origin: np.ndarray) -> str | None:
+    """What is wrong with the saved solver state of frame ``frame`` (its resume slot), None if
+    nothing: it must read (checksums) and be the frame's written data, positions converted to
+    world coordinates as the writer converts them and velocities as written."""
+    k, n = frame, n_particles
+    resume = file[RESUME]
+    x_name, v_name = resume_names(k)
+    try:
+        x, v = hdf5.read(resume[x_name]), hdf5.read(resume[v_name])
+    except READ_ERRORS as exc:
+        return f"{read_problem(f'the saved state of frame {k}', exc)}"
+    if x.shape != (n, 3) or v.shape != (n, 3):
+        return f"the saved state of frame {k} has shape {x.shape}, expected ({n}, 3)"
+    points = file[POINTS]
+    world = (x.astype(np.float64) + origin).astype(points.dtype)
+    if not np.array_equal(world, hdf5.read(points, np.s_[k * n:(k + 1) * n])):
+        return f"the saved positions of frame {k} are not its written points"
+    velocity = file[POINT_DATA].get("velocity")
+    if velocity is not None and not np.array_equal(v, hdf5.read(velocity,
+                                                                np.s_[k * n:(k + 1) * n])):
+        return f"the saved velocities of frame {k} are not its written velocity field"
+    slot, step = int(resume.attrs["slot"]), int(resume.attrs["step"])
+    written = int(hdf5.read(file[METRICS]["step"], k))
+    if slot == k % 2 and step != written:
+        return f"the saved step of frame {k} is {step}, its metrics say {written}"
+    return None
+
+
+def rows_beyond(file: h5py.File, frames: int, n_particles: int) -> str | None:
+    """A growing dataset holding more rows than ``frames`` complete frames and one in flight
+    (which a writer never leaves), None if none."""
+    for dataset, per_frame in growing_datasets(file, n_particles):
+        if dataset.shape[0] > (frames + 1) * per_frame:
+            return f"{dataset.name} holds {dataset.shape[0]} rows, more than its {frames} " \
+                   "frames and one in flight"
+    return None
+
+
+def checksums(file: h5py.File) -> bool:
+    """Whether the file's frame data carry checksums (files of earlier versions do not)."""
+    return bool(file[POINTS].fletcher32)
 
 
 def _params_dict(params) -> dict:

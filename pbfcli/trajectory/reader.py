@@ -7,6 +7,8 @@ write" flags set, and such a file is read in SWMR mode (see :mod:`.repair`).
 from __future__ import annotations
 
 import json
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -15,6 +17,7 @@ import numpy as np
 from ..errors import InputError
 from ..metrics import FRAME_METRICS
 from . import layout
+from .hdf5 import LIVE_READ_ATTEMPTS, open_file
 from .repair import has_hdf5_signature, superblock_state
 
 #: read errors of a damaged file: all become one InputError line
@@ -25,6 +28,24 @@ _READ_ERRORS = (KeyError, TypeError, ValueError, OSError, RuntimeError, Attribut
 def _first_line(exc: BaseException, default: str = "unreadable") -> str:
     text = str(exc)
     return text.splitlines()[0] if text else default
+
+
+@dataclass(frozen=True)
+class Verification:
+    """What reading every complete frame of a trajectory found (:meth:`Trajectory.verify`)."""
+
+    frames: int  # complete frames the file counts
+    verified: int  # frames that verify, counted from the first
+    damage: str | None  # what is damaged in frame ``verified`` (or before any frame); None: none
+    checksums: bool  # whether the frame data carry checksums (files of earlier pbf do not)
+
+
+@dataclass(frozen=True)
+class ResumePoint:
+    """Where ``--resume`` continues a trajectory (:meth:`Trajectory.resume_point`)."""
+
+    frames: int  # complete frames kept: the run continues from the last one's saved state
+    dropped: str | None  # why the last counted frame is written again; None: it is kept
 
 
 class Trajectory:
@@ -74,13 +95,7 @@ class Trajectory:
 
     def _count_frames(self) -> None:
         f = self.file
-        marker = f[layout.PBF].get(layout.FRAMES_COMPLETE)
-        if marker is not None:  # SWMR files: the dataset is the marker
-            if self.file.swmr_mode:
-                marker.refresh()
-            counted = int(marker[()])
-        else:  # files of the first layout
-            counted = int(f[layout.STEPS].attrs["NSteps"])
+        counted = layout.frames_counted(f)
         stored = []
         for ds, rows in layout.counted_datasets(f, self.fields, max(1, self.n_particles)):
             if self.file.swmr_mode:
@@ -126,16 +141,23 @@ class Trajectory:
     def times(self) -> np.ndarray:
         return self._read(lambda: self.file[layout.TIMES][: self.n_frames])
 
-    def metrics(self) -> dict[str, np.ndarray]:
-        """Per-frame metrics of the complete frames."""
-        return self._read(lambda: {name: self.file[layout.METRICS][name][: self.n_frames]
+    def metrics(self, frames: int | None = None) -> dict[str, np.ndarray]:
+        """Per-frame metrics of the complete frames (of the first ``frames`` of them)."""
+        count = self.n_frames if frames is None else min(frames, self.n_frames)
+        return self._read(lambda: {name: self.file[layout.METRICS][name][:count]
                                    for name in FRAME_METRICS})
 
     def _read(self, fetch):
-        try:
-            return fetch()
-        except _READ_ERRORS as exc:
-            raise self._damaged(exc) from None
+        """``fetch()``, its errors a damaged file's; tried again a few times where a live
+        writer may be rewriting what it reads (see :func:`.hdf5.read`)."""
+        attempts = LIVE_READ_ATTEMPTS if self.file.swmr_mode else 1
+        for attempt in range(attempts):
+            try:
+                return fetch()
+            except _READ_ERRORS as exc:
+                if attempt == attempts - 1 or not isinstance(exc, OSError):
+                    raise self._damaged(exc) from None
+                time.sleep(0.001 * 2 ** attempt)
 
     # ------------------------------------------------------------------ frames
     def _check_frame(self, k: int) -> int:
@@ -155,15 +177,91 @@ class Trajectory:
         k, n = self._check_frame(k), self.n_particles
         return self._read(lambda: self.file[layout.POINT_DATA][name][k * n:(k + 1) * n])
 
-    def resume_state(self) -> tuple[int, np.ndarray, np.ndarray]:
-        """(step, positions, velocities) in solver coordinates of the last complete frame."""
+    # ------------------------------------------------------------------ integrity
+    def verify(self, progress=None) -> Verification:
+        """Read every complete frame, which verifies its checksums, and check it for what the
+        writer never writes (see :func:`.layout.frame_problem`); the datasets written once
+        with the layout too. Stops at the first damage; ``progress()`` is called per frame."""
+        f, n, frames = self.file, self.n_particles, self.n_frames
+        try:
+            checksums = layout.checksums(f)
+            problem = layout.fixed_problem(f, n)
+        except _READ_ERRORS as exc:
+            return Verification(frames, 0, layout.read_problem("the layout's datasets", exc), False)
+        if problem:
+            return Verification(frames, 0, problem, checksums)
+        try:
+            datasets = layout.growing_datasets(f, n)
+        except _READ_ERRORS as exc:
+            return Verification(frames, 0, layout.read_problem("the frame datasets", exc), checksums)
+        before = None
+        for k in range(frames):
+            try:
+                problem, before = layout.frame_problem(f, k, n, before, datasets)
+            except _READ_ERRORS as exc:
+                problem = layout.read_problem(f"frame {k}", exc)
+            if problem:
+                return Verification(frames, k, problem, checksums)
+            if progress is not None:
+                progress()
+        return Verification(frames, frames, None, checksums)
+
+    def _state_problem(self, frame: int) -> str | None:
+        try:
+            return layout.state_problem(self.file, frame, self.n_particles, self.origin)
+        except _READ_ERRORS as exc:
+            return layout.read_problem(f"the saved state of frame {frame}", exc)
+
+    def resume_point(self, progress=None, check: Verification | None = None) -> ResumePoint:
+        """Where ``--resume`` may continue: after the last complete frame if it and every frame
+        before it verify and its saved state verifies and is that frame's data; else after the
+        frame before it (the other of the two saved states), writing the last one again. A
+        trajectory where neither holds, or with damage before them, is refused
+        (:class:`InputError`): continuing it would build on data that is not what was written.
+        ``check``: this file's :meth:`verify`, if the caller has it already.
+        """
+        n = self.n_frames
+        if n == 0:
+            return ResumePoint(0, None)
+        check = check or self.verify(progress)
+        try:
+            beyond = layout.rows_beyond(self.file, n, self.n_particles)
+        except _READ_ERRORS as exc:
+            beyond = layout.read_problem("the frame datasets", exc)
+        if beyond:
+            raise self._damaged_at(beyond)
+        if check.verified < n - 1:
+            raise self._damaged_at(f"{check.damage}; frames after a damaged one cannot be "
+                                   "continued")
+        if check.verified == n:
+            why = self._state_problem(n - 1)
+            if why is None:
+                return ResumePoint(n, None)
+        else:
+            why = check.damage
+        if n == 1:
+            return ResumePoint(0, why)
+        earlier = self._state_problem(n - 2)
+        if earlier is None:
+            return ResumePoint(n - 1, why)
+        raise self._damaged_at(f"{why}, and {earlier}: no saved state to continue from")
+
+    def _damaged_at(self, what: str) -> InputError:
+        return InputError(f"{str(self.path)!r}: damaged pbf trajectory ({what})")
+
+    def resume_state(self, frame: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
+        """(step, positions, velocities) in solver coordinates of complete frame ``frame``,
+        by default the last; only the last two frames have one."""
         if self.n_frames == 0:
             raise InputError(f"{str(self.path)!r} holds no complete frame to resume from")
+        k = self.n_frames - 1 if frame is None else frame
+        if not max(0, self.n_frames - 2) <= k < self.n_frames:
+            raise IndexError(f"frame {k} has no saved state: only the last two frames have one")
 
         def fetch():
             resume = self.file[layout.RESUME]
-            x_name, v_name = layout.resume_names(self.n_frames - 1)
-            step = int(self.file[layout.METRICS]["step"][self.n_frames - 1])
+            x_name, v_name = layout.resume_names(k)
+            step = int(self.file[layout.METRICS]["step"][k])
             x, v = resume[x_name][...], resume[v_name][...]
             if x.shape != (self.n_particles, 3) or v.shape != (self.n_particles, 3):
                 raise ValueError(f"resume state of shape {x.shape}, expected "
@@ -173,7 +271,8 @@ class Trajectory:
 
     @property
     def resume_time(self) -> float:
-        """Simulated time of the last complete frame, exactly as the solver accumulated it."""
+        """Simulated time of the last complete frame, exactly as the solver accumulated it
+        (that of any frame: :attr:`times`)."""
         if self.n_frames == 0:
             raise InputError(f"{str(self.path)!r} holds no complete frame to resume from")
         return self._read(lambda: float(self.file[layout.METRICS]["time"][self.n_frames - 1]))
@@ -195,7 +294,6 @@ def open_hdf5(path: Path, locking: bool | None = None) -> h5py.File:
         raise InputError(f"{str(path)!r} does not exist")
     if path.is_dir():
         raise InputError(f"{str(path)!r} is a folder, not a trajectory file")
-    kwargs = {} if locking is None else {"locking": locking}
     first: BaseException | None = None
     flags, truncated = superblock_state(path)
     if truncated:
@@ -205,7 +303,7 @@ def open_hdf5(path: Path, locking: bool | None = None) -> h5py.File:
     # skips HDF5's end-of-file check and retries bad reads, which on a damaged file means a hang.
     for swmr in ((True, False) if flags else (False,)):
         try:
-            return h5py.File(path, "r", swmr=swmr, **kwargs)
+            return open_file(path, "r", swmr=swmr, locking=locking)
         except (OSError, ValueError, RuntimeError) as exc:
             first = first or exc
     try:

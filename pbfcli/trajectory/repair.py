@@ -13,14 +13,13 @@ Why each mechanism exists:
   a writer has (or had) the file open: only then is it opened in SWMR mode, because a SWMR
   reader skips HDF5's end-of-file check and retries bad reads, which on a truncated file means a
   hang. A closed file whose superblock promises more bytes than it has is refused as truncated.
-- **Cutting to complete frames** (:func:`cut_to_complete_frames`). The frame in flight when the
-  writer died may have some of its rows appended but is not counted; its rows are cut off so
-  that appending continues the file exactly as an uninterrupted run would have written it.
-- **Crash isolation by fork** (:func:`hdf5_crash_signal`). HDF5's C library can crash (SIGSEGV)
-  on a file that a writer killed mid-flush left behind, and no Python handler survives that. The
-  recovery runs first in a forked child, which takes the crash instead of the user's process;
-  the child ends with ``os._exit`` so that it never runs the parent's cleanup (atexit, HDF5's
-  shutdown, buffered output) on state it only holds a copy of.
+- **Crash and hang isolation by fork** (:func:`isolated`). HDF5's C library can crash
+  (SIGSEGV) on a file that a writer killed mid-flush left behind, and no Python handler survives
+  that; on a damaged file it may also loop where no signal can stop it. The check of a file
+  runs first in a forked child, which takes the crash instead of the user's process and is
+  killed when it makes no progress for a while; the child ends with ``os._exit`` so that it
+  never runs the parent's cleanup (atexit, HDF5's shutdown, buffered output) on state it only
+  holds a copy of.
 - **Writer-alive check through /proc** (:func:`writer_alive`). A file marked "running" is either
   being written right now or was left by a killed run; only the second may be resumed. The
   writer's pid and host are in the file; ``kill(pid, 0)`` says whether the pid exists, and
@@ -33,10 +32,7 @@ import os
 import socket
 from pathlib import Path
 
-import h5py
-
 from ..errors import InputError
-from . import layout
 
 _M32 = 0xFFFFFFFF
 SIGNATURE = b"\x89HDF\r\n\x1a\n"
@@ -82,8 +78,8 @@ def lookup3(data: bytes, initval: int = 0) -> int:
 def clear_write_flags(path: str | Path) -> bool:
     """Clear the "open for (SWMR) write" flags a killed writer leaves (``h5clear -s``).
 
-    Only superblock versions 2 and 3 (``libver="latest"`` files, which pbf writes) carry the
-    flags; the superblock checksum is recomputed. Returns whether anything was changed.
+    Only superblock versions 2 and 3 (files of HDF5 1.10 and later formats, which pbf writes)
+    carry the flags; the superblock checksum is recomputed. Returns whether anything changed.
     """
     with open(path, "r+b") as fh:
         head = fh.read(64)
@@ -137,54 +133,102 @@ def has_hdf5_signature(path: Path) -> bool:
             offset = 512 if offset == 0 else offset * 2
 
 
-# --------------------------------------------------------------------------- frames
-def cut_rows(file: h5py.File, frames: int, n_particles: int, path: Path) -> None:
-    """Cut every growing dataset of an open trajectory back to its first ``frames`` frames."""
-    for dataset, rows in layout.growing_datasets(file, n_particles):
-        if dataset.shape[0] < frames * rows:
-            raise InputError(f"{str(path)!r}: {dataset.name} holds fewer rows than "
-                             f"its {frames} complete frames; the file is damaged")
-        dataset.resize(frames * rows, axis=0)
-    layout.set_frame_count(file, frames)
-
-
-def cut_to_complete_frames(path: str | Path, frames: int, n_particles: int) -> None:
-    """Clear a killed writer's flags and cut off the rows of the frame it was writing: what
-    :meth:`TrajectoryWriter.reopen` does first, without touching anything that counts."""
-    path = Path(path)
-    clear_write_flags(path)
-    with h5py.File(path, "r+", libver="latest") as file:
-        cut_rows(file, frames, n_particles, path)
-
-
 # --------------------------------------------------------------------------- processes
-def hdf5_crash_signal(work) -> int | None:
-    """Run ``work()`` in a forked child; the number of the signal that killed it, or None.
+#: seconds a checking child may go without reporting progress before it is taken to hang
+STALL_SECONDS = 20.0
 
-    HDF5's C library can crash (SIGSEGV) on a file that a writer killed mid-flush left behind,
-    and no Python handler survives that: a child takes the crash instead of the user's process,
-    which then reports the file as damaged. Where forking is unsafe (other threads run, or no
-    fork) the work is left to the caller.
+
+class IsolationFailed(Exception):
+    """The child doing :func:`isolated` work crashed or hung; the message says which."""
+
+    def __init__(self, message: str, signal_number: int | None = None):
+        super().__init__(message)
+        self.signal_number = signal_number
+
+
+def isolated(work, stall: float = STALL_SECONDS):
+    """``work(alive)`` run in a forked child: what it returns (pickled back), or what it raised,
+    raised here. ``alive()`` is for the work to call as it makes progress (a frame read).
+
+    A child that dies by a signal (HDF5 crashed) or goes ``stall`` seconds without calling
+    ``alive()`` (HDF5 loops; it is killed) raises :class:`IsolationFailed`. Where forking is
+    unsafe (other threads run, or no fork) the work runs in this process, unguarded.
     """
     import faulthandler
+    import pickle
+    import select
+    import signal as signals
     import threading
 
     if not hasattr(os, "fork") or threading.active_count() > 1:
-        return None
+        return work(lambda: None)
+    read_end, write_end = os.pipe()
     pid = os.fork()
     if pid == 0:  # the child: quiet (the parent reports), no cleanup of the parent's state
-        code = 1
         try:
+            os.close(read_end)
             faulthandler.disable()
             os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
-            work()
-            code = 0
-        except BaseException:
-            pass  # the caller repeats the work and reports what goes wrong
+            try:
+                reply = ("return", work(lambda: os.write(write_end, b".")))
+            except BaseException as exc:  # noqa: BLE001 (every outcome goes to the parent)
+                reply = ("raise", exc)
+            try:
+                data = pickle.dumps(reply)
+                pickle.loads(data)
+            except Exception:  # noqa: BLE001 (an exception that does not travel: its text does)
+                data = pickle.dumps(("raise", RuntimeError(str(reply[1]))))
+            os.write(write_end, b"=" + len(data).to_bytes(8, "little"))
+            view = memoryview(data)
+            while view:
+                view = view[os.write(write_end, view):]
         finally:
-            os._exit(code)
-    _, status = os.waitpid(pid, 0)
-    return os.WTERMSIG(status) if os.WIFSIGNALED(status) else None
+            os._exit(0)
+    os.close(write_end)
+    received, done = bytearray(), False
+    try:
+        while True:
+            ready, _, _ = select.select([read_end], [], [], stall)
+            if not ready:
+                break  # no progress for `stall` seconds
+            chunk = os.read(read_end, 1 << 20)
+            if not chunk:
+                done = True
+                break
+            received += chunk
+        _, status = os.waitpid(pid, 0 if done else os.WNOHANG)
+    finally:
+        os.close(read_end)
+        if not done:
+            _kill(pid)
+    start = received.find(b"=")
+    if done and start >= 0:
+        size = int.from_bytes(received[start + 1:start + 9], "little")
+        data = bytes(received[start + 9:])
+        if len(data) == size:
+            kind, value = pickle.loads(data)
+            if kind == "raise":
+                raise value
+            return value
+    if done and os.WIFSIGNALED(status):
+        number = os.WTERMSIG(status)
+        try:
+            name = signals.Signals(number).name
+        except ValueError:
+            name = f"signal {number}"
+        raise IsolationFailed(f"reading it crashed the HDF5 library: {name}", number)
+    if done:
+        raise IsolationFailed("the process reading it ended without an answer")
+    raise IsolationFailed(f"reading it made no progress for {stall:g} s")
+
+
+def _kill(pid: int) -> None:
+    import signal as signals
+    try:
+        os.kill(pid, signals.SIGKILL)
+        os.waitpid(pid, 0)
+    except (ProcessLookupError, ChildProcessError):
+        pass
 
 
 def writer_alive(attrs: dict, elsewhere: bool = True) -> bool:

@@ -1,9 +1,18 @@
 """Writing a trajectory: :class:`TrajectoryWriter` streams the frames of one run, in the
-order that keeps every counted frame readable (see :mod:`.layout` for what goes where)."""
+order that keeps every counted frame readable (see :mod:`.layout` for what goes where).
+
+A new file is written under a temporary name beside its path (:func:`part_path`) and moved to
+its path once its layout and first frame are on disk: a run killed while it creates the file
+leaves no file at the path (``--resume`` then starts afresh) and never a half-made one. From
+then on the writer checks, before each frame, that the path still names the file it writes (a
+file deleted or replaced under a run is a failure, not frames reported written), and that the
+file-size limit leaves room for the frame.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import gc
 import os
 import sys
@@ -12,16 +21,25 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from ..errors import InputError, RunError
 from ..metrics import FrameMetrics
 from . import layout
-from .repair import clear_write_flags, cut_rows
+from .hdf5 import LIBVER, open_file
+from .repair import clear_write_flags
+
+
+def part_path(path: str | Path) -> Path:
+    """Where a new trajectory is written until its first frame is on disk: ``.NAME.part``."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.part")
 
 
 class TrajectoryWriter:
     """Streams frames of one run into a trajectory file (SWMR), flushing after each frame.
 
-    ``TrajectoryWriter(path, ...)`` creates a new file; :meth:`reopen` appends to the complete
-    frames of an existing one (``--resume``).
+    ``TrajectoryWriter(path, ...)`` creates a new file; :meth:`reopen` continues after the
+    complete frames of an existing one (``--resume``). One writer per path: the caller holds
+    the path's :class:`~.lock.OutputLock`.
     """
 
     def __init__(self, path: str | Path, *, scene, params, n_particles: int, backend: str,
@@ -34,9 +52,13 @@ class TrajectoryWriter:
         self.dtype = np.dtype(params.precision)
         self.origin = np.asarray(params.origin, dtype=np.float64)
         self.frames = 0
+        self.overwrite = overwrite
+        self.identity: tuple[int, int] | None = None  # (device, inode) once at its path
         if _reopen:
             return
-        self.file = h5py.File(self.path, "w" if overwrite else "w-", libver="latest")
+        part = part_path(self.path)
+        part.unlink(missing_ok=True)  # left by a run killed while it created the file
+        self.file = h5py.File(part, "w-", libver=LIBVER)
         try:
             layout.create_layout(self.file, scene=scene, params=params, n_particles=self.n,
                                  fields=self.fields, dtype=self.dtype, origin=self.origin,
@@ -45,26 +67,32 @@ class TrajectoryWriter:
             self.file.swmr_mode = True  # readers may open the file from here on
         except BaseException:
             self.file.close()
+            part.unlink(missing_ok=True)
             raise
 
     @classmethod
     def reopen(cls, path: str | Path, frames: int, *, scene, params, n_particles: int,
                backend: str, device: str) -> "TrajectoryWriter":
-        """Open an existing trajectory to append after its first ``frames`` complete frames.
+        """Open an existing trajectory to continue after its first ``frames`` complete frames.
 
-        Rows of a frame that was in flight when the writer died are cut off, so the file
-        continues exactly as an uninterrupted run would have written it.
+        Nothing is cut: the rows of a frame that was in flight when the writer died (or of
+        frames after ``frames``) are written again in place, so the file continues exactly as
+        an uninterrupted run would have written it. Every step leaves a file a reader opens and
+        ``--resume`` continues: the file is opened for SWMR writing at once, and only values
+        of fixed size are rewritten in place.
         """
         self = cls(path, scene=scene, params=params, n_particles=n_particles, backend=backend,
                    device=device, _reopen=True)
+        part_path(self.path).unlink(missing_ok=True)
         clear_write_flags(self.path)
-        self.file = h5py.File(self.path, "r+", libver="latest")
+        self.file = open_file(self.path, "r+", swmr=True)
         try:
-            cut_rows(self.file, frames, self.n, self.path)
+            if layout.frames_counted(self.file) != frames:
+                layout.set_frame_count(self.file, frames)  # the frames after it: written again
             pbf = self.file[layout.PBF]
             layout.mark_running(pbf, resumed=int(pbf.attrs.get("resumed", 0)) + 1)
             self.file.flush()
-            self.file.swmr_mode = True
+            self.identity = self._open_identity()
         except BaseException:
             self.file.close()
             raise
@@ -84,6 +112,8 @@ class TrajectoryWriter:
         frame_bytes = self.n * itemsize * (3 + sum(3 if f == "velocity" else 1
                                                    for f in self.fields))
         need = 2 * frame_bytes + (256 << 10)  # the frame, its chunk metadata and some slack
+        # within the file: the frame, a saved state (new in the first two frames), metadata
+        self._check_size_limit(frame_bytes + 2 * self.n * 3 * itemsize + (64 << 10))
         try:
             stats = os.statvfs(self.path.parent if str(self.path.parent) else ".")
         except OSError:
@@ -92,9 +122,75 @@ class TrajectoryWriter:
             raise OSError(28, f"No space left on device: frame {self.frames} needs about "
                               f"{need / 2**20:.1f} MiB", str(self.path))
 
+    def _check_size_limit(self, need: int) -> None:
+        """Refuse a frame the process's file-size limit (``ulimit -f``) has no room for.
+
+        Past the limit a write fails half done (EFBIG) and HDF5 leaves metadata it could not
+        write; refused before, the run closes the file cleanly and it stays resumable. ``need``:
+        the bytes the frame may add to the file."""
+        try:
+            import resource
+            limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        except (ImportError, OSError, ValueError):
+            return
+        if limit == resource.RLIM_INFINITY:
+            return
+        size = max(os.fstat(self.file.id.get_vfd_handle()).st_size,
+                   self.file.id.get_filesize())
+        if size + need > limit:
+            raise OSError(errno.EFBIG, f"File too large: frame {self.frames} needs about "
+                                       f"{need / 2**20:.1f} MiB more than the file-size limit "
+                                       f"(ulimit -f) of {limit / 2**20:.1f} MiB allows",
+                          str(self.path))
+
+    def _open_identity(self) -> tuple[int, int]:
+        stat = os.fstat(self.file.id.get_vfd_handle())
+        return stat.st_dev, stat.st_ino
+
+    def _check_output(self) -> None:
+        """Stop if the file written is no longer at its path: deleted, or replaced by another
+        (what was written so far went with it; the file now at the path is left alone)."""
+        if self.identity is None:
+            return
+        try:
+            stat = os.stat(self.path)
+        except FileNotFoundError:
+            lost = "deleted"
+        except OSError as exc:
+            lost = f"out of reach ({exc.strerror or exc})"
+        else:
+            links = os.fstat(self.file.id.get_vfd_handle()).st_nlink
+            lost = None if (stat.st_dev, stat.st_ino) == self.identity and links > 0 else \
+                "replaced by another file"
+        if lost:
+            raise RunError(f"output {str(self.path)!r} was {lost} while the run wrote it; the "
+                           f"run stops, and its {self.frames} frames are lost with the file")
+
+    def _place(self) -> None:
+        """Move the new file, its layout and first frame on disk, from its temporary name to
+        its path (replacing what is there only with ``overwrite``)."""
+        part = part_path(self.path)
+        if self.overwrite:
+            os.replace(part, self.path)
+        else:
+            try:
+                os.link(part, self.path)  # fails if something took the path meanwhile
+            except FileExistsError:
+                raise InputError(f"output {str(self.path)!r} appeared while the run started; "
+                                 "pass --overwrite to replace it") from None
+            except OSError:  # a file system without hard links
+                if self.path.exists():
+                    raise InputError(f"output {str(self.path)!r} appeared while the run "
+                                     "started; pass --overwrite to replace it") from None
+                os.replace(part, self.path)
+            else:
+                part.unlink()
+        self.identity = self._open_identity()
+
     def write_frame(self, positions: np.ndarray, velocities: np.ndarray,
                     density: np.ndarray | None, metrics: FrameMetrics) -> None:
         """Append one complete frame (positions in solver coordinates) and flush."""
+        self._check_output()
         self._check_space()
         k = self.frames
         world = (np.asarray(positions, dtype=np.float64) + self.origin).astype(self.dtype)
@@ -105,6 +201,8 @@ class TrajectoryWriter:
         layout.count_frame(self.file, k, metrics.step)
         self.frames = k + 1
         self.file.flush()
+        if self.identity is None:
+            self._place()
 
     def close(self, status: str = "complete", message: str = "") -> None:
         """Mark the run complete or interrupted and close the file.
@@ -114,6 +212,17 @@ class TrajectoryWriter:
         """
         if not getattr(self, "file", None) or not self.file.id.valid:
             return
+        if self.identity is None:  # no frame reached the path: nothing to keep
+            with contextlib.suppress(Exception):
+                self.file.close()
+            part_path(self.path).unlink(missing_ok=True)
+            return
+        lost = None
+        if status == "complete":
+            try:
+                self._check_output()
+            except RunError as exc:
+                lost, status, message = exc, "interrupted", str(exc)
         failed = False
         try:
             layout.mark_status(self.file, status, message)
@@ -124,8 +233,10 @@ class TrajectoryWriter:
             failed = True
         if not failed:
             self.file.close()
-            return
-        self._abandon()
+        else:
+            self._abandon()
+        if lost is not None:
+            raise lost
 
     def _abandon(self) -> None:
         """Give up a file HDF5 can no longer write (disk full, file too large).
