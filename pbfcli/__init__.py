@@ -11,10 +11,24 @@ The Python API under the ``pbf`` command::
 
 __version__ = "0.1.0"
 
-from .scene import Scene, load_scene, loads_scene  # noqa: E402
-from .simulation import Simulation  # noqa: E402
-from .run import RunSummary, run_scene  # noqa: E402
-from .trajectory import Trajectory  # noqa: E402
+# Imported when first used (PEP 562), so that ``pbf`` starts, and takes over its signals, before
+# NumPy and h5py load.
+_API = {"Scene": "scene", "load_scene": "scene", "loads_scene": "scene",
+        "Simulation": "simulation", "RunSummary": "run", "run_scene": "run",
+        "Trajectory": "trajectory"}
 
 __all__ = ["Scene", "Simulation", "Trajectory", "RunSummary", "load_scene", "loads_scene",
            "run_scene", "__version__"]
+
+
+def __getattr__(name: str):
+    if name not in _API:
+        raise AttributeError(f"module 'pbfcli' has no attribute {name!r}")
+    import importlib
+    value = getattr(importlib.import_module(f".{_API[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_API))

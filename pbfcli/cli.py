@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import signal
@@ -14,25 +15,37 @@ import click
 from . import __version__
 from .errors import PbfError, one_line
 from .extras import EXTRA_OF, MissingDependency
-from .trajectory import abandoned_files, quiet_abandoned_file_errors
 
 _DEBUG = {"on": False}
 
 
 def _fail(message: str, code: int) -> None:
+    from .trajectory import abandoned_files
+
     click.echo(f"pbf: error: {one_line(message)}", err=True)
-    if abandoned_files():  # HDF5's shutdown would repeat the write errors or crash on them
+    # HDF5's shutdown would repeat the write errors of an abandoned file or crash on them; and
+    # once a stop signal came, a second one during the interpreter's shutdown (which gives the
+    # signals back to their default) would end the process by that signal instead of this code
+    if abandoned_files() or _StopSignals.received:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
     sys.exit(code)
 
 
+@contextlib.contextmanager
+def _quiet_abandoned_file_errors():
+    from .trajectory import quiet_abandoned_file_errors  # h5py loads when a command runs
+
+    with quiet_abandoned_file_errors():
+        yield
+
+
 def handled(func):
     """Turn every error into one line on stderr and an exit code (2 input, 1 runtime)."""
 
     @functools.wraps(func)
-    @quiet_abandoned_file_errors()  # a failed write is reported once, by its own line
+    @_quiet_abandoned_file_errors()  # a failed write is reported once, by its own line
     def wrapper(*args, **kwargs):
         try:
             return func(*args, **kwargs)
@@ -66,45 +79,57 @@ def handled(func):
     return wrapper
 
 
-class _SigtermStops:
-    """``run_scene``'s ``stop`` for ``pbf run``: SIGTERM (a batch system's kill) stops the run
-    like Ctrl-C, the file marked interrupted.
+class _StopSignals:
+    """``run_scene``'s ``stop`` for ``pbf run``: SIGTERM (a batch system's kill) and SIGINT
+    (Ctrl-C) stop the run like an interrupt, the file marked interrupted, exit 130.
 
-    The handler only records the signal; the run stops at its next frame boundary. Raising from
-    the handler itself could land inside an interpreter callback (a weakref's), where the
-    exception is printed and dropped and the run would go on to exit 0. A plain flag, not a
-    threading.Event: a second signal arriving while Event.set holds its lock would deadlock.
+    Taken over when the command starts, before any work, so that a signal during start-up, a
+    resume's checks or its reopening of the file is recorded like one mid-run: the run stops at
+    its next frame boundary, or before its first frame. The handler only records the signal.
+    Raising from the handler itself could land inside an interpreter callback (a weakref's),
+    where the exception is printed and dropped and the run would go on to exit 0; or inside
+    HDF5's writing of the file. A plain flag, not a threading.Event: a second signal arriving
+    while Event.set holds its lock would deadlock. Once a signal came the process is ending: the
+    handlers stay, so that a second signal is recorded too and nothing cuts the closing of the
+    file short, and the process ends by ``os._exit`` (see :func:`_fail`).
     """
 
-    reason = "interrupted (SIGTERM)"  # the file's message and the error line
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+    received = False  # whether this process got a stop signal
 
     def __init__(self):
-        self.requested = False
-        self.old = None
+        self.reason: str | None = None  # the file's message and the error line, once set
+        self.old = {}
 
     def is_set(self) -> bool:
-        return self.requested
+        return self.reason is not None
 
     def _handler(self, signum, frame):
-        self.requested = True
+        if self.reason is None:
+            self.reason = f"interrupted ({signal.Signals(signum).name})"
+        _StopSignals.received = True
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():  # only it may set handlers
-            self.old = signal.signal(signal.SIGTERM, self._handler)
+            self.old = {s: signal.signal(s, self._handler) for s in self.SIGNALS}
         return self
 
     def __exit__(self, *exc):
-        if self.old is not None:
-            signal.signal(signal.SIGTERM, self.old)
+        if not self.is_set():
+            for number, handler in self.old.items():
+                signal.signal(number, handler)
         return False
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="pbf")
 @click.option("--debug", is_flag=True, help="Show tracebacks of errors.")
-def main(debug: bool) -> None:
+@click.pass_context
+def main(ctx, debug: bool) -> None:
     """pbf: Position Based Fluids simulator (Macklin & Müller 2013)."""
     _DEBUG["on"] = debug
+    if ctx.invoked_subcommand == "run":  # its stop signals, from before any of its work
+        ctx.meta["pbf.stop"] = ctx.with_resource(_StopSignals())
 
 
 _scene_arg = click.argument("scene", type=click.Path(dir_okay=True, path_type=str))
@@ -137,11 +162,10 @@ def run(scene, output, overrides, backend, overwrite, resume, explain, quiet):
     if resume and overwrite:
         from .errors import InputError
         raise InputError("--resume and --overwrite exclude each other")
-    with _SigtermStops() as stop:
-        summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
-                            progress=not quiet, resume=resume, stop=stop,
-                            on_warning=lambda line: click.echo(f"pbf: warning: {line}",
-                                                               err=True))
+    summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
+                        progress=not quiet, resume=resume,
+                        stop=click.get_current_context().meta["pbf.stop"],
+                        on_warning=lambda line: click.echo(f"pbf: warning: {line}", err=True))
     click.echo(summary.backend_reason, err=True)
     click.echo(format_summary(summary))
 

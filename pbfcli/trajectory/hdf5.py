@@ -55,8 +55,8 @@ def _set_read_attempts():
 
 #: reads of a file a live writer may be writing: a chunk it rewrites in place (a frame's row
 #: added to a chunk of rows) can be caught half written, and fails its checksum; read again
-#: after 1, 2, 4 ... ms, up to this many times
-LIVE_READ_ATTEMPTS = 7
+#: after 1, 2 and 4 ms
+LIVE_READ_ATTEMPTS = 4
 
 
 def read(dataset: h5py.Dataset, selection=()):

@@ -292,9 +292,41 @@ READ_ERRORS = (OSError, RuntimeError, ValueError, KeyError, TypeError, IndexErro
 def read_problem(name: str, exc: BaseException) -> str:
     """A failed read of ``name`` in words (a failed checksum is HDF5's filter failure)."""
     text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if isinstance(exc, Truncated):
+        return text
     if "filter returned failure" in text:
         return f"{name} fails its checksum"
     return f"{name} does not read ({text})"
+
+
+def file_size(file: h5py.File) -> int | None:
+    """The bytes the open file holds on disk (None where the driver does not say)."""
+    try:
+        return os.fstat(file.id.get_vfd_handle()).st_size
+    except (OSError, ValueError, TypeError, RuntimeError):
+        return None
+
+
+class Truncated(OSError):
+    """Rows of a dataset stored (in part) past the end of the file."""
+
+
+def read_rows(dataset: h5py.Dataset, start: int | None = None, stop: int | None = None):
+    """Rows ``start:stop`` of a dataset (all of it by default), read as a live file allows
+    (:func:`.hdf5.read`), refused (:class:`Truncated`) where a chunk of them is missing or
+    lies, whole or in part, past the end of the file: the missing bytes of a truncated file
+    read back as zeros, and zeros, their checksum zero too, pass Fletcher-32."""
+    start = 0 if start is None else start
+    stop = dataset.shape[0] if stop is None else min(stop, dataset.shape[0])
+    size = file_size(dataset.file)
+    if size is not None and dataset.chunks is not None and stop > start:
+        step, tail = dataset.chunks[0], (0,) * (len(dataset.shape) - 1)
+        for row in range(start - start % step, stop, step):
+            info = dataset.id.get_chunk_info_by_coord((row, *tail))
+            if info.byte_offset is None or info.byte_offset + info.size > size:
+                raise Truncated(f"{dataset.name}: rows from {row} lie past the end of the file "
+                                "(truncated)")
+    return hdf5.read(dataset, np.s_[start:stop])
 
 
 def fixed_problem(file: h5py.File, n_particles: int) -> str | None:
@@ -309,7 +341,7 @@ def fixed_problem(file: h5py.File, n_particles: int) -> str | None:
                      np.arange(cells)})
     for name, values in want.items():
         try:
-            stored = hdf5.read(root[name])
+            stored = read_rows(root[name])
         except READ_ERRORS as exc:
             return read_problem(f"/{VTKHDF}/{name}", exc)
         if not np.array_equal(stored, values):
@@ -333,7 +365,7 @@ def frame_problem(file: h5py.File, frame: int, n_particles: int,
     rows = {}
     for dataset, per_frame in datasets or growing_datasets(file, n):
         try:
-            got = hdf5.read(dataset, np.s_[k * per_frame:(k + 1) * per_frame])
+            got = read_rows(dataset, k * per_frame, (k + 1) * per_frame)
         except READ_ERRORS as exc:
             return f"{read_problem(dataset.name, exc)} in frame {k}", (math.nan, -1)
         if len(got) < per_frame:
@@ -345,6 +377,16 @@ def frame_problem(file: h5py.File, frame: int, n_particles: int,
     for name in [f"{root}/Points", *point_data]:
         if not np.isfinite(rows[name]).all():
             return f"{name} holds values that are not finite in frame {k}", (time, step)
+    # a block of the file zeroed, checksum and all, passes Fletcher-32: zeros where the writer
+    # never writes them (every point at the origin, no density, no motion with kinetic energy)
+    velocity = rows.get(f"{root}/PointData/velocity")
+    density = rows.get(f"{root}/PointData/density")
+    if (n > 1 and not rows[f"{root}/Points"].any()) or \
+            (density is not None and not density.all()) or \
+            (velocity is not None and not velocity.any()
+             and rows[f"{metrics}/kinetic_energy"][0] > 0):
+        return f"frame {k} holds zeros where its data should be (a zeroed block of the " \
+               "file)", (time, step)
     expected = {f"{steps}/PartOffsets": 0, f"{steps}/NumberOfParts": 1,
                 f"{steps}/PointOffsets": k * n, f"{steps}/CellOffsets": 0,
                 f"{steps}/ConnectivityIdOffsets": 0}
@@ -371,21 +413,20 @@ def state_problem(file: h5py.File, frame: int, n_particles: int,
     resume = file[RESUME]
     x_name, v_name = resume_names(k)
     try:
-        x, v = hdf5.read(resume[x_name]), hdf5.read(resume[v_name])
+        x, v = read_rows(resume[x_name]), read_rows(resume[v_name])
     except READ_ERRORS as exc:
         return f"{read_problem(f'the saved state of frame {k}', exc)}"
     if x.shape != (n, 3) or v.shape != (n, 3):
         return f"the saved state of frame {k} has shape {x.shape}, expected ({n}, 3)"
     points = file[POINTS]
     world = (x.astype(np.float64) + origin).astype(points.dtype)
-    if not np.array_equal(world, hdf5.read(points, np.s_[k * n:(k + 1) * n])):
+    if not np.array_equal(world, read_rows(points, k * n, (k + 1) * n)):
         return f"the saved positions of frame {k} are not its written points"
     velocity = file[POINT_DATA].get("velocity")
-    if velocity is not None and not np.array_equal(v, hdf5.read(velocity,
-                                                                np.s_[k * n:(k + 1) * n])):
+    if velocity is not None and not np.array_equal(v, read_rows(velocity, k * n, (k + 1) * n)):
         return f"the saved velocities of frame {k} are not its written velocity field"
     slot, step = int(resume.attrs["slot"]), int(resume.attrs["step"])
-    written = int(hdf5.read(file[METRICS]["step"], k))
+    written = int(read_rows(file[METRICS]["step"], k, k + 1)[0])
     if slot == k % 2 and step != written:
         return f"the saved step of frame {k} is {step}, its metrics say {written}"
     return None

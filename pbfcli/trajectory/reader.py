@@ -7,7 +7,6 @@ write" flags set, and such a file is read in SWMR mode (see :mod:`.repair`).
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import numpy as np
 from ..errors import InputError
 from ..metrics import FRAME_METRICS
 from . import layout
-from .hdf5 import LIVE_READ_ATTEMPTS, open_file
+from .hdf5 import open_file
 from .repair import has_hdf5_signature, superblock_state
 
 #: read errors of a damaged file: all become one InputError line
@@ -66,8 +65,10 @@ class Trajectory:
             raise
 
     def _damaged(self, exc: BaseException) -> InputError:
-        return InputError(f"{str(self.path)!r}: damaged pbf trajectory "
-                          f"({_first_line(exc, 'missing data')})")
+        text = _first_line(exc, "missing data")
+        if "filter returned failure" in text:
+            text = "data that fails its checksum"
+        return InputError(f"{str(self.path)!r}: damaged pbf trajectory ({text})")
 
     def _check(self) -> None:
         f = self.file
@@ -139,25 +140,22 @@ class Trajectory:
 
     @property
     def times(self) -> np.ndarray:
-        return self._read(lambda: self.file[layout.TIMES][: self.n_frames])
+        return self._read(lambda: layout.read_rows(self.file[layout.TIMES], 0, self.n_frames))
 
     def metrics(self, frames: int | None = None) -> dict[str, np.ndarray]:
         """Per-frame metrics of the complete frames (of the first ``frames`` of them)."""
         count = self.n_frames if frames is None else min(frames, self.n_frames)
-        return self._read(lambda: {name: self.file[layout.METRICS][name][:count]
+        return self._read(lambda: {name: layout.read_rows(self.file[layout.METRICS][name], 0,
+                                                          count)
                                    for name in FRAME_METRICS})
 
     def _read(self, fetch):
-        """``fetch()``, its errors a damaged file's; tried again a few times where a live
-        writer may be rewriting what it reads (see :func:`.hdf5.read`)."""
-        attempts = LIVE_READ_ATTEMPTS if self.file.swmr_mode else 1
-        for attempt in range(attempts):
-            try:
-                return fetch()
-            except _READ_ERRORS as exc:
-                if attempt == attempts - 1 or not isinstance(exc, OSError):
-                    raise self._damaged(exc) from None
-                time.sleep(0.001 * 2 ** attempt)
+        """``fetch()`` (its reads through :func:`.layout.read_rows`), its errors a damaged
+        file's."""
+        try:
+            return fetch()
+        except _READ_ERRORS as exc:
+            raise self._damaged(exc) from None
 
     # ------------------------------------------------------------------ frames
     def _check_frame(self, k: int) -> int:
@@ -168,14 +166,27 @@ class Trajectory:
     def positions(self, k: int) -> np.ndarray:
         """World positions of frame k [N, 3]."""
         k, n = self._check_frame(k), self.n_particles
-        return self._read(lambda: self.file[layout.POINTS][k * n:(k + 1) * n])
+        points = self._read(lambda: layout.read_rows(self.file[layout.POINTS], k * n,
+                                                     (k + 1) * n))
+        if n > 1 and not points.any():  # zeros, checksum and all, pass Fletcher-32
+            raise self._damaged_at(f"frame {k}'s points are all zeros (a zeroed block)")
+        return points
 
     def field(self, name: str, k: int) -> np.ndarray:
         """A point field ("velocity" [N, 3] or "density" [N]) of frame k."""
         if name not in self.fields:
             raise KeyError(f"field {name!r} was not written; written: {', '.join(self.fields)}")
         k, n = self._check_frame(k), self.n_particles
-        return self._read(lambda: self.file[layout.POINT_DATA][name][k * n:(k + 1) * n])
+        values = self._read(lambda: layout.read_rows(self.file[layout.POINT_DATA][name], k * n,
+                                                     (k + 1) * n))
+        if name == "density" and not values.all():  # no particle is without density
+            raise self._damaged_at(f"frame {k}'s density holds zeros (a zeroed block)")
+        if name == "velocity" and not values.any() and self._read(
+                lambda: layout.read_rows(self.file[layout.METRICS]["kinetic_energy"], k,
+                                         k + 1)[0]) > 0:
+            raise self._damaged_at(f"frame {k}'s velocities are all zeros, its kinetic energy "
+                                   "is not (a zeroed block)")
+        return values
 
     # ------------------------------------------------------------------ integrity
     def verify(self, progress=None) -> Verification:
@@ -261,8 +272,8 @@ class Trajectory:
         def fetch():
             resume = self.file[layout.RESUME]
             x_name, v_name = layout.resume_names(k)
-            step = int(self.file[layout.METRICS]["step"][k])
-            x, v = resume[x_name][...], resume[v_name][...]
+            step = int(layout.read_rows(self.file[layout.METRICS]["step"], k, k + 1)[0])
+            x, v = layout.read_rows(resume[x_name]), layout.read_rows(resume[v_name])
             if x.shape != (self.n_particles, 3) or v.shape != (self.n_particles, 3):
                 raise ValueError(f"resume state of shape {x.shape}, expected "
                                  f"({self.n_particles}, 3)")
@@ -275,7 +286,9 @@ class Trajectory:
         (that of any frame: :attr:`times`)."""
         if self.n_frames == 0:
             raise InputError(f"{str(self.path)!r} holds no complete frame to resume from")
-        return self._read(lambda: float(self.file[layout.METRICS]["time"][self.n_frames - 1]))
+        k = self.n_frames - 1
+        return self._read(lambda: float(layout.read_rows(self.file[layout.METRICS]["time"], k,
+                                                         k + 1)[0]))
 
     def close(self) -> None:
         self.file.close()
