@@ -48,7 +48,7 @@ except RunError as exc:
 else:
     raise AssertionError("the run should have failed writing")
 assert hooks() == before, "a run that gave up its file"
-assert abandoned_files(), "the failed file is reported to the program that owns the process"
+assert not abandoned_files(), "the frame past the limit is refused before HDF5 writes it"
 print("unchanged", flush=True)
 import os
 os._exit(0)  # the owner's choice after an abandoned file, as `pbf` makes it
