@@ -6,7 +6,6 @@ import json
 import math
 import os
 import queue
-import signal
 import tempfile
 import threading
 import time

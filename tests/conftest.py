@@ -148,6 +148,18 @@ def frames_now(path) -> int:
         return -1
 
 
+def wait_for_frames(proc: subprocess.Popen, path, frames: int, timeout: float = 60) -> bool:
+    """Wait until a reader sees ``frames`` complete frames in the file ``proc`` writes; False
+    if the process ended first."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while frames_now(path) < frames and proc.poll() is None:
+        assert time.monotonic() < deadline, f"no {frames} frames in {path} after {timeout} s"
+        time.sleep(0.002)
+    return proc.poll() is None
+
+
 def datasets(path) -> dict[str, np.ndarray]:
     """Every dataset of an HDF5 file (swmr=True also opens a file a killed run left)."""
     out = {}

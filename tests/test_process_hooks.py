@@ -6,15 +6,14 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 import types
 
 import pytest
 
 from pbfcli import Trajectory, loads_scene, run_scene
 from pbfcli.trajectory import quiet_abandoned_file_errors
-from tests.conftest import (REPO, assert_same_datasets, frames_now, pbf_process,
-                            small_scene_text)
+from tests.conftest import (REPO, assert_same_datasets, pbf_process,
+                            small_scene_text, wait_for_frames)
 
 API_RUNS = r"""
 import atexit, resource, signal, sys
@@ -108,11 +107,7 @@ def test_sigterm_mid_run_is_exit_130_and_the_file_resumes(tmp_path):
     assert proc.wait(timeout=120) == 0
     out = tmp_path / "out.h5"
     proc = pbf_process("run", scene, "-o", out, "-q")
-    deadline = time.monotonic() + 60
-    while frames_now(out) < 5 and proc.poll() is None:
-        assert time.monotonic() < deadline
-        time.sleep(0.002)
-    if proc.poll() is not None:
+    if not wait_for_frames(proc, out, 5):
         pytest.skip("the run finished before it could be stopped")
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)

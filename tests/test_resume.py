@@ -16,7 +16,7 @@ from pbfcli import Trajectory
 from pbfcli.backends import gpu_available
 from pbfcli.info import trajectory_info
 from tests.conftest import (assert_same_datasets, datasets, frames_now, pbf_process,
-                            small_scene_text)
+                            small_scene_text, wait_for_frames)
 from tests.host_device import GXX
 
 GPU_OK, GPU_WHY = gpu_available()
@@ -43,10 +43,8 @@ def reference(scene, tmp_path_factory):
 def kill_at(scene, out, after_frames: int, jitter: float, module: str = "pbfcli.cli") -> int:
     """Start a run, SIGKILL it once a reader sees ``after_frames`` frames (+ jitter seconds)."""
     proc = pbf_process("run", scene, "-o", out, "-q", module=module)
-    deadline = time.monotonic() + 60
-    while after_frames >= 0 and frames_now(out) < after_frames and proc.poll() is None:
-        assert time.monotonic() < deadline
-        time.sleep(0.002)
+    if after_frames >= 0:
+        wait_for_frames(proc, out, after_frames)
     time.sleep(jitter)
     proc.kill()  # SIGKILL
     proc.communicate(timeout=30)
@@ -217,11 +215,7 @@ def test_resume_refuses_a_file_that_a_live_run_is_writing(scene, reference, tmp_
     out = tmp_path / "live.h5"
     writer = pbf_process("run", scene, "-o", out, "-q")
     try:
-        deadline = time.monotonic() + 60
-        while frames_now(out) < 5 and writer.poll() is None:
-            assert time.monotonic() < deadline
-            time.sleep(0.002)
-        if writer.poll() is not None:
+        if not wait_for_frames(writer, out, 5):
             pytest.skip("the run finished before a second one could ask to resume it")
         proc = pbf_process("run", "--resume", scene, "-o", out, "-q")
         _, err = proc.communicate(timeout=120)

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import random
-import time
 
 import pytest
 
 from pbfcli import Simulation, Trajectory, load_scene, loads_scene, run_scene
 from pbfcli.run import RUNAWAY_H_PER_STEP, run_warnings
 from tests.conftest import (CONFIGS, assert_same_datasets, frames_now, pbf_process,
-                            small_scene_text)
+                            small_scene_text, wait_for_frames)
 
 #: the dam break with one frame every 0.2 s: the flow (about 3.5 m/s) crosses about 18 h per
 #: frame interval, so a check that took the frame interval for the step would call it a runaway
@@ -71,10 +70,7 @@ def test_auto_dt_kill_and_resume_gives_the_uninterrupted_file(tmp_path):
     for i, after in enumerate(sorted(rng.sample(range(2, frames - 5), 3))):
         out = tmp_path / f"killed{i}.h5"
         proc = pbf_process("run", scene, "-o", out, "-q")
-        deadline = time.monotonic() + 60
-        while frames_now(out) < after and proc.poll() is None:
-            assert time.monotonic() < deadline
-            time.sleep(0.002)
+        wait_for_frames(proc, out, after)
         proc.kill()
         proc.communicate(timeout=30)
         if frames_now(out) == frames:
