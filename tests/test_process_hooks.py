@@ -3,6 +3,7 @@ its exit status) and gives back what it borrowed."""
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -11,7 +12,8 @@ import types
 
 import pytest
 
-from pbfcli import Trajectory, loads_scene, run_scene
+from pbfcli import Trajectory, load_scene, loads_scene, run_scene
+from pbfcli.info import trajectory_info
 from pbfcli.trajectory import quiet_abandoned_file_errors
 from tests.conftest import (REPO, assert_same_datasets, frames_now, pbf_process,
                             small_scene_text)
@@ -139,3 +141,81 @@ def test_quiet_abandoned_file_errors_drops_only_h5pys_dealloc_reports(monkeypatc
         sys.excepthook(KeyError, KeyError("a bug"), None)
     assert (sys.unraisablehook, sys.excepthook) == before
     assert seen == ["something else", "'a bug'"]
+
+
+def _caught(pid: int, number: int) -> bool:
+    """Whether process ``pid`` has a handler of its own for signal ``number`` (Linux /proc)."""
+    with open(f"/proc/{pid}/status") as fh:
+        mask = next(int(line.split()[1], 16) for line in fh if line.startswith("SigCgt:"))
+    return bool(mask >> (number - 1) & 1)
+
+
+def _signal_once_it_is_taken(proc, signals, delay: float) -> None:
+    """Send ``signals`` (5 ms apart) ``delay`` seconds after ``proc`` took SIGTERM over."""
+    deadline = time.monotonic() + 60
+    while not _caught(proc.pid, signal.SIGTERM):
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.001)
+    time.sleep(delay)
+    for i, number in enumerate(signals):
+        if i:
+            time.sleep(0.005)
+        proc.send_signal(number)
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """(scene, its uninterrupted file): 151 frames, a second or two of running."""
+    folder = tmp_path_factory.mktemp("short")
+    scene = folder / "block.toml"
+    scene.write_text(small_scene_text(steps=300))
+    reference = folder / "ref.h5"
+    run_scene(load_scene(scene), reference)
+    return scene, reference
+
+
+def _stopped_then_resumed(proc, scene, reference, out) -> None:
+    """``proc`` was signalled: exit 130 with one line, and the file it left (or none, if no
+    frame was complete) resumes to the uninterrupted file."""
+    _, err = proc.communicate(timeout=120)
+    ours = [line for line in err.strip().splitlines() if line.startswith("pbf:")]
+    assert proc.returncode == 130 and len(ours) == 1 and "interrupted" in ours[0], err
+    if out.exists():  # stopped, or not yet touched (a resume stopped before it reopens it)
+        assert trajectory_info(out)["state"] == "interrupted"
+    run_scene(load_scene(scene), out, resume=True)
+    assert_same_datasets(reference, out)
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs Linux /proc")
+@pytest.mark.parametrize("signals, delay", [
+    ((signal.SIGTERM,), 0.0),  # start-up: the scene loads, the solver is built
+    ((signal.SIGINT,), 0.05),
+    ((signal.SIGTERM, signal.SIGTERM), 0.0),  # twice, 5 ms apart
+    ((signal.SIGINT, signal.SIGTERM), 0.5),  # later, one of each
+])
+def test_a_stop_signal_at_any_moment_is_exit_130_and_the_file_resumes(short_run, tmp_path,
+                                                                     signals, delay):
+    scene, reference = short_run
+    out = tmp_path / "out.h5"
+    proc = pbf_process("run", scene, "-o", out, "-q")
+    _signal_once_it_is_taken(proc, signals, delay)
+    _stopped_then_resumed(proc, scene, reference, out)
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs Linux /proc")
+@pytest.mark.parametrize("signals, delay", [((signal.SIGTERM,), 0.0),
+                                            ((signal.SIGTERM, signal.SIGTERM), 0.02)])
+def test_a_stop_signal_while_a_resume_checks_and_reopens_is_exit_130(short_run, tmp_path,
+                                                                    signals, delay):
+    scene, reference = short_run
+    out = tmp_path / "out.h5"
+    proc = pbf_process("run", scene, "-o", out, "-q")
+    deadline = time.monotonic() + 60
+    while frames_now(out) < 40:
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.002)
+    proc.kill()
+    proc.communicate(timeout=30)
+    proc = pbf_process("run", "--resume", scene, "-o", out, "-q")
+    _signal_once_it_is_taken(proc, signals, delay)
+    _stopped_then_resumed(proc, scene, reference, out)

@@ -2,7 +2,8 @@
 
 Why each mechanism exists:
 
-- **Superblock write flags cleared by hand** (:func:`clear_write_flags`, with :func:`lookup3`).
+- **Superblock write flags cleared by hand** (:func:`clear_write_flags`, with :func:`lookup3`),
+  and the end of allocated space moved past what a killed writer may have used.
   A writer killed in SWMR mode leaves the "open for (SWMR) write" flags set in the superblock,
   and HDF5 then refuses to open the file for writing ("file is already open for write/SWMR
   write (may use <h5clear file> to clear file consistency flags)"). Neither h5py nor HDF5's
@@ -75,23 +76,39 @@ def lookup3(data: bytes, initval: int = 0) -> int:
     return c
 
 
-def clear_write_flags(path: str | Path) -> bool:
-    """Clear the "open for (SWMR) write" flags a killed writer leaves (``h5clear -s``).
+def clear_write_flags(path: str | Path, room: int = 0) -> bool:
+    """Clear the "open for (SWMR) write" flags a killed writer leaves (``h5clear -s``); with
+    ``room``, also move the end of allocated space past every byte the file holds, plus
+    ``room`` bytes (``h5clear -s -i``).
 
     Only superblock versions 2 and 3 (files of HDF5 1.10 and later formats, which pbf writes)
-    carry the flags; the superblock checksum is recomputed. Returns whether anything changed.
+    carry the flags; the superblock checksum is recomputed. A killed SWMR writer's superblock
+    can record an end of allocated space from long before its last allocations (seen: the end
+    of the layout, with frames written after it): a writer reopening the file would hand out
+    that space again, over counted frames. ``room`` covers what the killed writer may have
+    allocated beyond the bytes it wrote. The file is extended (a hole) before the superblock
+    says so, so that it never promises bytes the file lacks. Returns whether anything changed.
     """
     with open(path, "r+b") as fh:
         head = fh.read(64)
         if head[:8] != SIGNATURE or len(head) < 12 or head[8] not in (2, 3):
             return False
-        size = head[9]
-        end = 12 + 4 * size
-        if size not in (2, 4, 8) or len(head) < end + 4 or head[11] == 0:
+        o = head[9]
+        end = 12 + 4 * o
+        if o not in (2, 4, 8) or len(head) < end + 4:
             return False
         if lookup3(head[:end]) != int.from_bytes(head[end:end + 4], "little"):
             raise InputError(f"{str(path)!r}: damaged HDF5 superblock (bad checksum)")
-        block = head[:11] + b"\x00" + head[12:end]
+        base = int.from_bytes(head[12:12 + o], "little")
+        eoa = int.from_bytes(head[12 + 2 * o:12 + 3 * o], "little")
+        held = os.fstat(fh.fileno()).st_size - base
+        new_eoa = max(eoa, held + room) if room else eoa
+        if head[11] == 0 and new_eoa == eoa:
+            return False
+        if new_eoa > held:
+            os.ftruncate(fh.fileno(), base + new_eoa)
+        block = head[:11] + b"\x00" + head[12:12 + 2 * o] + new_eoa.to_bytes(o, "little") + \
+            head[12 + 3 * o:end]
         fh.seek(0)
         fh.write(block + lookup3(block).to_bytes(4, "little"))
         fh.flush()

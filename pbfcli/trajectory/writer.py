@@ -58,16 +58,21 @@ class TrajectoryWriter:
             return
         part = part_path(self.path)
         part.unlink(missing_ok=True)  # left by a run killed while it created the file
-        self.file = h5py.File(part, "w-", libver=LIBVER)
         try:
+            self.file = h5py.File(part, "w-", libver=LIBVER)
             layout.create_layout(self.file, scene=scene, params=params, n_particles=self.n,
                                  fields=self.fields, dtype=self.dtype, origin=self.origin,
                                  backend=backend, device=device,
                                  frames_expected=frames_expected)
             self.file.swmr_mode = True  # readers may open the file from here on
-        except BaseException:
-            self.file.close()
+        except BaseException as exc:
+            if getattr(self, "file", None) is not None:
+                self._close_or_abandon()
             part.unlink(missing_ok=True)
+            if isinstance(exc, (OSError, RuntimeError)):
+                raise RunError(f"output {str(self.path)!r}: creating the file failed "
+                               f"({write_error(exc).strerror}); likely cause: the disk is full "
+                               "or the file system failed") from None
             raise
 
     @classmethod
@@ -84,7 +89,7 @@ class TrajectoryWriter:
         self = cls(path, scene=scene, params=params, n_particles=n_particles, backend=backend,
                    device=device, _reopen=True)
         part_path(self.path).unlink(missing_ok=True)
-        clear_write_flags(self.path)
+        clear_write_flags(self.path, room=2 * self._frame_bytes(saved_state=True) + (1 << 20))
         self.file = open_file(self.path, "r+", swmr=True)
         try:
             if layout.frames_counted(self.file) != frames:
@@ -108,12 +113,10 @@ class TrajectoryWriter:
         success over frames of zeros. Checking the free space first keeps every counted frame
         real; the frame is refused with ENOSPC, which the runner reports as a full disk.
         """
-        itemsize = self.dtype.itemsize
-        frame_bytes = self.n * itemsize * (3 + sum(3 if f == "velocity" else 1
-                                                   for f in self.fields))
+        frame_bytes = self._frame_bytes()
         need = 2 * frame_bytes + (256 << 10)  # the frame, its chunk metadata and some slack
         # within the file: the frame, a saved state (new in the first two frames), metadata
-        self._check_size_limit(frame_bytes + 2 * self.n * 3 * itemsize + (64 << 10))
+        self._check_size_limit(self._frame_bytes(saved_state=True) + (64 << 10))
         try:
             stats = os.statvfs(self.path.parent if str(self.path.parent) else ".")
         except OSError:
@@ -121,6 +124,11 @@ class TrajectoryWriter:
         if stats.f_bavail * stats.f_frsize < need:
             raise OSError(28, f"No space left on device: frame {self.frames} needs about "
                               f"{need / 2**20:.1f} MiB", str(self.path))
+
+    def _frame_bytes(self, saved_state: bool = False) -> int:
+        """Bytes of one frame's points and fields (and of a saved state)."""
+        values = 3 + sum(3 if f == "velocity" else 1 for f in self.fields)
+        return self.n * self.dtype.itemsize * (values + (6 if saved_state else 0))
 
     def _check_size_limit(self, need: int) -> None:
         """Refuse a frame the process's file-size limit (``ulimit -f``) has no room for.
@@ -194,13 +202,16 @@ class TrajectoryWriter:
         self._check_space()
         k = self.frames
         world = (np.asarray(positions, dtype=np.float64) + self.origin).astype(self.dtype)
-        layout.append_frame(self.file, k, self.n, self.fields, world,
-                            {"velocity": velocities, "density": density}, metrics)
-        layout.write_resume_state(self.file, k, positions, velocities)
-        self.file.flush()  # the frame's data is on disk before it is counted
-        layout.count_frame(self.file, k, metrics.step)
-        self.frames = k + 1
-        self.file.flush()
+        try:
+            layout.append_frame(self.file, k, self.n, self.fields, world,
+                                {"velocity": velocities, "density": density}, metrics)
+            layout.write_resume_state(self.file, k, positions, velocities)
+            self.file.flush()  # the frame's data is on disk before it is counted
+            layout.count_frame(self.file, k, metrics.step)
+            self.frames = k + 1
+            self.file.flush()
+        except (OSError, RuntimeError) as exc:
+            raise write_error(exc) from None
         if self.identity is None:
             self._place()
 
@@ -213,8 +224,7 @@ class TrajectoryWriter:
         if not getattr(self, "file", None) or not self.file.id.valid:
             return
         if self.identity is None:  # no frame reached the path: nothing to keep
-            with contextlib.suppress(Exception):
-                self.file.close()
+            self._close_or_abandon()
             part_path(self.path).unlink(missing_ok=True)
             return
         lost = None
@@ -223,20 +233,25 @@ class TrajectoryWriter:
                 self._check_output()
             except RunError as exc:
                 lost, status, message = exc, "interrupted", str(exc)
-        failed = False
         try:
             layout.mark_status(self.file, status, message)
             self.file.flush()
-        except Exception:
-            if status == "complete":
-                raise
-            failed = True
-        if not failed:
             self.file.close()
-        else:
+        except Exception as exc:  # noqa: BLE001 (a write error: the frames are on disk)
             self._abandon()
+            if status == "complete":
+                raise RunError(f"closing {str(self.path)!r} failed "
+                               f"({write_error(exc).strerror}); likely cause: the disk is full "
+                               f"or the file system failed; its {self.frames} complete frames "
+                               "are kept") from None
         if lost is not None:
             raise lost
+
+    def _close_or_abandon(self) -> None:
+        try:
+            self.file.close()
+        except Exception:  # noqa: BLE001 (HDF5 could not write it: see _abandon)
+            self._abandon()
 
     def _abandon(self) -> None:
         """Give up a file HDF5 can no longer write (disk full, file too large).
@@ -267,6 +282,22 @@ class TrajectoryWriter:
                     else exc_type.__name__
             self.close("interrupted", text)
         return False
+
+
+def write_error(exc: BaseException) -> OSError:
+    """An HDF5 write failure as an OSError of its cause: HDF5 puts the errno and its message
+    inside a text that runs over lines (``file write failed: time = ..., errno = 5, error
+    message = 'Input/output error', ...``)."""
+    import re
+
+    text = str(exc)
+    found = re.search(r"errno = (\d+), error message = '([^']*)'", text)
+    if found:
+        return OSError(int(found[1]), found[2])
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc
+    first = text.splitlines()[0] if text else type(exc).__name__
+    return OSError(getattr(exc, "errno", None) or errno.EIO, first)
 
 
 #: (path, file) of every trajectory this process gave up writing, kept referenced so that
