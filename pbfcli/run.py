@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import tempfile
 import threading
 import time
@@ -343,7 +342,7 @@ def _warn(on_warning, line: str) -> None:
     if on_warning is not None:
         on_warning(line)
     else:
-        warnings.warn(line, RunWarning, stacklevel=3)
+        warnings.warn(line, RunWarning, stacklevel=4)  # the caller of run_scene
 
 
 def _recover(scene: Scene, path: Path) -> ResumePoint:

@@ -1,7 +1,7 @@
 """Damaged trajectories against `pbf info`, `pbf run --resume` and the reader.
 
 Usage: python scripts/fuzz_trajectories.py [--files 1000] [--seed 1] [--timeout 30]
-       [--kills 8] [--work DIR] [--keep]
+       [--kills 8] [--render-every 20] [--work DIR]
 
 Makes a small trajectory run to the end and several left by runs killed (SIGKILL) at random
 moments, then damages copies of them (byte flips, zeroed blocks, truncations) and gives each
@@ -13,7 +13,9 @@ damaged copy to
   time and metric it returns must be the uninterrupted run's;
 - ``pbf run --resume``: exit 0 only with the very file an uninterrupted run writes; a refusal
   (exit 2) leaves the file byte for byte as it was; after a failure (exit 1) the reader still
-  returns nothing wrong.
+  returns nothing wrong;
+- ``pbf render`` (a GIF of three frames, every ``--render-every``-th file): it must end within
+  the time limit with exit 0, 1 or 2.
 
 Each command runs in a child forked from this process, which has pbfcli imported already (the
 command's own time, without the interpreter's start). Prints the hangs, crashes (an exit other
@@ -324,7 +326,7 @@ def sha256(path: Path) -> str:
 
 
 def check_one(i: int, source: Path, scene: Path, ref: Reference, work: Path,
-              rng: random.Random, timeout: float, tally: Tally) -> None:
+              rng: random.Random, timeout: float, tally: Tally, render: bool = False) -> None:
     data, what = damage(source.read_bytes(), rng)
     case = f"#{i} {source.name}: {what}"
     bad = work / f"bad{i}.h5"
@@ -340,6 +342,12 @@ def check_one(i: int, source: Path, scene: Path, ref: Reference, work: Path,
     tally.took("reader", reader, case)
     if reader.rc == 0:
         tally.wrong += [f"reader on {case}: {w}" for w in json.loads(reader.out or "[]")]
+
+    if render:
+        movie = work / f"bad{i}.gif"
+        tally.took("render", pbf("render", bad, "-o", movie, "--frames", "0:3", "--size",
+                                 "64x48", "-q", timeout=timeout), case)
+        movie.unlink(missing_ok=True)
 
     before = sha256(bad)
     resume = pbf("run", "--resume", scene, "-o", bad, "-q", timeout=timeout)
@@ -366,7 +374,7 @@ def check_one(i: int, source: Path, scene: Path, ref: Reference, work: Path,
 
 
 def fuzz(files: int, seed: int = 1, timeout: float = 30.0, kills: int = 8,
-         work: Path | None = None, progress=None) -> Tally:
+         work: Path | None = None, progress=None, render_every: int = 0) -> Tally:
     """Damage ``files`` copies of trajectories and judge what pbf makes of each (see above)."""
     import pbfcli.backends.numpy_backend  # noqa: F401 (imported once, not in every child)
     import pbfcli.cli  # noqa: F401
@@ -387,7 +395,8 @@ def fuzz(files: int, seed: int = 1, timeout: float = 30.0, kills: int = 8,
             copies.append(pristine / s.name)
             shutil.copy(s, copies[-1])
         for i in range(files):
-            check_one(i, copies[i % len(copies)], scene, ref, work, rng, timeout, tally)
+            check_one(i, copies[i % len(copies)], scene, ref, work, rng, timeout, tally,
+                      render=bool(render_every) and i % render_every == 0)
             if progress:
                 progress(i + 1, tally)
         return tally
@@ -416,6 +425,8 @@ def main(argv=None) -> int:
     parser.add_argument("--timeout", type=float, default=30.0,
                         help="seconds a command may take before it counts as a hang")
     parser.add_argument("--kills", type=int, default=8, help="killed runs to damage copies of")
+    parser.add_argument("--render-every", type=int, default=20,
+                        help="render every N-th damaged file too (0: never)")
     parser.add_argument("--work", type=Path, default=None, help="folder to work in (kept)")
     args = parser.parse_args(argv)
 
@@ -424,7 +435,8 @@ def main(argv=None) -> int:
             print(f"{done} files: hangs {len(tally.hangs)}, crashes {len(tally.crashes)}, "
                   f"wrong {len(tally.wrong)}, longest {tally.longest[0]:.2f} s", flush=True)
 
-    tally = fuzz(args.files, args.seed, args.timeout, args.kills, args.work, progress)
+    tally = fuzz(args.files, args.seed, args.timeout, args.kills, args.work, progress,
+                 args.render_every)
     print(report(tally))
     return 1 if tally.hangs or tally.crashes or tally.wrong else 0
 

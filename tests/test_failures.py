@@ -15,7 +15,6 @@ import pytest
 
 import pbfcli.trajectory.layout as layout_module
 from pbfcli import Simulation, Trajectory
-from pbfcli.errors import InputError
 from pbfcli.info import trajectory_info
 from tests.conftest import (CONFIGS, REPO, assert_one_line_error, assert_same_datasets,
                             frames_now, pbf_process, small_scene_text)

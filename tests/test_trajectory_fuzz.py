@@ -15,7 +15,8 @@ FILES = 40
 def test_damaged_trajectories_never_hang_crash_or_pass_as_good(tmp_path):
     script = REPO / "scripts" / "fuzz_trajectories.py"
     proc = subprocess.run([sys.executable, str(script), "--files", str(FILES), "--kills", "3",
-                           "--seed", "20261216", "--timeout", "30", "--work", str(tmp_path)],
+                           "--seed", "20261216", "--timeout", "30", "--render-every", str(FILES),
+                           "--work", str(tmp_path)],
                           capture_output=True, text=True, timeout=600)
     summary = proc.stdout.strip().splitlines()
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]

@@ -60,6 +60,25 @@ def test_clear_write_flags_lets_hdf5_open_a_killed_writers_file(killed_file):
     assert clear_write_flags(killed_file) is False  # nothing left to clear
 
 
+def test_clearing_a_killed_writers_flags_moves_its_end_of_allocation_past_its_bytes(
+        killed_file):
+    """A killed SWMR writer's superblock may record an end of allocated space older than the
+    bytes it wrote; a writer reopening the file must allocate after all of them."""
+    head = killed_file.read_bytes()[:48]
+    o = head[9]
+    size = killed_file.stat().st_size
+    assert clear_write_flags(killed_file, room=4096) is True
+    head = killed_file.read_bytes()[:48]
+    eoa = int.from_bytes(head[12 + 2 * o:12 + 3 * o], "little")
+    assert eoa == size + 4096 == killed_file.stat().st_size  # extended: never "truncated"
+    assert superblock_state(killed_file) == (0, False)
+    with h5py.File(killed_file, "r+", libver="latest") as f:
+        f["y"] = np.arange(100.0)  # allocated past the old bytes
+        np.testing.assert_array_equal(f["x"][...], np.ones(4))
+    with h5py.File(killed_file, "r") as f:
+        np.testing.assert_array_equal(f["y"][...], np.arange(100.0))
+
+
 def test_clear_write_flags_leaves_other_files_alone(tmp_path):
     text = tmp_path / "notes.h5"
     text.write_bytes(b"not an HDF5 file at all" * 4)

@@ -101,10 +101,10 @@ def clear_write_flags(path: str | Path, room: int = 0) -> bool:
             raise InputError(f"{str(path)!r}: damaged HDF5 superblock (bad checksum)")
         base = int.from_bytes(head[12:12 + o], "little")
         eoa = int.from_bytes(head[12 + 2 * o:12 + 3 * o], "little")
+        if head[11] == 0:  # closed properly: its end of allocated space is right
+            return False
         held = os.fstat(fh.fileno()).st_size - base
         new_eoa = max(eoa, held + room) if room else eoa
-        if head[11] == 0 and new_eoa == eoa:
-            return False
         if new_eoa > held:
             os.ftruncate(fh.fileno(), base + new_eoa)
         block = head[:11] + b"\x00" + head[12:12 + 2 * o] + new_eoa.to_bytes(o, "little") + \

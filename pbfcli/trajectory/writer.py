@@ -54,6 +54,7 @@ class TrajectoryWriter:
         self.frames = 0
         self.overwrite = overwrite
         self.identity: tuple[int, int] | None = None  # (device, inode) once at its path
+        self.file: h5py.File | None = None
         if _reopen:
             return
         part = part_path(self.path)
@@ -66,7 +67,7 @@ class TrajectoryWriter:
                                  frames_expected=frames_expected)
             self.file.swmr_mode = True  # readers may open the file from here on
         except BaseException as exc:
-            if getattr(self, "file", None) is not None:
+            if self.file is not None:
                 self._close_or_abandon()
             part.unlink(missing_ok=True)
             if isinstance(exc, (OSError, RuntimeError)):
@@ -89,17 +90,23 @@ class TrajectoryWriter:
         self = cls(path, scene=scene, params=params, n_particles=n_particles, backend=backend,
                    device=device, _reopen=True)
         part_path(self.path).unlink(missing_ok=True)
-        clear_write_flags(self.path, room=2 * self._frame_bytes(saved_state=True) + (1 << 20))
-        self.file = open_file(self.path, "r+", swmr=True)
         try:
+            clear_write_flags(self.path, room=2 * self._frame_bytes(saved_state=True) + (1 << 20))
+            self.file = open_file(self.path, "r+", swmr=True)
             if layout.frames_counted(self.file) != frames:
                 layout.set_frame_count(self.file, frames)  # the frames after it: written again
             pbf = self.file[layout.PBF]
             layout.mark_running(pbf, resumed=int(pbf.attrs.get("resumed", 0)) + 1)
             self.file.flush()
             self.identity = self._open_identity()
-        except BaseException:
-            self.file.close()
+        except BaseException as exc:
+            if self.file is not None:
+                self._close_or_abandon()
+            if isinstance(exc, (OSError, RuntimeError)):
+                raise RunError(f"--resume: reopening {str(self.path)!r} failed "
+                               f"({write_error(exc).strerror}); likely cause: the disk is full "
+                               "or the file system failed; its complete frames are kept") \
+                    from None
             raise
         self.frames = frames
         return self
@@ -221,7 +228,7 @@ class TrajectoryWriter:
         Best effort when the run failed (a full disk may refuse even this): the file's complete
         frames are counted by ``frames_complete`` whatever happens here.
         """
-        if not getattr(self, "file", None) or not self.file.id.valid:
+        if self.file is None or not self.file.id.valid:
             return
         if self.identity is None:  # no frame reached the path: nothing to keep
             self._close_or_abandon()

@@ -1,0 +1,132 @@
+"""Never silently wrong: damage in a frame or in the saved state is found (checksums, and the
+state checked against the frame it belongs to), `pbf info` names the first damaged frame, and
+`--resume` continues only from a state that verifies, cutting back one frame or refusing with
+the file left byte for byte as it was."""
+
+from __future__ import annotations
+
+import hashlib
+
+import h5py
+import numpy as np
+import pytest
+
+from pbfcli import Trajectory, loads_scene, run_scene
+from pbfcli.errors import InputError
+from pbfcli.info import trajectory_info
+from pbfcli.trajectory import layout
+from tests.conftest import assert_one_line_error, assert_same_datasets, small_scene_text
+
+STEPS = 10  # 6 frames
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "ref.h5"
+    run_scene(loads_scene(small_scene_text(steps=STEPS)), out)
+    return out
+
+
+@pytest.fixture
+def copy(reference, tmp_path):
+    out = tmp_path / "copy.h5"
+    out.write_bytes(reference.read_bytes())
+    return out
+
+
+def interrupted(path):
+    """Mark a complete file interrupted (as a run stopped by SIGTERM leaves it)."""
+    with h5py.File(path, "r+") as f:
+        f["pbf"].attrs.modify("status", layout.fixed_text("interrupted", layout.STATUS_LEN))
+
+
+def flip_chunk_bit(path, dataset: str, row: int, byte: int = 100):
+    """Flip one bit inside the stored chunk holding ``row`` of ``dataset`` (its checksum stays)."""
+    with h5py.File(path, "r") as f:
+        ds = f[dataset]
+        info = ds.id.get_chunk_info_by_coord((row - row % ds.chunks[0],) + (0,) * (ds.ndim - 1))
+    data = bytearray(path.read_bytes())
+    data[info.byte_offset + byte] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+def sha(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def resume(cli, path):
+    return cli("run", "--resume", path.parent / "scene.toml", "-o", path, "-q")
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    (tmp_path / "scene.toml").write_text(small_scene_text(steps=STEPS))
+
+
+def test_a_flipped_bit_in_a_frame_is_named_by_info_and_refused_by_the_reader(cli, copy):
+    flip_chunk_bit(copy, "VTKHDF/Points", 3 * 216)
+    result = cli("info", copy)
+    err = assert_one_line_error(result, "frame 3", "/VTKHDF/Points", "checksum", code=2)
+    assert "3 of 6 frames verify" in err
+    assert "verified     3 of 6 frames; damaged:" in result.stdout
+    info = trajectory_info(copy)
+    assert info["frames_verified"] == 3 and "frame 3" in info["damaged"]
+    with Trajectory(copy) as traj:
+        for k in (0, 1, 2, 4, 5):
+            traj.positions(k)  # the others read
+        with pytest.raises(InputError, match="damaged"):
+            traj.positions(3)
+
+
+def test_a_damaged_saved_state_is_not_continued_but_cut_back_one_frame(cli, copy, reference,
+                                                                     scene_file):
+    interrupted(copy)
+    with h5py.File(copy, "r+") as f:  # the last frame's state (slot 5 % 2), checksum and all
+        x = f["pbf/resume/velocities_1"]
+        x[3, 0] = x[3, 0] + 1.0
+    result = resume(cli, copy)
+    assert result.exit_code == 0, result.output
+    assert "saved velocities of frame 5" in result.stderr and "continuing from frame 4" in \
+        result.stderr, result.stderr
+    assert_same_datasets(reference, copy)
+
+
+def test_a_damaged_last_frame_is_written_again_from_the_state_before_it(cli, copy, reference,
+                                                                       scene_file):
+    interrupted(copy)
+    flip_chunk_bit(copy, "VTKHDF/PointData/velocity", 5 * 216)
+    result = resume(cli, copy)
+    assert result.exit_code == 0, result.output
+    assert "frame 5" in result.stderr and "continuing from frame 4" in result.stderr
+    assert_same_datasets(reference, copy)
+
+
+def _cut_points(path, frames):
+    with h5py.File(path, "r+") as f:
+        f["VTKHDF/Points"].resize(frames * 216, axis=0)
+
+
+@pytest.mark.parametrize("damage, named", [("points cut to 3 frames", "more than its 3 frames"),
+                                           ("a NaN time", "time of frame 2"),
+                                           ("a damaged middle frame", "frame 2")])
+def test_a_resume_that_would_build_on_damage_is_refused_and_the_file_left_as_it_was(
+        cli, copy, scene_file, damage, named):
+    interrupted(copy)
+    if damage == "points cut to 3 frames":  # the saved states are of frames 4 and 5, not 2
+        _cut_points(copy, 3)
+    elif damage == "a NaN time":
+        with h5py.File(copy, "r+") as f:
+            f["pbf/metrics/time"][2] = np.nan
+    else:
+        flip_chunk_bit(copy, "VTKHDF/PointData/density", 2 * 216, byte=40)
+    before = sha(copy)
+    assert_one_line_error(resume(cli, copy), "damaged", named, code=2)
+    assert sha(copy) == before
+    info = cli("info", copy)
+    assert info.exit_code in (0, 2) and "resumable" not in info.stdout, info.output
+
+
+def test_a_nan_time_is_damage_that_info_names(cli, copy):
+    with h5py.File(copy, "r+") as f:
+        f["pbf/metrics/time"][4] = np.nan
+    assert_one_line_error(cli("info", copy), "time of frame 4", code=2)
