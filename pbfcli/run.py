@@ -352,7 +352,7 @@ def _warn(on_warning, line: str) -> None:
     if on_warning is not None:
         on_warning(line)
     else:
-        warnings.warn(line, RunWarning, stacklevel=3)
+        warnings.warn(line, RunWarning, stacklevel=4)  # the caller of run_scene
 
 
 def _recover(scene: Scene, path: Path) -> ResumePoint:
