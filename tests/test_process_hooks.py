@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 import types
 
 import pytest
@@ -14,7 +15,7 @@ import pytest
 from pbfcli import Trajectory, load_scene, loads_scene, run_scene
 from pbfcli.info import trajectory_info
 from pbfcli.trajectory import quiet_abandoned_file_errors
-from tests.conftest import (REPO, assert_same_datasets, pbf_process,
+from tests.conftest import (REPO, assert_same_datasets, frames_now, pbf_process,
                             small_scene_text, wait_for_frames)
 
 API_RUNS = r"""
