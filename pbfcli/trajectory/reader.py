@@ -181,11 +181,16 @@ class Trajectory:
                                                      (k + 1) * n))
         if name == "density" and not values.all():  # no particle is without density
             raise self._damaged_at(f"frame {k}'s density holds zeros (a zeroed block)")
-        if name == "velocity" and not values.any() and self._read(
-                lambda: layout.read_rows(self.file[layout.METRICS]["kinetic_energy"], k,
-                                         k + 1)[0]) > 0:
-            raise self._damaged_at(f"frame {k}'s velocities are all zeros, its kinetic energy "
-                                   "is not (a zeroed block)")
+        if name == "velocity" and not values.any():
+            energy = self._read(lambda: layout.read_rows(
+                self.file[layout.METRICS]["kinetic_energy"], k, k + 1)[0])
+            try:
+                moving = float(energy) > 0
+            except (TypeError, ValueError):
+                raise self._damaged_at(f"frame {k}'s kinetic energy is not a number") from None
+            if moving:
+                raise self._damaged_at(f"frame {k}'s velocities are all zeros, its kinetic "
+                                       "energy is not (a zeroed block)")
         return values
 
     # ------------------------------------------------------------------ integrity
