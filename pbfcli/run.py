@@ -519,7 +519,7 @@ def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
                        f"the {writer.frames} complete frames are kept")
     try:
         writer.write_frame(x, v, frame.density, metrics)
-    except (OSError, RuntimeError) as exc:
+    except (OSError, RuntimeError, KeyError) as exc:  # h5py: KeyError for a damaged object
         errno_text = getattr(exc, "strerror", None) or str(exc).splitlines()[0] or \
             type(exc).__name__
         raise RunError(f"step {frame.step}: writing frame {writer.frames} to "

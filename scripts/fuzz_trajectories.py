@@ -317,8 +317,12 @@ class Tally:
         elif outcome.rc not in (0, 1, 2):
             tail = (outcome.err.strip().splitlines() or ["no output"])[-1]
             self.crashes.append(f"{what} on {case}: exit {outcome.rc}: {tail}")
-        elif outcome.rc != 0 and len(outcome.err.strip().splitlines()) > 1:
-            self.crashes.append(f"{what} on {case}: more than one line: {outcome.err[:300]!r}")
+        elif "internal error" in outcome.err:
+            self.crashes.append(f"{what} on {case}: {outcome.err.strip()[-300:]!r}")
+        elif outcome.rc != 0 and len([line for line in outcome.err.strip().splitlines()
+                                      if not line.startswith("pbf: warning:")]) > 1:
+            # one error line; a warning said before it (a resume cutting back) is its own line
+            self.crashes.append(f"{what} on {case}: more than one line: {outcome.err[-300:]!r}")
 
 
 def sha256(path: Path) -> str:
