@@ -12,6 +12,8 @@
 //   PBF_VISCOSITY   1: pbf_viscosity exists (E8)
 //   PBF_OBSTACLES   1: static obstacles are compiled into pbf_delta and pbf_update_velocity
 //   PBF_HASHED_GRID 1: cell keys are a hash of the cell coordinates (domain large relative to h)
+//   PBF_NEIGHBOR_LIST 1: find_neighbors lists each step's pairs (pbf_neighbors) and the
+//                   iterations read the list instead of walking the cells
 //   PBF_BLOCK       threads per block of every kernel
 //   PBF_LANES       threads that share one particle in the neighbour loops (1, 2, 4, ..., 32)
 #ifndef PBF_COMMON_CUH
@@ -166,19 +168,21 @@ __device__ __forceinline__ int cell_key(const PbfConsts& c, int x, int y, int z)
 // Dense grid: the three cells of a row along x are contiguous, so 9 ranges cover the 27 cells.
 // Hashed grid: 27 buckets, each particle checked to really lie in the visited cell, so a bucket
 // that two of the 27 cells share is not counted twice.
-template <class F>
+// LANES: the threads sharing i (PBF_LANES in the lane-group kernels, 1 where one thread walks
+// alone, as the neighbour-list build does).
+template <int LANES = PBF_LANES, class F>
 __device__ __forceinline__ void for_each_pair(const PbfConsts& c, const real4* __restrict__ p0,
                                               const int* __restrict__ start, int i, real4 p0i,
                                               F&& f) {
     const int3 ci = cell_of(c, p0i);
-    const int lane = lane_index();
+    const int lane = LANES == 1 ? 0 : lane_index();
     for (int z = max(ci.z - 1, 0); z <= min(ci.z + 1, c.nz - 1); ++z) {
         for (int y = max(ci.y - 1, 0); y <= min(ci.y + 1, c.ny - 1); ++y) {
 #if PBF_HASHED_GRID
             for (int x = max(ci.x - 1, 0); x <= min(ci.x + 1, c.nx - 1); ++x) {
                 const int k = cell_key(c, x, y, z);
                 const int e = start[k + 1];
-                for (int j = start[k] + lane; j < e; j += PBF_LANES) {
+                for (int j = start[k] + lane; j < e; j += LANES) {
                     if (j == i) continue;
                     const real4 p0j = p0[j];
                     const int3 cj = cell_of(c, p0j);
@@ -190,13 +194,35 @@ __device__ __forceinline__ void for_each_pair(const PbfConsts& c, const real4* _
             const int row = (z * c.ny + y) * c.nx;
             const int b = start[row + max(ci.x - 1, 0)];
             const int e = start[row + min(ci.x + 1, c.nx - 1) + 1];
-            for (int j = b + lane; j < e; j += PBF_LANES) {
+            for (int j = b + lane; j < e; j += LANES) {
                 if (j == i) continue;
                 if (is_pair(c, p0i, p0[j])) f(j);
             }
 #endif
         }
     }
+}
+
+// Call f(j) for every pair (i, j) of the step (fixed at p0 by find_neighbors). With
+// PBF_NEIGHBOR_LIST, pbf_neighbors listed them once per step, in for_each_pair's order:
+// neighbors[k * n + i] is i's k-th (column-major: consecutive i are consecutive in memory), and a
+// particle with more than PBF_NEIGHBOR_CAP pairs (neighbor_count[i] says how many) walks the
+// cells instead. One lane visits the same pairs in the same order either way, so the sums have
+// the same bits; lanes take every PBF_LANES-th entry.
+template <class F>
+__device__ __forceinline__ void for_each_step_pair(const PbfConsts& c, const real4* __restrict__ p0,
+                                                   const int* __restrict__ start,
+                                                   const int* __restrict__ neighbors,
+                                                   const int* __restrict__ neighbor_count,
+                                                   int n, int i, F&& f) {
+#if PBF_NEIGHBOR_LIST
+    const int count = neighbor_count[i];
+    if (count <= PBF_NEIGHBOR_CAP) {
+        for (int k = lane_index(); k < count; k += PBF_LANES) f(neighbors[(long long)k * n + i]);
+        return;
+    }
+#endif
+    for_each_pair(c, p0, start, i, p0[i], f);
 }
 
 // ---------------------------------------------------------------------------------- collisions

@@ -18,7 +18,7 @@ PBF_KERNEL(pbf_delta) {
     const real3 pi = xyz(p[i]);
     const real lambda_i = lambdas[i];
     real3 sum = make3(0, 0, 0);
-    for_each_pair(c, p0, start, i, p0[i], [&](int j) {
+    for_each_step_pair(c, p0, start, neighbors, neighbor_count, n, i, [&](int j) {
         const real3 d = pi - xyz(p[j]);
         const real r2 = dot(d, d);
         real weight = lambda_i + lambdas[j];

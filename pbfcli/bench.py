@@ -44,6 +44,7 @@ class BenchRow:
     timed_steps: int
     bytes_per_particle: float  # peak device (GPU) or 0 (CPU) memory per particle
     end_to_end_ms: float | None = None  # ms per step of `pbf run` with a frame every 10 steps
+    host_bytes_per_particle: float | None = None  # this process's peak resident memory so far
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -107,13 +108,22 @@ def bench_one(scene, backend: str, steps: int, interval: int,
     ms, peak, timed = time_steps(sim, steps, interval)
     avg_error, _ = density_error(sim.backend.frame_density(), params.rest_density)
     n, name, card = sim.n_particles, sim.backend_name, sim.backend.device
+    host_peak = peak_resident_bytes()
     del sim  # its memory back to the pool before the end-to-end run
     return BenchRow(particles=n, ms_per_step=ms, steps_per_s=1e3 / ms,
                     avg_density_error=avg_error, backend=name,
                     precision=params.precision, card=card,
                     iterations=params.iterations, timed_steps=timed,
                     bytes_per_particle=peak / max(1, n),
+                    host_bytes_per_particle=host_peak / max(1, n),
                     end_to_end_ms=end_to_end_ms(scene, backend, steps) if end_to_end else None)
+
+
+def peak_resident_bytes() -> int:
+    """This process's peak resident host memory (bytes; Linux's ru_maxrss is in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 #: steps between two frames of the end-to-end run (DESIGN §8: what users run)

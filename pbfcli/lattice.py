@@ -43,49 +43,113 @@ def obstacle_sdf(obs: Obstacle, p: np.ndarray) -> np.ndarray:
     return outside + np.minimum(d.max(axis=1), 0.0)
 
 
+#: Lattice sites made at a time: the float64 temporaries of one chunk stay small (about
+#: 100 B a site), so a scene's host memory at setup is its particles in the working precision.
+CHUNK_SITES = 1 << 22
+
+
+def _block_chunks(block: dict, s: float):
+    """The block's lattice sites (world, float64), in meshgrid order, a few x-rows at a time."""
+    axes = [_block_axis(a, b, s) for a, b in zip(block["min"], block["max"])]
+    rows = max(1, CHUNK_SITES // (len(axes[1]) * len(axes[2])))
+    for i in range(0, len(axes[0]), rows):
+        yield np.stack(np.meshgrid(axes[0][i:i + rows], axes[1], axes[2], indexing="ij"),
+                       axis=-1).reshape(-1, 3)
+
+
+def _ball_chunks(ball: dict, s: float):
+    """The ball's lattice sites (world, float64), a few x-rows at a time."""
+    c, r = np.asarray(ball["center"], float), ball["radius"]
+    k = s * np.arange(-math.floor(r / s), math.floor(r / s) + 1)
+    rows = max(1, CHUNK_SITES // (len(k) * len(k)))
+    for i in range(0, len(k), rows):
+        grid = np.stack(np.meshgrid(k[i:i + rows], k, k, indexing="ij"), axis=-1).reshape(-1, 3)
+        yield c + grid[np.linalg.norm(grid, axis=1) <= r + 1e-9 * s]
+
+
+def _shapes(scene: Scene):
+    """(bounding box, velocity, chunks of sites) of every fluid block and ball, in scene order."""
+    s = scene.get("fluid.spacing")
+    for block in scene.get("fluid.block") or []:
+        yield ((np.asarray(block["min"], float), np.asarray(block["max"], float)),
+               np.asarray(block["velocity"], float), _block_chunks(block, s))
+    for ball in scene.get("fluid.sphere") or []:
+        c, r = np.asarray(ball["center"], float), ball["radius"]
+        yield (c - r, c + r), np.asarray(ball["velocity"], float), _ball_chunks(ball, s)
+
+
+def _any_overlap(boxes, margin: float) -> bool:
+    """Whether two of the boxes (lo, hi) come within ``margin`` of each other."""
+    for i, (lo_a, hi_a) in enumerate(boxes):
+        for lo_b, hi_b in boxes[:i]:
+            if np.all(lo_a <= hi_b + margin) and np.all(lo_b <= hi_a + margin):
+                return True
+    return False
+
+
 def initial_particles(scene: Scene, params: SimParams,
                       backend: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """Positions (solver coordinates) and velocities of the initial lattice, float64 [N, 3].
+    """Positions (solver coordinates) and velocities of the initial lattice, [N, 3] in the
+    working precision (each site computed in float64 and rounded once).
 
     ``backend`` (resolved: "cpu" or "gpu") sets the memory check made before any allocation.
+    The lattice is made in chunks, so the host holds little more than the result.
     """
     check_memory(scene, backend)
     s = params.spacing
-    origin = np.asarray(params.origin)
-    pos, vel = [], []
-    for block in scene.get("fluid.block") or []:
-        axes = [_block_axis(a, b, s) for a, b in zip(block["min"], block["max"])]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        pos.append(grid)
-        vel.append(np.broadcast_to(np.asarray(block["velocity"], float), grid.shape))
-    for ball in scene.get("fluid.sphere") or []:
-        c, r = np.asarray(ball["center"], float), ball["radius"]
-        k = s * np.arange(-math.floor(r / s), math.floor(r / s) + 1)
-        grid = np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
-        grid = c + grid[np.linalg.norm(grid, axis=1) <= r + 1e-9 * s]
-        pos.append(grid)
-        vel.append(np.broadcast_to(np.asarray(ball["velocity"], float), grid.shape))
-    x = np.concatenate(pos) - origin
-    v = np.ascontiguousarray(np.concatenate(vel))
-    # Overlapping blocks would put two particles on one lattice site: keep one.
-    _, first = np.unique(np.round(x / (1e-6 * s)).astype(np.int64), axis=0, return_index=True)
-    first.sort()
-    x, v = x[first], v[first]
-    keep = np.ones(len(x), dtype=bool)
-    for i, obs in enumerate(params.obstacles):
-        inside = obstacle_sdf(obs, x) < 0.0
-        if inside.all():
+    shapes = list(_shapes(scene))
+    if _any_overlap([box for box, _, _ in shapes], s):
+        sites = [(np.concatenate(list(chunks)), velocity) for _, velocity, chunks in shapes]
+        x = np.concatenate([x for x, _ in sites])
+        v = np.concatenate([np.broadcast_to(velocity, x.shape) for x, velocity in sites])
+        # overlapping shapes would put two particles on one lattice site: keep the first
+        _, first = np.unique(np.round(x / (1e-6 * s)).astype(np.int64), axis=0,
+                             return_index=True)
+        first.sort()
+        chunks_of = [(x[first], v[first])]
+    else:
+        chunks_of = ((x, np.broadcast_to(velocity, x.shape))
+                     for _, velocity, chunks in shapes for x in chunks)
+    return _place(scene, params, chunks_of, estimate_particle_count(scene))
+
+
+def _place(scene: Scene, params: SimParams, chunks, capacity: int):
+    """The chunks' sites in solver coordinates, minus what obstacles cover, jittered if the
+    scene has a seed, rounded into [N, 3] arrays of the working precision."""
+    s, origin = params.spacing, np.asarray(params.origin)
+    upper = np.asarray(params.domain_size)
+    x_out = np.empty((capacity, 3), dtype=params.dtype)
+    v_out = np.empty((capacity, 3), dtype=params.dtype)
+    covers_all = [True] * len(params.obstacles)
+    seed = scene.get("simulation.seed")
+    rng = np.random.default_rng(seed) if seed else None
+    count = 0
+    for world, velocity in chunks:
+        x = world - origin
+        keep = np.ones(len(x), dtype=bool)
+        for i, obs in enumerate(params.obstacles):
+            inside = obstacle_sdf(obs, x) < 0.0
+            covers_all[i] &= bool(inside.all())
+            keep &= ~inside
+        x, velocity = x[keep], velocity[keep]
+        if rng is not None:  # one stream over the kept sites in order, whatever the chunks
+            x = np.clip(x + rng.uniform(-1.0, 1.0, size=x.shape) * JITTER_FRACTION * s,
+                        0.0, upper)
+        if count + len(x) > len(x_out):  # more than estimated (ball rounding): grow
+            grow = max(len(x), len(x_out) // 2)
+            x_out = np.concatenate([x_out, np.empty((grow, 3), x_out.dtype)])
+            v_out = np.concatenate([v_out, np.empty((grow, 3), v_out.dtype)])
+        x_out[count:count + len(x)] = x
+        v_out[count:count + len(x)] = velocity
+        count += len(x)
+    for i, covers in enumerate(covers_all):
+        if covers:
             raise SceneError(f"obstacle[{i}]", scene.get("obstacle")[i],
                              "covers all the fluid; no particle would be left", scene.source)
-        keep &= ~inside
-    if not keep.any():
+    if not count:
         raise SceneError("obstacle", scene.get("obstacle"),
                          "together the obstacles cover all the fluid; no particle would be left",
                          scene.source)
-    x, v = x[keep], v[keep]
-    seed = scene.get("simulation.seed")
-    if seed:
-        rng = np.random.default_rng(seed)
-        x = x + rng.uniform(-1.0, 1.0, size=x.shape) * JITTER_FRACTION * s
-        x = np.clip(x, 0.0, np.asarray(params.domain_size))
-    return np.ascontiguousarray(x), v.copy()
+    if count < len(x_out) // 2:  # most of the estimate was covered: give the rest back
+        return x_out[:count].copy(), v_out[:count].copy()
+    return x_out[:count], v_out[:count]

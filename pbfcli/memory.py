@@ -10,8 +10,10 @@ from .scene import Scene
 # Host bytes one particle needs on the NumPy backend: ~20 per-particle float64 arrays of 3 and
 # ~40 neighbour pairs of (two int64 indices + distance + W + 3 gradient components + scratch).
 CPU_BYTES_PER_PARTICLE = 20 * 3 * 8 + 40 * 120
-# Host bytes to build the initial lattice and hand it to any backend (float64 temporaries).
-SETUP_BYTES_PER_PARTICLE = 200
+# Host bytes to build the initial lattice and hand it to the GPU: x and v in the working
+# precision (the lattice is made and uploaded in chunks), plus the ids uploaded with them.
+SETUP_VALUES_PER_PARTICLE = 6
+SETUP_INT_BYTES_PER_PARTICLE = 4
 
 
 def available_memory() -> int:
@@ -26,6 +28,13 @@ def available_memory() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
+def setup_bytes_per_particle(precision: str) -> int:
+    """Host bytes a particle needs while a GPU simulation is set up."""
+    import numpy as np
+
+    return SETUP_VALUES_PER_PARTICLE * np.dtype(precision).itemsize + SETUP_INT_BYTES_PER_PARTICLE
+
+
 def check_memory(scene: Scene, backend: str = "cpu") -> int:
     """Refuse a scene whose particle count needs more host memory than the machine has.
 
@@ -34,7 +43,8 @@ def check_memory(scene: Scene, backend: str = "cpu") -> int:
     from .lattice import estimate_particle_count
 
     count = estimate_particle_count(scene)
-    per_particle = CPU_BYTES_PER_PARTICLE if backend == "cpu" else SETUP_BYTES_PER_PARTICLE
+    per_particle = CPU_BYTES_PER_PARTICLE if backend == "cpu" else setup_bytes_per_particle(
+        scene.get("simulation.precision"))
     need, have = count * per_particle, available_memory()
     if need > have:
         raise SceneError("fluid.spacing", scene.get("fluid.spacing"),

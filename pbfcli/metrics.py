@@ -29,6 +29,77 @@ class FrameMetrics:
         return asdict(self)
 
 
+#: The sums a frame's metrics are made of, in the order a row of partial sums holds them. A
+#: backend reduces its particles to rows of these (the GPU one row per thread of a fixed
+#: grid-stride split, so the order of the additions is fixed); :func:`reduce_sums` combines the
+#: rows and :func:`metrics_from_sums` turns them into :class:`FrameMetrics`. Only these cross to
+#: the host for the metrics, whatever the particle count.
+FRAME_SUMS = (
+    "excess_sum",  # sum of rho/rho0 - 1 over particles with rho > rho0
+    "excess_count",  # how many particles have rho > rho0
+    "excess_max",  # the largest rho/rho0 - 1 (0 if none)
+    "speed2_sum",  # sum of |v|^2
+    "speed2_max",  # the largest |v|^2
+    "x_sum", "y_sum", "z_sum",  # sum of the positions (solver coordinates)
+    "outside",  # particles outside [0, domain size] or not finite
+    "nonfinite",  # particles with a NaN or Inf in x or v
+)
+#: Columns combined by max, not by sum.
+MAX_SUMS = frozenset({"excess_max", "speed2_max"})
+_MAX_COLUMNS = np.array([name in MAX_SUMS for name in FRAME_SUMS])
+
+
+def frame_sums(positions, velocities, density, params) -> np.ndarray:
+    """One row of :data:`FRAME_SUMS` for a state on the host (float64)."""
+    x, v = np.asarray(positions), np.asarray(velocities, dtype=np.float64)
+    excess = np.asarray(density, dtype=np.float64) / params.rest_density - 1.0
+    excess = excess[excess > 0]
+    speed2 = np.einsum("ij,ij->i", v, v)
+    upper = np.asarray(params.domain_size, dtype=x.dtype)
+    finite = np.isfinite(x).all(axis=1) & np.isfinite(v).all(axis=1)
+    outside = np.any((x < 0) | (x > upper), axis=1) | ~np.isfinite(x).all(axis=1)
+    row = dict(
+        excess_sum=excess.sum(), excess_count=len(excess),
+        excess_max=excess.max() if len(excess) else 0.0,
+        speed2_sum=speed2.sum(), speed2_max=speed2.max() if len(speed2) else 0.0,
+        x_sum=0.0, y_sum=0.0, z_sum=0.0,
+        outside=np.count_nonzero(outside), nonfinite=np.count_nonzero(~finite))
+    row["x_sum"], row["y_sum"], row["z_sum"] = np.asarray(x, dtype=np.float64).sum(axis=0) \
+        if len(x) else (0.0, 0.0, 0.0)
+    return np.array([row[name] for name in FRAME_SUMS], dtype=np.float64)
+
+
+def reduce_sums(partials: np.ndarray) -> np.ndarray:
+    """Rows of partial :data:`FRAME_SUMS` combined into one (sums added, maxima taken)."""
+    partials = np.asarray(partials, dtype=np.float64).reshape(-1, len(FRAME_SUMS))
+    if not len(partials):
+        return np.zeros(len(FRAME_SUMS))
+    # NaN in a max column means a non-finite particle, which `nonfinite` counts
+    return np.where(_MAX_COLUMNS, np.nanmax(np.where(np.isnan(partials), -np.inf, partials),
+                                            axis=0), partials.sum(axis=0))
+
+
+def metrics_from_sums(params, sums: np.ndarray, step: int, time: float,
+                      iterations: float) -> FrameMetrics:
+    """A frame's metrics from its :data:`FRAME_SUMS` (one definition for every backend)."""
+    s = dict(zip(FRAME_SUMS, (float(value) for value in sums)))
+    count = s["excess_count"]
+    position_sum = np.array([s["x_sum"], s["y_sum"], s["z_sum"]])
+    return FrameMetrics(
+        time=float(time),
+        step=int(step),
+        avg_density_error=s["excess_sum"] / count if count else 0.0,
+        max_density_error=s["excess_max"] if count else 0.0,
+        kinetic_energy=0.5 * params.mass * s["speed2_sum"],
+        # -m sum g . x, x in solver coordinates (relative to the domain's lower corner)
+        potential_energy=-params.mass * float(position_sum @ np.asarray(params.gravity,
+                                                                        dtype=np.float64)),
+        outside_domain=int(s["outside"]),
+        max_speed=float(np.sqrt(max(s["speed2_max"], 0.0))),
+        iterations=float(iterations),
+    )
+
+
 def density_error(density: np.ndarray, rest_density: float) -> tuple[float, float]:
     """Average and maximum of rho/rho0 - 1 over compressed particles (SPH practice); 0 if none."""
     excess = np.asarray(density, dtype=np.float64) / rest_density - 1.0
@@ -38,40 +109,13 @@ def density_error(density: np.ndarray, rest_density: float) -> tuple[float, floa
     return float(excess.mean()), float(excess.max())
 
 
-def kinetic_energy(velocities: np.ndarray, mass: float) -> float:
-    v = np.asarray(velocities, dtype=np.float64)
-    return 0.5 * mass * float(np.einsum("ij,ij->", v, v))
-
-
-def potential_energy(positions: np.ndarray, mass: float, gravity) -> float:
-    """-m sum g . x, with x in solver coordinates (relative to the domain's lower corner)."""
-    return -mass * float(np.asarray(positions, dtype=np.float64).sum(axis=0)
-                         @ np.asarray(gravity, dtype=np.float64))
-
-
-def count_outside(positions: np.ndarray, domain_size) -> int:
-    x = np.asarray(positions)
-    upper = np.asarray(domain_size, dtype=x.dtype)
-    return int(np.count_nonzero(np.any((x < 0) | (x > upper) | ~np.isfinite(x), axis=1)))
-
-
 def frame_metrics(params, step: int, positions, velocities, density,
                   time: float | None = None, iterations: float | None = None) -> FrameMetrics:
-    """All per-frame metrics of one state (solver coordinates)."""
-    avg, peak = density_error(density, params.rest_density)
-    v = np.asarray(velocities, dtype=np.float64)
-    speed = float(np.sqrt(np.einsum("ij,ij->i", v, v).max())) if len(v) else 0.0
-    return FrameMetrics(
-        time=step * params.dt if time is None else float(time),
-        step=int(step),
-        avg_density_error=avg,
-        max_density_error=peak,
-        kinetic_energy=kinetic_energy(v, params.mass),
-        potential_energy=potential_energy(positions, params.mass, params.gravity),
-        outside_domain=count_outside(positions, params.domain_size),
-        max_speed=speed,
-        iterations=float(params.iterations if iterations is None else iterations),
-    )
+    """All per-frame metrics of one state on the host (solver coordinates)."""
+    return metrics_from_sums(
+        params, frame_sums(positions, velocities, density, params), step,
+        step * params.dt if time is None else time,
+        params.iterations if iterations is None else iterations)
 
 
 def surge_front(positions: np.ndarray, spacing: float) -> float:

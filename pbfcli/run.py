@@ -18,7 +18,8 @@ import numpy as np
 from .errors import InputError, PbfError, RunError
 from .lattice import estimate_particle_count
 from .memory import CPU_BYTES_PER_PARTICLE
-from .metrics import FrameMetrics, frame_metrics
+from .backends.base import FrameBuffers
+from .metrics import FRAME_SUMS, FrameMetrics, metrics_from_sums, reduce_sums
 from .params import SimParams
 from .scene import Scene
 from .simulation import Simulation
@@ -203,11 +204,17 @@ def explain(scene: Scene, backend: str | None = None) -> str:
     params = SimParams.from_scene(scene)
     name, reason = resolve_backend_name(backend or scene.get("simulation.backend"))
     count = len(initial_particles(scene, params, name)[0])
+    capacity = None
     if name == "cpu":
         per_particle = CPU_BYTES_PER_PARTICLE
+        memory = f"about {count * per_particle / 2**20:.1f} MiB ({per_particle} B/particle)"
     else:  # the GPU backend's own allocation plan (no CuPy import needed)
         from .backends.cupy_backend import bytes_needed
-        per_particle = round(bytes_needed(params, count) / max(1, count))
+        need, with_frames = bytes_needed(params, count), bytes_needed(params, count, frames=True)
+        memory = (f"about {with_frames / 2**20:.1f} MiB on the GPU "
+                  f"({with_frames / max(1, count):.0f} B/particle; "
+                  f"{need / max(1, count):.0f} B/particle without frames, as `pbf bench`)")
+        capacity = _card_capacity(params)
     lines = [
         f"scene        {scene.source}",
         f"backend      {name} ({reason})",
@@ -220,11 +227,28 @@ def explain(scene: Scene, backend: str | None = None) -> str:
         f"frames       {_frames_text(params)}",
         f"grid         {params.grid_dims[0]} x {params.grid_dims[1]} x {params.grid_dims[2]} "
         f"cells of {params.h:g} m",
-        f"memory       about {count * per_particle / 2**20:.1f} MiB ({per_particle} B/particle)",
+        f"memory       {memory}",
+        *([f"card holds   {capacity}"] if capacity else []),
         f"obstacles    {len(params.obstacles)}",
         "stages       " + "\n             ".join(params.stages()),
     ]
     return "\n".join(lines)
+
+
+def _card_capacity(params: SimParams) -> str | None:
+    """The largest particle count of this scene's precision and terms that the present GPU's
+    free memory holds, with frames and without; None where no GPU answers."""
+    from .backends import kernel_device
+    from .backends.cupy_backend import largest_count
+
+    try:
+        device = kernel_device()
+        free, total = device.memory()
+    except Exception:  # noqa: BLE001 (no GPU to ask: the line is left out)
+        return None
+    return (f"{largest_count(params, free, frames=True):,} particles with frames, "
+            f"{largest_count(params, free):,} without ({free / 2**30:.1f} GiB free of "
+            f"{total / 2**30:.1f} GiB on {device.name})")
 
 
 def _time_step_text(params: SimParams) -> str:
@@ -312,7 +336,7 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
         try:
             submitted = writer.frames
             if submitted == 0:
-                frames.put(take_frame(sim))
+                _take(frames, sim)
                 submitted = 1
             while submitted < frames_total:
                 _check_stop(stop)
@@ -322,7 +346,7 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
                     frames.drain()
                     raise
                 _check_stop(stop)
-                frames.put(take_frame(sim))  # waits while the pipeline is full
+                _take(frames, sim)  # waits while every buffer set is in use
                 submitted += 1
                 if bar is not None:
                     bar.update(params.steps_per_frame)
@@ -477,6 +501,24 @@ def _advance(sim: Simulation) -> None:
         raise
 
 
+NONFINITE = FRAME_SUMS.index("nonfinite")
+
+def _take(frames: "FramePipeline", sim: Simulation) -> None:
+    """Export the current frame into the pipeline; a GPU out of memory becomes a RunError."""
+    try:
+        frames.take(sim)
+    except PbfError:
+        raise
+    except Exception as exc:
+        if _is_out_of_memory(exc):
+            where = "GPU" if sim.backend_name == "gpu" else "host"
+            raise RunError(f"step {sim.step_count}: {where} out of memory taking a frame "
+                           f"({type(exc).__name__}); likely cause: too many particles for the "
+                           "card with frames (`pbf run --explain` says how many fit); use a "
+                           "larger fluid.spacing; complete frames are kept") from None
+        raise
+
+
 #: a solver step moving a particle farther than this many smoothing lengths is a blow-up
 #: (checked at every frame: the fastest particle's speed times the dt of the steps taken)
 RUNAWAY_H_PER_STEP = 10.0
@@ -484,41 +526,46 @@ RUNAWAY_H_PER_STEP = 10.0
 
 @dataclass(frozen=True)
 class FrameRecord:
-    """One frame as taken from the solver: the state on the host and what its metrics need."""
+    """One frame as taken from the solver: host buffers the backend fills (perhaps still being
+    filled: ``ready`` says when they are) and what its metrics need."""
 
-    x: np.ndarray
-    v: np.ndarray
-    density: np.ndarray
+    buffers: FrameBuffers
+    ready: object  # a mark: ready.synchronize() returns once the buffers are filled
     step: int
     time: float
     iterations: float
     params: SimParams  # the step's parameters at this frame (dt varies under dt = "auto")
 
 
-def take_frame(sim: Simulation) -> FrameRecord:
-    """The frame's arrays on the host (fresh copies: the solver goes on while they are written)."""
-    x, v = sim.state()
-    density = sim.backend.frame_density()
-    return FrameRecord(x=x, v=v, density=density, step=sim.step_count, time=sim.time,
-                       iterations=sim.mean_iterations(), params=sim.params)
+def take_frame(sim: Simulation, buffers: FrameBuffers | None = None) -> FrameRecord:
+    """The current frame, exported into ``buffers`` (new ones if None). On a GPU this queues
+    the work and the copies and returns at once: the solver goes on while they run."""
+    if buffers is None:
+        buffers = sim.backend.frame_buffers()
+    iterations = sim.mean_iterations()
+    ready = sim.backend.export_frame(buffers)
+    return FrameRecord(buffers=buffers, ready=ready, step=sim.step_count, time=sim.time,
+                       iterations=iterations, params=sim.params)
 
 
 def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
     """Check one frame (NaN, runaway speed), compute its metrics and append it to the file."""
-    x, v, params = frame.x, frame.v, frame.params
-    if not (np.isfinite(x).all() and np.isfinite(v).all()):
+    frame.ready.synchronize()
+    buffers, params = frame.buffers, frame.params
+    sums = reduce_sums(buffers.sums)
+    if sums[NONFINITE]:
         raise RunError(f"step {frame.step}: NaN or Inf in the particle state; likely cause: "
                        "dt too large for the speeds reached, or relaxation too small; "
                        f"the {writer.frames} complete frames are kept")
-    metrics = frame_metrics(params, frame.step, x, v, frame.density, time=frame.time,
-                            iterations=frame.iterations)
+    metrics = metrics_from_sums(params, sums, frame.step, frame.time, frame.iterations)
     if metrics.max_speed * params.dt > RUNAWAY_H_PER_STEP * params.h:
         raise RunError(f"step {frame.step}: runaway velocity ({metrics.max_speed:.3g} m/s, "
                        f"{metrics.max_speed * params.dt / params.h:.0f} h per step); likely "
                        "cause: dt too large, or relaxation too small; "
                        f"the {writer.frames} complete frames are kept")
     try:
-        writer.write_frame(x, v, frame.density, metrics)
+        writer.write_frame(buffers.state, buffers.velocity, buffers.density, metrics,
+                           world=buffers.world)
     except (OSError, RuntimeError, KeyError) as exc:  # h5py: KeyError for a damaged object
         errno_text = getattr(exc, "strerror", None) or str(exc).splitlines()[0] or \
             type(exc).__name__
@@ -533,17 +580,21 @@ class FramePipeline:
     """Frames checked, measured and written on a thread of their own, in order, while the
     solver computes the next ones.
 
-    At most ``depth`` frames wait (host memory stays bounded; a slow disk slows the run, never
-    drops or reorders a frame). The first failure of a frame (NaN, runaway, a write error) is
-    raised in the solver's thread at its next :meth:`put` or at :meth:`drain`; no frame after it
-    is written. Leaving the ``with`` block writes what is queued, so an interrupt keeps every
-    frame taken before it.
+    Frames are exported into at most ``depth`` sets of host buffers, reused once written: host
+    memory stays bounded, and when every set is in use :meth:`take` waits (a slow disk slows
+    the run, never drops or reorders a frame). The first failure of a frame (NaN, runaway, a
+    write error) is raised in the solver's thread at its next :meth:`take` or at :meth:`drain`;
+    no frame after it is written. Leaving the ``with`` block writes what is queued, so an
+    interrupt keeps every frame taken before it.
     """
 
     def __init__(self, writer: TrajectoryWriter, depth: int = 2):
         self.writer = writer
+        self.depth = depth
         self.last: FrameMetrics | None = None  # the metrics of the newest frame written
-        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._queue: queue.Queue = queue.Queue()  # frames taken, not yet written
+        self._free: queue.Queue = queue.Queue()  # buffer sets written and free again
+        self._buffer_sets = 0
         self._error: BaseException | None = None  # a failure not yet raised to the solver
         self._failed = False  # once a frame failed, none after it is written
         self._thread = threading.Thread(target=self._work, name="pbf-frame-writer",
@@ -564,6 +615,8 @@ class FramePipeline:
             except BaseException as exc:  # handed to the solver's thread
                 self._failed, self._error = True, exc
             finally:
+                if frame is not None:
+                    self._free.put(frame.buffers)
                 self._queue.task_done()
 
     def _raise(self) -> None:
@@ -571,10 +624,25 @@ class FramePipeline:
             error, self._error = self._error, None
             raise error
 
-    def put(self, frame: FrameRecord) -> None:
-        """Queue a frame (waits while ``depth`` frames are queued); raises an earlier failure."""
+    def _buffers(self, sim: Simulation) -> FrameBuffers:
+        """A free set of host buffers: a new one while fewer than ``depth`` exist, else the
+        next one the writer frees."""
+        try:
+            return self._free.get_nowait()
+        except queue.Empty:
+            pass
+        if self._buffer_sets < self.depth:
+            self._buffer_sets += 1
+            return sim.backend.frame_buffers()
+        return self._free.get()
+
+    def take(self, sim: Simulation) -> None:
+        """Export the solver's current frame and queue it for writing (waits while every
+        buffer set is in use); raises an earlier frame's failure."""
         self._raise()
-        self._queue.put(frame)
+        buffers = self._buffers(sim)
+        self._raise()
+        self._queue.put(take_frame(sim, buffers))
 
     def drain(self) -> None:
         """Wait until every queued frame is written; raises a failure of one of them."""

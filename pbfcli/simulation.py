@@ -81,11 +81,9 @@ class Simulation:
             self.advance(self.params.steps_per_frame)
             return
         interval = self.params.frame_dt
-        _, v = self.state()
         gravity = float(np.linalg.norm(self.params.gravity))
         # the fastest particle now, plus what gravity can add before the next frame
-        v_max = float(np.sqrt((v.astype(np.float64) ** 2).sum(axis=1).max())) if len(v) else 0.0
-        v_max += gravity * interval
+        v_max = self.backend.max_speed() + gravity * interval
         steps = max(self.params.substeps,
                     int(np.ceil(interval * v_max / (self.params.cfl * self.params.h))))
         self.backend.set_time_step(interval / steps)

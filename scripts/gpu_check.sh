@@ -7,6 +7,9 @@
 #   test      the `gpu` tests (parity with NumPy, extremes, resume, failures) of the installed copy
 #   bench     `pbf bench` float32 and float64 (PBF_COUNTS, default 2k,12k,27k,80k,1M)
 #   bench10M  a short bench at 10M particles (GPU memory per particle)
+#   endtoend  `pbf bench --end-to-end` (PBF_E2E_COUNTS, default 16k,1M): the bench step beside
+#             `pbf run`'s own path with a frame every 10 steps
+#   ncu       Nsight Compute on pbf_lambda and pbf_delta at 80k and 1M (what bounds them)
 #   e2e       the packaged dam break at spacing 0.004 (840k particles) with dt = "auto"
 #   sweep     the dam break's iterations x substeps trade on GPU 0 (needs dask.distributed)
 #   lanes     ms/step for every lane count of the neighbour loops (scripts/lanes_sweep.py)
@@ -53,6 +56,18 @@ for step in $steps; do
         for precision in ${PBF_BENCH_PRECISIONS:-float32 float64}; do
             (cd "$out" && "$PY" -P -m pbfcli.cli bench --counts "$COUNTS" --backend gpu \
                 --precision "$precision" --json "$out/bench_$precision.json")
+        done ;;
+    endtoend)
+        (cd "$out" && "$PY" -P -m pbfcli.cli bench --counts "${PBF_E2E_COUNTS:-16k,1M}" \
+            --end-to-end --backend gpu --json "$out/bench_end_to_end.json") ;;
+    ncu)
+        NCU=$(command -v ncu || ls /usr/local/cuda*/bin/ncu 2>/dev/null | head -1)
+        [ -n "$NCU" ] || echo "no ncu (Nsight Compute) on this machine"
+        for count in ${NCU:+80k 1M}; do
+            (cd "$out" && timeout 240 "$NCU" -k 'regex:pbf_lambda|pbf_delta' --launch-skip 40 \
+                --launch-count 2 --section SpeedOfLight --section Occupancy --section LaunchStats \
+                --section MemoryWorkloadAnalysis --section WarpStateStats --section SchedulerStats \
+                "$PY" -P "$REPO/scripts/stage_profile.py" $count float32)
         done ;;
     bench10M)
         (cd "$out" && "$PY" -P -m pbfcli.cli bench --counts 10M --steps 20 --backend gpu \

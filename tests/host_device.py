@@ -56,7 +56,7 @@ PRELUDE = r"""
 #define __launch_bounds__(x)
 #define __shared__ static
 #define __syncthreads() ((void)0)
-using std::fabs; using std::floor; using std::max; using std::min; using std::sqrt;
+using std::fabs; using std::floor; using std::isfinite; using std::max; using std::min; using std::sqrt;
 struct alignas(16) float4 { float x, y, z, w; };
 struct alignas(16) double4 { double x, y, z, w; };
 struct int3 { int x, y, z; };

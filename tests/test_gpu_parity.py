@@ -149,19 +149,26 @@ class Lockstep:
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("size", [1.0, 3000.0], ids=["dense-grid", "hashed-grid"])
-@pytest.mark.parametrize("kernel_backend, lanes", [
-    *(kernel_device_param("host", lanes) for lanes in (1, 4, 32)),
-    *(kernel_device_param("cupy", lanes) for lanes in (1, 4, 8, 32))], indirect=["kernel_backend"])
-def test_each_stage_matches_numpy(kernel_backend, precision, size, lanes):
+@pytest.mark.parametrize("kernel_backend, lanes, neighbor_list", [
+    *(kernel_device_param("host", lanes, False) for lanes in (1, 4, 32)),
+    *(kernel_device_param("host", lanes, True) for lanes in (1, 4)),
+    *(kernel_device_param("cupy", lanes, False) for lanes in (1, 4, 8, 32)),
+    *(kernel_device_param("cupy", lanes, True) for lanes in (1, 4, 32))],
+    indirect=["kernel_backend"])
+def test_each_stage_matches_numpy(kernel_backend, precision, size, lanes, neighbor_list):
     """Every stage of one all-terms step, with one thread per particle and with lane groups
-    splitting the neighbour loops, against the NumPy stage."""
+    splitting the neighbour loops, walking the cells or reading the step's pair list (the
+    compressed cloud has particles with more pairs than the list holds: they walk the cells),
+    against the NumPy stage."""
+    from pbfcli.backends.abi import NEIGHBOR_CAPACITY
     from pbfcli.backends.cupy_backend import CupyBackend
 
     scene = all_terms_scene(precision, size)
     params, _, sim = pair(scene, "cpu")
     cpu = sim.backend
-    gpu = CupyBackend(params, cpu.n, lanes=lanes)
+    gpu = CupyBackend(params, cpu.n, lanes=lanes, neighbor_list=neighbor_list)
     assert gpu.variant.lanes == lanes and gpu.variant.hashed_grid == (size > 1.0)
+    assert gpu.variant.neighbor_list == neighbor_list
     x, v = random_cloud(params, cpu.n, seed=7)
     for b in (gpu, cpu):
         b.set_state(x.astype(params.dtype), v.astype(params.dtype))
@@ -172,6 +179,26 @@ def test_each_stage_matches_numpy(kernel_backend, precision, size, lanes):
                                "update_velocity", "apply_vorticity", "apply_viscosity",
                                "commit_positions"]
     assert rel_err(gpu.frame_density(), cpu.frame_density()) < STAGE_TOL[precision]
+    if neighbor_list:
+        counts = gpu.dev.download(gpu.neighbor_count)
+        assert (counts <= NEIGHBOR_CAPACITY).any() and (counts > NEIGHBOR_CAPACITY).any()
+
+
+@pytest.mark.parametrize("kernel_backend", [kernel_device_param(d) for d in ("host", "cupy")],
+                         indirect=True)
+def test_the_pair_list_gives_the_cell_walks_bits(kernel_backend):
+    """One lane per particle visits the same pairs in the same order from the list as from the
+    cells: 30 steps of a dam break end in the same bits either way."""
+    scene = load_scene(CONFIGS[[p.name for p in CONFIGS].index("dam_break.toml")],
+                       ["fluid.spacing=0.03", "simulation.precision=float32"])
+    states = []
+    for neighbor_list in (False, True):
+        sim = Simulation(scene, backend=kernel_backend,
+                         backend_options={"lanes": 1, "neighbor_list": neighbor_list})
+        sim.advance(30)
+        states.append(sim.state())
+    for a, b in zip(*states):
+        np.testing.assert_array_equal(a, b)
 
 
 def _small(path: Path, target: int = 2500) -> list[str]:
@@ -391,3 +418,34 @@ def test_the_bench_path_on_the_gpu_backend(kernel_backend):
     (row,) = run_bench([2000], backend="gpu", precision="float32", steps=20, interval=10)
     assert row.backend == "gpu" and row.timed_steps == 20 and 1800 <= row.particles <= 2200
     assert np.isfinite(row.avg_density_error) and row.avg_density_error < 0.05
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_frame_export_matches_the_host_path(kernel_backend, precision):
+    """A frame exported on the device (arrays in original order, world positions added in
+    double, metric sums reduced there) holds the bits the host path computes from the same
+    state, and metrics equal to its within rounding; the buffers are reused frame after frame."""
+    from pbfcli.backends.base import Backend
+    from pbfcli.metrics import frame_metrics, metrics_from_sums, reduce_sums
+
+    scene = loads_scene(ALL_TERMS.format(precision=precision, relaxation=1e-6, size=1.0))
+    sim = Simulation(scene, backend=kernel_backend)
+    buffers = sim.backend.frame_buffers()
+    compressed = 0
+    for _ in range(3):
+        sim.advance(20)  # the block falls 0.2 m onto the floor
+        sim.backend.export_frame(buffers).synchronize()
+        reference = Backend.frame_buffers(sim.backend)
+        Backend.export_frame(sim.backend, reference)
+        for name in ("state", "world", "velocity", "density"):
+            np.testing.assert_array_equal(getattr(buffers, name), getattr(reference, name),
+                                          err_msg=name)
+        got = metrics_from_sums(sim.params, reduce_sums(buffers.sums), 0, 0.0, 3).as_dict()
+        want = frame_metrics(sim.params, 0, reference.state, reference.velocity,
+                             reference.density, time=0.0, iterations=3).as_dict()
+        for name, value in want.items():
+            assert got[name] == pytest.approx(value, rel=1e-12, abs=1e-12), name
+        assert sim.backend.max_speed() == pytest.approx(got["max_speed"], rel=1e-12)
+        assert got["kinetic_energy"] > 0
+        compressed += got["avg_density_error"] > 0
+    assert compressed  # the density-error sums were exercised

@@ -45,6 +45,10 @@ VARIANTS = all_variants() + [
     KernelVariant(lanes=lanes, **dict.fromkeys(switches, True))
     for lanes in (4, 8, 32)
     for switches in ((), ("hashed_grid",), ("double", "tensile", "vorticity", "viscosity",
+                                            "obstacles"))] + [
+    KernelVariant(lanes=lanes, neighbor_list=True, **dict.fromkeys(switches, True))
+    for lanes in (1, 4)
+    for switches in ((), ("hashed_grid",), ("double", "tensile", "vorticity", "viscosity",
                                             "obstacles"))]
 
 

@@ -108,3 +108,42 @@ def test_vtk_hdf_reader_reads_every_frame(tmp_path):
             np.testing.assert_allclose(first, traj.positions(k)[0], rtol=1e-6)
             assert poly.GetPointData().GetArray("velocity").GetNumberOfTuples() == \
                 summary.n_particles
+
+
+def test_frame_pipeline_reuses_buffers_in_order_behind_a_slow_writer(any_backend):
+    """A writer slower than the solver: every frame is written, in order, each with the state
+    it was taken at, and no more than ``depth`` buffer sets ever exist (host memory bounded)."""
+    import time
+
+    from pbfcli.run import FramePipeline
+
+    sim = Simulation(load_scene(CONFIGS / "dam_break.toml", SMALL), backend=any_backend)
+    made = []
+    make = sim.backend.frame_buffers
+    sim.backend.frame_buffers = lambda: made.append(1) or make()
+
+    class SlowWriter:
+        frames, path = 0, "slow.h5"
+
+        def __init__(self):
+            self.written = []
+
+        def write_frame(self, positions, velocities, density, metrics, world=None):
+            time.sleep(0.05)
+            self.written.append((metrics.step, positions.copy(), world.copy()))
+            self.frames += 1
+
+    writer, expected = SlowWriter(), []
+    with FramePipeline(writer, depth=2) as frames:
+        for _ in range(6):
+            sim.advance(2)
+            x, _ = sim.state()
+            expected.append((sim.step_count, x))
+            frames.take(sim)
+        frames.drain()
+    assert [step for step, _, _ in writer.written] == [step for step, _ in expected]
+    origin = np.asarray(sim.params.origin)
+    for (_, positions, world), (_, x) in zip(writer.written, expected):
+        np.testing.assert_array_equal(positions, x)
+        np.testing.assert_array_equal(world, (x.astype(np.float64) + origin).astype(x.dtype))
+    assert len(made) == 2

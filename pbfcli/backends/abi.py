@@ -23,6 +23,8 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
+from ..metrics import FRAME_SUMS
+
 
 class Grid(NamedTuple):
     """The cell table of the GPU's sorted grid (see ``cupy_backend.grid_layout``)."""
@@ -55,6 +57,12 @@ CONSTS = (
           "h*h in double: the pair test |p0_i - p0_j|^2 <= h^2 (as cKDTree)"),
     Const("inv_cell", "double", lambda p, g: g.inv_cell,
           "1 / cell size; cell size = h (1 + 1e-6), so a pair <= h is adjacent"),
+    Const("origin_x", "double", lambda p, g: p.origin[0],
+          "domain.min: world = solver coordinates + origin, added in double (frames)"),
+    Const("origin_y", "double", lambda p, g: p.origin[1], "domain.min"),
+    Const("origin_z", "double", lambda p, g: p.origin[2], "domain.min"),
+    Const("rest_density_exact", "double", lambda p, g: p.rest_density,
+          "rho0 in double, for the frame's density error (metrics.FRAME_SUMS)"),
     Const("h", "real", lambda p, g: p.h, "smoothing radius"),
     Const("h2", "real", lambda p, g: p.kernel_h2,
           "h*h in the working precision (K1)"),
@@ -146,6 +154,17 @@ def pack_obstacles(params) -> np.ndarray:
 SCAN_THREADS = 256  # threads per block of the cell-table scan (grid.cu)
 SCAN_ITEMS = 4  # cell keys per scan thread
 SCAN_TILE = SCAN_THREADS * SCAN_ITEMS  # keys per scan block
+#: Threads of the frame-sums kernel (at most): each sums a fixed grid-stride subset of the
+#: particles, so the rows the host combines, and their order, depend on the count alone.
+FRAME_SUM_THREADS = 16384
+#: Pair partners a particle's list holds (32 at rest on the h = 2 s lattice); a particle with
+#: more walks the cells.
+NEIGHBOR_CAPACITY = 48
+
+
+def frame_sum_threads(n_particles: int) -> int:
+    """Rows of partial frame sums for a particle count (one per thread of pbf_frame_sums)."""
+    return max(1, min(int(n_particles), FRAME_SUM_THREADS))
 
 
 # ---------------------------------------------------------------------------------- kernels
@@ -224,6 +243,10 @@ CONSTS_ARG = _in("consts", "PbfConsts", False)
 OBSTACLES_ARG = _in("obstacles", "real", False)  # [n_obstacles * OBSTACLE_STRIDE]
 START = _in("start", "int", False)  # [n_buckets + 1] cell ranges of the sorted order
 M = Arg("m", "int")  # cell-table size
+#: the step's pair list (KernelVariant.neighbor_list; null pointers without it):
+#: [NEIGHBOR_CAPACITY * n] partners, column-major, and [n] partner counts
+NEIGHBORS = Arg("neighbors", "int", "in", False, True)
+NEIGHBOR_COUNT = Arg("neighbor_count", "int", "in", True, True)
 
 KERNELS: dict[str, Kernel] = {k.name: k for k in (
     Kernel("pbf_predict", PER_PARTICLE, (
@@ -249,14 +272,19 @@ KERNELS: dict[str, Kernel] = {k.name: k for k in (
         N, _in("order", "int"), _in("x", "real4"), _in("v", "real4"), _in("p", "real4"),
         _in("id", "int"), _out("x_out", "real4"), _out("v_out", "real4"),
         _out("p0_out", "real4"), _out("id_out", "int"))),
+    Kernel("pbf_neighbors", PER_PARTICLE, (
+        N, CONSTS_ARG, _in("p0", "real4"), START, _out("neighbors", "int", False),
+        _out("neighbor_count", "int")), term="neighbor_list"),
     Kernel("pbf_gather_positions", PER_PARTICLE, (
         N, _in("order", "int"), _in("pos", "real4"), _in("id", "int"),
         _out("pos_out", "real4"), _out("id_out", "int"))),
     Kernel("pbf_lambda", PER_PARTICLE_GROUP, (
-        N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START,
+        N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
+        NEIGHBOR_COUNT,
         _out("lambda_out", "real"), _out("rho_out", "real"))),
     Kernel("pbf_delta", PER_PARTICLE_GROUP, (
-        N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START,
+        N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
+        NEIGHBOR_COUNT,
         _in("lambdas", "real"), _out("p_out", "real4", nullable=True),
         _out("delta_out", "real4", nullable=True))),
     Kernel("pbf_collide", PER_PARTICLE, (
@@ -267,14 +295,24 @@ KERNELS: dict[str, Kernel] = {k.name: k for k in (
     Kernel("pbf_commit", PER_PARTICLE, (N, _out("x", "real4"), _in("p", "real4"))),
     Kernel("pbf_density", PER_PARTICLE_GROUP, (
         N, CONSTS_ARG, OBSTACLES_ARG, _in("pos", "real4"), START, _out("rho_out", "real"))),
+    Kernel("pbf_frame_export", PER_PARTICLE, (
+        N, CONSTS_ARG, _in("x", "real4"), _in("v", "real4"), _in("id", "int"),
+        _in("rho", "real"), _in("rho_id", "int"), _out("state_out", "real"),
+        _out("world_out", "real"), _out("velocity_out", "real"), _out("density_out", "real"))),
+    Kernel("pbf_frame_sums", Shape("threads"), (
+        N, CONSTS_ARG, Arg("threads", "int"), _in("x", "real4"), _in("v", "real4"),
+        _in("rho", "real"), _out("sums_out", "double", False))),
     Kernel("pbf_vorticity_omega", PER_PARTICLE_GROUP, (
-        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, _in("v", "real4"),
+        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
+        NEIGHBOR_COUNT, _in("v", "real4"),
         _out("omega_out", "real4")), term="vorticity"),
     Kernel("pbf_vorticity_apply", PER_PARTICLE_GROUP, (
-        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, _in("omega", "real4"),
+        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
+        NEIGHBOR_COUNT, _in("omega", "real4"),
         _inout("v", "real4")), term="vorticity"),
     Kernel("pbf_viscosity", PER_PARTICLE_GROUP, (
-        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, _in("v", "real4"),
+        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
+        NEIGHBOR_COUNT, _in("v", "real4"),
         _out("v_out", "real4")), term="viscosity"),
 )}
 
@@ -317,6 +355,12 @@ def cuda_header() -> str:
         "",
         f"// obstacle records: {OBSTACLE_STRIDE} reals each, offsets of their fields, kind codes",
         f"#define PBF_OBSTACLE_STRIDE {OBSTACLE_STRIDE}", *offsets, *kinds,
+        "",
+        "// a row of the frame's sums (frame.cu; pbfcli/metrics.py FRAME_SUMS): column indices",
+        f"#define PBF_FRAME_SUMS {len(FRAME_SUMS)}",
+        "// the step's pair list (grid.cu pbf_neighbors): partners a particle's list holds",
+        f"#define PBF_NEIGHBOR_CAP {NEIGHBOR_CAPACITY}",
+        *[f"#define PBF_SUM_{name.upper()} {i}" for i, name in enumerate(FRAME_SUMS)],
         "",
         "// the cell-table scan (grid.cu): threads per block, keys per thread, keys per block",
         f"#define PBF_SCAN_THREADS {SCAN_THREADS}",
@@ -361,7 +405,7 @@ class BoundKernel:
         self._null = null
         common = common or {}
         elem = {"real": np.dtype(real), "real4": np.dtype(real), "int": np.dtype(np.int32),
-                "PbfConsts": np.dtype(np.uint8)}
+                "double": np.dtype(np.float64), "PbfConsts": np.dtype(np.uint8)}
         def shared(arg):  # a bound int is converted once
             value = common.get(arg.name, _MISSING)
             return np.int32(value) if arg.access == "value" and value is not _MISSING else value

@@ -4,7 +4,7 @@ A backend owns the particle state and its scratch arrays, in its own memory (hos
 GPU for CuPy), and exposes the stages of Algorithm 1 (Macklin & Müller 2013) as methods that
 take no arrays: :class:`pbfcli.simulation.Simulation` calls them in order, so the step reads like
 the paper and is the same for every backend. Host transfers happen only in ``set_state``,
-``get_state``, ``read`` and ``frame_density``.
+``get_state``, ``read``, ``frame_density``, ``export_frame`` and ``max_speed``.
 
 Semantics every backend must match (the parity tests hold them to each other):
 
@@ -21,11 +21,14 @@ Semantics every backend must match (the parity tests hold them to each other):
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
+from ..metrics import FRAME_SUMS, frame_sums
 from ..params import SimParams
+from .device import DONE
 
 #: Names ``Backend.read`` accepts, and what they hold (shape [N, 3] or [N]).
 READABLE = {
@@ -36,6 +39,19 @@ READABLE = {
     "density": "rho of the last compute_lambda [N]",
     "delta": "Δp of the last apply_delta, before collision response [N, 3]",
 }
+
+
+@dataclass
+class FrameBuffers:
+    """Host arrays one output frame is exported into (:meth:`Backend.export_frame`), in original
+    particle order and ``params.dtype``; a GPU backend's are page-locked, so the copies into them
+    overlap the next steps."""
+
+    state: np.ndarray  # [N, 3] x in solver coordinates: the exact state a resume continues
+    world: np.ndarray  # [N, 3] x + domain.min (added in float64, rounded once)
+    velocity: np.ndarray  # [N, 3] v
+    density: np.ndarray  # [N] rho (E1) at x
+    sums: np.ndarray  # [rows, len(metrics.FRAME_SUMS)] partial sums of the frame's metrics
 
 
 class Backend(ABC):
@@ -107,6 +123,36 @@ class Backend(ABC):
     @abstractmethod
     def commit_positions(self) -> None:
         """x = p (line 23)."""
+
+    # ------------------------------------------------------------------ frames
+    def frame_buffers(self) -> FrameBuffers:
+        """A new set of host buffers for :meth:`export_frame`."""
+        n, real = self.n, self.params.dtype
+        return FrameBuffers(state=np.empty((n, 3), real), world=np.empty((n, 3), real),
+                            velocity=np.empty((n, 3), real), density=np.empty(n, real),
+                            sums=np.empty((1, len(FRAME_SUMS)), np.float64))
+
+    def export_frame(self, into: FrameBuffers):
+        """Fill ``into`` with the current state, its frame density and its metric sums.
+
+        Returns a mark whose ``synchronize()`` waits until ``into`` is filled: a GPU backend
+        queues the work and the copies and returns at once. This default fills it now.
+        """
+        x, v = self.get_state()
+        density = self.frame_density()
+        into.state[...] = x
+        into.world[...] = (np.asarray(x, dtype=np.float64)
+                           + np.asarray(self.params.origin, dtype=np.float64))
+        into.velocity[...] = v
+        into.density[...] = density
+        into.sums[...] = frame_sums(x, v, density, self.params)
+        return DONE
+
+    def max_speed(self) -> float:
+        """The fastest particle's speed now (m/s), for the CFL-limited step (dt = "auto")."""
+        _, v = self.get_state()
+        return float(np.sqrt((np.asarray(v, dtype=np.float64) ** 2).sum(axis=1).max())) \
+            if len(v) else 0.0
 
     def density_error(self) -> float:
         """Average density error (rho/rho0 - 1 over rho > rho0) of the last compute_lambda.

@@ -27,9 +27,11 @@ import math
 import numpy as np
 
 from ..errors import InputError
+from ..metrics import FRAME_SUMS, reduce_sums
 from ..params import SimParams
-from .base import READABLE, Backend
-from .abi import SCAN_TILE, Grid, pack_consts, pack_obstacles
+from .base import READABLE, Backend, FrameBuffers
+from .abi import (NEIGHBOR_CAPACITY, SCAN_TILE, Grid, frame_sum_threads, pack_consts,
+                  pack_obstacles)
 from .device import Device
 from .kernels import DEFAULT_BLOCK, KernelVariant, lanes_for
 
@@ -42,6 +44,12 @@ DENSE_CELLS_PER_PARTICLE = 2
 DENSE_CELLS_MIN = 1 << 18
 #: Fraction of the free device memory a simulation may take.
 MEMORY_FRACTION = 0.9
+SPEED2_MAX = FRAME_SUMS.index("speed2_max")
+#: Fewest particles for the default pair list, and the share of free memory it may take.
+NEIGHBOR_LIST_MIN = 1 << 62  # off by default until measured faster
+NEIGHBOR_LIST_MEMORY_FRACTION = 0.5
+#: Rows of the state uploaded at a time by set_state.
+UPLOAD_ROWS = 1 << 22
 #: Shortest interval worth capturing in a CUDA graph (a capture costs about one eager run).
 GRAPH_MIN_STEPS = 2
 
@@ -57,16 +65,46 @@ def grid_layout(params: SimParams, n_particles: int) -> Grid:
     return Grid(dims, buckets, True, 1.0 / cell)
 
 
-def bytes_needed(params: SimParams, n_particles: int) -> int:
-    """Device bytes the backend allocates for a scene (state, scratch, cell tables)."""
+def bytes_needed(params: SimParams, n_particles: int, frames: bool = False,
+                 neighbor_list: bool = False) -> int:
+    """Device bytes the backend allocates for a scene: state, scratch and cell tables; with
+    ``frames`` what writing frames adds (the frame density and the export arrays, allocated at
+    the first frame); with ``neighbor_list`` the step's pair list."""
     real = params.dtype.itemsize
     vectors = 6 + (1 if params.vorticity_epsilon is not None else 0)  # [N, 4] arrays
-    scalars_real = 3  # lambda, rho, frame density
-    scalars_int = 6  # id, spare id, key, unsorted, order, (rounding slack)
+    scalars_real = 2  # lambda, rho
+    scalars_int = 5  # id, spare id, key, unsorted, order
+    if frames:
+        scalars_real += 1 + 3 * 3 + 1  # frame density; exported state, world, velocity, density
+    if neighbor_list:
+        scalars_int += NEIGHBOR_CAPACITY + 1
     _, buckets, _, _ = grid_layout(params, n_particles)
     tiles = -(-(buckets + 1) // SCAN_TILE)
     return (n_particles * (vectors * 4 * real + scalars_real * real + scalars_int * 4)
             + (2 * buckets + 1 + tiles) * 4 + (1 << 16))
+
+
+def use_neighbor_list(params: SimParams, n_particles: int, free_bytes: int) -> bool:
+    """Whether a scene gets the step's pair list by default: from NEIGHBOR_LIST_MIN particles
+    (below, the lane groups keep the cell walk short and the list's build would cost more
+    than it saves), where the list and frames fit in half the free memory."""
+    return (n_particles >= NEIGHBOR_LIST_MIN and
+            bytes_needed(params, n_particles, frames=True, neighbor_list=True)
+            <= NEIGHBOR_LIST_MEMORY_FRACTION * free_bytes)
+
+
+def largest_count(params: SimParams, free_bytes: int, frames: bool = False) -> int:
+    """The most particles of this scene's kind that ``free_bytes`` of device memory hold (the
+    backend takes at most MEMORY_FRACTION of what is free)."""
+    budget = MEMORY_FRACTION * free_bytes
+    low, high = 0, 1 << 31  # int32 particle indices
+    while low < high:  # bytes_needed grows with the count
+        mid = (low + high + 1) // 2
+        if bytes_needed(params, mid, frames) <= budget:
+            low = mid
+        else:
+            high = mid - 1
+    return low
 
 
 class CupyBackend(Backend):
@@ -75,10 +113,13 @@ class CupyBackend(Backend):
     name = "gpu"
 
     def __init__(self, params: SimParams, n_particles: int, block: int = DEFAULT_BLOCK,
-                 lanes: int | None = None, device: Device | None = None):
+                 lanes: int | None = None, device: Device | None = None,
+                 neighbor_list: bool | None = None):
         """``lanes``: threads per particle in the neighbour loops; None picks them from the
         particle count and the device (kernels.lanes_for). ``device``: where the kernels run
-        (None: the one :func:`pbfcli.backends.kernel_device` gives, CuPy's by default)."""
+        (None: the one :func:`pbfcli.backends.kernel_device` gives, CuPy's by default).
+        ``neighbor_list``: list each step's pairs once for the iterations (None: where it is
+        faster and the memory allows, :func:`use_neighbor_list`)."""
         super().__init__(params, n_particles)
         if device is None:
             from . import kernel_device
@@ -86,8 +127,11 @@ class CupyBackend(Backend):
         self.dev = dev = device
         self.grid = grid_layout(params, self.n)
         self.dims, self.n_buckets = self.grid.dims, self.grid.n_buckets
-        need = bytes_needed(params, self.n)
         free, total = dev.memory()
+        if neighbor_list is None:
+            neighbor_list = use_neighbor_list(params, self.n, free)
+        self.neighbor_list = bool(neighbor_list)
+        need = bytes_needed(params, self.n, neighbor_list=self.neighbor_list)
         if need > MEMORY_FRACTION * free:
             raise InputError(
                 f"{self.n:,} particles need about {need / 2**30:.2f} GiB on the GPU "
@@ -97,7 +141,8 @@ class CupyBackend(Backend):
         if lanes is None:
             lanes = lanes_for(self.n, dev.resident_threads)
         self.variant = KernelVariant.for_params(params, hashed_grid=self.grid.hashed,
-                                                block=block, lanes=lanes)
+                                                block=block, lanes=lanes,
+                                                neighbor_list=self.neighbor_list)
         self._kernels = dev.load(self.variant)  # compiled and loaded before any capture
         self.block = block
         dt, n = params.dtype, self.n
@@ -112,6 +157,10 @@ class CupyBackend(Backend):
         self.start = dev.zeros(self.n_buckets + 1, np.int32)
         self.tiles = -(-self.n_buckets // SCAN_TILE)
         self.tile_sums = dev.zeros(self.tiles, np.int32)
+        self.neighbors = self.neighbor_count = None
+        if self.neighbor_list:
+            self.neighbors = dev.zeros(NEIGHBOR_CAPACITY * n, np.int32)
+            self.neighbor_count = dev.zeros(n, np.int32)
         host_consts, host_obstacles = pack_consts(params, self.grid), pack_obstacles(params)
         self.consts = dev.zeros(host_consts.shape, host_consts.dtype)
         self.obstacles = dev.zeros(host_obstacles.shape, host_obstacles.dtype)
@@ -119,6 +168,9 @@ class CupyBackend(Backend):
         dev.upload(self.obstacles, host_obstacles)
         dev.upload(self.id, np.arange(n, dtype=np.int32))
         self.frame_rho = None
+        self._frame_out: FrameBuffers | None = None  # the device side of export_frame (on use)
+        self._frame_out_copied = None  # the mark of its last copies to the host
+        self._speed_sums = None  # max_speed's rows (on use)
         self.p = self.p0  # current predicted / corrected positions (one of p0, p_a, spare_x)
         self._delta_source = None  # positions the last apply_delta started from, while intact
         self._grid_valid = False
@@ -128,7 +180,8 @@ class CupyBackend(Backend):
         self._bound = self.variant.bind(null=dev.null, common={
             "n": n, "consts": self.consts, "obstacles": self.obstacles, "start": self.start,
             "count": self.count, "m": self.n_buckets, "tiles": self.tiles,
-            "tile_sums": self.tile_sums})
+            "tile_sums": self.tile_sums, "neighbors": self.neighbors,
+            "neighbor_count": self.neighbor_count})
         dev.synchronize()
 
     # ------------------------------------------------------------------ description
@@ -146,7 +199,9 @@ class CupyBackend(Backend):
         arrays = [self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a, self.omega,
                   self.lam, self.rho, self.id, self.spare_id, self.key, self.unsorted, self.order,
                   self.count, self.start, self.tile_sums, self.consts, self.obstacles,
-                  self.frame_rho]
+                  self.frame_rho, self._speed_sums, self.neighbors, self.neighbor_count]
+        if self._frame_out is not None:
+            arrays += vars(self._frame_out).values()
         return sum(a.nbytes for a in arrays if a is not None)
 
     # ------------------------------------------------------------------ launching
@@ -166,9 +221,13 @@ class CupyBackend(Backend):
 
     # ------------------------------------------------------------------ state transfer
     def _upload(self, dest, values: np.ndarray) -> None:
-        host = np.zeros((self.n, 4), dtype=self.params.dtype)
-        host[:, :3] = values
-        self.dev.upload(dest, host)
+        """[N, 3] host rows into a [N, 4] device array, a chunk at a time (the host never holds
+        a padded copy of the whole state)."""
+        for start in range(0, self.n, UPLOAD_ROWS):
+            rows = values[start:start + UPLOAD_ROWS]
+            host = np.zeros((len(rows), 4), dtype=self.params.dtype)
+            host[:, :3] = rows
+            self.dev.upload(dest[start:start + len(rows)], host)
 
     def _download(self, array, width: int | None = 3, ids=None,
                   host_ids: np.ndarray | None = None) -> np.ndarray:
@@ -224,8 +283,9 @@ class CupyBackend(Backend):
                      p_out=None, delta_out=delta)
         return delta
 
-    def frame_density(self):
-        """rho (E1) at x with a grid of its own; the state's order is left as it is."""
+    def _sort_frame_density(self) -> None:
+        """frame_rho = rho (E1) at x with a grid of its own, in that grid's order (spare_id:
+        the original index of each of its slots); the state's order is left as it is."""
         if self.frame_rho is None:
             self.frame_rho = self.dev.zeros(self.n, self.params.dtype)
         scratch = self.p_a if self.p is not self.p_a else self.spare_x
@@ -236,7 +296,56 @@ class CupyBackend(Backend):
         self._launch("pbf_density", pos=scratch, rho_out=self.frame_rho)
         self._grid_valid = False
         self._delta_source = None
+
+    def frame_density(self):
+        """rho (E1) at x with a grid of its own; the state's order is left as it is."""
+        self._sort_frame_density()
         return self._download(self.frame_rho, None, ids=self.spare_id)
+
+    # ------------------------------------------------------------------ frames
+    def frame_buffers(self) -> FrameBuffers:
+        """Page-locked host buffers: the copies into them run beside the next steps."""
+        n, real, host = self.n, self.params.dtype, self.dev.host_array
+        return FrameBuffers(state=host((n, 3), real), world=host((n, 3), real),
+                            velocity=host((n, 3), real), density=host(n, real),
+                            sums=host((frame_sum_threads(n), len(FRAME_SUMS)), np.float64))
+
+    def export_frame(self, into: FrameBuffers):
+        """Queue the frame: its density, the arrays in original order (world positions added in
+        double on the device), the metric sums, and their copies into ``into`` beside the
+        stream. Returns at once; the mark says when ``into`` is filled."""
+        out = self._frame_out
+        if out is None:
+            n, real, zeros = self.n, self.params.dtype, self.dev.zeros
+            try:
+                out = FrameBuffers(
+                    state=zeros((n, 3), real), world=zeros((n, 3), real),
+                    velocity=zeros((n, 3), real), density=zeros(n, real),
+                    sums=zeros((frame_sum_threads(n), len(FRAME_SUMS)), np.float64))
+            except MemoryError:  # CuPy's OutOfMemoryError: the card is full with the state
+                return super().export_frame(into)  # the frame through the host, at once
+            self._frame_out = out
+        else:
+            self.dev.wait_for(self._frame_out_copied)  # the last frame's copies have read it
+        self._sort_frame_density()
+        self._launch("pbf_frame_export", x=self.x, v=self.v, id=self.id, rho=self.frame_rho,
+                     rho_id=self.spare_id, state_out=out.state, world_out=out.world,
+                     velocity_out=out.velocity, density_out=out.density)
+        self._launch("pbf_frame_sums", threads=len(out.sums), x=self.x, v=self.v,
+                     rho=self.frame_rho, sums_out=out.sums)
+        self._frame_out_copied = self.dev.download_async(
+            [(out.state, into.state), (out.world, into.world), (out.velocity, into.velocity),
+             (out.density, into.density), (out.sums, into.sums)])
+        return self._frame_out_copied
+
+    def max_speed(self) -> float:
+        """The fastest particle's speed, reduced on the device (one row per sum thread)."""
+        if self._speed_sums is None:
+            self._speed_sums = self.dev.zeros((frame_sum_threads(self.n), len(FRAME_SUMS)),
+                                              np.float64)
+        self._launch("pbf_frame_sums", threads=len(self._speed_sums), x=self.x, v=self.v,
+                     rho=self.rho, sums_out=self._speed_sums)
+        return float(np.sqrt(reduce_sums(self.dev.download(self._speed_sums))[SPEED2_MAX]))
 
     # ------------------------------------------------------------------ stages
     def predict(self):
@@ -264,6 +373,8 @@ class CupyBackend(Backend):
         self.v, self.spare_v = self.spare_v, self.v
         self.id, self.spare_id = self.spare_id, self.id
         self.p = self.p0
+        if self.neighbor_list:
+            self._launch("pbf_neighbors", p0=self.p0)
         self._grid_valid = True
 
     def compute_lambda(self):

@@ -83,6 +83,25 @@ class Device(ABC):
         """Bytes the device's allocator holds (0 where there is no pool)."""
         return 0
 
+    # Frames: copies to the host that overlap the work queued after them. These defaults copy
+    # at once (a device without a second stream loses only the overlap).
+    def host_array(self, shape, dtype) -> np.ndarray:
+        """A host array :meth:`download_async` can fill while the stream goes on (page-locked
+        memory on a GPU)."""
+        return np.empty(shape, dtype=dtype)
+
+    def download_async(self, copies) -> object:
+        """Queue ``host[...] = device`` for each (device, host) pair of ``copies``, after the
+        work queued so far, beside the stream; returns a mark whose ``synchronize()`` waits for
+        the copies. Work queued later that overwrites those device arrays must first
+        :meth:`wait_for` the mark."""
+        for device_array, host_array in copies:
+            host_array[...] = self.download(device_array)
+        return DONE
+
+    def wait_for(self, mark) -> None:
+        """Make work queued from now on wait for ``mark`` (a mark of :meth:`download_async`)."""
+
 
 class CupyDevice(Device):
     """The current CUDA device through CuPy, with one non-blocking stream."""
@@ -96,6 +115,7 @@ class CupyDevice(Device):
         self.id = cupy.cuda.Device().id
         self._props = cupy.cuda.runtime.getDeviceProperties(self.id)
         self.stream = cupy.cuda.Stream(non_blocking=True)
+        self._copy_stream = None  # frames' copies to the host, beside the stream (made on use)
 
     @property
     def name(self) -> str:
@@ -161,6 +181,40 @@ class CupyDevice(Device):
 
     def pool_bytes(self):
         return self._cp.get_default_memory_pool().total_bytes()
+
+    def host_array(self, shape, dtype):
+        import cupyx
+
+        try:
+            return cupyx.empty_pinned(shape, dtype=dtype)
+        except self._cp.cuda.runtime.CUDARuntimeError:  # no page-locked memory left
+            return np.empty(shape, dtype=dtype)
+
+    def download_async(self, copies):
+        if self._copy_stream is None:
+            self._copy_stream = self._cp.cuda.Stream(non_blocking=True)
+        copy_stream = self._copy_stream
+        copy_stream.wait_event(self.stream.record())
+        for device_array, host_array in copies:
+            # a page-locked destination (host_array's) is copied asynchronously, any other
+            # at once
+            pinned = isinstance(host_array.base, self._cp.cuda.PinnedMemoryPointer)
+            device_array.get(stream=copy_stream, out=host_array, blocking=not pinned)
+        return _CupyMark(copy_stream.record(), copy_stream)
+
+    def wait_for(self, mark):
+        if isinstance(mark, _CupyMark):
+            self.stream.wait_event(mark.event)
+
+
+class _Done:
+    """The mark of work already done."""
+
+    def synchronize(self) -> None:
+        pass
+
+
+DONE = _Done()
 
 
 class _CupyMark:

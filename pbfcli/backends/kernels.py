@@ -26,7 +26,7 @@ from . import abi
 
 #: Stage sources, in the order they are concatenated; each exports ``pbf_<stage>...`` kernels.
 STAGE_SOURCES = ("predict.cu", "grid.cu", "lambda.cu", "delta.cu", "velocity.cu", "commit.cu",
-                 "vorticity.cu", "viscosity.cu", "density.cu")
+                 "vorticity.cu", "viscosity.cu", "density.cu", "frame.cu")
 HEADER = "common.cuh"
 DEFAULT_BLOCK = 128
 #: NVRTC options of every module (CuPy adds the device's ``-arch`` and ``-ftz=true``); CI compiles
@@ -46,19 +46,21 @@ class KernelVariant:
     viscosity: bool = False
     obstacles: bool = False
     hashed_grid: bool = False
+    neighbor_list: bool = False  # the step's pairs listed once (pbf_neighbors) for the iterations
     block: int = DEFAULT_BLOCK
     lanes: int = 1  # threads per particle in the neighbour loops (common.cuh, lane groups)
 
     @classmethod
     def for_params(cls, params, hashed_grid: bool, block: int = DEFAULT_BLOCK,
-                   lanes: int = 1) -> "KernelVariant":
+                   lanes: int = 1, neighbor_list: bool = False) -> "KernelVariant":
         """The variant a scene needs (its SimParams), chosen once when the backend is built."""
         return cls(double=params.precision == "float64",
                    tensile=params.tensile is not None,
                    vorticity=params.vorticity_epsilon is not None,
                    viscosity=params.xsph is not None,
                    obstacles=bool(params.obstacles),
-                   hashed_grid=hashed_grid, block=block, lanes=lanes)
+                   hashed_grid=hashed_grid, neighbor_list=neighbor_list, block=block,
+                   lanes=lanes)
 
     def __post_init__(self):
         if self.lanes not in LANE_CHOICES:
@@ -97,7 +99,8 @@ class KernelVariant:
 
 
 def all_variants(block: int = DEFAULT_BLOCK, lanes: int = 1) -> list[KernelVariant]:
-    """Every combination of the switches (what the compile check in CI builds)."""
+    """Every combination of the scene's switches (what the compile check in CI builds; the
+    neighbour list, which touches no term, is built with every term on and off)."""
     names = ("double", "tensile", "vorticity", "viscosity", "obstacles", "hashed_grid")
     return [KernelVariant(**dict(zip(names, bits)), block=block, lanes=lanes)
             for bits in itertools.product((False, True), repeat=len(names))]

@@ -203,12 +203,17 @@ class TrajectoryWriter:
         self.identity = self._open_identity()
 
     def write_frame(self, positions: np.ndarray, velocities: np.ndarray,
-                    density: np.ndarray | None, metrics: FrameMetrics) -> None:
-        """Append one complete frame (positions in solver coordinates) and flush."""
+                    density: np.ndarray | None, metrics: FrameMetrics,
+                    world: np.ndarray | None = None) -> None:
+        """Append one complete frame (positions in solver coordinates) and flush.
+
+        ``world``: the positions in world coordinates if the caller has them already (they must
+        equal ``positions + origin`` added in float64 and rounded to the file's precision)."""
         self._check_output()
         self._check_space()
         k = self.frames
-        world = (np.asarray(positions, dtype=np.float64) + self.origin).astype(self.dtype)
+        if world is None:
+            world = (np.asarray(positions, dtype=np.float64) + self.origin).astype(self.dtype)
         try:
             layout.append_frame(self.file, k, self.n, self.fields, world,
                                 {"velocity": velocities, "density": density}, metrics)
