@@ -137,7 +137,7 @@ def end_to_end_ms(scene, backend: str, steps: int) -> float:
 
     from .run import run_scene
 
-    steps = max(steps, 10 * END_TO_END_FRAME_STEPS)
+    steps = max(steps, 30 * END_TO_END_FRAME_STEPS)  # 31 frames: the warm-up a small share
     dt = scene.get("simulation.dt")
     overrides = [f"simulation.steps={steps}", "simulation.substeps=1",
                  f"output.fps={1.0 / (END_TO_END_FRAME_STEPS * dt)!r}",

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -107,10 +109,46 @@ def initial_particles(scene: Scene, params: SimParams,
                              return_index=True)
         first.sort()
         chunks_of = [(x[first], v[first])]
+    elif not params.obstacles and not scene.get("simulation.seed") and \
+            not scene.get("fluid.sphere"):
+        return _blocks_in_place(scene, params)
     else:
         chunks_of = ((x, np.broadcast_to(velocity, x.shape))
                      for _, velocity, chunks in shapes for x in chunks)
     return _place(scene, params, chunks_of, estimate_particle_count(scene))
+
+
+def _blocks_in_place(scene: Scene, params: SimParams):
+    """Blocks alone, nothing removed or moved: each lattice site written straight into the
+    result from its three axes (the same float64 subtraction of the origin, rounded once)."""
+    s, origin = params.spacing, np.asarray(params.origin)
+    blocks = scene.get("fluid.block")
+    sizes = [[len(_block_axis(a, b, s)) for a, b in zip(block["min"], block["max"])]
+             for block in blocks]
+    total = sum(math.prod(size) for size in sizes)
+    x_out = np.empty((total, 3), dtype=params.dtype)
+    v_out = np.empty((total, 3), dtype=params.dtype)
+    start = 0
+    for block, size in zip(blocks, sizes):
+        axes = [_block_axis(a, b, s) - o for a, b, o in zip(block["min"], block["max"], origin)]
+        count = math.prod(size)
+        sites = x_out[start:start + count].reshape(*size, 3)
+        velocities = v_out[start:start + count].reshape(*size, 3)
+        velocity = np.asarray(block["velocity"], dtype=np.float64)
+
+        def fill(rows: slice) -> None:
+            sites[rows, :, :, 0] = axes[0][rows, None, None]
+            sites[rows, :, :, 1] = axes[1][None, :, None]
+            sites[rows, :, :, 2] = axes[2][None, None, :]
+            velocities[rows] = velocity
+
+        # NumPy's copies let go of the GIL: slabs of x-rows fill in parallel on a large block
+        slabs = min(os.cpu_count() or 1, max(1, count // CHUNK_SITES), size[0])
+        bounds = np.linspace(0, size[0], slabs + 1).astype(int)
+        with ThreadPoolExecutor(slabs) as pool:
+            list(pool.map(fill, [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]))
+        start += count
+    return x_out, v_out
 
 
 def _place(scene: Scene, params: SimParams, chunks, capacity: int):

@@ -11,7 +11,8 @@ from .scene import Scene
 # ~40 neighbour pairs of (two int64 indices + distance + W + 3 gradient components + scratch).
 CPU_BYTES_PER_PARTICLE = 20 * 3 * 8 + 40 * 120
 # Host bytes to build the initial lattice and hand it to the GPU: x and v in the working
-# precision (the lattice is made and uploaded in chunks), plus the ids uploaded with them.
+# precision (the lattice is made, and the state uploaded, in chunks), plus a margin for the
+# chunks' temporaries.
 SETUP_VALUES_PER_PARTICLE = 6
 SETUP_INT_BYTES_PER_PARTICLE = 4
 

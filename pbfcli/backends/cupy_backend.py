@@ -166,7 +166,7 @@ class CupyBackend(Backend):
         self.obstacles = dev.zeros(host_obstacles.shape, host_obstacles.dtype)
         dev.upload(self.consts, host_consts)
         dev.upload(self.obstacles, host_obstacles)
-        dev.upload(self.id, np.arange(n, dtype=np.int32))
+        self._upload_identity(self.id)
         self.frame_rho = None
         self._frame_out: FrameBuffers | None = None  # the device side of export_frame (on use)
         self._frame_out_copied = None  # the mark of its last copies to the host
@@ -220,6 +220,12 @@ class CupyBackend(Backend):
                                "were rebuilt by frame_density or not built yet)")
 
     # ------------------------------------------------------------------ state transfer
+    def _upload_identity(self, dest) -> None:
+        """dest[i] = i (the original order), a chunk at a time."""
+        for start in range(0, self.n, UPLOAD_ROWS):
+            stop = min(self.n, start + UPLOAD_ROWS)
+            self.dev.upload(dest[start:stop], np.arange(start, stop, dtype=np.int32))
+
     def _upload(self, dest, values: np.ndarray) -> None:
         """[N, 3] host rows into a [N, 4] device array, a chunk at a time (the host never holds
         a padded copy of the whole state)."""
@@ -247,7 +253,7 @@ class CupyBackend(Backend):
     def set_state(self, positions, velocities):
         self._upload(self.x, positions)
         self._upload(self.v, velocities)
-        self.dev.upload(self.id, np.arange(self.n, dtype=np.int32))
+        self._upload_identity(self.id)
         self.dev.copy(self.p0, self.x)
         self.p = self.p0
         self._grid_valid = False
