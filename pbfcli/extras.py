@@ -9,7 +9,7 @@ from .errors import InputError
 #: top-level module -> the extra of pbfcli that installs it
 EXTRA_OF = {
     "pyvista": "render", "vtk": "render", "vtkmodules": "render", "imageio": "render",
-    "imageio_ffmpeg": "render", "PIL": "render",
+    "imageio_ffmpeg": "render", "PIL": "render", "pysplashsurf": "render",
     "dask": "dist", "distributed": "dist", "matplotlib": "dist",
     "cupy": "gpu", "cupy_backends": "gpu",
 }
