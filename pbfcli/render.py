@@ -46,16 +46,24 @@ _DISTRIBUTIONS = {"vtkmodules": "vtk", "PIL": "pillow", "imageio_ffmpeg": "image
 
 COLOR_FIELDS = ("speed", "density", "none")
 CAMERAS = ("iso", "front", "side", "top")
+ORTHOGRAPHIC = ("front", "side", "top")  # engineering views; iso is a perspective
 _FIELD_SOURCE = {"speed": "velocity", "density": "density"}
 _LABELS = {"speed": "speed (m/s)", "density": "density (kg/m\u00b3)"}
 SPHERE_SCALE = 1.4  # sphere diameter / particle spacing, at the domain centre
 ISO_VIEW = (1.0, 0.30, 0.50)  # the iso camera's direction: parts front, side and up
 KEY_LIGHT = (-0.45, 0.60, 0.85)  # where the key light shines from, in camera space: left, up, front
+FILL_LIGHT = (0.60, -0.35, 0.70)  # the surface's fill light: right, below, front
+BENEATH_SCALE = 0.6     # particles under a surface: their spheres this much smaller
+BENEATH_OPACITY = 0.45  # the surface over particles
 PNG_PATTERN = "frame_{:05d}.png"
+RULER_LABEL_SPACING = 5  # ruler labels at least this many font heights apart
+GIF_MAX_WIDTH = 640  # a GIF's default width at most: small enough to share, MP4 is full size
 
 # Colours (RGB in 0..1): a dark slate studio, a pale floor, water blues.
 BACKGROUND_TOP = (0.22, 0.25, 0.30)
 BACKGROUND_BOTTOM = (0.05, 0.06, 0.08)
+SKY_TOP = (0.40, 0.47, 0.56)     # behind a surface: a slate sky over a dark horizon
+SKY_BOTTOM = (0.16, 0.18, 0.21)
 FLOOR = (0.30, 0.32, 0.36)
 EDGES = (0.78, 0.82, 0.88)
 GRID = (0.40, 0.43, 0.48)
@@ -375,6 +383,14 @@ class View:
     view_up: tuple[float, float, float]
     view_angle: float
     window_center: tuple[float, float]
+    parallel_scale: float | None = None  # orthographic: half the image height in metres
+
+    def pixels_per_metre(self, height: int) -> float:
+        """Image pixels per metre at the focal point (everywhere, for an orthographic view)."""
+        if self.parallel_scale is not None:
+            return (height / 2) / self.parallel_scale
+        dist = float(np.linalg.norm(np.subtract(self.position, self.focal_point)))
+        return (height / 2) / (dist * math.tan(math.radians(self.view_angle) / 2))
 
 
 def _unit(v) -> np.ndarray:
@@ -395,6 +411,8 @@ def frame_domain(lo, hi, up, camera: str, aspect: float, box=(-0.94, 0.94, -0.92
 
     ``front`` looks along the narrowest horizontal axis of the domain, ``side`` along the other,
     ``top`` down against ``up``, ``iso`` from the front, a little from the side and above.
+    ``front``, ``side`` and ``top`` are orthographic (parallel projection: an engineering view,
+    to scale everywhere in the image), ``iso`` is a perspective.
     PyVista's ``reset_camera`` fits a bounding sphere into the whole window; this fits the box's
     eight corners into a part of it (the colour bar keeps the rest), through an off-centre window.
     """
@@ -416,9 +434,19 @@ def frame_domain(lo, hi, up, camera: str, aspect: float, box=(-0.94, 0.94, -0.92
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                         for z in (lo[2], hi[2])]) - centre
     xr, yu, zd = corners @ right, corners @ view_up, corners @ direction
+    ax, ay = (box[1] - box[0]) / 2, (box[3] - box[2]) / 2
+    if camera in ORTHOGRAPHIC:
+        # half the image height in metres that fits the projected corners into the box
+        scale = max((xr.max() - xr.min()) / (2 * ax * aspect), (yu.max() - yu.min()) / (2 * ay))
+        scale = max(scale, 1e-9)
+        nx, ny = xr / (scale * aspect), yu / scale
+        cx = (box[0] + box[1]) / 2 - (nx.max() + nx.min()) / 2
+        cy = (box[2] + box[3]) / 2 - (ny.max() + ny.min()) / 2
+        dist = float(np.max(zd)) + float(np.linalg.norm(ext))
+        return View(tuple(centre + direction * dist), tuple(centre), tuple(view_up), view_angle,
+                    (float(cx), float(cy)), float(scale))
     tan_v = math.tan(math.radians(view_angle) / 2)
     tan_h = tan_v * aspect
-    ax, ay = (box[1] - box[0]) / 2, (box[3] - box[2]) / 2
     dist = float(np.max(np.maximum(zd + np.abs(xr) / (ax * tan_h),
                                    zd + np.abs(yu) / (ay * tan_v))))
     dist = max(dist, float(np.max(zd)) + 1e-3 * float(np.linalg.norm(ext)))
@@ -440,22 +468,30 @@ class FrameRenderer:
     """An offscreen PyVista scene of one trajectory: draw(positions, values, time) -> RGB image.
 
     Build it once, then draw each frame; the particle buffers are reused between frames.
-    ``plotter`` is the :class:`pyvista.Plotter`, for anything more.
+    ``surface=True`` draws the fluid's reconstructed surface (handed to :meth:`draw` per frame)
+    instead of the particles, or over them with ``particles_beneath=True`` (the surface then
+    translucent, the particles smaller). ``plotter`` is the :class:`pyvista.Plotter`, for
+    anything more.
     """
 
     def __init__(self, scene: dict, n_particles: int, size, camera: str = "iso",
-                 coloring: Coloring | None = None, caption: str = ""):
+                 coloring: Coloring | None = None, caption: str = "", surface: bool = False,
+                 particles_beneath: bool = False):
         check_opengl()
         pv = _pyvista()
         self.scene, self.size = scene, (int(size[0]), int(size[1]))
         self.coloring = coloring or Coloring("none")
+        self.surface_mode = bool(surface)
+        self.show_particles = not surface or particles_beneath
         w, h = self.size
         dom = scene.get("domain", {})
         self.lo = np.asarray(dom.get("min", [0, 0, 0]), float)
         self.hi = np.asarray(dom.get("max", [1, 1, 1]), float)
         self.up = scene_up(scene)
+        self.spacing = float(scene.get("fluid", {}).get("spacing", 0.02))
         colored = self.coloring.name != "none"
-        box = (-0.94, 0.66, -0.90, 0.84) if colored else (-0.94, 0.94, -0.90, 0.84)
+        # the image part the domain fills: the colour bar on the right, the ruler below
+        box = (-0.94, 0.66, -0.80, 0.84) if colored else (-0.94, 0.94, -0.80, 0.84)
         self.view = frame_domain(self.lo, self.hi, self.up, camera, w / h, box=box)
 
         # No MSAA and no FXAA: either costs more than the whole frame on llvmpipe.
@@ -464,35 +500,53 @@ class FrameRenderer:
         # One key light from the upper left of the camera, as a studio shot (and cheaper per
         # sphere fragment on llvmpipe than PyVista's light kit of five).
         pl.add_light(pv.Light(position=KEY_LIGHT, light_type="camera light"))
-        pl.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
+        if self.surface_mode:
+            # a dim fill from the lower right, so the shadowed side of a wave is not black
+            pl.add_light(pv.Light(position=FILL_LIGHT, light_type="camera light",
+                                  intensity=0.35))
+            pl.set_background(SKY_BOTTOM, top=SKY_TOP)
+        else:
+            pl.set_background(BACKGROUND_BOTTOM, top=BACKGROUND_TOP)
         self.plotter = pl
         self._add_domain(pv)
+        self._add_scale(pv)
         self._add_obstacles(pv)
 
         # The particles start at the domain centre, so that the clipping range PyVista derives
         # from the scene's bounds below is the domain's.
         centre = np.float32((self.lo + self.hi) / 2)
         self.cloud = pv.PolyData(np.tile(centre, (n_particles, 1)))
-        style = dict(render_points_as_spheres=True, point_size=self.point_size(), ambient=0.42,
-                     diffuse=0.62, specular=0.38, specular_power=36, reset_camera=False,
-                     interpolate_before_map=False)  # one colour per point: no texture needed
+        bar_args = None
         if colored:
             lo_c, hi_c = self.coloring.range
             span = hi_c - lo_c
             digits = max(0, min(4, 1 - int(math.floor(math.log10(span / 4))) if span > 0 else 2))
-            self.cloud[self.coloring.name] = np.zeros(n_particles, dtype=np.float32)
-            style.update(
-                scalars=self.coloring.name,
-                cmap=pv.LookupTable(values=self.coloring.table(), scalar_range=self.coloring.range),
-                scalar_bar_args=dict(
-                    title=self.coloring.label, n_labels=5, fmt=f"%.{digits}f", vertical=True,
-                    position_x=0.865, position_y=0.16, width=0.12, height=0.66, color=TEXT,
-                    title_font_size=self._font(0.026), label_font_size=self._font(0.022),
-                    unconstrained_font_size=True))
-        else:
-            style.update(color=WATER)
-        particles = pl.add_mesh(self.cloud, **style)
-        particles.prop.specular_color = (1.0, 1.0, 1.0)  # a white highlight, whatever the colour
+            bar_args = dict(
+                title=self.coloring.label, n_labels=5, fmt=f"%.{digits}f", vertical=True,
+                position_x=0.865, position_y=0.16, width=0.12, height=0.66, color=TEXT,
+                title_font_size=self._font(0.026), label_font_size=self._font(0.022),
+                unconstrained_font_size=True)
+        if self.show_particles:
+            style = dict(render_points_as_spheres=True, point_size=self.point_size(),
+                         ambient=0.42, diffuse=0.62, specular=0.38, specular_power=36,
+                         reset_camera=False,
+                         interpolate_before_map=False)  # one colour per point: no texture
+            if self.surface_mode:  # beneath a translucent surface: the particles, smaller
+                style["point_size"] = max(2.0, BENEATH_SCALE * style["point_size"])
+            self._colour(pv, style, self.cloud, bar_args if not self.surface_mode else None)
+            particles = pl.add_mesh(self.cloud, **style)
+            particles.prop.specular_color = (1.0, 1.0, 1.0)  # a white highlight, any colour
+        if self.surface_mode:
+            # A placeholder triangle at the centre until the first frame's mesh replaces it.
+            self.mesh = pv.PolyData(np.tile(centre, (3, 1)) + np.eye(3, dtype=np.float32) * 1e-6,
+                                    faces=[3, 0, 1, 2])
+            self.mesh.point_data["Normals"] = np.tile(np.float32(self.up), (3, 1))
+            style = dict(smooth_shading=True, ambient=0.18, diffuse=0.70, specular=0.75,
+                         specular_power=70, reset_camera=False,
+                         opacity=BENEATH_OPACITY if self.show_particles else 1.0)
+            self._colour(pv, style, self.mesh, bar_args)
+            self.surface_actor = pl.add_mesh(self.mesh, **style)
+            self.surface_actor.prop.specular_color = (1.0, 1.0, 1.0)
         if colored:  # what add_scalar_bar does not set: a slim bar, its title above, left, bold
             bar = pl.scalar_bar
             bar.SetBarRatio(0.22)
@@ -506,20 +560,45 @@ class FrameRenderer:
         self.time_text.prop.font_size = self._font(0.040)
         self.time_text.prop.bold = True
         self.time_text.prop.justification_vertical = "top"
-        if caption:
-            text = pl.add_text(caption, position=(margin, margin), color=CAPTION)
+        if caption:  # under the time: the bottom of the image is the ruler's
+            below = h - margin - int(1.5 * self._font(0.040))
+            text = pl.add_text(caption, position=(margin, below),
+                               color=TEXT if self.surface_mode else CAPTION)
+            text.prop.justification_vertical = "top"
             text.prop.font_size = self._font(0.022)
 
         pl.camera_position = [self.view.position, self.view.focal_point, self.view.view_up]
         pl.camera.view_angle = self.view.view_angle
+        if self.view.parallel_scale is not None:
+            pl.camera.parallel_projection = True
+            pl.camera.parallel_scale = self.view.parallel_scale
         # PyVista has no window centre; VTK's shifts the image the other way.
         pl.camera.SetWindowCenter(*(-c for c in self.view.window_center))
         # PyVista's render() does nothing before a plotter's first show() or screenshot(); this
         # first screenshot also compiles the shaders now rather than in the first frame.
         pl.screenshot(return_img=False)
 
+    def _colour(self, pv, style: dict, mesh, bar_args) -> None:
+        """Colour ``mesh`` by this renderer's field through its lookup table, or water blue."""
+        if self.coloring.name == "none":
+            style.update(color=WATER)
+            return
+        mesh[self.coloring.name] = np.zeros(mesh.n_points, dtype=np.float32)
+        style.update(scalars=self.coloring.name, show_scalar_bar=bar_args is not None,
+                     cmap=pv.LookupTable(values=self.coloring.table(),
+                                         scalar_range=self.coloring.range))
+        if bar_args is not None:
+            style["scalar_bar_args"] = bar_args
+
     def _font(self, fraction: float) -> int:
         return max(9, int(round(self.size[1] * fraction)))
+
+    @property
+    def floor_gap(self) -> float:
+        """How far (m) the floor is drawn below the domain's floor: a particle resting on the
+        floor is a sphere of radius SPHERE_SCALE x spacing / 2 around a centre half a spacing
+        up, and a surface lies on the floor; drawn lower, the floor cuts neither."""
+        return (SPHERE_SCALE / 2 if self.show_particles else 0.25) * self.spacing
 
     def _add_domain(self, pv) -> None:
         lo, hi, pl = self.lo, self.hi, self.plotter
@@ -536,10 +615,59 @@ class FrameRenderer:
             inner = step * np.arange(math.floor(lo[i] / step + 1e-6) + 1,
                                      math.ceil(hi[i] / step - 1e-6))
             coords[i] = np.concatenate([[lo[i]], inner, [hi[i]]])
-        coords[vertical] = [lo[vertical] if self.up[vertical] > 0 else hi[vertical]]
+        gap = self.floor_gap * np.sign(self.up[vertical])
+        coords[vertical] = [(lo[vertical] if self.up[vertical] > 0 else hi[vertical]) - gap]
         floor = pv.RectilinearGrid(*coords).extract_surface(algorithm="dataset_surface")
         pl.add_mesh(floor, color=FLOOR, ambient=0.35, diffuse=0.65, specular=0.0,
                     show_edges=True, edge_color=GRID, line_width=1.0, reset_camera=False)
+
+    def _add_scale(self, pv) -> None:
+        """A ruler in metres along the floor's edge nearest the viewer, across the image: ticks
+        at a round step from the domain's corner, labelled (the last with its unit)."""
+        lo, hi, view = self.lo, self.hi, self.view
+        direction = _unit(np.subtract(view.position, view.focal_point))
+        view_up = np.asarray(view.view_up, float)
+        right = np.cross(-direction, view_up)
+        vertical = int(np.argmax(np.abs(self.up)))
+        horizontal = [i for i in range(3) if i != vertical]
+        a = max(horizontal, key=lambda i: abs(right[i]))
+        b = next(i for i in horizontal if i != a)
+        toward = direction - view_up  # the floor edge toward the viewer, lower in the image
+        base = np.where(self.up > 0, lo, hi).astype(float)
+        base[b] = hi[b] if toward[b] > 0 else lo[b]
+        base[vertical] = (lo if self.up[vertical] > 0 else hi)[vertical] \
+            - self.floor_gap * np.sign(self.up[vertical])
+        length = hi[a] - lo[a]
+        # labels at least RULER_LABEL_SPACING fonts apart across the image
+        across = length * view.pixels_per_metre(self.size[1])
+        labels_fit = max(1, int(across / (RULER_LABEL_SPACING * self._font(0.024))))
+        step = _ruler_step(length / min(5, labels_fit))
+        n = int(math.floor(length / step + 1e-6))
+        tick = 0.025 * float(np.max(hi - lo))
+        down = -np.sign(self.up[vertical]) * np.eye(3)[vertical]
+        if view.parallel_scale is not None and abs(np.dot(down, direction)) > 0.9:
+            down = -view_up  # the top view: ticks point down the image
+        start = lo[a] if right[a] > 0 else hi[a]
+        sign = 1.0 if right[a] > 0 else -1.0
+        points, lines, labels = [], [], []
+        for i in range(n + 1):
+            p = base.copy()
+            p[a] = start + sign * i * step
+            points += [p, p + tick * down]
+            lines += [2, 2 * i, 2 * i + 1]
+            labels.append(_metres(i * step, step) + (" m" if i == n else ""))
+        ruler = pv.PolyData(np.array(points), lines=lines)
+        end = base.copy()
+        end[a] = start + sign * n * step
+        ruler = ruler.merge(pv.Line(base, end))
+        width = max(1.0, self.size[1] / 360)
+        self.plotter.add_mesh(ruler, color=TEXT, lighting=False, line_width=width,
+                              reset_camera=False)
+        label_at = np.array(points[1::2]) + 0.6 * tick * down
+        self.plotter.add_point_labels(
+            label_at, labels, font_size=self._font(0.024), text_color=TEXT, bold=False,
+            shape=None, show_points=False, always_visible=True, reset_camera=False,
+            justification_horizontal="center", justification_vertical="top")
 
     def _add_obstacles(self, pv) -> None:
         lo, hi = self.lo, self.hi
@@ -570,16 +698,30 @@ class FrameRenderer:
 
     def point_size(self) -> float:
         """Sphere diameter in pixels: a little over the particle spacing, at the domain centre."""
-        dist = float(np.linalg.norm(np.subtract(self.view.position, self.view.focal_point)))
-        per_metre = (self.size[1] / 2) / (dist * math.tan(math.radians(self.view.view_angle) / 2))
-        spacing = float(self.scene.get("fluid", {}).get("spacing", 0.02))
-        return float(max(2.0, SPHERE_SCALE * spacing * per_metre))
+        per_metre = self.view.pixels_per_metre(self.size[1])
+        return float(max(2.0, SPHERE_SCALE * self.spacing * per_metre))
 
-    def draw(self, positions, values=None, time_s: float | None = None) -> np.ndarray:
-        """Render one frame; the image as uint8 [height, width, 3], rows from the top."""
-        self.cloud.points[:] = positions
-        if values is not None and self.coloring.name != "none":
-            self.cloud.point_data[self.coloring.name][:] = values
+    def draw(self, positions, values=None, time_s: float | None = None,
+             surface=None) -> np.ndarray:
+        """Render one frame; the image as uint8 [height, width, 3], rows from the top.
+
+        ``surface``: the frame's surface mesh (a renderer built with ``surface=True``), its
+        colour field, if any, as point data of the colour field's name."""
+        if self.show_particles:
+            self.cloud.points[:] = positions
+            if values is not None and self.coloring.name != "none":
+                self.cloud.point_data[self.coloring.name][:] = values
+        if self.surface_mode and surface is not None:
+            name = self.coloring.name
+            if surface.n_points == 0:  # no fluid: nothing drawn, not the last frame's mesh
+                self.surface_actor.visibility = False
+            else:
+                self.surface_actor.visibility = True
+                self.mesh.copy_from(surface, deep=False)
+                if name != "none":
+                    if name not in self.mesh.point_data:
+                        self.mesh.point_data[name] = np.zeros(self.mesh.n_points, np.float32)
+                    self.mesh.set_active_scalars(name)
         if time_s is not None:
             self.time_text.input = f"t = {time_s:.3f} s"
         self.plotter.render()  # screenshot() reads the window back, it does not render
@@ -590,6 +732,19 @@ class FrameRenderer:
             self.plotter.close()
         except Exception:  # closing must never mask the error that got us here
             pass
+
+
+def _ruler_step(x: float) -> float:
+    """The smallest of 1, 2, 5 x 10^k that is >= x."""
+    e = math.floor(math.log10(x)) if np.isfinite(x) and x > 0 else 0
+    return next((m * 10.0**e for m in (1.0, 2.0, 5.0) if m * 10.0**e >= x * (1 - 1e-9)),
+                10.0 ** (e + 1))
+
+
+def _metres(value: float, step: float) -> str:
+    """A ruler label with the decimals its step needs: 0.0, 0.5, 1.0 or 0.00, 0.25, 0.50."""
+    digits = next((d for d in range(7) if abs(round(step * 10**d) - step * 10**d) < 1e-6), 6)
+    return f"{value:.{digits}f}"
 
 
 # --------------------------------------------------------------------------- writers
@@ -681,6 +836,19 @@ def _open(path: Path) -> Trajectory:
         return Trajectory(path, locking=False)
 
 
+def _frame_surface(traj: Trajectory, k: int, positions, params, coloring: Coloring):
+    """Frame k's surface, with the colour field interpolated onto it under its own name."""
+    from .surface import domain_of, reconstruct
+
+    source = _FIELD_SOURCE.get(coloring.name)
+    data = {source: traj.field(source, k)} if source else None
+    mesh = reconstruct(positions, params, domain=domain_of(traj.scene), point_data=data)
+    if coloring.name == "speed" and "velocity" in mesh.point_data:
+        v = np.asarray(mesh.point_data["velocity"], dtype=np.float32)
+        mesh.point_data["speed"] = np.sqrt(np.einsum("ij,ij->i", v, v))
+    return mesh
+
+
 def default_fps(traj: Trajectory, frames: range) -> float:
     """Real-time playback: the trajectory's frames per simulated second over the step taken."""
     times = traj.times
@@ -692,7 +860,8 @@ def default_fps(traj: Trajectory, frames: range) -> float:
 
 
 def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=None,
-           camera=None, progress=False) -> RenderResult:
+           camera=None, progress=False, surface=False, particles=False,
+           surface_params: dict | None = None) -> RenderResult:
     """Render the complete frames of ``trajectory`` (a path) to MP4, GIF or PNG frames.
 
     Parameters
@@ -703,11 +872,17 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
     frames : ``"a:b:c"`` (Python slice of frame indices), an int, a slice or a range; all if None.
     color_by : ``"speed"`` (m/s), ``"density"`` (kg/m^3) or ``"none"``; the scene's
         ``render.color_by`` if None.
-    size : ``(width, height)`` or ``"WxH"``; the scene's ``render.size`` if None. An MP4's sides are
-        rounded up to even numbers (H.264 4:2:0).
+    size : ``(width, height)`` or ``"WxH"``; the scene's ``render.size`` if None, and for a GIF
+        that size scaled down to at most GIF_MAX_WIDTH pixels wide (a GIF is for sharing; an
+        MP4 is the full-size movie). An MP4's sides are rounded up to even numbers (H.264 4:2:0).
     fps : playback frames per second; if None, real time (the trajectory's rate / the step).
     camera : ``"iso"``, ``"front"``, ``"side"`` or ``"top"``; the scene's ``render.camera`` if None.
     progress : show a tqdm progress bar on stderr.
+    surface : draw the fluid's surface reconstructed per frame (:mod:`pbfcli.surface`) instead
+        of the particles; coloured by the interpolated ``color_by`` field.
+    particles : with ``surface``, draw the particles too, beneath a translucent surface.
+    surface_params : :class:`pbfcli.surface.SurfaceParams` fields overriding the scene's
+        defaults (``iso_value``, ``cube_size``, ``smoothing_length``, ``smoothing_iterations``).
     """
     start = time.perf_counter()
     path = Path(trajectory)
@@ -722,6 +897,11 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
         if camera not in CAMERAS:
             raise InputError(f"--camera {camera!r}: allowed: {', '.join(CAMERAS)}")
         w, h = parse_size(size if size is not None else defaults.get("size", [1280, 720]))
+        out = Path(output) if output is not None else default_output(path)
+        kind = output_format(out, folder=output is not None
+                             and str(output).endswith(("/", os.sep)))
+        if kind == "gif" and size is None and w > GIF_MAX_WIDTH:
+            w, h = GIF_MAX_WIDTH, max(MIN_IMAGE_SIDE, int(round(h * GIF_MAX_WIDTH / w)))
         if fps is None:
             fps = default_fps(traj, chosen)
         try:
@@ -730,9 +910,17 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
             raise InputError(f"--fps {fps!r}: expected a number of frames per second") from None
         if not (0 < fps <= 240) or not math.isfinite(fps):
             raise InputError(f"--fps {fps:g}: allowed 0 < fps <= 240")
-        out = Path(output) if output is not None else default_output(path)
-        kind = output_format(out, folder=output is not None
-                             and str(output).endswith(("/", os.sep)))
+        if particles and not surface:
+            raise InputError("--particles draws the particles beneath the surface: it needs "
+                             "--surface (without it the particles are drawn anyway)")
+        params = None
+        if surface:
+            from .surface import SurfaceParams
+            try:
+                params = SurfaceParams.from_scene(scene, **(surface_params or {}))
+            except TypeError as exc:
+                raise InputError(str(exc)) from None
+            _require("pysplashsurf")
         if kind == "png" and len(chosen) != 1:
             raise InputError(f"output {str(out)!r} is one PNG but --frames selects {len(chosen)} "
                              "frames; pick one frame (--frames K) or give a folder")
@@ -746,7 +934,8 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
         source = str(traj.attrs.get("scene_source", "") or "")
         name = Path(source).stem if source and not source.startswith("<") else path.stem
         caption = f"{name} \u00b7 {traj.n_particles:,} particles"
-        renderer = FrameRenderer(scene, traj.n_particles, (w, h), camera, coloring, caption)
+        renderer = FrameRenderer(scene, traj.n_particles, (w, h), camera, coloring, caption,
+                                 surface=surface, particles_beneath=particles)
         writer = (_Mp4Writer(out, (w, h), fps) if kind == "mp4" else
                   _GifWriter(out, (w, h), fps) if kind == "gif" else
                   _PngWriter(out, single=(kind == "png")))
@@ -759,7 +948,11 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
         loop_start = time.perf_counter()
         try:
             for k in chosen:
-                img = renderer.draw(traj.positions(k), coloring.values(traj, k), float(times[k]))
+                positions = traj.positions(k)
+                mesh = (None if params is None else
+                        _frame_surface(traj, k, positions, params, coloring))
+                values = coloring.values(traj, k) if renderer.show_particles else None
+                img = renderer.draw(positions, values, float(times[k]), surface=mesh)
                 writer.write(img)
                 if bar is not None:
                     bar.update(1)

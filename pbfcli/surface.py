@@ -135,16 +135,21 @@ def reconstruct(positions, params: SurfaceParams, domain=None, point_data=None):
     return surface
 
 
+def domain_of(scene: dict):
+    """(min, max) corners of a (resolved) scene's domain, m."""
+    dom = scene.get("domain", {}) or {}
+    return (np.asarray(dom.get("min", [0.0, 0.0, 0.0]), dtype=np.float64),
+            np.asarray(dom.get("max", [1.0, 1.0, 1.0]), dtype=np.float64))
+
+
 def frame_surface(traj, k: int, params: SurfaceParams | None = None, fields=(), **overrides):
     """The surface of frame k of an open :class:`~pbfcli.trajectory.Trajectory`, with the
     scene's defaults (``overrides`` replace them) and ``fields`` of the file interpolated."""
     scene = traj.scene
     if params is None:
         params = SurfaceParams.from_scene(scene, **overrides)
-    dom = scene.get("domain", {}) or {}
-    domain = (dom.get("min", [0.0, 0.0, 0.0]), dom.get("max", [1.0, 1.0, 1.0]))
     data = {name: traj.field(name, k) for name in fields}
-    return reconstruct(traj.positions(k), params, domain=domain, point_data=data)
+    return reconstruct(traj.positions(k), params, domain=domain_of(scene), point_data=data)
 
 
 def enclosed_volume(mesh) -> float:

@@ -254,8 +254,8 @@ def test_camera_frames_the_domain(resting, tmp_path, camera):
     x0, y0 = corners.min(axis=0)
     x1, y1 = corners.max(axis=0)
     assert 0 <= x0 and x1 <= 0.86 * 320 and 0 <= y0 and y1 <= 180, corners
-    # it fills the part of the picture left for it (80 % of the width, 87 % of the height)
-    assert max((x1 - x0) / (0.80 * 320), (y1 - y0) / (0.87 * 180)) > 0.97, corners
+    # it fills the part of the picture left for it (80 % of the width, 82 % of the height)
+    assert max((x1 - x0) / (0.80 * 320), (y1 - y0) / (0.82 * 180)) > 0.97, corners
 
 
 OBSTACLES = """

@@ -295,6 +295,37 @@ class Trajectory:
         return self._read(lambda: float(layout.read_rows(self.file[layout.METRICS]["time"], k,
                                                          k + 1)[0]))
 
+    # ------------------------------------------------------------------ frames as PyVista objects
+    def frame(self, k: int):
+        """Frame k as a :class:`pyvista.PolyData`: the particles as points (world coordinates,
+        m), one vertex cell each, every written point field (``velocity`` [N, 3] m/s,
+        ``density`` [N] kg/m^3) as point data, the frame's time in its field data (``time``).
+        Needs the render extra (PyVista)."""
+        from ..extras import require
+
+        pv = require("pyvista", "Trajectory.frame")
+        k = self._check_frame(k)
+        cloud = pv.PolyData(self.positions(k))
+        for name in self.fields:
+            cloud.point_data[name] = self.field(name, k)
+        cloud.field_data["time"] = np.array([self.times[k]])
+        return cloud
+
+    def iter_frames(self, frames=None):
+        """``(k, frame(k))`` for the frames ``frames`` (indices; all complete frames if None)."""
+        for k in (range(self.n_frames) if frames is None else frames):
+            yield k, self.frame(k)
+
+    def surface(self, k: int, fields=(), **params):
+        """The fluid surface of frame k as a triangle :class:`pyvista.PolyData` (world
+        coordinates, m; point normals), reconstructed from its particles by
+        :func:`pbfcli.surface.reconstruct` with the scene's defaults; ``params`` override them
+        (``iso_value``, ``cube_size``, ``smoothing_length``, ``smoothing_iterations``, ...),
+        ``fields`` name point fields to interpolate onto the mesh."""
+        from ..surface import frame_surface
+
+        return frame_surface(self, self._check_frame(k), fields=fields, **params)
+
     def close(self) -> None:
         self.file.close()
 
