@@ -192,6 +192,36 @@ def validate(scene, overrides):
     click.echo(f"{scene}: valid ({count:,} particles)")
 
 
+def _surface_options(func):
+    """The surface reconstruction's options, shared by render and export (None: the scene's)."""
+    options = [
+        click.option("--surface", is_flag=True,
+                     help="The fluid's surface, reconstructed per frame (splashsurf)."),
+        click.option("--particles", is_flag=True,
+                     help="With --surface: the particles too."),
+        click.option("--iso", "iso_value", type=float, default=None,
+                     help="Surface level of the colour field (default 0.6; lower is fatter)."),
+        click.option("--cube-size", type=float, default=None,
+                     help="Marching-cubes cell, in particle radii (default 0.75)."),
+        click.option("--smoothing-length", type=float, default=None,
+                     help="SPH smoothing length, in particle radii (default: the scene's "
+                          "h / spacing)."),
+        click.option("--mesh-smoothing", "smoothing_iterations", type=int, default=None,
+                     help="Weighted Laplacian smoothing passes over the mesh (default 25)."),
+        click.option("--particle-radius", type=float, default=None,
+                     help="Particle radius in m (default: half the scene's spacing)."),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def _surface_params(kwargs) -> dict:
+    names = ("iso_value", "cube_size", "smoothing_length", "smoothing_iterations",
+             "particle_radius")
+    return {name: kwargs.pop(name) for name in names}
+
+
 @main.command()
 @click.argument("trajectory", type=click.Path(path_type=str))
 @click.option("-o", "--output", type=click.Path(path_type=str), default=None,
@@ -204,15 +234,42 @@ def validate(scene, overrides):
 @click.option("--size", default=None, metavar="WxH", help="Image size in pixels, e.g. 1280x720.")
 @click.option("--fps", default=None, metavar="N", help="Playback frames per second (default: "
               "real time).")
-@click.option("--camera", default=None, metavar="VIEW", help="iso | front | side | top.")
+@click.option("--camera", default=None, metavar="VIEW", help="iso | front | side | top "
+              "(front, side, top: orthographic).")
+@_surface_options
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 @handled
-def render(trajectory, output, frames, color_by, size, fps, camera, quiet):
+def render(trajectory, output, frames, color_by, size, fps, camera, surface, particles, quiet,
+           **surface_kwargs):
     """Render TRAJECTORY offscreen to an MP4, a GIF or PNG frames."""
     from .render import format_result, render as render_trajectory
 
     result = render_trajectory(trajectory, output, frames=frames, color_by=color_by, size=size,
-                               fps=fps, camera=camera, progress=not quiet)
+                               fps=fps, camera=camera, progress=not quiet, surface=surface,
+                               particles=particles,
+                               surface_params=_surface_params(surface_kwargs))
+    click.echo(format_result(result))
+
+
+@main.command()
+@click.argument("trajectory", type=click.Path(path_type=str))
+@click.option("-o", "--output", type=click.Path(path_type=str), default=None,
+              help="Folder for the files (default: TRAJECTORY_export beside it).")
+@click.option("--frames", default=None, metavar="A:B:C",
+              help="Frames to export, a Python slice (e.g. 0:100:2, -10:) or one index.")
+@click.option("--format", "fmt", default="ply", show_default=True,
+              help="particles: ply | vtp | vtu; surfaces: ply | obj | vtp | vtu.")
+@_surface_options
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@handled
+def export(trajectory, output, frames, fmt, surface, particles, quiet, **surface_kwargs):
+    """Write frames of TRAJECTORY as files, one a frame (particles, or --surface meshes)."""
+    from .export import export as export_trajectory, format_result
+
+    result = export_trajectory(trajectory, output, frames=frames, format=fmt, surface=surface,
+                               particles=particles,
+                               surface_params=_surface_params(surface_kwargs),
+                               progress=not quiet)
     click.echo(format_result(result))
 
 

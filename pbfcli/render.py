@@ -790,8 +790,11 @@ class _GifWriter:
 
     def close(self) -> list[Path]:
         first, rest = self.frames[0], self.frames[1:]
+        # Each frame its own median-cut palette (a palette shared by all frames bands the
+        # colours visibly), and optimize: Pillow drops the unused palette entries and stores
+        # only the rectangle that changed from the frame before; a third of the size here.
         first.save(self.tmp, format="GIF", save_all=True, append_images=rest,
-                   duration=self.duration, loop=0, optimize=False, disposal=1)
+                   duration=self.duration, loop=0, optimize=True, disposal=1)
         os.replace(self.tmp, self.path)
         return [self.path]
 
@@ -910,6 +913,9 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
             raise InputError(f"--fps {fps!r}: expected a number of frames per second") from None
         if not (0 < fps <= 240) or not math.isfinite(fps):
             raise InputError(f"--fps {fps:g}: allowed 0 < fps <= 240")
+        given = sorted(k for k, v in (surface_params or {}).items() if v is not None)
+        if given and not surface:
+            raise InputError(f"surface parameters ({', '.join(given)}) need --surface")
         if particles and not surface:
             raise InputError("--particles draws the particles beneath the surface: it needs "
                              "--surface (without it the particles are drawn anyway)")

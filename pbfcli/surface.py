@@ -27,7 +27,7 @@ from .extras import require
 
 #: the defaults, relative to the particle radius r = spacing / 2 where the unit is "r"
 DEFAULT_ISO_VALUE = 0.6          # splashsurf's own default threshold of the colour field
-DEFAULT_CUBE_SIZE = 0.5          # marching-cubes cell edge in r: 4 cells per particle spacing
+DEFAULT_CUBE_SIZE = 0.75         # marching-cubes cell edge in r: 2.7 cells per particle spacing
 DEFAULT_SMOOTHING_ITERATIONS = 25  # weighted Laplacian passes over the mesh (0: raw mesh)
 
 

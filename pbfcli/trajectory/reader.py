@@ -316,15 +316,16 @@ class Trajectory:
         for k in (range(self.n_frames) if frames is None else frames):
             yield k, self.frame(k)
 
-    def surface(self, k: int, fields=(), **params):
+    def surface(self, k: int, fields=(), params=None, **overrides):
         """The fluid surface of frame k as a triangle :class:`pyvista.PolyData` (world
-        coordinates, m; point normals), reconstructed from its particles by
-        :func:`pbfcli.surface.reconstruct` with the scene's defaults; ``params`` override them
-        (``iso_value``, ``cube_size``, ``smoothing_length``, ``smoothing_iterations``, ...),
+        coordinates, m; point normals ``Normals``), reconstructed from its particles by
+        :func:`pbfcli.surface.reconstruct` with the scene's defaults; ``overrides`` replace
+        them (``iso_value``, ``cube_size``, ``smoothing_length``, ``smoothing_iterations``,
+        ...), or ``params`` (a :class:`pbfcli.surface.SurfaceParams`) replaces them all;
         ``fields`` name point fields to interpolate onto the mesh."""
         from ..surface import frame_surface
 
-        return frame_surface(self, self._check_frame(k), fields=fields, **params)
+        return frame_surface(self, self._check_frame(k), params, fields=fields, **overrides)
 
     def close(self) -> None:
         self.file.close()
