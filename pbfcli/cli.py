@@ -260,15 +260,18 @@ def render(trajectory, output, frames, color_by, size, fps, camera, surface, par
 @click.option("--format", "fmt", default="ply", show_default=True,
               help="particles: ply | vtp | vtu; surfaces: ply | obj | vtp | vtu.")
 @_surface_options
+@click.option("--clamp-to-domain", "clamp", is_flag=True,
+              help="Surfaces flat on the floor and walls (vertices clamped into the domain).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 @handled
-def export(trajectory, output, frames, fmt, surface, particles, quiet, **surface_kwargs):
+def export(trajectory, output, frames, fmt, surface, particles, clamp, quiet,
+           **surface_kwargs):
     """Write frames of TRAJECTORY as files, one a frame (particles, or --surface meshes)."""
     from .export import export as export_trajectory, format_result
 
     result = export_trajectory(trajectory, output, frames=frames, format=fmt, surface=surface,
                                particles=particles,
-                               surface_params=_surface_params(surface_kwargs),
+                               surface_params=_surface_params(surface_kwargs), clamp=clamp,
                                progress=not quiet)
     click.echo(format_result(result))
 

@@ -113,7 +113,7 @@ def _check_folder(folder: Path) -> None:
 
 def export(trajectory, folder=None, frames=None, format: str = "ply", surface: bool = False,
            particles: bool = False, surface_params: dict | None = None,
-           progress: bool = False) -> ExportResult:
+           clamp: bool = False, progress: bool = False) -> ExportResult:
     """Write frames of ``trajectory`` (a path) as one file per frame into ``folder``.
 
     Parameters
@@ -126,6 +126,7 @@ def export(trajectory, folder=None, frames=None, format: str = "ply", surface: b
     surface : write the reconstructed surface of each frame instead of its particles.
     particles : with ``surface``, the particles too (two files a frame).
     surface_params : :class:`pbfcli.surface.SurfaceParams` fields overriding the scene's.
+    clamp : the surface's vertices clamped into the domain (flat on the floor and walls).
     progress : a tqdm progress bar on stderr.
     """
     from .render import parse_frames
@@ -170,8 +171,10 @@ def export(trajectory, folder=None, frames=None, format: str = "ply", surface: b
         try:
             for k in chosen:
                 for kind in kinds:
-                    mesh = (traj.surface(k, fields=traj.fields, params=params)
-                            if kind == "surface" else traj.frame(k))
+                    if kind == "surface":
+                        mesh = traj.surface(k, fields=traj.fields, params=params, clamp=clamp)
+                    else:
+                        mesh = traj.frame(k)
                     target = out / NAME_PATTERN.format(what=kind, frame=k, ext=fmt)
                     _write(mesh, target, fmt, kind == "surface")
                     files.append(target)

@@ -62,7 +62,7 @@ GIF_MAX_WIDTH = 640  # a GIF's default width at most: small enough to share, MP4
 # Colours (RGB in 0..1): a dark slate studio, a pale floor, water blues.
 BACKGROUND_TOP = (0.22, 0.25, 0.30)
 BACKGROUND_BOTTOM = (0.05, 0.06, 0.08)
-SKY_TOP = (0.40, 0.47, 0.56)     # behind a surface: a slate sky over a dark horizon
+SKY_TOP = (0.44, 0.49, 0.55)     # behind a surface: a slate sky over a dark horizon
 SKY_BOTTOM = (0.16, 0.18, 0.21)
 FLOOR = (0.30, 0.32, 0.36)
 EDGES = (0.78, 0.82, 0.88)

@@ -8,11 +8,14 @@ calm surface and keeps thin sheets and drops. It was measured against a density 
 dense grid and contoured with VTK's flying edges (see BENCHMARKS.md, "Surface reconstruction"):
 faster at 1M particles, closer to the particles' volume, and closed without a dense grid.
 
-The mesh then has its vertices clamped into the domain box, so that the surface lies flat on
-the floor and against the walls where the fluid touches them (the interpolation knows no walls
-and would bulge a little beyond them); clamping moves vertices only, so a closed mesh stays
-closed. Units are metres throughout; the mesh is in world coordinates, as the trajectory's
-points are.
+The interpolation knows no walls: where the fluid touches a wall, the surface lies up to
+about half a particle spacing beyond it, because the solver's wall layer of particles sits on
+the wall and their volume extends past it. That mesh encloses the particles' volume N m / rho0
+(within a few per cent on a resting tank) and is the default. For pictures, the vertices can be
+clamped into the domain box (``domain=``; ``clamp=True`` below), so that the surface lies flat
+on the floor and against the walls; clamping moves vertices only, so a closed mesh stays closed,
+and the mesh then encloses the fluid inside the tank, a few per cent less. Units are metres
+throughout; the mesh is in world coordinates, as the trajectory's points are.
 """
 
 from __future__ import annotations
@@ -142,14 +145,17 @@ def domain_of(scene: dict):
             np.asarray(dom.get("max", [1.0, 1.0, 1.0]), dtype=np.float64))
 
 
-def frame_surface(traj, k: int, params: SurfaceParams | None = None, fields=(), **overrides):
+def frame_surface(traj, k: int, params: SurfaceParams | None = None, fields=(),
+                  clamp: bool = False, **overrides):
     """The surface of frame k of an open :class:`~pbfcli.trajectory.Trajectory`, with the
-    scene's defaults (``overrides`` replace them) and ``fields`` of the file interpolated."""
+    scene's defaults (``overrides`` replace them) and ``fields`` of the file interpolated;
+    ``clamp``: vertices clamped into the scene's domain."""
     scene = traj.scene
     if params is None:
         params = SurfaceParams.from_scene(scene, **overrides)
     data = {name: traj.field(name, k) for name in fields}
-    return reconstruct(traj.positions(k), params, domain=domain_of(scene), point_data=data)
+    return reconstruct(traj.positions(k), params, domain=domain_of(scene) if clamp else None,
+                       point_data=data)
 
 
 def enclosed_volume(mesh) -> float:

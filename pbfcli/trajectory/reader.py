@@ -316,16 +316,18 @@ class Trajectory:
         for k in (range(self.n_frames) if frames is None else frames):
             yield k, self.frame(k)
 
-    def surface(self, k: int, fields=(), params=None, **overrides):
+    def surface(self, k: int, fields=(), params=None, clamp: bool = False, **overrides):
         """The fluid surface of frame k as a triangle :class:`pyvista.PolyData` (world
         coordinates, m; point normals ``Normals``), reconstructed from its particles by
         :func:`pbfcli.surface.reconstruct` with the scene's defaults; ``overrides`` replace
         them (``iso_value``, ``cube_size``, ``smoothing_length``, ``smoothing_iterations``,
         ...), or ``params`` (a :class:`pbfcli.surface.SurfaceParams`) replaces them all;
-        ``fields`` name point fields to interpolate onto the mesh."""
+        ``fields`` name point fields to interpolate onto the mesh; ``clamp`` clamps its
+        vertices into the domain (flat on the floor and walls)."""
         from ..surface import frame_surface
 
-        return frame_surface(self, self._check_frame(k), params, fields=fields, **overrides)
+        return frame_surface(self, self._check_frame(k), params, fields=fields, clamp=clamp,
+                             **overrides)
 
     def close(self) -> None:
         self.file.close()
