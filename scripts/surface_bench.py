@@ -1,7 +1,8 @@
 """Surface reconstruction, measured: splashsurf (pbfcli.surface) against a density splatted
 onto a dense grid and contoured by VTK's flying edges, at a frame's own resolution and at about
-1M particles (each particle of the frame replaced by a 4 x 4 x 4 block of particles at a
-quarter of the spacing: the same shape of water, 64 times the particles).
+1M particles (the frame's water filled with a lattice of a quarter of its spacing: the same
+shape of water, sheets and drops included, with about 64 times the particles). Neither mesh is
+clamped into the domain.
 
     python scripts/surface_bench.py TRAJECTORY.h5 [--frames 0,20,40] [--repeat 2] [--no-1m]
 
@@ -23,13 +24,27 @@ from pbfcli.surface import SurfaceParams, enclosed_volume, open_edges, reconstru
 from pbfcli.trajectory import Trajectory
 
 
-def grid_surface(points, spacing, smoothing_ratio, rest_density, cube, domain, iso=0.5,
+def grid_surface(points, spacing, smoothing_ratio, rest_density, cube, iso=0.5,
                  smoothing_iterations=25):
-    """The alternative: cloud-in-cell splat of the particles' mass onto a dense grid of cell
-    ``cube`` (m), a Gaussian of the solver's poly6 kernel's width (sigma^2 = h^2 / 11, the
-    variance of poly6 per axis), the iso-surface at ``iso`` x rho0 by flying edges, Taubin
-    smoothing; vertices clamped into the domain."""
+    """The alternative: the splatted density (:func:`splat_density`), its iso-surface at
+    ``iso`` x rho0 by VTK's flying edges, Taubin smoothing."""
     import pyvista as pv
+
+    density, lo, dims = splat_density(points, spacing, smoothing_ratio, rest_density, cube)
+    image = pv.ImageData(dimensions=tuple(int(d) for d in dims), spacing=(cube,) * 3,
+                         origin=tuple(lo))
+    image.point_data["density"] = density.ravel()
+    mesh = image.contour([iso * rest_density], scalars="density", method="flying_edges")
+    mesh = mesh.triangulate()
+    if smoothing_iterations and mesh.n_points:
+        mesh = mesh.smooth_taubin(n_iter=smoothing_iterations, pass_band=0.1)
+    return mesh
+
+
+def splat_density(points, spacing, smoothing_ratio, rest_density, cube):
+    """The particles' density (kg/m^3) on a dense grid of cell ``cube``: cloud-in-cell splat
+    of their mass, then a Gaussian of the solver's poly6 width (sigma^2 = h^2 / 11, poly6's
+    variance per axis). Returns (density [nz, ny, nx], grid origin, dims (nx, ny, nz))."""
     from scipy.ndimage import gaussian_filter
 
     h = smoothing_ratio * spacing
@@ -49,22 +64,17 @@ def grid_surface(points, spacing, smoothing_ratio, rest_density, cube, domain, i
     density = grid.reshape(dims[::-1]) * np.float32(mass / cube**3)
     density = gaussian_filter(density, sigma=h / math.sqrt(11) / cube, mode="constant",
                               truncate=3.0)
-    image = pv.ImageData(dimensions=tuple(int(d) for d in dims), spacing=(cube,) * 3,
-                         origin=tuple(lo))
-    image.point_data["density"] = density.ravel()
-    mesh = image.contour([iso * rest_density], scalars="density", method="flying_edges")
-    mesh = mesh.triangulate()
-    if smoothing_iterations and mesh.n_points:
-        mesh = mesh.smooth_taubin(n_iter=smoothing_iterations, pass_band=0.1)
-    mesh.points = np.clip(mesh.points, domain[0], domain[1])
-    return mesh
+    return density, lo, dims
 
 
-def upsample(points, spacing, per_axis=4):
-    """Each particle replaced by per_axis^3 particles on a sub-lattice filling its cell."""
-    sub = (np.arange(per_axis) + 0.5) / per_axis - 0.5
-    offsets = np.stack(np.meshgrid(sub, sub, sub, indexing="ij"), -1).reshape(-1, 3) * spacing
-    return (points[:, None, :] + offsets[None]).reshape(-1, 3), spacing / per_axis
+def refill(points, spacing, smoothing_ratio, rest_density, per_axis=4):
+    """The same water at per_axis^3 times the particles: the nodes of a lattice of spacing
+    spacing / per_axis where the frame's splatted density is at least half the rest density
+    (a lattice fills the frame's fluid, its sheets and drops included)."""
+    fine = spacing / per_axis
+    density, lo, dims = splat_density(points, spacing, smoothing_ratio, rest_density, fine)
+    z, y, x = np.nonzero(density >= 0.5 * rest_density)
+    return lo + fine * np.stack([x, y, z], axis=1).astype(np.float64), fine
 
 
 def measure(fn, repeat):
@@ -87,29 +97,29 @@ def main() -> None:
         scene = traj.scene
         frames = [int(k) for k in args.frames.split(",")]
         data = {k: traj.positions(k).astype(np.float64) for k in frames}
-    fluid, dom = scene["fluid"], scene["domain"]
+    fluid = scene["fluid"]
     ratio, rho0 = float(fluid.get("smoothing_ratio", 2.0)), float(fluid["rest_density"])
-    domain = (np.asarray(dom["min"], float), np.asarray(dom["max"], float))
     print("| method | particles | frame | cube (r) | s/frame | triangles | open, non-manifold "
           "edges | volume error |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | --- | ---: |")
-    cases = [(1, float(fluid["spacing"]))] + ([] if args.no_1m else [(4, None)])
-    for per_axis, _ in cases:
+    for per_axis in [1] + ([] if args.no_1m else [4]):
         for k in frames:
             points, s = data[k], float(fluid["spacing"])
             if per_axis > 1:
-                points, s = upsample(points, s, per_axis)
+                points, s = refill(points, s, ratio, rho0, per_axis)
             volume = len(points) * calibrated_mass(s, ratio * s, rho0) / rho0
             params = SurfaceParams(particle_radius=s / 2, smoothing_length=ratio,
                                    rest_density=rho0)
-            runs = [("splashsurf", 0.5, lambda: reconstruct(points, params, domain)),
-                    ("splashsurf", 1.0, lambda: reconstruct(
-                        points, SurfaceParams(s / 2, ratio, cube_size=1.0, rest_density=rho0),
-                        domain)),
-                    ("grid + flying edges", 1.0, lambda: grid_surface(
-                        points, s, ratio, rho0, s / 2, domain)),
-                    ("grid + flying edges", 0.5, lambda: grid_surface(
-                        points, s, ratio, rho0, s / 4, domain))]
+            def splashsurf(cube):
+                return lambda: reconstruct(points, SurfaceParams(
+                    s / 2, ratio, cube_size=cube, rest_density=rho0))
+
+            def grid(cube):
+                return lambda: grid_surface(points, s, ratio, rho0, cube * s / 2)
+
+            runs = [("splashsurf", 0.75, splashsurf(0.75)), ("splashsurf", 0.5, splashsurf(0.5)),
+                    ("grid + flying edges", 0.75, grid(0.75)),
+                    ("grid + flying edges", 0.5, grid(0.5))]
             for name, cube, fn in runs:
                 seconds, mesh = measure(fn, args.repeat if per_axis == 1 else 1)
                 boundary, nonmanifold = open_edges(mesh)
