@@ -11,6 +11,9 @@ normals, triangles), VTP and VTU (VTK's XML PolyData and UnstructuredGrid, every
 written here from its specification (VTK's PLY writer keeps no point fields but colours);
 OBJ, VTP and VTU by VTK through PyVista. Each file is written under a hidden temporary name
 and renamed when complete.
+
+splashsurf works in parallel, so two reconstructions of one frame list the same vertices and
+triangles in different orders: the surface is the same, the files are not byte for byte.
 """
 
 from __future__ import annotations
@@ -82,7 +85,14 @@ def write_ply(path, points, faces=None, point_data=None) -> None:
             f.write(face.tobytes())
 
 
-def _write(mesh, path: Path, fmt: str, is_surface: bool) -> None:
+def write_mesh(mesh, path, fmt: str | None = None, is_surface: bool | None = None) -> None:
+    """Write a PyVista mesh (particles, or a surface of triangles) as ``fmt`` (default: the
+    suffix of ``path``): under a hidden temporary name, renamed when complete."""
+    pv = require("pyvista", "pbf export")
+    path = Path(path)
+    fmt = (fmt or path.suffix.lstrip(".")).lower()
+    if is_surface is None:
+        is_surface = isinstance(mesh, pv.PolyData) and len(mesh.faces) > 0
     tmp = path.with_name(f".{path.stem}.partial.{fmt}")
     try:
         if fmt == "ply":
@@ -176,7 +186,7 @@ def export(trajectory, folder=None, frames=None, format: str = "ply", surface: b
                     else:
                         mesh = traj.frame(k)
                     target = out / NAME_PATTERN.format(what=kind, frame=k, ext=fmt)
-                    _write(mesh, target, fmt, kind == "surface")
+                    write_mesh(mesh, target, fmt, kind == "surface")
                     files.append(target)
                 if bar is not None:
                     bar.update(1)
