@@ -617,6 +617,7 @@ class FrameRenderer:
             coords[i] = np.concatenate([[lo[i]], inner, [hi[i]]])
         gap = self.floor_gap * np.sign(self.up[vertical])
         coords[vertical] = [(lo[vertical] if self.up[vertical] > 0 else hi[vertical]) - gap]
+        self.floor_level = float(coords[vertical][0])
         floor = pv.RectilinearGrid(*coords).extract_surface(algorithm="dataset_surface")
         pl.add_mesh(floor, color=FLOOR, ambient=0.35, diffuse=0.65, specular=0.0,
                     show_edges=True, edge_color=GRID, line_width=1.0, reset_camera=False)
@@ -656,6 +657,8 @@ class FrameRenderer:
             points += [p, p + tick * down]
             lines += [2, 2 * i, 2 * i + 1]
             labels.append(_metres(i * step, step) + (" m" if i == n else ""))
+        self.ruler_labels = tuple(labels)
+        self.ruler_ticks = np.array(points[0::2])  # where each label's tick meets the ruler
         ruler = pv.PolyData(np.array(points), lines=lines)
         end = base.copy()
         end[a] = start + sign * n * step

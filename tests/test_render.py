@@ -599,3 +599,124 @@ def test_image_limit_needs_no_vtk():
                           timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == [str(MAX_IMAGE_SIDE), "(8192,", "16)", "False"]
+
+
+# --------------------------------------------------------------------------- surfaces, views, scale
+@needs_render
+def test_surface_pixels_where_the_block_projects(resting, tmp_path):
+    """--surface draws the block's surface where the block is, and nothing elsewhere."""
+    out = tmp_path / "s.png"
+    result = render(resting, out, frames="0", surface=True, camera="front")
+    assert result.frames == (0,)
+    img = np.asarray(Image.open(out).convert("RGB"))
+    mask = fluid_mask(img)
+    assert mask.sum() > 500
+    fr = renderer_for(resting, camera="front")
+    try:
+        expected = project(fr, block_corners([0.35, 0.0, 0.35], [0.65, 0.3, 0.65]))
+        per_metre = fr.view.pixels_per_metre(fr.size[1])
+    finally:
+        fr.close()
+    x0, y0, x1, y1 = bbox(mask)
+    (ex0, ey0), (ex1, ey1) = expected.min(axis=0), expected.max(axis=0)
+    tol = 0.05 * per_metre + 3  # a particle spacing: the surface lies about a radius out
+    for got, want in ((x0, ex0), (y0, ey0), (x1, ex1), (y1, ey1)):
+        assert abs(got - want) <= tol, ((x0, y0, x1, y1), (ex0, ey0, ex1, ey1), tol)
+    inner = mask[int(ey0 + tol):int(ey1 - tol), int(ex0 + tol):int(ex1 - tol)]
+    assert inner.mean() > 0.95  # a closed sheet of water, not spheres with gaps
+
+
+@needs_render
+def test_surface_over_particles_and_colour_through_the_cli(falling, tmp_path):
+    out = tmp_path / "s.gif"
+    result = CliRunner().invoke(main, ["render", str(falling), "-o", str(out), "--surface",
+                                       "--particles", "--size", "160x120", "-q"])
+    assert result.exit_code == 0, result.output
+    with Image.open(out) as gif:
+        assert gif.size == (160, 120) and gif.n_frames == 3
+    speed = render(falling, tmp_path / "c.png", frames="-1", surface=True, color_by="speed")
+    bar = bar_column(np.asarray(Image.open(speed.output).convert("RGB")))
+    assert bar is not None and len(bar) > 60  # the colour bar of the interpolated speed
+
+
+@needs_render
+@pytest.mark.parametrize("camera", ["front", "side", "top"])
+def test_front_side_top_are_orthographic(resting, camera):
+    """Points one behind the other along the view land on one pixel; iso is a perspective."""
+    fr = renderer_for(resting, camera=camera)
+    try:
+        assert fr.plotter.camera.parallel_projection
+        direction = np.subtract(fr.view.position, fr.view.focal_point)
+        direction /= np.linalg.norm(direction)
+        near, far = project(fr, [[0.2, 0.3, 0.2], np.add([0.2, 0.3, 0.2], 0.6 * direction)])
+        assert np.abs(near - far).max() < 0.5
+    finally:
+        fr.close()
+    fr = renderer_for(resting, camera="iso")
+    try:
+        assert not fr.plotter.camera.parallel_projection
+    finally:
+        fr.close()
+
+
+@needs_render
+def test_ruler_in_metres_along_the_front_edge(resting):
+    fr = renderer_for(resting, size=(640, 480), camera="front")
+    try:
+        labels, ticks = fr.ruler_labels, fr.ruler_ticks
+        assert labels[0] == "0.0" and labels[-1].endswith(" m")
+        values = [float(label.split()[0]) for label in labels]
+        assert values[-1] <= 1.0 and np.allclose(np.diff(values), values[1] - values[0])
+        assert np.allclose(ticks[:, 0], values)  # each label at its distance from the corner
+        # a tick stands under the world point it names: the same image column in this view
+        columns = project(fr, ticks)[:, 0]
+        named = project(fr, [[v, 0.0, 1.0] for v in values])[:, 0]
+        assert np.abs(columns - named).max() < 0.5
+        pixels = (columns[-1] - columns[0]) / (values[-1] - values[0])
+        assert pixels == pytest.approx(fr.view.pixels_per_metre(480), rel=1e-3)
+    finally:
+        fr.close()
+
+
+@needs_render
+@pytest.mark.parametrize("camera", ["iso", "front"])
+def test_floor_drawn_below_resting_spheres(resting, camera):
+    """A particle on the floor is a whole sphere: the floor is drawn below its lowest point."""
+    from pbfcli.render import SPHERE_SCALE
+
+    with Trajectory(resting) as traj:
+        lowest = float(traj.positions(0)[:, 1].min())
+        spacing = traj.scene["fluid"]["spacing"]
+    fr = renderer_for(resting, camera=camera)
+    try:
+        assert fr.floor_level <= lowest - SPHERE_SCALE * spacing / 2 + 1e-9
+        assert fr.floor_level >= -SPHERE_SCALE * spacing  # and not far below the tank
+    finally:
+        fr.close()
+
+
+@needs_render
+def test_gif_defaults_to_a_shareable_width_mp4_to_full_size(tmp_path_factory, tmp_path):
+    import imageio_ffmpeg
+
+    path = _trajectory(tmp_path_factory, "big", FALLING, overrides=["render.size=[1280, 720]"])
+    gif = render(path, tmp_path / "m.gif")
+    assert gif.size == (640, 360)
+    with Image.open(gif.output) as im:
+        assert im.size == (640, 360) and im.n_frames == 3
+    mp4 = render(path, tmp_path / "m.mp4", frames="0")
+    assert mp4.size == (1280, 720)
+    assert tuple(next(imageio_ffmpeg.read_frames(str(mp4.output)))["size"]) == (1280, 720)
+    assert render(path, tmp_path / "w.gif", frames="0", size=(800, 450)).size == (800, 450)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--particles"], "needs --surface"),
+    (["--cube-size", "0.5"], "need --surface"),
+    (["--surface", "--iso", "3"], "iso_value"),
+])
+def test_surface_options_without_surface_are_refused(resting, tmp_path, args, message):
+    result = CliRunner().invoke(main, ["render", str(resting), "-o", str(tmp_path / "x.png"),
+                                       "--frames", "0", "-q", *args])
+    assert result.exit_code == 2, result.output
+    assert message in result.output and not (tmp_path / "x.png").exists()
