@@ -560,10 +560,10 @@ class FrameRenderer:
         self.time_text.prop.font_size = self._font(0.040)
         self.time_text.prop.bold = True
         self.time_text.prop.justification_vertical = "top"
-        if caption:  # under the time: the bottom of the image is the ruler's
-            below = h - margin - int(1.5 * self._font(0.040))
-            text = pl.add_text(caption, position=(margin, below),
+        if caption:  # top right, above the colour bar: the bottom of the image is the ruler's
+            text = pl.add_text(caption, position=(w - margin, h - margin),
                                color=TEXT if self.surface_mode else CAPTION)
+            text.prop.justification_horizontal = "right"
             text.prop.justification_vertical = "top"
             text.prop.font_size = self._font(0.022)
 
