@@ -5,6 +5,7 @@ shape of water, sheets and drops included, with about 64 times the particles). N
 clamped into the domain.
 
     python scripts/surface_bench.py TRAJECTORY.h5 [--frames 0,20,40] [--repeat 2] [--no-1m]
+        [--only-1m] [--cubes 0.75,0.5]
 
 Prints a Markdown table: method, particles, frame, cube size, seconds per frame (best of
 ``--repeat``), triangles, boundary and non-manifold edges, and the enclosed volume against the
@@ -92,6 +93,8 @@ def main() -> None:
     ap.add_argument("--frames", default="0,20,40")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--no-1m", action="store_true", help="only the frame's own resolution")
+    ap.add_argument("--only-1m", action="store_true", help="only the 1M refill")
+    ap.add_argument("--cubes", default="0.75,0.5", help="cube sizes in particle radii")
     args = ap.parse_args()
     with Trajectory(args.trajectory) as traj:
         scene = traj.scene
@@ -102,7 +105,8 @@ def main() -> None:
     print("| method | particles | frame | cube (r) | s/frame | triangles | open, non-manifold "
           "edges | volume error |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | --- | ---: |")
-    for per_axis in [1] + ([] if args.no_1m else [4]):
+    cubes = [float(c) for c in args.cubes.split(",")]
+    for per_axis in ([] if args.only_1m else [1]) + ([] if args.no_1m else [4]):
         for k in frames:
             points, s = data[k], float(fluid["spacing"])
             if per_axis > 1:
@@ -117,9 +121,8 @@ def main() -> None:
             def grid(cube):
                 return lambda: grid_surface(points, s, ratio, rho0, cube * s / 2)
 
-            runs = [("splashsurf", 0.75, splashsurf(0.75)), ("splashsurf", 0.5, splashsurf(0.5)),
-                    ("grid + flying edges", 0.75, grid(0.75)),
-                    ("grid + flying edges", 0.5, grid(0.5))]
+            runs = [("splashsurf", c, splashsurf(c)) for c in cubes] + \
+                [("grid + flying edges", c, grid(c)) for c in cubes]
             for name, cube, fn in runs:
                 seconds, mesh = measure(fn, args.repeat if per_axis == 1 else 1)
                 boundary, nonmanifold = open_edges(mesh)
