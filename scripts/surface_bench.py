@@ -112,8 +112,7 @@ def main() -> None:
             if per_axis > 1:
                 points, s = refill(points, s, ratio, rho0, per_axis)
             volume = len(points) * calibrated_mass(s, ratio * s, rho0) / rho0
-            params = SurfaceParams(particle_radius=s / 2, smoothing_length=ratio,
-                                   rest_density=rho0)
+
             def splashsurf(cube):
                 return lambda: reconstruct(points, SurfaceParams(
                     s / 2, ratio, cube_size=cube, rest_density=rho0))

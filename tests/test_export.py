@@ -131,9 +131,9 @@ def test_vtk_formats_keep_every_field(splash, tmp_path):
     assert both.kinds == ("surface", "particles")
 
 
-def test_write_ply_of_a_triangle():
-    """The PLY writer on its own: two vertex properties beyond x y z, one face."""
-    path = Path(pytest.importorskip("tempfile").mkdtemp()) / "t.ply"
+def test_write_ply_of_a_triangle(tmp_path):
+    """The PLY writer on its own: a vertex property beyond x y z, one face."""
+    path = tmp_path / "t.ply"
     write_ply(path, [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]],
               {"density": [1.0, 2.0, 3.0]})
     mesh = trimesh.load(path, process=False)

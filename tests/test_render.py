@@ -720,3 +720,18 @@ def test_surface_options_without_surface_are_refused(resting, tmp_path, args, me
                                        "--frames", "0", "-q", *args])
     assert result.exit_code == 2, result.output
     assert message in result.output and not (tmp_path / "x.png").exists()
+
+
+@pytest.mark.parametrize("command", ["render", "export"])
+def test_missing_pysplashsurf_is_one_line(resting, tmp_path, command):
+    """--surface without splashsurf's bindings: one line naming them and the render extra."""
+    code = ("import sys; sys.modules['pysplashsurf'] = None; from pbfcli.cli import main; "
+            "main(prog_name='pbf')")
+    out = tmp_path / ("x.png" if command == "render" else "x")
+    proc = subprocess.run([sys.executable, "-c", code, command, str(resting), "-q", "--surface",
+                           "--frames", "0", "-o", str(out)], capture_output=True, text=True,
+                          timeout=120)
+    err = proc.stderr.strip()
+    assert proc.returncode == 2, err
+    assert len(err.splitlines()) == 1 and "pysplashsurf" in err and "[render]" in err, err
+    assert not out.exists()
