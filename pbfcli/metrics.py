@@ -8,7 +8,10 @@ import numpy as np
 
 #: Per-frame metric names, in the order the trajectory stores them.
 FRAME_METRICS = ("time", "step", "avg_density_error", "max_density_error", "kinetic_energy",
-                 "potential_energy", "outside_domain", "max_speed", "iterations")
+                 "potential_energy", "outside_domain", "max_speed", "iterations",
+                 "solver_fallbacks")
+#: Metrics a file written before they existed may lack (readers give zeros for them).
+OPTIONAL_FRAME_METRICS = ("solver_fallbacks",)
 
 
 @dataclass(frozen=True)
@@ -24,6 +27,7 @@ class FrameMetrics:
     outside_domain: int  # particles outside the domain box
     max_speed: float  # m/s
     iterations: float  # constraint iterations per step since the previous frame (mean)
+    solver_fallbacks: int = 0  # steps since the previous frame whose acceleration fell back
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -56,7 +60,8 @@ def count_outside(positions: np.ndarray, domain_size) -> int:
 
 
 def frame_metrics(params, step: int, positions, velocities, density,
-                  time: float | None = None, iterations: float | None = None) -> FrameMetrics:
+                  time: float | None = None, iterations: float | None = None,
+                  solver_fallbacks: int = 0) -> FrameMetrics:
     """All per-frame metrics of one state (solver coordinates)."""
     avg, peak = density_error(density, params.rest_density)
     v = np.asarray(velocities, dtype=np.float64)
@@ -71,6 +76,7 @@ def frame_metrics(params, step: int, positions, velocities, density,
         outside_domain=count_outside(positions, params.domain_size),
         max_speed=speed,
         iterations=float(params.iterations if iterations is None else iterations),
+        solver_fallbacks=int(solver_fallbacks),
     )
 
 

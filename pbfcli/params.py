@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .scene import Scene
+from .solver import SolverSettings
 
 POLY6 = 315.0 / (64.0 * math.pi)  # K1: W = POLY6 / h^9 * (h^2 - r^2)^3
 SPIKY = -45.0 / math.pi  # K2: grad W = SPIKY / h^6 * (h - r)^2 * r/|r|
@@ -72,6 +73,7 @@ class SimParams:
     tensile: Tensile | None = None
     vorticity_epsilon: float | None = None
     xsph: float | None = None
+    solver: SolverSettings | None = None  # accelerated iterations (pbfcli.solver); None = plain
     obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
 
     @property
@@ -160,11 +162,13 @@ class SimParams:
         out = ["predict", "find_neighbors"]
         if self.target_density_error is not None:
             out.append(f"until avg density error < {100 * self.target_density_error:g} % (at most "
-                       f"{self.max_iterations}) x [compute_lambda (E1-E4), apply_delta]")
+                       f"{self.max_iterations}) x [compute_lambda (E1-E4), "
+                       f"{self._solver_stages()}apply_delta]")
         elif self.iterations:
             delta = "apply_delta (E5 s_corr, E6" if self.tensile else "apply_delta (E6"
             delta += ", walls" + (", obstacles" if self.obstacles else "") + ")"
-            out.append(f"{self.iterations} x [compute_lambda (E1-E4), {delta}]")
+            out.append(f"{self.iterations} x [compute_lambda (E1-E4), "
+                       f"{self._solver_stages()}{delta}]")
         out.append("update_velocity")
         if self.vorticity_epsilon is not None:
             out.append("apply_vorticity (E7)")
@@ -172,6 +176,13 @@ class SimParams:
             out.append("apply_viscosity (E8)")
         out.append("commit_positions")
         return out
+
+    def _solver_stages(self) -> str:
+        """What the accelerated iterations add to an iteration's stages (none for plain)."""
+        if self.solver is None:
+            return ""
+        check = "solver_check (Chebyshev weight, fallback), " if self.solver.chebyshev else ""
+        return f"{check}[{self.solver.describe()}] "
 
     @classmethod
     def from_scene(cls, scene: Scene) -> "SimParams":
@@ -247,6 +258,7 @@ class SimParams:
             vorticity_epsilon=g("physics.vorticity.epsilon") if scene.enabled(
                 "physics.vorticity") else None,
             xsph=g("physics.viscosity.xsph") if scene.enabled("physics.viscosity") else None,
+            solver=SolverSettings.from_scene(scene),
             obstacles=tuple(obstacles),
         )
 

@@ -493,6 +493,7 @@ class FrameRecord:
     time: float
     iterations: float
     params: SimParams  # the step's parameters at this frame (dt varies under dt = "auto")
+    solver_fallbacks: int = 0  # steps since the previous frame whose acceleration fell back
 
 
 def take_frame(sim: Simulation) -> FrameRecord:
@@ -500,7 +501,8 @@ def take_frame(sim: Simulation) -> FrameRecord:
     x, v = sim.state()
     density = sim.backend.frame_density()
     return FrameRecord(x=x, v=v, density=density, step=sim.step_count, time=sim.time,
-                       iterations=sim.mean_iterations(), params=sim.params)
+                       iterations=sim.mean_iterations(), params=sim.params,
+                       solver_fallbacks=sim.backend.solver_fallbacks())
 
 
 def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
@@ -511,7 +513,7 @@ def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
                        "dt too large for the speeds reached, or relaxation too small; "
                        f"the {writer.frames} complete frames are kept")
     metrics = frame_metrics(params, frame.step, x, v, frame.density, time=frame.time,
-                            iterations=frame.iterations)
+                            iterations=frame.iterations, solver_fallbacks=frame.solver_fallbacks)
     if metrics.max_speed * params.dt > RUNAWAY_H_PER_STEP * params.h:
         raise RunError(f"step {frame.step}: runaway velocity ({metrics.max_speed:.3g} m/s, "
                        f"{metrics.max_speed * params.dt / params.h:.0f} h per step); likely "

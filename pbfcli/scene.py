@@ -81,6 +81,9 @@ def _fmt(x: float) -> str:
 
 SECTIONS: dict[str, Section] = {s.key: s for s in [
     Section("simulation", False, "time stepping, solver and precision"),
+    Section("simulation.solver", False, "faster-converging constraint iterations: "
+            "over-relaxation (Macklin et al. 2014), Chebyshev semi-iteration (Wang 2015); "
+            "absent = plain Jacobi", "solver"),
     Section("fluid", False, "the fluid material and its initial lattice"),
     Section("fluid.block[]", True, "boxes of fluid on a cubic lattice"),
     Section("fluid.sphere[]", True, "balls of fluid on a cubic lattice"),
@@ -115,6 +118,21 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
           "the average density error over the run exceeds this", 0.0, 100.0),
     Param("simulation.max_iterations", "int", 100, "", "adaptive solve: most iterations per "
           "step", 1, 10000),
+    Param("simulation.solver.omega", "float", 1.0, "", "scale of every Jacobi correction "
+          "Δp (over-relaxation omega of Macklin et al. 2014; under Chebyshev, Wang's "
+          "under-relaxation gamma); above 1 over-relaxes", 0.0, 64.0, low_open=True),
+    Param("simulation.solver.average", "bool", False, "", "divide each correction by the "
+          "particle's constraint count n_i (its neighbours + 1), as Macklin et al. 2014 Eq. 11; "
+          "omega then needs to be of the order of n_i"),
+    Param("simulation.solver.chebyshev", "bool", False, "", "Chebyshev semi-iterative "
+          "acceleration (Wang 2015); where an accelerated iteration grows the density error, "
+          "the rest of that step runs plain and the frame's solver_fallbacks counts it"),
+    Param("simulation.solver.rho", "float_or_auto", "auto", "", "Chebyshev: spectral radius "
+          "estimate of the Jacobi iteration; \"auto\": per step, the largest residual ratio of "
+          "the plain iterations before the first accelerated one (at most 0.95)", 0.0, 1.0,
+          high_open=True),
+    Param("simulation.solver.delay", "int", 2, "", "Chebyshev: plain iterations before the "
+          "first accelerated one (rho = \"auto\" measures rho on them)", 1, 1000),
     Param("simulation.precision", "str", "float32", "", "floating-point precision of the state",
           choices=("float32", "float64")),
     Param("simulation.backend", "str", "auto", "", "where the stages run; auto takes a GPU if "

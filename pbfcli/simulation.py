@@ -32,6 +32,8 @@ class Simulation:
         self._vorticity = self.params.vorticity_epsilon is not None
         self._viscosity = self.params.xsph is not None
         self._adaptive = self.params.target_density_error is not None
+        solver = self.params.solver
+        self._chebyshev = solver is not None and solver.chebyshev
         self.iterations_used: list[int] = []  # per step, since the last frame (adaptive solve)
 
     @property
@@ -57,9 +59,11 @@ class Simulation:
 
     def _solve_fixed(self) -> int:
         b = self.backend
-        for _ in range(self.params.iterations):
+        for k in range(self.params.iterations):
             b.compute_lambda()  # E1-E4
-            b.apply_delta()  # E5-E6, collision response, p += dp
+            if self._chebyshev:
+                b.solver_check(k)  # Chebyshev weight, divergence safeguard (pbfcli.solver)
+            b.apply_delta()  # E5-E6, collision response, p += dp (scaled, accelerated)
         return self.params.iterations
 
     def _solve_adaptive(self) -> int:
@@ -70,6 +74,8 @@ class Simulation:
             b.compute_lambda()
             if b.density_error() <= target:
                 break
+            if self._chebyshev:
+                b.solver_check(used)
             b.apply_delta()
             used += 1
         self.iterations_used.append(used)
@@ -136,4 +142,5 @@ class Simulation:
         x, v = state if state is not None else self.state()
         rho = density if density is not None else self.backend.frame_density()
         return frame_metrics(self.params, self.step_count, x, v, rho, time=self.time,
-                             iterations=self.mean_iterations())
+                             iterations=self.mean_iterations(),
+                             solver_fallbacks=self.backend.solver_fallbacks())

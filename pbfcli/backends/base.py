@@ -86,7 +86,21 @@ class Backend(ABC):
 
     @abstractmethod
     def apply_delta(self) -> None:
-        """Δp (E6, with s_corr E5 if enabled), p += Δp, collision response (lines 12-17)."""
+        """Δp (E6, with s_corr E5 if enabled), p += Δp, collision response (lines 12-17).
+
+        With ``params.solver`` set, Δp is scaled (omega, or omega / n_i) and, after
+        :meth:`solver_check`, combined with the positions of the iteration before
+        (:mod:`pbfcli.solver`)."""
+
+    def solver_check(self, iteration: int) -> None:
+        """The Chebyshev weight of this iteration (0-based) from the residual of the last
+        compute_lambda, with the divergence safeguard (:class:`pbfcli.solver.ChebyshevSchedule`);
+        called between compute_lambda and apply_delta only when the scene enables Chebyshev."""
+        raise NotImplementedError(f"{type(self).__name__} has no Chebyshev iteration")
+
+    def solver_fallbacks(self) -> int:
+        """Steps whose accelerated iterations fell back to plain ones since the last call."""
+        return 0
 
     def enforce_boundaries(self) -> None:
         """Collision response alone on p (a solve of zero iterations still keeps the walls)."""

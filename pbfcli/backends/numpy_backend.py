@@ -13,6 +13,7 @@ import numpy as np
 
 from ..neighbors import NeighborPairs
 from ..params import Obstacle, SimParams, wall_density, wall_gradient
+from ..solver import ChebyshevSchedule
 from .base import READABLE, Backend
 
 
@@ -95,6 +96,12 @@ class NumpyBackend(Backend):
         self._gravity = np.asarray(params.gravity, dtype=dt)[:, None]
         self._upper = np.asarray(params.domain_size, dtype=dt)[:, None]
         self._f = dt.type  # scalar constructor in the working precision
+        solver = params.solver
+        self._scaled = solver is not None and solver.scaled
+        self._schedule = ChebyshevSchedule(solver) if solver and solver.chebyshev else None
+        self._weight = 1.0  # Chebyshev weight of the coming apply_delta (1: plain)
+        self.p_prev = self.p  # positions of the iteration before (Chebyshev)
+        self._fallbacks_reported = 0
 
     @property
     def device(self) -> str:
@@ -204,9 +211,37 @@ class NumpyBackend(Backend):
                 total += pairs.antisymmetric_sum(weight * g)
             delta[a] = total
         delta *= f(prm.volume)
+        if self._scaled:  # over-relaxation (pbfcli.solver)
+            delta *= f(prm.solver.omega)
+            if prm.solver.average:
+                delta /= self._constraint_counts()
         self.delta = delta
-        self.p += delta
-        self._collide(self.p)
+        corrected = self.p + delta
+        self._collide(corrected)
+        if self._weight != 1.0:  # Chebyshev: p_prev + w (p̂ - p_prev) (pbfcli.solver)
+            corrected = self.p_prev + f(self._weight) * (corrected - self.p_prev)
+            self._collide(corrected)
+        self.p_prev, self.p = self.p, corrected
+        self._weight = 1.0
+
+    def _constraint_counts(self) -> np.ndarray:
+        """n_i: the density constraints that move particle i, its own and its neighbours'."""
+        pairs = self.pairs
+        counts = np.bincount(pairs.first, minlength=self.n) \
+            + np.bincount(pairs.second, minlength=self.n) + 1
+        return counts.astype(self.p.dtype)
+
+    def solver_check(self, iteration):
+        excess = self.rho.astype(np.float64) / self.params.rest_density - 1.0
+        residual = float(np.sum(np.maximum(excess, 0.0)))
+        self._weight = self._schedule.weight(iteration, residual)
+
+    def solver_fallbacks(self):
+        if self._schedule is None:
+            return 0
+        total = self._schedule.fallbacks
+        new, self._fallbacks_reported = total - self._fallbacks_reported, total
+        return new
 
     def enforce_boundaries(self):
         self._collide(self.p)

@@ -37,7 +37,7 @@ import h5py
 import numpy as np
 
 from .. import __version__
-from ..metrics import FRAME_METRICS, FrameMetrics
+from ..metrics import FRAME_METRICS, OPTIONAL_FRAME_METRICS, FrameMetrics
 from . import hdf5
 
 FORMAT_VERSION = 1
@@ -173,7 +173,8 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     pbf.create_dataset(FRAMES_COMPLETE, data=np.int64(0))
     metrics = pbf.create_group("metrics")
     for name in FRAME_METRICS:
-        appendable(metrics, name, (), np.int64 if name in ("step", "outside_domain")
+        appendable(metrics, name, (), np.int64 if name in ("step", "outside_domain",
+                                                            "solver_fallbacks")
                    else np.float64, 1024)
     resume = pbf.create_group("resume")
     for frame in (0, 1):
@@ -221,6 +222,8 @@ def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
     for name in fields:
         put_rows(steps["PointDataOffsets"][name], k, k * n)
     for name, value in metrics.as_dict().items():
+        if name in OPTIONAL_FRAME_METRICS and name not in file[METRICS]:
+            continue  # a file written before the metric existed (resumed): left as it was
         put_rows(file[METRICS][name], k, value)
 
 
@@ -281,7 +284,8 @@ def counted_datasets(file: h5py.File, fields: tuple,
     points, the point fields and the metrics."""
     out = [(file[TIMES], 1), (file[POINTS], n_particles)]
     out += [(file[POINT_DATA][name], n_particles) for name in fields]
-    out += [(file[METRICS][m], 1) for m in FRAME_METRICS]
+    out += [(file[METRICS][m], 1) for m in FRAME_METRICS
+            if m not in OPTIONAL_FRAME_METRICS or m in file[METRICS]]
     return out
 
 

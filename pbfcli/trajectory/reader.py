@@ -14,7 +14,7 @@ import h5py
 import numpy as np
 
 from ..errors import InputError
-from ..metrics import FRAME_METRICS
+from ..metrics import FRAME_METRICS, OPTIONAL_FRAME_METRICS
 from . import layout
 from .hdf5 import open_file
 from .repair import has_hdf5_signature, superblock_state
@@ -145,9 +145,14 @@ class Trajectory:
     def metrics(self, frames: int | None = None) -> dict[str, np.ndarray]:
         """Per-frame metrics of the complete frames (of the first ``frames`` of them)."""
         count = self.n_frames if frames is None else min(frames, self.n_frames)
-        return self._read(lambda: {name: layout.read_rows(self.file[layout.METRICS][name], 0,
-                                                          count)
-                                   for name in FRAME_METRICS})
+        group = self._read(lambda: self.file[layout.METRICS])
+
+        def column(name):  # a metric newer than the file reads as zeros
+            if name in OPTIONAL_FRAME_METRICS and name not in group:
+                return np.zeros(count, dtype=np.int64)
+            return layout.read_rows(group[name], 0, count)
+
+        return self._read(lambda: {name: column(name) for name in FRAME_METRICS})
 
     def _read(self, fetch):
         """``fetch()`` (its reads through :func:`.layout.read_rows`), its errors a damaged
