@@ -41,3 +41,83 @@ PBF_KERNEL(pbf_lambda) {
     rho_out[i] = rho;
     lambda_out[i] = -constraint / (denom + c.relaxation);
 }
+
+#if PBF_CHEBYSHEV
+// ---- the Chebyshev iteration's residual and weight (pbfcli/solver.py defines the scheme)
+// r = sum_i max(rho_i / rho0 - 1, 0), the unilateral constraint's L1 norm, summed in double in a
+// fixed order (no atomics): pbf_residual_parts adds chunks of PBF_RESIDUAL_CHUNK particles,
+// pbf_sum_parts chunks of those partial sums until at most PBF_RESIDUAL_CHUNK are left, and
+// pbf_solver_check adds the rest.
+
+// pbf_residual_parts: parts_out[t] = sum of max(C_i, 0) over i in [t, t + 1) * CHUNK, i < n.
+// rho: [n] real (of the last pbf_lambda); parts_out: [parts] double, parts = ceil(n / CHUNK).
+PBF_KERNEL(pbf_residual_parts) {
+    const int t = thread_index();
+    if (t >= parts) return;
+    const PbfConsts& c = *consts;
+    const int end = min(n, (t + 1) * PBF_RESIDUAL_CHUNK);
+    double sum = 0;
+    for (int i = t * PBF_RESIDUAL_CHUNK; i < end; ++i) {
+        const double excess = double(rho[i]) / double(c.rest_density) - 1.0;
+        sum += excess > 0 ? excess : 0.0;
+    }
+    parts_out[t] = sum;
+}
+
+// pbf_sum_parts: parts_out[t] = sum of parts[t * CHUNK .. min(n_parts, (t + 1) * CHUNK)).
+// parts: [n_parts] double; parts_out: [outputs] double, outputs = ceil(n_parts / CHUNK).
+PBF_KERNEL(pbf_sum_parts) {
+    const int t = thread_index();
+    if (t >= outputs) return;
+    const int end = min(n_parts, (t + 1) * PBF_RESIDUAL_CHUNK);
+    double sum = 0;
+    for (int k = t * PBF_RESIDUAL_CHUNK; k < end; ++k) sum += parts[k];
+    parts_out[t] = sum;
+}
+
+// pbf_solver_check: one thread. r_k = sum of parts[0 .. n_parts); then the weight w of iteration
+// k = `iteration` (0-based) into solver[PBF_SOLVER_WEIGHT], for pbf_delta:
+//   k < delay: w = 1 (plain); rho auto: rho = max of r_k / r_{k-1} over 1 <= k <= delay;
+//   k = delay: w = 2 / (2 - rho^2); k > delay: w = 4 / (4 - rho^2 w_prev)      (Wang 2015, 12)
+//   auto rho: capped at cheb_rho_max, 0 (no acceleration) when the ratio reached 1;
+//   safeguard: r_k > r_{k-1} after an accelerated iteration: w = 1 for the rest of the step,
+//   solver[PBF_SOLVER_FALLBACKS] += 1.
+// The same logic as pbfcli.solver.ChebyshevSchedule.weight.
+// parts: [n_parts] double; solver: [PBF_SOLVER_SLOTS] double, kept from iteration to iteration.
+PBF_KERNEL(pbf_solver_check) {
+    if (thread_index() != 0) return;
+    const PbfConsts& c = *consts;
+    double r = 0;
+    for (int k = 0; k < n_parts; ++k) r += parts[k];
+    double* s = solver;
+    if (iteration == 0) {
+        s[PBF_SOLVER_PLAIN] = 0;
+        s[PBF_SOLVER_RHO] = 0;
+        s[PBF_SOLVER_WEIGHT] = 1;
+    } else {
+        const double previous = s[PBF_SOLVER_RESIDUAL];
+        const double ratio = previous > 0 ? r / previous : 0.0;
+        if (iteration <= c.cheb_delay && c.cheb_rho < 0)
+            s[PBF_SOLVER_RHO] = ratio > s[PBF_SOLVER_RHO] ? ratio : s[PBF_SOLVER_RHO];
+        if (s[PBF_SOLVER_WEIGHT] != 1.0 && r > previous && s[PBF_SOLVER_PLAIN] == 0) {
+            s[PBF_SOLVER_PLAIN] = 1;
+            s[PBF_SOLVER_FALLBACKS] += 1;
+        }
+    }
+    s[PBF_SOLVER_RESIDUAL] = r;
+    double w = 1.0;
+    if (iteration >= c.cheb_delay && s[PBF_SOLVER_PLAIN] == 0) {
+        double rho = c.cheb_rho;
+        if (rho < 0) {
+            const double measured = s[PBF_SOLVER_RHO];
+            rho = measured < 1.0 ? (measured < c.cheb_rho_max ? measured : c.cheb_rho_max) : 0.0;
+        }
+        if (rho > 0) {
+            const double r2 = rho * rho;
+            w = iteration == c.cheb_delay ? 2.0 / (2.0 - r2)
+                                          : 4.0 / (4.0 - r2 * s[PBF_SOLVER_WEIGHT]);
+        }
+    }
+    s[PBF_SOLVER_WEIGHT] = w;
+}
+#endif

@@ -108,7 +108,7 @@ class ChebyshevSchedule:
             self._plain, self._rho, self._previous_weight = False, 0.0, 1.0
         else:
             ratio = residual / self._previous_residual if self._previous_residual > 0 else 0.0
-            if k < s.delay and s.rho is None:
+            if k <= s.delay and s.rho is None:  # r_k of plain iterations only
                 self._rho = max(self._rho, ratio)
             if self._previous_weight != 1.0 and residual > self._previous_residual \
                     and not self._plain:

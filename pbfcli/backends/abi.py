@@ -23,6 +23,8 @@ from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
+from ..solver import RHO_AUTO_MAX
+
 
 class Grid(NamedTuple):
     """The cell table of the GPU's sorted grid (see ``cupy_backend.grid_layout``)."""
@@ -50,11 +52,23 @@ def _tensile(attr: str):
 
 #: The fields of ``struct PbfConsts``, in order. Doubles first, then reals, then ints: numpy's
 #: aligned record (:func:`consts_dtype`) and the C struct then have the same layout.
+def _solver(attr: str, off):
+    return lambda p, g: getattr(p.solver, attr) if p.solver is not None else off
+
+
+def _chebyshev_rho(p, g) -> float:
+    """rho of the Chebyshev iteration; -1 for "auto" (measured per step on the device)."""
+    return -1.0 if p.solver is None or p.solver.rho is None else p.solver.rho
+
+
 CONSTS = (
     Const("pair_h2", "double", lambda p, g: p.h2,
           "h*h in double: the pair test |p0_i - p0_j|^2 <= h^2 (as cKDTree)"),
     Const("inv_cell", "double", lambda p, g: g.inv_cell,
           "1 / cell size; cell size = h (1 + 1e-6), so a pair <= h is adjacent"),
+    Const("cheb_rho", "double", _chebyshev_rho,
+          "Chebyshev rho (pbfcli.solver); -1: auto, measured per step"),
+    Const("cheb_rho_max", "double", lambda p, g: RHO_AUTO_MAX, "the most rho = auto takes"),
     Const("h", "real", lambda p, g: p.h, "smoothing radius"),
     Const("h2", "real", lambda p, g: p.kernel_h2,
           "h*h in the working precision (K1)"),
@@ -92,7 +106,11 @@ CONSTS = (
           "rho0 * wall_scale: density of the fluid continued beyond a wall"),
     Const("wall_number", "real", lambda p, g: p.wall_number_density,
           "rho0 / m * wall_scale: its number density (sum_j grad W -> integral)"),
+    Const("solver_omega", "real", _solver("omega", 1.0),
+          "scale of the Jacobi correction (over-relaxation, pbfcli.solver)"),
     Const("tensile_n", "int", _tensile("n"), "E5 n"),
+    Const("cheb_delay", "int", _solver("delay", 1),
+          "Chebyshev: plain iterations before the first accelerated one"),
     Const("n_obstacles", "int", lambda p, g: len(p.obstacles), "obstacle records"),
     Const("nx", "int", lambda p, g: g.dims[0], "cells along x (clamped)"),
     Const("ny", "int", lambda p, g: g.dims[1], "cells along y"),
@@ -146,6 +164,9 @@ def pack_obstacles(params) -> np.ndarray:
 SCAN_THREADS = 256  # threads per block of the cell-table scan (grid.cu)
 SCAN_ITEMS = 4  # cell keys per scan thread
 SCAN_TILE = SCAN_THREADS * SCAN_ITEMS  # keys per scan block
+RESIDUAL_CHUNK = 32  # values each thread of the residual sums adds, in order (lambda.cu)
+#: The Chebyshev iteration's state on the device (doubles, pbf_solver_check), slot by slot
+SOLVER_SLOTS = ("residual", "weight", "rho", "plain", "fallbacks")
 
 
 # ---------------------------------------------------------------------------------- kernels
@@ -154,7 +175,7 @@ class Arg:
     """One kernel parameter: an int value or a pointer to ``elem`` items."""
 
     name: str
-    elem: str  # "int" value, or the pointee: "PbfConsts", "real", "real4", "int"
+    elem: str  # "int" value, or the pointee: "PbfConsts", "real", "real4", "int", "double"
     access: str = "value"  # "value", "in" (const pointer), "out" or "inout"
     per_particle: bool = False  # one row per particle: checked against the launch's n
     nullable: bool = False  # None may be passed (a null pointer: the output is not wanted)
@@ -258,7 +279,17 @@ KERNELS: dict[str, Kernel] = {k.name: k for k in (
     Kernel("pbf_delta", PER_PARTICLE_GROUP, (
         N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START,
         _in("lambdas", "real"), _out("p_out", "real4", nullable=True),
-        _out("delta_out", "real4", nullable=True))),
+        _out("delta_out", "real4", nullable=True),
+        Arg("p_prev", "real4", "in", True, True), Arg("solver", "double", "in", False, True))),
+    Kernel("pbf_residual_parts", Shape("parts"), (
+        N, CONSTS_ARG, Arg("parts", "int"), _in("rho", "real"),
+        _out("parts_out", "double", False)), term="chebyshev"),
+    Kernel("pbf_sum_parts", Shape("outputs"), (
+        Arg("n_parts", "int"), Arg("outputs", "int"), _in("parts", "double", False),
+        _out("parts_out", "double", False)), term="chebyshev"),
+    Kernel("pbf_solver_check", Shape(None), (
+        Arg("n_parts", "int"), Arg("iteration", "int"), CONSTS_ARG, _in("parts", "double", False),
+        _inout("solver", "double", False)), term="chebyshev"),
     Kernel("pbf_collide", PER_PARTICLE, (
         N, CONSTS_ARG, OBSTACLES_ARG, _in("p", "real4"), _out("p_out", "real4"))),
     Kernel("pbf_update_velocity", PER_PARTICLE, (
@@ -323,6 +354,12 @@ def cuda_header() -> str:
         f"#define PBF_SCAN_ITEMS {SCAN_ITEMS}",
         f"#define PBF_SCAN_TILE {SCAN_TILE}",
         "",
+        "// the residual sums of the Chebyshev iteration (lambda.cu): values per thread, and the",
+        "// slots of its state array (doubles)",
+        f"#define PBF_RESIDUAL_CHUNK {RESIDUAL_CHUNK}",
+        *[f"#define PBF_SOLVER_{name.upper()} {k}" for k, name in enumerate(SOLVER_SLOTS)],
+        f"#define PBF_SOLVER_SLOTS {len(SOLVER_SLOTS)}",
+        "",
         "// kernel signatures: a kernel is defined as PBF_KERNEL(pbf_name) { body }",
         "#define PBF_KERNEL(name) PBF_KERNEL_##name",
         *signatures,
@@ -361,7 +398,7 @@ class BoundKernel:
         self._null = null
         common = common or {}
         elem = {"real": np.dtype(real), "real4": np.dtype(real), "int": np.dtype(np.int32),
-                "PbfConsts": np.dtype(np.uint8)}
+                "double": np.dtype(np.float64), "PbfConsts": np.dtype(np.uint8)}
         def shared(arg):  # a bound int is converted once
             value = common.get(arg.name, _MISSING)
             return np.int32(value) if arg.access == "value" and value is not _MISSING else value

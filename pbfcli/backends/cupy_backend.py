@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import InputError
 from ..params import SimParams
 from .base import READABLE, Backend
-from .abi import SCAN_TILE, Grid, pack_consts, pack_obstacles
+from .abi import RESIDUAL_CHUNK, SCAN_TILE, SOLVER_SLOTS, Grid, pack_consts, pack_obstacles
 from .device import Device
 from .kernels import DEFAULT_BLOCK, KernelVariant, lanes_for
 
@@ -60,13 +60,16 @@ def grid_layout(params: SimParams, n_particles: int) -> Grid:
 def bytes_needed(params: SimParams, n_particles: int) -> int:
     """Device bytes the backend allocates for a scene (state, scratch, cell tables)."""
     real = params.dtype.itemsize
-    vectors = 6 + (1 if params.vorticity_epsilon is not None else 0)  # [N, 4] arrays
+    chebyshev = params.solver is not None and params.solver.chebyshev
+    vectors = 6 + (1 if params.vorticity_epsilon is not None else 0) \
+        + (1 if chebyshev else 0)  # [N, 4] arrays; Chebyshev keeps one more iterate
     scalars_real = 3  # lambda, rho, frame density
     scalars_int = 6  # id, spare id, key, unsorted, order, (rounding slack)
     _, buckets, _, _ = grid_layout(params, n_particles)
     tiles = -(-(buckets + 1) // SCAN_TILE)
+    residual_parts = 2 * 8 * (n_particles // RESIDUAL_CHUNK + 1) if chebyshev else 0
     return (n_particles * (vectors * 4 * real + scalars_real * real + scalars_int * 4)
-            + (2 * buckets + 1 + tiles) * 4 + (1 << 16))
+            + (2 * buckets + 1 + tiles) * 4 + residual_parts + (1 << 16))
 
 
 class CupyBackend(Backend):
@@ -120,6 +123,16 @@ class CupyBackend(Backend):
         dev.upload(self.id, np.arange(n, dtype=np.int32))
         self.frame_rho = None
         self.p = self.p0  # current predicted / corrected positions (one of p0, p_a, spare_x)
+        # Chebyshev (pbfcli.solver): the iterate before p (p_b: a fourth position buffer), the
+        # residual's partial sums and the iteration's state on the device
+        self.p_prev = self.p0
+        self.p_b = self.parts_a = self.parts_b = self.solver_state = None
+        self._fallbacks_reported = 0
+        if self.variant.chebyshev:
+            self.p_b = vec()
+            self.parts_a = dev.zeros(-(-n // RESIDUAL_CHUNK), np.float64)
+            self.parts_b = dev.zeros(-(-self.parts_a.shape[0] // RESIDUAL_CHUNK), np.float64)
+            self.solver_state = dev.zeros(len(SOLVER_SLOTS), np.float64)
         self._delta_source = None  # positions the last apply_delta started from, while intact
         self._grid_valid = False
         self._graphs: dict[tuple, object] = {}
@@ -144,6 +157,7 @@ class CupyBackend(Backend):
     def memory_bytes(self) -> int:
         """Device bytes held by this backend's arrays."""
         arrays = [self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a, self.omega,
+                  self.p_b, self.parts_a, self.parts_b, self.solver_state,
                   self.lam, self.rho, self.id, self.spare_id, self.key, self.unsorted, self.order,
                   self.count, self.start, self.tile_sums, self.consts, self.obstacles,
                   self.frame_rho]
@@ -157,7 +171,7 @@ class CupyBackend(Backend):
 
     def _buffer_state(self) -> tuple:
         return tuple(id(a) for a in (self.x, self.v, self.spare_x, self.spare_v, self.id,
-                                     self.spare_id, self.p))
+                                     self.spare_id, self.p, self.p_prev))
 
     def _require_grid(self) -> None:
         if not self._grid_valid:
@@ -221,7 +235,7 @@ class CupyBackend(Backend):
             raise RuntimeError("delta is readable only right after apply_delta")
         delta = self.dev.zeros((self.n, 4), self.params.dtype)
         self._launch("pbf_delta", p0=self.p0, p=self._delta_source, lambdas=self.lam,
-                     p_out=None, delta_out=delta)
+                     p_out=None, delta_out=delta, p_prev=None, solver=None)
         return delta
 
     def frame_density(self):
@@ -263,7 +277,7 @@ class CupyBackend(Backend):
         self.x, self.spare_x = self.spare_x, self.x
         self.v, self.spare_v = self.spare_v, self.v
         self.id, self.spare_id = self.spare_id, self.id
-        self.p = self.p0
+        self.p = self.p_prev = self.p0
         self._grid_valid = True
 
     def compute_lambda(self):
@@ -272,11 +286,34 @@ class CupyBackend(Backend):
 
     def apply_delta(self):
         self._require_grid()
-        dest = self.p_a if self.p is not self.p_a else self.spare_x  # Jacobi: never in place
+        if self.p_b is None:
+            dest = self.p_a if self.p is not self.p_a else self.spare_x  # Jacobi: never in place
+        else:  # Chebyshev reads the iterate before p too: a buffer that is neither
+            dest = next(b for b in (self.p_a, self.spare_x, self.p_b)
+                        if b is not self.p and b is not self.p_prev)
         self._launch("pbf_delta", p0=self.p0, p=self.p, lambdas=self.lam, p_out=dest,
-                     delta_out=None)
+                     delta_out=None, p_prev=self.p_prev, solver=self.solver_state)
         self._delta_source = self.p
-        self.p = dest
+        self.p_prev, self.p = self.p, dest
+
+    def solver_check(self, iteration):
+        self._launch("pbf_residual_parts", rho=self.rho,
+                     parts=self.parts_a.shape[0], parts_out=self.parts_a)
+        parts, spare, count = self.parts_a, self.parts_b, self.parts_a.shape[0]
+        while count > RESIDUAL_CHUNK:
+            outputs = -(-count // RESIDUAL_CHUNK)
+            self._launch("pbf_sum_parts", n_parts=count, outputs=outputs, parts=parts,
+                         parts_out=spare)
+            parts, spare, count = spare, parts, outputs
+        self._launch("pbf_solver_check", n_parts=count, iteration=iteration, parts=parts,
+                     solver=self.solver_state)
+
+    def solver_fallbacks(self):
+        if self.solver_state is None:
+            return 0
+        total = int(self.dev.download(self.solver_state)[SOLVER_SLOTS.index("fallbacks")])
+        new, self._fallbacks_reported = total - self._fallbacks_reported, total
+        return new
 
     def enforce_boundaries(self):
         dest = self.p_a if self.p is not self.p_a else self.spare_x  # p0 keeps the pair set
@@ -335,7 +372,8 @@ class CupyBackend(Backend):
         self.dev.replay(graph)
 
     def _host_state(self) -> dict:
-        names = ("x", "v", "spare_x", "spare_v", "id", "spare_id", "p", "_delta_source")
+        names = ("x", "v", "spare_x", "spare_v", "id", "spare_id", "p", "p_prev",
+                 "_delta_source")
         state = {name: getattr(self, name) for name in names}
         state["_grid_valid"] = self._grid_valid
         return state

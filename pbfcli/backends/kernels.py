@@ -46,6 +46,9 @@ class KernelVariant:
     viscosity: bool = False
     obstacles: bool = False
     hashed_grid: bool = False
+    solver_scale: bool = False  # Δp scaled by omega (over-relaxation, pbfcli.solver)
+    solver_average: bool = False  # ... and divided by the constraint count n_i
+    chebyshev: bool = False  # Chebyshev semi-iteration: pbf_solver_check and its sums exist
     block: int = DEFAULT_BLOCK
     lanes: int = 1  # threads per particle in the neighbour loops (common.cuh, lane groups)
 
@@ -58,7 +61,11 @@ class KernelVariant:
                    vorticity=params.vorticity_epsilon is not None,
                    viscosity=params.xsph is not None,
                    obstacles=bool(params.obstacles),
-                   hashed_grid=hashed_grid, block=block, lanes=lanes)
+                   hashed_grid=hashed_grid,
+                   solver_scale=params.solver is not None and params.solver.scaled,
+                   solver_average=params.solver is not None and params.solver.average,
+                   chebyshev=params.solver is not None and params.solver.chebyshev,
+                   block=block, lanes=lanes)
 
     def __post_init__(self):
         if self.lanes not in LANE_CHOICES:

@@ -214,7 +214,7 @@ class NumpyBackend(Backend):
         if self._scaled:  # over-relaxation (pbfcli.solver)
             delta *= f(prm.solver.omega)
             if prm.solver.average:
-                delta /= self._constraint_counts()
+                delta *= f(1) / self._constraint_counts()
         self.delta = delta
         corrected = self.p + delta
         self._collide(corrected)
