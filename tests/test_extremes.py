@@ -100,3 +100,42 @@ def test_far_from_origin_matches_near_origin_in_float32():
     near.advance(20)
     origin.advance(20)
     np.testing.assert_allclose(near.state()[0], origin.state()[0], atol=1e-6)
+
+
+#: the accelerated iterations (pbfcli/solver.py), each over the whole matrix above
+SOLVER_OPTIONS = {
+    "omega": ["simulation.solver.omega=1.8"],
+    "average": ["simulation.solver.average=true", "simulation.solver.omega=30.0"],
+    "chebyshev": ["simulation.solver.chebyshev=true", "simulation.solver.delay=1"],
+    "chebyshev_overestimated": ["simulation.solver.chebyshev=true", "simulation.solver.rho=0.999",
+                                "simulation.solver.omega=1.5", "simulation.solver.delay=1"],
+}
+
+
+def build_with(case: str, backend: str, solver: list[str]) -> Simulation:
+    overrides, layout = CASES[case]
+    CASES[case] = (overrides + solver, layout)
+    try:
+        return build(case, backend)
+    finally:
+        CASES[case] = (overrides, layout)
+
+
+@pytest.mark.parametrize("option", sorted(SOLVER_OPTIONS))
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_extreme_case_with_solver_option_stays_finite_and_inside(case, option):
+    sim = build_with(case, "cpu", SOLVER_OPTIONS[option])
+    check_stable(sim, 40 if case != "hundred_iterations" else 10)
+
+
+#: the cases that share one kernel build (the others add a term or change the lane count; the
+#: solver's code is the same there, and the NumPy matrix above covers them with every option)
+ONE_BUILD = sorted(set(CASES) - {"high_viscosity", "high_vorticity", "single_particle"})
+
+
+@pytest.mark.parametrize("case", ONE_BUILD)
+def test_extreme_case_with_every_solver_option_on_the_kernels(case, kernel_backend):
+    """Every switch at once (one kernel build): Chebyshev, averaging and a large omega."""
+    sim = build_with(case, kernel_backend, SOLVER_OPTIONS["chebyshev_overestimated"]
+                     + ["simulation.solver.average=true", "simulation.solver.omega=30.0"])
+    check_stable(sim, 40 if case != "hundred_iterations" else 10)
