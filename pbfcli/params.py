@@ -163,12 +163,13 @@ class SimParams:
         if self.target_density_error is not None:
             out.append(f"until avg density error < {100 * self.target_density_error:g} % (at most "
                        f"{self.max_iterations}) x [compute_lambda (E1-E4), "
-                       f"{self._solver_stages()}apply_delta]")
+                       f"{self._solver_check()}apply_delta{self._solver_options(' (', ')')}]")
         elif self.iterations:
             delta = "apply_delta (E5 s_corr, E6" if self.tensile else "apply_delta (E6"
-            delta += ", walls" + (", obstacles" if self.obstacles else "") + ")"
+            delta += ", walls" + (", obstacles" if self.obstacles else "") \
+                + self._solver_options("; ", "") + ")"
             out.append(f"{self.iterations} x [compute_lambda (E1-E4), "
-                       f"{self._solver_stages()}{delta}]")
+                       f"{self._solver_check()}{delta}]")
         out.append("update_velocity")
         if self.vorticity_epsilon is not None:
             out.append("apply_vorticity (E7)")
@@ -177,12 +178,14 @@ class SimParams:
         out.append("commit_positions")
         return out
 
-    def _solver_stages(self) -> str:
-        """What the accelerated iterations add to an iteration's stages (none for plain)."""
-        if self.solver is None:
-            return ""
-        check = "solver_check (Chebyshev weight, fallback), " if self.solver.chebyshev else ""
-        return f"{check}[{self.solver.describe()}] "
+    def _solver_check(self) -> str:
+        """The stage the Chebyshev iteration adds before each apply_delta (none otherwise)."""
+        on = self.solver is not None and self.solver.chebyshev
+        return "solver_check (Chebyshev weight, fallback), " if on else ""
+
+    def _solver_options(self, before: str, after: str) -> str:
+        """The accelerated iterations' options, for apply_delta's description."""
+        return "" if self.solver is None else f"{before}{self.solver.describe()}{after}"
 
     @classmethod
     def from_scene(cls, scene: Scene) -> "SimParams":

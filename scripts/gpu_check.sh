@@ -11,6 +11,10 @@
 #   sweep     the dam break's iterations x substeps trade on GPU 0 (needs dask.distributed)
 #   lanes     ms/step for every lane count of the neighbour loops (scripts/lanes_sweep.py)
 #   profile   time per stage (scripts/stage_profile.py)
+#   solver    the solver options' trade on the dam break at 16k, 130k and 1M particles
+#             (scripts/solver_trade.py: solver_trade.csv/json, solver_adaptive.csv/json; about
+#             6 minutes, PBF_SOLVER_BUDGET seconds per part); the plots and tables come from
+#             `python scripts/solver_report.py $PBF_LOGS/solver` where matplotlib is
 # Each step's output goes to $PBF_LOGS/STEP.log (default ./gpu_check_logs) as it runs, its
 # other files (JSON, CSV, plots) beside it. Wheels in .whl/ (scripts/fetch_device_wheels.sh) are
 # installed first, for a machine without internet.
@@ -71,6 +75,23 @@ for step in $steps; do
         for count in 2k 80k 1M; do
             (cd "$out" && "$PY" -P "$REPO/scripts/stage_profile.py" $count float32)
         done ;;
+    solver)
+        budget=${PBF_SOLVER_BUDGET:-110}
+        options=${PBF_SOLVER_OPTIONS:-jacobi,sor1.5,cheb,cheb_d1}
+        trade=("$PY" -P "$REPO/scripts/solver_trade.py" --backend gpu --out "$out")
+        # 1. fixed dt 1 ms: every resolution, 0.41 s (1M: 0.2 s and fewer iteration counts)
+        "${trade[@]}" --dt-modes fixed --resolutions 30,60,120 --iterations 1,2,3,4,6,8,12,16 \
+            --iterations-at "120:1,2,4,8" --duration-at "120:0.2" --options "$options" \
+            --budget-s "$budget"
+        # 2. the adaptive solve to 0.1 %: iterations per step and cost, plain and Chebyshev
+        "${trade[@]}" --target 0.1 --dt-modes fixed --resolutions 30,60,120 --iterations 100 \
+            --duration-at "120:0.1" --duration 0.2 --options jacobi,cheb_d1,cheb \
+            --budget-s "$((budget * 2 / 3))"
+        # 3. dt = "auto" (CFL 0.4)
+        "${trade[@]}" --dt-modes auto --resolutions 30,60,120 --iterations 1,2,4,8,16 \
+            --iterations-at "120:2,4" --duration-at "120:0.2" --options "$options" \
+            --budget-s "$budget"
+        nvidia-smi --query-gpu=name --format=csv,noheader > "$out/card.txt" ;;
     *)
         echo "unknown step $step" ;;
     esac

@@ -181,31 +181,35 @@ def main(argv=None) -> int:
                       (item.split(":") for item in args.iterations_at.split(";") if item)}
     began = time.perf_counter()
     new = not table.exists()
+    grid = [(resolution, dt_mode, its, option)
+            for dt_mode in args.dt_modes.split(",")
+            for resolution in _ints(args.resolutions)
+            for its in iteration_sets.get(resolution, _ints(args.iterations))
+            for option in args.options.split(",")]
     with table.open("a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         if new:
             writer.writeheader()
-        for resolution in _ints(args.resolutions):
-            duration = durations.get(resolution, args.duration)
-            for dt_mode in args.dt_modes.split(","):
-                for its in iteration_sets.get(resolution, _ints(args.iterations)):
-                    for option in args.options.split(","):
-                        label = its if args.target is None else f"target {args.target}"
-                        key = (str(resolution), option, str(label), dt_mode)
-                        if key in done:
-                            continue
-                        if args.budget_s and time.perf_counter() - began > args.budget_s:
-                            print(f"budget of {args.budget_s:g} s spent: stopping", flush=True)
-                            return 0
-                        run_args = argparse.Namespace(**{**vars(args), "duration": duration})
-                        try:
-                            row = run_one(resolution, option, its, dt_mode, run_args)
-                        except Exception as exc:  # one failed run is a row, not the end
-                            row = dict(resolution=resolution, option=option, iterations=label,
-                                       dt_mode=dt_mode, status=f"failed: {exc}"[:200])
-                        writer.writerow(row)
-                        f.flush()
-                        print(json.dumps(row), flush=True)
+        for resolution, dt_mode, its, option in grid:
+            label = its if args.target is None else f"target {args.target}"
+            if (str(resolution), option, str(label), dt_mode) in done:
+                continue
+            if args.budget_s and time.perf_counter() - began > args.budget_s:
+                print(f"budget of {args.budget_s:g} s spent: the remaining runs are skipped",
+                      flush=True)
+                break
+            run_args = argparse.Namespace(**{**vars(args),
+                                             "duration": durations.get(resolution,
+                                                                       args.duration)})
+            try:
+                row = run_one(resolution, option, its, dt_mode, run_args)
+            except Exception as exc:  # one failed run is a row, not the end of the sweep
+                row = dict(resolution=resolution, option=option, iterations=label,
+                           dt_mode=dt_mode, status=f"failed: {type(exc).__name__}: {exc}"[:300])
+            writer.writerow(row)
+            f.flush()
+            print(json.dumps(row), flush=True)
+            done.add((str(resolution), option, str(label), dt_mode))
     with table.open() as f:
         rows = list(csv.DictReader(f))
     info = {"machine": platform.node(), "python": sys.version.split()[0], "rows": rows}
