@@ -45,20 +45,21 @@ PBF_KERNEL(pbf_lambda) {
 #if PBF_CHEBYSHEV
 // ---- the Chebyshev iteration's residual and weight (pbfcli/solver.py defines the scheme)
 // r = sum_i max(rho_i / rho0 - 1, 0), the unilateral constraint's L1 norm, summed in double in a
-// fixed order (no atomics): pbf_residual_parts adds chunks of PBF_RESIDUAL_CHUNK particles,
+// fixed order (no atomics): pbf_residual_parts adds about PBF_RESIDUAL_CHUNK particles a thread,
 // pbf_sum_parts chunks of those partial sums until at most PBF_RESIDUAL_CHUNK are left, and
 // pbf_solver_check adds the rest.
 
-// pbf_residual_parts: parts_out[t] = sum of max(C_i, 0) over i in [t, t + 1) * CHUNK, i < n.
+// pbf_residual_parts: parts_out[t] = sum of max(C_i, 0) over i = t, t + parts, t + 2 parts, ...
+// (strided, so that a warp's loads are contiguous), i < n.
 // rho: [n] real (of the last pbf_lambda); parts_out: [parts] double, parts = ceil(n / CHUNK).
 PBF_KERNEL(pbf_residual_parts) {
     const int t = thread_index();
     if (t >= parts) return;
     const PbfConsts& c = *consts;
-    const int end = min(n, (t + 1) * PBF_RESIDUAL_CHUNK);
+    const double inv_rest = 1.0 / double(c.rest_density);
     double sum = 0;
-    for (int i = t * PBF_RESIDUAL_CHUNK; i < end; ++i) {
-        const double excess = double(rho[i]) / double(c.rest_density) - 1.0;
+    for (int i = t; i < n; i += parts) {
+        const double excess = double(rho[i]) * inv_rest - 1.0;
         sum += excess > 0 ? excess : 0.0;
     }
     parts_out[t] = sum;

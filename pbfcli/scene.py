@@ -131,7 +131,7 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
           "estimate of the Jacobi iteration; \"auto\": per step, the largest residual ratio of "
           "the plain iterations before the first accelerated one (at most 0.95)", 0.0, 1.0,
           high_open=True),
-    Param("simulation.solver.delay", "int", 2, "", "Chebyshev: plain iterations before the "
+    Param("simulation.solver.delay", "int", 1, "", "Chebyshev: plain iterations before the "
           "first accelerated one (rho = \"auto\" measures rho on them)", 1, 1000),
     Param("simulation.precision", "str", "float32", "", "floating-point precision of the state",
           choices=("float32", "float64")),

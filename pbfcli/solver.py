@@ -50,7 +50,7 @@ class SolverSettings:
     average: bool = False  # divide the correction by the constraint count n_i
     chebyshev: bool = False  # Chebyshev semi-iterative acceleration
     rho: float | None = None  # spectral radius estimate; None = "auto" (per step, measured)
-    delay: int = 2  # plain iterations before the first accelerated one (>= 1)
+    delay: int = 1  # plain iterations before the first accelerated one (>= 1)
 
     @classmethod
     def from_scene(cls, scene) -> "SolverSettings | None":

@@ -204,7 +204,7 @@ class CupyBackend(Backend):
         self._upload(self.v, velocities)
         self.dev.upload(self.id, np.arange(self.n, dtype=np.int32))
         self.dev.copy(self.p0, self.x)
-        self.p = self.p0
+        self.p = self.p_prev = self.p0
         self._grid_valid = False
         self._delta_source = None
         self.dev.synchronize()
