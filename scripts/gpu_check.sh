@@ -13,7 +13,8 @@
 #   profile   time per stage (scripts/stage_profile.py)
 #   solver    the solver options' trade on the dam break at 16k, 130k and 1M particles
 #             (scripts/solver_trade.py: solver_trade.csv/json, solver_adaptive.csv/json; about
-#             6 minutes, PBF_SOLVER_BUDGET seconds per part); the plots and tables come from
+#             6 minutes: PBF_SOLVER_BUDGET = 330 s of runs, split over its three parts, each
+#             starting no run once its share is spent); the plots and tables come from
 #             `python scripts/solver_report.py $PBF_LOGS/solver` where matplotlib is
 # Each step's output goes to $PBF_LOGS/STEP.log (default ./gpu_check_logs) as it runs, its
 # other files (JSON, CSV, plots) beside it. Wheels in .whl/ (scripts/fetch_device_wheels.sh) are
@@ -76,21 +77,21 @@ for step in $steps; do
             (cd "$out" && "$PY" -P "$REPO/scripts/stage_profile.py" $count float32)
         done ;;
     solver)
-        budget=${PBF_SOLVER_BUDGET:-110}
+        budget=${PBF_SOLVER_BUDGET:-330}  # seconds of runs in all: 55 % fixed, 15 % adaptive, 30 % auto
         options=${PBF_SOLVER_OPTIONS:-jacobi,sor1.2,cheb,cheb_d2}
         trade=("$PY" -P "$REPO/scripts/solver_trade.py" --backend gpu --out "$out")
         # 1. fixed dt 1 ms: every resolution, 0.41 s (1M: 0.2 s and fewer iteration counts)
         "${trade[@]}" --dt-modes fixed --resolutions 30,60,120 --iterations 1,2,3,4,6,8,12,16 \
             --iterations-at "120:1,2,4,8" --duration-at "120:0.2" --options "$options" \
-            --budget-s "$budget"
+            --budget-s "$((budget * 55 / 100))"
         # 2. the adaptive solve to 0.1 %: iterations per step and cost, plain and Chebyshev
         "${trade[@]}" --target 0.1 --dt-modes fixed --resolutions 30,60,120 --iterations 100 \
             --duration-at "120:0.1" --duration 0.2 --options jacobi,cheb \
-            --budget-s "$((budget * 2 / 3))"
+            --budget-s "$((budget * 15 / 100))"
         # 3. dt = "auto" (CFL 0.4)
         "${trade[@]}" --dt-modes auto --resolutions 30,60,120 --iterations 1,2,4,8,16 \
             --iterations-at "120:2,4" --duration-at "120:0.2" --options "$options" \
-            --budget-s "$budget"
+            --budget-s "$((budget * 30 / 100))"
         nvidia-smi --query-gpu=name --format=csv,noheader > "$out/card.txt" ;;
     *)
         echo "unknown step $step" ;;
