@@ -15,7 +15,8 @@
 // p0, p: [n] real4; start: [n_buckets + 1]; lambdas: [n] real; obstacles: [n_obstacles * 8] real;
 // p_out: [n] real4 or null (only dp wanted); delta_out: [n] real4 or null (dp not kept);
 // p_prev: [n] real4, the positions of the iteration before, and solver: [PBF_SOLVER_SLOTS]
-// double, both only read by a Chebyshev variant with p_out given.
+// double, both only read by a Chebyshev variant with p_out and solver given (null: plain);
+// lambda_sum: [n] real or null, lambda_sum_i += lambda_i (PBF_WARM_START: the step's sum).
 // Launched with n * PBF_LANES threads (a lane group per particle, common.cuh).
 PBF_KERNEL(pbf_delta) {
     const int i = particle_index();
@@ -51,6 +52,9 @@ PBF_KERNEL(pbf_delta) {
     real3 wall_grad;
     wall_terms(c, obstacles, pi, wall_rho, wall_grad);
     sum += lambda_i * wall_grad;
+#if PBF_WARM_START
+    if (lambda_sum) lambda_sum[i] += lambda_i;
+#endif
     real3 dp = c.volume * sum;
 #if PBF_SOLVER_SCALE
     dp = c.solver_omega * dp;
@@ -62,7 +66,7 @@ PBF_KERNEL(pbf_delta) {
     if (!p_out) return;
     real3 out = collide(c, obstacles, pi + dp);
 #if PBF_CHEBYSHEV
-    const real w = real(solver[PBF_SOLVER_WEIGHT]);
+    const real w = solver ? real(solver[PBF_SOLVER_WEIGHT]) : real(1);
     if (w != real(1)) {
         const real3 before = xyz(p_prev[i]);
         out = collide(c, obstacles, before + w * (out - before));

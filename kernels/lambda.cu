@@ -122,3 +122,17 @@ PBF_KERNEL(pbf_solver_check) {
     s[PBF_SOLVER_WEIGHT] = w;
 }
 #endif
+
+#if PBF_WARM_START
+// pbf_gather_lambda: the previous step's summed lambda into this step's sorted order, and the sum
+// restarted: t = sorted slot, s = order[t] (as pbf_gather):
+//   lambda_out[t] = lambda_sum[s]; lambda_sum[s] = 0   (order is a permutation: no race)
+// order: [n] int; lambda_sum: [n] real (storage order of the previous step); lambda_out: [n] real.
+PBF_KERNEL(pbf_gather_lambda) {
+    const int t = thread_index();
+    if (t >= n) return;
+    const int s = order[t];
+    lambda_out[t] = lambda_sum[s];
+    lambda_sum[s] = real(0);
+}
+#endif

@@ -160,6 +160,8 @@ class SimParams:
     def stages(self) -> list[str]:
         """The stages one step runs, in order (what ``pbf run --explain`` lists)."""
         out = ["predict", "find_neighbors"]
+        if self.solver is not None and self.solver.warm_start:
+            out.append("warm_start (E6 with the previous step's summed lambda)")
         if self.target_density_error is not None:
             out.append(f"until avg density error < {100 * self.target_density_error:g} % (at most "
                        f"{self.max_iterations}) x [compute_lambda (E1-E4), "

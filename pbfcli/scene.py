@@ -124,6 +124,9 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
     Param("simulation.solver.average", "bool", False, "", "divide each correction by the "
           "particle's constraint count n_i (its neighbours + 1), as Macklin et al. 2014 Eq. 11; "
           "omega then needs to be of the order of n_i"),
+    Param("simulation.solver.warm_start", "bool", False, "", "start every step with one "
+          "correction by the previous step's multipliers (the sum of its iterations' lambda, "
+          "carried in particle order); costs a Δp pass"),
     Param("simulation.solver.chebyshev", "bool", False, "", "Chebyshev semi-iterative "
           "acceleration (Wang 2015); where an accelerated iteration grows the density error, "
           "the rest of that step runs plain and the frame's solver_fallbacks counts it"),

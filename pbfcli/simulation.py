@@ -34,6 +34,7 @@ class Simulation:
         self._adaptive = self.params.target_density_error is not None
         solver = self.params.solver
         self._chebyshev = solver is not None and solver.chebyshev
+        self._warm_start = solver is not None and solver.warm_start
         self.iterations_used: list[int] = []  # per step, since the last frame (adaptive solve)
 
     @property
@@ -47,6 +48,8 @@ class Simulation:
         b = self.backend
         b.predict()  # v += dt f_ext; p = x + dt v
         b.find_neighbors()  # neighbours of p, fixed for the step
+        if self._warm_start:
+            b.warm_start()  # p += Δp of the previous step's summed lambda (pbfcli.solver)
         iterations = self._solve_adaptive() if self._adaptive else self._solve_fixed()
         if not iterations:
             b.enforce_boundaries()  # no solve, but the walls still hold

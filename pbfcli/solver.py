@@ -17,6 +17,12 @@ moves every particle by its Δp (E6) at once. Two accelerations keep that struct
   one and w_{k+1} = 4 / (4 - rho^2 w_k) after it; rho is the spectral radius of the Jacobi
   iteration. Here gamma is ``omega`` (one scale of the Jacobi correction for both options).
 
+Warm start: every step begins with one correction (E6) by the previous step's multipliers, the
+sum of the lambda its iterations applied (PBF computes lambda afresh in every iteration, E4, so
+there is nothing else to carry over). The warm pass does not add to the sum it hands on: a sum
+that included it would grow from step to step and inject energy (measured,
+scripts/warm_start_probe.py).
+
 rho = "auto" is estimated in every step from the plain iterations before the first accelerated
 one: the largest ratio r_k / r_{k-1} of the residual r = sum_i max(rho_i / rho0 - 1, 0) (the
 unilateral constraint's L1 norm, what the average density error measures), capped at
@@ -48,6 +54,7 @@ class SolverSettings:
 
     omega: float = 1.0  # scale of each Jacobi correction (Macklin's omega; Wang's gamma)
     average: bool = False  # divide the correction by the constraint count n_i
+    warm_start: bool = False  # a first correction with the previous step's summed lambda
     chebyshev: bool = False  # Chebyshev semi-iterative acceleration
     rho: float | None = None  # spectral radius estimate; None = "auto" (per step, measured)
     delay: int = 1  # plain iterations before the first accelerated one (>= 1)
@@ -61,6 +68,7 @@ class SolverSettings:
         rho = g("simulation.solver.rho")
         return cls(omega=float(g("simulation.solver.omega")),
                    average=bool(g("simulation.solver.average")),
+                   warm_start=bool(g("simulation.solver.warm_start")),
                    chebyshev=bool(g("simulation.solver.chebyshev")),
                    rho=None if rho == "auto" else float(rho),
                    delay=int(g("simulation.solver.delay")))
@@ -75,6 +83,8 @@ class SolverSettings:
         parts = []
         if self.scaled:
             parts.append(f"omega {self.omega:g}" + (" / n_i" if self.average else ""))
+        if self.warm_start:
+            parts.append("warm start")
         if self.chebyshev:
             rho = "auto" if self.rho is None else f"{self.rho:g}"
             parts.append(f"Chebyshev (rho {rho}, after {self.delay} plain)")

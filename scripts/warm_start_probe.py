@@ -36,20 +36,24 @@ max = [1.0, 0.75, 0.075]
 """
 
 
-def run(resolution: int, steps: int, iterations: int, warm: str | None) -> float:
+def run(resolution: int, steps: int, iterations: int, warm: str | None) -> tuple[float, float]:
+    """(average density error over the run, energy drift) of one variant."""
     sim = Simulation(loads_scene(SCENE.format(steps=steps, iterations=iterations,
                                               spacing=0.25 / resolution)))
     b = sim.backend
     previous = None
     errors = []
+    m0 = sim.metrics()
     for _ in range(steps):
         b.predict()
         b.find_neighbors()
+        total = np.zeros_like(b.lam)
         if warm and previous is not None:
             b.compute_lambda()  # the pair kernels at p (the GPU's pbf_delta computes its own)
             b.lam = previous.astype(b.lam.dtype)
             b.apply_delta()
-        total = np.zeros_like(b.lam)
+            if warm == "accumulated":  # the warm pass is part of the step's correction
+                total += b.lam
         last = total
         for _ in range(iterations):
             b.compute_lambda()
@@ -58,10 +62,12 @@ def run(resolution: int, steps: int, iterations: int, warm: str | None) -> float
             b.apply_delta()
         b.compute_lambda()  # the error the solve leaves
         errors.append(b.density_error())
-        previous = total if warm == "total" else last
+        previous = last if warm == "last" else total
         b.update_velocity()
         b.commit_positions()
-    return float(np.mean(errors))
+    m1 = sim.metrics()
+    drift = (m1.kinetic_energy + m1.potential_energy) / (m0.kinetic_energy + m0.potential_energy)
+    return float(np.mean(errors)), drift - 1.0
 
 
 def main() -> None:
@@ -70,15 +76,20 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--iterations", default="2,4")
     args = ap.parse_args()
-    print("| iterations | plain | + warm start (last lambda) | + warm start (total lambda) "
-          "| one more iteration |")
-    print("| ---: | ---: | ---: | ---: | ---: |")
+    print("average density error over the run (energy drift), dam break a/"
+          f"{args.resolution}, {args.steps} steps of 1 ms")
+    print("| iterations | plain | + warm start (last lambda) | + warm start (sum of the "
+          "iterations' lambda) | + warm start (sum including the warm pass) | one more "
+          "iteration |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: |")
     for k in (int(t) for t in args.iterations.split(",")):
         cells = [run(args.resolution, args.steps, k, None),
                  run(args.resolution, args.steps, k, "last"),
                  run(args.resolution, args.steps, k, "total"),
+                 run(args.resolution, args.steps, k, "accumulated"),
                  run(args.resolution, args.steps, k + 1, None)]
-        print(f"| {k} | " + " | ".join(f"{100 * e:.3f} %" for e in cells) + " |", flush=True)
+        print(f"| {k} | " + " | ".join(f"{100 * e:.3f} % ({100 * d:+.1f} %)" for e, d in cells)
+              + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -107,6 +107,7 @@ SOLVER_OPTIONS = {
     "omega": ["simulation.solver.omega=1.8"],
     "average": ["simulation.solver.average=true", "simulation.solver.omega=30.0"],
     "chebyshev": ["simulation.solver.chebyshev=true", "simulation.solver.delay=1"],
+    "warm_start": ["simulation.solver.warm_start=true"],
     "chebyshev_overestimated": ["simulation.solver.chebyshev=true", "simulation.solver.rho=0.999",
                                 "simulation.solver.omega=1.5", "simulation.solver.delay=1"],
 }
@@ -135,7 +136,9 @@ ONE_BUILD = sorted(set(CASES) - {"high_viscosity", "high_vorticity", "single_par
 
 @pytest.mark.parametrize("case", ONE_BUILD)
 def test_extreme_case_with_every_solver_option_on_the_kernels(case, kernel_backend):
-    """Every switch at once (one kernel build): Chebyshev, averaging and a large omega."""
+    """Every switch at once (one kernel build): Chebyshev, averaging, a large omega, warm
+    start."""
     sim = build_with(case, kernel_backend, SOLVER_OPTIONS["chebyshev_overestimated"]
-                     + ["simulation.solver.average=true", "simulation.solver.omega=30.0"])
+                     + ["simulation.solver.average=true", "simulation.solver.omega=30.0",
+                        "simulation.solver.warm_start=true"])
     check_stable(sim, 40 if case != "hundred_iterations" else 10)

@@ -21,8 +21,9 @@ OPTIONS = {
     "chebyshev": ["simulation.solver.chebyshev=true", "simulation.solver.delay=1"],
     "chebyshev_rho": ["simulation.solver.chebyshev=true", "simulation.solver.rho=0.9",
                       "simulation.solver.omega=0.9"],
+    "warm_start": ["simulation.solver.warm_start=true"],
     "all": ["simulation.solver.chebyshev=true", "simulation.solver.average=true",
-            "simulation.solver.omega=20.0"],
+            "simulation.solver.omega=20.0", "simulation.solver.warm_start=true"],
 }
 #: Accelerated iterations amplify round-off differences (float32: 10 x the plain tolerance).
 SOLVER_TOL = {"float64": STAGE_TOL["float64"], "float32": 10 * STAGE_TOL["float32"]}
@@ -103,10 +104,13 @@ def test_disabled_options_are_not_compiled():
     cheb = variant(OPTIONS["chebyshev"])
     assert cheb.chebyshev and not cheb.solver_scale and "pbf_solver_check" in cheb.kernel_names()
     assert variant(OPTIONS["average"]).solver_average
+    warm = variant(OPTIONS["warm_start"])
+    assert warm.warm_start and "pbf_gather_lambda" in warm.kernel_names()
+    assert "pbf_gather_lambda" not in cheb.kernel_names()
 
 
 class SolverLockstep(Lockstep):
-    CHECKS = {**Lockstep.CHECKS, "solver_check": ()}
+    CHECKS = {**Lockstep.CHECKS, "solver_check": (), "warm_start": (("predicted", 1),)}
 
     def solver_check(self, iteration):
         self.subject.solver_check(iteration)
@@ -136,13 +140,14 @@ def test_accelerated_stages_match_numpy(kernel_backend, precision, size, option)
     for b in (gpu, cpu):
         b.set_state(x.astype(params.dtype), v.astype(params.dtype))
     sim.backend = lockstep = SolverLockstep(gpu, cpu, SOLVER_TOL[precision])
-    for _ in range(2):
+    for _ in range(3):  # the warm start's sum crosses two steps' sorts
         sim.step()
         if params.solver.chebyshev:
             state = gpu.dev.download(gpu.solver_state)
             assert state[1] == pytest.approx(cpu._schedule._previous_weight, rel=1e-6)
-    assert lockstep.stages.count("apply_delta") == 10
-    assert lockstep.stages.count("solver_check") == (10 if params.solver.chebyshev else 0)
+    assert lockstep.stages.count("apply_delta") == 15
+    assert lockstep.stages.count("solver_check") == (15 if params.solver.chebyshev else 0)
+    assert lockstep.stages.count("warm_start") == (3 if params.solver.warm_start else 0)
     assert gpu.solver_fallbacks() == cpu.solver_fallbacks()
     assert rel_err(gpu.frame_density(), cpu.frame_density()) < SOLVER_TOL[precision]
 
@@ -165,6 +170,7 @@ def test_chebyshev_reaches_a_lower_density_error_than_plain(iterations):
     chebyshev = _density_error_after(its + ["simulation.solver.chebyshev=true"])
     assert chebyshev < 0.8 * plain
     assert _density_error_after(its + ["simulation.solver.omega=1.5"]) < plain
+    assert _density_error_after(its + ["simulation.solver.warm_start=true"]) < plain
 
 
 def test_divergent_acceleration_falls_back_and_is_recorded(tmp_path):

@@ -280,7 +280,11 @@ KERNELS: dict[str, Kernel] = {k.name: k for k in (
         N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START,
         _in("lambdas", "real"), _out("p_out", "real4", nullable=True),
         _out("delta_out", "real4", nullable=True),
-        Arg("p_prev", "real4", "in", True, True), Arg("solver", "double", "in", False, True))),
+        Arg("p_prev", "real4", "in", True, True), Arg("solver", "double", "in", False, True),
+        Arg("lambda_sum", "real", "inout", True, True))),
+    Kernel("pbf_gather_lambda", PER_PARTICLE, (
+        N, _in("order", "int"), _inout("lambda_sum", "real"), _out("lambda_out", "real")),
+        term="warm_start"),
     Kernel("pbf_residual_parts", Shape("parts"), (
         N, CONSTS_ARG, Arg("parts", "int"), _in("rho", "real"),
         _out("parts_out", "double", False)), term="chebyshev"),

@@ -98,6 +98,12 @@ class Backend(ABC):
         called between compute_lambda and apply_delta only when the scene enables Chebyshev."""
         raise NotImplementedError(f"{type(self).__name__} has no Chebyshev iteration")
 
+    def warm_start(self) -> None:
+        """One correction (E6, collision response) by the previous step's multipliers, the sum of
+        the lambda its apply_delta used (zero before the first step); called after
+        find_neighbors only when the scene enables it (:mod:`pbfcli.solver`)."""
+        raise NotImplementedError(f"{type(self).__name__} has no warm start")
+
     def solver_fallbacks(self) -> int:
         """Steps whose accelerated iterations fell back to plain ones since the last call."""
         return 0

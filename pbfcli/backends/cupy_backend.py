@@ -63,7 +63,8 @@ def bytes_needed(params: SimParams, n_particles: int) -> int:
     chebyshev = params.solver is not None and params.solver.chebyshev
     vectors = 6 + (1 if params.vorticity_epsilon is not None else 0) \
         + (1 if chebyshev else 0)  # [N, 4] arrays; Chebyshev keeps one more iterate
-    scalars_real = 3  # lambda, rho, frame density
+    warm = params.solver is not None and params.solver.warm_start
+    scalars_real = 3 + (2 if warm else 0)  # lambda, rho, frame density (+ warm start's two)
     scalars_int = 6  # id, spare id, key, unsorted, order, (rounding slack)
     _, buckets, _, _ = grid_layout(params, n_particles)
     tiles = -(-(buckets + 1) // SCAN_TILE)
@@ -133,6 +134,10 @@ class CupyBackend(Backend):
             self.parts_a = dev.zeros(-(-n // RESIDUAL_CHUNK), np.float64)
             self.parts_b = dev.zeros(-(-self.parts_a.shape[0] // RESIDUAL_CHUNK), np.float64)
             self.solver_state = dev.zeros(len(SOLVER_SLOTS), np.float64)
+        # warm start: this step's summed lambda (storage order) and the previous step's, sorted
+        self.lam_sum = self.lam_warm = None
+        if self.variant.warm_start:
+            self.lam_sum, self.lam_warm = dev.zeros(n, dt), dev.zeros(n, dt)
         self._delta_source = None  # positions the last apply_delta started from, while intact
         self._grid_valid = False
         self._graphs: dict[tuple, object] = {}
@@ -157,7 +162,8 @@ class CupyBackend(Backend):
     def memory_bytes(self) -> int:
         """Device bytes held by this backend's arrays."""
         arrays = [self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a, self.omega,
-                  self.p_b, self.parts_a, self.parts_b, self.solver_state,
+                  self.p_b, self.parts_a, self.parts_b, self.solver_state, self.lam_sum,
+                  self.lam_warm,
                   self.lam, self.rho, self.id, self.spare_id, self.key, self.unsorted, self.order,
                   self.count, self.start, self.tile_sums, self.consts, self.obstacles,
                   self.frame_rho]
@@ -235,7 +241,7 @@ class CupyBackend(Backend):
             raise RuntimeError("delta is readable only right after apply_delta")
         delta = self.dev.zeros((self.n, 4), self.params.dtype)
         self._launch("pbf_delta", p0=self.p0, p=self._delta_source, lambdas=self.lam,
-                     p_out=None, delta_out=delta, p_prev=None, solver=None)
+                     p_out=None, delta_out=delta, p_prev=None, solver=None, lambda_sum=None)
         return delta
 
     def frame_density(self):
@@ -284,16 +290,31 @@ class CupyBackend(Backend):
         self._require_grid()
         self._launch("pbf_lambda", p0=self.p0, p=self.p, lambda_out=self.lam, rho_out=self.rho)
 
+    def _next_positions(self):
+        """The buffer an iteration writes: never p (Jacobi), nor the iterate before it when
+        Chebyshev reads that too, nor p0 (the step's pair set)."""
+        if self.p_b is None:
+            return self.p_a if self.p is not self.p_a else self.spare_x
+        return next(b for b in (self.p_a, self.spare_x, self.p_b)
+                    if b is not self.p and b is not self.p_prev)
+
     def apply_delta(self):
         self._require_grid()
-        if self.p_b is None:
-            dest = self.p_a if self.p is not self.p_a else self.spare_x  # Jacobi: never in place
-        else:  # Chebyshev reads the iterate before p too: a buffer that is neither
-            dest = next(b for b in (self.p_a, self.spare_x, self.p_b)
-                        if b is not self.p and b is not self.p_prev)
+        dest = self._next_positions()
         self._launch("pbf_delta", p0=self.p0, p=self.p, lambdas=self.lam, p_out=dest,
-                     delta_out=None, p_prev=self.p_prev, solver=self.solver_state)
+                     delta_out=None, p_prev=self.p_prev, solver=self.solver_state,
+                     lambda_sum=self.lam_sum)
         self._delta_source = self.p
+        self.p_prev, self.p = self.p, dest
+
+    def warm_start(self):
+        self._require_grid()
+        self._launch("pbf_gather_lambda", order=self.order, lambda_sum=self.lam_sum,
+                     lambda_out=self.lam_warm)
+        dest = self._next_positions()
+        self._launch("pbf_delta", p0=self.p0, p=self.p, lambdas=self.lam_warm, p_out=dest,
+                     delta_out=None, p_prev=None, solver=None, lambda_sum=None)
+        self._delta_source = None  # "delta" is readable after an iteration's apply_delta only
         self.p_prev, self.p = self.p, dest
 
     def solver_check(self, iteration):

@@ -49,6 +49,7 @@ class KernelVariant:
     solver_scale: bool = False  # Δp scaled by omega (over-relaxation, pbfcli.solver)
     solver_average: bool = False  # ... and divided by the constraint count n_i
     chebyshev: bool = False  # Chebyshev semi-iteration: pbf_solver_check and its sums exist
+    warm_start: bool = False  # lambda summed per step and carried to the next (pbf_gather_lambda)
     block: int = DEFAULT_BLOCK
     lanes: int = 1  # threads per particle in the neighbour loops (common.cuh, lane groups)
 
@@ -65,6 +66,7 @@ class KernelVariant:
                    solver_scale=params.solver is not None and params.solver.scaled,
                    solver_average=params.solver is not None and params.solver.average,
                    chebyshev=params.solver is not None and params.solver.chebyshev,
+                   warm_start=params.solver is not None and params.solver.warm_start,
                    block=block, lanes=lanes)
 
     def __post_init__(self):

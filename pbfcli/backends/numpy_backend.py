@@ -102,6 +102,8 @@ class NumpyBackend(Backend):
         self._weight = 1.0  # Chebyshev weight of the coming apply_delta (1: plain)
         self.p_prev = self.p  # positions of the iteration before (Chebyshev)
         self._fallbacks_reported = 0
+        # warm start: the lambda this step's apply_delta used, summed (handed to the next step)
+        self.lam_sum = np.zeros(self.n, dtype=dt) if solver and solver.warm_start else None
 
     @property
     def device(self) -> str:
@@ -223,6 +225,15 @@ class NumpyBackend(Backend):
             self._collide(corrected)
         self.p_prev, self.p = self.p, corrected
         self._weight = 1.0
+        if self.lam_sum is not None:
+            self.lam_sum += self.lam
+
+    def warm_start(self):
+        previous, self.lam_sum = self.lam_sum, None  # the warm pass is not summed
+        self.compute_lambda()  # the pair kernels at p; its lambda is replaced
+        self.lam = previous
+        self.apply_delta()
+        self.lam_sum = np.zeros_like(previous)
 
     def _constraint_counts(self) -> np.ndarray:
         """n_i: the density constraints that move particle i, its own and its neighbours'."""
