@@ -71,6 +71,8 @@ OPTIONS = {
     "cheb_d2": ["simulation.solver.chebyshev=true", "simulation.solver.delay=2"],
     "cheb_g0.9": ["simulation.solver.chebyshev=true", "simulation.solver.omega=0.9"],
     "cheb_rho0.9": ["simulation.solver.chebyshev=true", "simulation.solver.rho=0.9"],
+    "warm": ["simulation.solver.warm_start=true"],
+    "cheb_warm": ["simulation.solver.chebyshev=true", "simulation.solver.warm_start=true"],
 }
 COLUMNS = ("resolution", "particles", "option", "iterations", "dt_mode", "steps", "sim_time",
            "ms_per_step", "ms_per_sim_s", "avg_density_error", "max_density_error",
@@ -151,7 +153,7 @@ def main(argv=None) -> int:
     ap.add_argument("--backend", default="gpu", choices=("gpu", "cpu"))
     ap.add_argument("--resolutions", default="30,60,120", help="a / spacing, comma-separated")
     ap.add_argument("--iterations", default="1,2,3,4,6,8,12,16")
-    ap.add_argument("--options", default="jacobi,sor1.2,cheb,cheb_d2")
+    ap.add_argument("--options", default="jacobi,cheb,warm,cheb_warm")
     ap.add_argument("--dt-modes", default="fixed,auto")
     ap.add_argument("--duration", type=float, default=0.41, help="simulated seconds per run")
     ap.add_argument("--duration-at", default="", help="per resolution, e.g. 120:0.2")

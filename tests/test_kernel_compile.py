@@ -45,7 +45,8 @@ VARIANTS = all_variants() + [
     KernelVariant(lanes=lanes, **dict.fromkeys(switches, True))
     for lanes in (4, 8, 32)
     for switches in ((), ("hashed_grid",), ("double", "tensile", "vorticity", "viscosity",
-                                            "obstacles"))]
+                                            "obstacles", "solver_scale", "solver_average",
+                                            "chebyshev", "warm_start"))]
 
 
 def test_lanes_follow_the_measured_steps():
