@@ -78,7 +78,7 @@ for step in $steps; do
         done ;;
     solver)
         budget=${PBF_SOLVER_BUDGET:-330}  # seconds of runs in all: 55 % fixed, 15 % adaptive, 30 % auto
-        options=${PBF_SOLVER_OPTIONS:-jacobi,sor1.2,cheb,cheb_d2}
+        options=${PBF_SOLVER_OPTIONS:-jacobi,cheb,warm,cheb_warm}
         trade=("$PY" -P "$REPO/scripts/solver_trade.py" --backend gpu --out "$out")
         # 1. fixed dt 1 ms: every resolution, 0.41 s (1M: 0.2 s and fewer iteration counts)
         "${trade[@]}" --dt-modes fixed --resolutions 30,60,120 --iterations 1,2,3,4,6,8,12,16 \
@@ -86,7 +86,7 @@ for step in $steps; do
             --budget-s "$((budget * 55 / 100))"
         # 2. the adaptive solve to 0.1 %: iterations per step and cost, plain and Chebyshev
         "${trade[@]}" --target 0.1 --dt-modes fixed --resolutions 30,60,120 --iterations 100 \
-            --duration-at "120:0.1" --duration 0.2 --options jacobi,cheb \
+            --duration-at "120:0.1" --duration 0.2 --options jacobi,cheb,cheb_warm \
             --budget-s "$((budget * 15 / 100))"
         # 3. dt = "auto" (CFL 0.4)
         "${trade[@]}" --dt-modes auto --resolutions 30,60,120 --iterations 1,2,4,8,16 \
