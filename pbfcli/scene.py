@@ -126,7 +126,8 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
           "omega then needs to be of the order of n_i"),
     Param("simulation.solver.warm_start", "bool", False, "", "start every step with one "
           "correction by the previous step's multipliers (the sum of its iterations' lambda, "
-          "carried in particle order); costs a Δp pass"),
+          "carried in particle order); costs a Δp pass; needs iterations >= 2 and no "
+          "max_density_error"),
     Param("simulation.solver.chebyshev", "bool", False, "", "Chebyshev semi-iterative "
           "acceleration (Wang 2015); where an accelerated iteration grows the density error, "
           "the rest of that step runs plain and the frame's solver_fallbacks counts it"),
@@ -510,7 +511,24 @@ def validate_document(doc: dict, source: str = "<scene>") -> dict:
                          "[x, y, z])", source)
     _check_geometry(resolved, source)
     _check_magnitudes(resolved, source)
+    _check_solver(resolved, source)
     return resolved
+
+
+def _check_solver(doc: dict, source: str) -> None:
+    """Solver options that cannot be stable together (measured, docs/accuracy.md)."""
+    sim = doc["simulation"]
+    if not (sim.get("solver") or {}).get("warm_start"):
+        return
+    if sim.get("max_density_error") is not None:
+        raise SceneError("simulation.solver.warm_start", True, "cannot be combined with "
+                         "simulation.max_density_error (the adaptive solve's quiet steps use no "
+                         "iteration, and the warm start they hand on overshoots); use "
+                         "simulation.solver.chebyshev there", source)
+    if sim["iterations"] < 2:
+        raise SceneError("simulation.solver.warm_start", True, "needs simulation.iterations "
+                         f">= 2 (it is {sim['iterations']}): with one iteration the warm start "
+                         "overshoots (energy grows)", source)
 
 
 def _check_magnitudes(doc: dict, source: str) -> None:

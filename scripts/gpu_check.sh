@@ -86,7 +86,7 @@ for step in $steps; do
             --budget-s "$((budget * 55 / 100))"
         # 2. the adaptive solve to 0.1 %: iterations per step and cost, plain and Chebyshev
         "${trade[@]}" --target 0.1 --dt-modes fixed --resolutions 30,60,120 --iterations 100 \
-            --duration-at "120:0.1" --duration 0.2 --options jacobi,cheb,cheb_warm \
+            --duration-at "120:0.1" --duration 0.2 --options jacobi,cheb \
             --budget-s "$((budget * 15 / 100))"
         # 3. dt = "auto" (CFL 0.4)
         "${trade[@]}" --dt-modes auto --resolutions 30,60,120 --iterations 1,2,4,8,16 \

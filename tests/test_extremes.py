@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from pbfcli import Simulation, loads_scene
+from pbfcli.errors import InputError
 
 BASE = """
 [simulation]
@@ -125,6 +126,10 @@ def build_with(case: str, backend: str, solver: list[str]) -> Simulation:
 @pytest.mark.parametrize("option", sorted(SOLVER_OPTIONS))
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_extreme_case_with_solver_option_stays_finite_and_inside(case, option):
+    if option == "warm_start" and case == "zero_iterations":
+        with pytest.raises(InputError, match="warm_start"):  # refused before the run
+            build_with(case, "cpu", SOLVER_OPTIONS[option])
+        return
     sim = build_with(case, "cpu", SOLVER_OPTIONS[option])
     check_stable(sim, 40 if case != "hundred_iterations" else 10)
 
@@ -137,8 +142,8 @@ ONE_BUILD = sorted(set(CASES) - {"high_viscosity", "high_vorticity", "single_par
 @pytest.mark.parametrize("case", ONE_BUILD)
 def test_extreme_case_with_every_solver_option_on_the_kernels(case, kernel_backend):
     """Every switch at once (one kernel build): Chebyshev, averaging, a large omega, warm
-    start."""
+    start (which needs iterations: zero_iterations runs without it)."""
+    warm = [] if case == "zero_iterations" else ["simulation.solver.warm_start=true"]
     sim = build_with(case, kernel_backend, SOLVER_OPTIONS["chebyshev_overestimated"]
-                     + ["simulation.solver.average=true", "simulation.solver.omega=30.0",
-                        "simulation.solver.warm_start=true"])
+                     + ["simulation.solver.average=true", "simulation.solver.omega=30.0"] + warm)
     check_stable(sim, 40 if case != "hundred_iterations" else 10)

@@ -87,6 +87,11 @@ def test_solver_keys_are_validated():
     with pytest.raises(InputError, match="did you mean"):
         loads_scene(DAM_BREAK, overrides=["simulation.solver.chebychev=true"])
     assert SimParams.from_scene(loads_scene(DAM_BREAK)).solver is None  # absent: plain
+    warm = ["simulation.solver.warm_start=true"]
+    with pytest.raises(InputError, match="iterations >= 2"):
+        loads_scene(DAM_BREAK, overrides=warm + ["simulation.iterations=1"])
+    with pytest.raises(InputError, match="max_density_error"):
+        loads_scene(DAM_BREAK, overrides=warm + ["simulation.max_density_error=0.1"])
 
 
 def test_disabled_options_are_not_compiled():
