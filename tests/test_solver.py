@@ -195,3 +195,21 @@ def test_divergent_acceleration_falls_back_and_is_recorded(tmp_path):
         x = traj.positions(traj.n_frames - 1)
     assert fallbacks.sum() > 0 and fallbacks[0] == 0
     assert np.isfinite(x).all()
+
+
+def test_a_file_without_the_fallback_metric_reads_as_zero_fallbacks(tmp_path):
+    """Files written before solver_fallbacks existed lack its dataset: readers give zeros."""
+    import h5py
+
+    from pbfcli.run import run_scene
+    from pbfcli.trajectory import Trajectory
+
+    out = tmp_path / "old.h5"
+    run_scene(loads_scene(DAM_BREAK, overrides=["simulation.steps=10", "output.fps=100"]), out)
+    with h5py.File(out, "r+") as f:
+        del f["pbf/metrics/solver_fallbacks"]
+    with Trajectory(out) as traj:
+        metrics = traj.metrics()
+        check = traj.verify()
+    assert check.damage is None and check.verified == check.frames == 6
+    assert (metrics["solver_fallbacks"] == 0).all() and len(metrics["solver_fallbacks"]) == 6
