@@ -1,7 +1,7 @@
 """Faster-converging constraint iterations: the options and the per-step coefficient schedule.
 
 The plain solve is Jacobi: every iteration computes lambda at the current positions (E1-E4) and
-moves every particle by its Δp (E6) at once. Two accelerations keep that structure:
+moves every particle by its Δp (E6) at once. Three ways to converge faster keep that structure:
 
 * Over-relaxation (Macklin et al. 2014, "Unified particle physics for real-time applications",
   Eq. 11): the correction is scaled, Δp_i <- omega Δp_i, or averaged over the constraints that
@@ -17,11 +17,12 @@ moves every particle by its Δp (E6) at once. Two accelerations keep that struct
   one and w_{k+1} = 4 / (4 - rho^2 w_k) after it; rho is the spectral radius of the Jacobi
   iteration. Here gamma is ``omega`` (one scale of the Jacobi correction for both options).
 
-Warm start: every step begins with one correction (E6) by the previous step's multipliers, the
-sum of the lambda its iterations applied (PBF computes lambda afresh in every iteration, E4, so
-there is nothing else to carry over). The warm pass does not add to the sum it hands on: a sum
-that included it would grow from step to step and inject energy (measured,
-scripts/warm_start_probe.py).
+* Warm start: every step begins with one correction (E6) by the previous step's multipliers, the
+  sum of the lambda its iterations applied (PBF computes lambda afresh in every iteration, E4,
+  so there is nothing else to carry over). The warm pass does not add to the sum it hands on: a
+  sum that included it would grow from step to step and inject energy (measured,
+  scripts/warm_start_probe.py); with a single iteration per step the sum alternates and
+  overshoots, so the scene check refuses that.
 
 rho = "auto" is estimated in every step from the plain iterations before the first accelerated
 one: the largest ratio r_k / r_{k-1} of the residual r = sum_i max(rho_i / rho0 - 1, 0) (the
