@@ -105,7 +105,9 @@ def test_nullable_outputs_take_the_devices_null():
     variant = KernelVariant()
     n, real = 10, np.float32
     args = dict(_lambda_args(n, real), lambdas=np.zeros(n, real), p_out=None,
-                delta_out=np.zeros((n, 4), real))
+                delta_out=np.zeros((n, 4), real), p_prev=None, solver=None, lambda_sum=None)
     del args["lambda_out"], args["rho_out"]
     values = variant.bind(null="NULL")["pbf_delta"].prepare(args)[2]
-    assert values[-2] == "NULL" and values[-1] is args["delta_out"]
+    names = [a.name for a in abi.KERNELS["pbf_delta"].args]
+    assert values[names.index("p_out")] == "NULL"
+    assert values[names.index("delta_out")] is args["delta_out"]
