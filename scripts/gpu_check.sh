@@ -13,7 +13,7 @@
 #   profile   time per stage (scripts/stage_profile.py)
 #   solver    the solver options' trade on the dam break at 16k, 130k and 1M particles
 #             (scripts/solver_trade.py: solver_trade.csv/json, solver_adaptive.csv/json; about
-#             6 minutes: PBF_SOLVER_BUDGET = 330 s of runs, split over its three parts, each
+#             6 minutes: PBF_SOLVER_BUDGET = 300 s of runs, split over its three parts, each
 #             starting no run once its share is spent); the plots and tables come from
 #             `python scripts/solver_report.py $PBF_LOGS/solver` where matplotlib is
 # Each step's output goes to $PBF_LOGS/STEP.log (default ./gpu_check_logs) as it runs, its
@@ -77,7 +77,7 @@ for step in $steps; do
             (cd "$out" && "$PY" -P "$REPO/scripts/stage_profile.py" $count float32)
         done ;;
     solver)
-        budget=${PBF_SOLVER_BUDGET:-330}  # seconds of runs in all: 55 % fixed, 15 % adaptive, 30 % auto
+        budget=${PBF_SOLVER_BUDGET:-300}  # seconds of runs in all: 55 % fixed, 15 % adaptive, 30 % auto
         options=${PBF_SOLVER_OPTIONS:-jacobi,cheb,warm,cheb_warm}
         trade=("$PY" -P "$REPO/scripts/solver_trade.py" --backend gpu --out "$out")
         # 1. fixed dt 1 ms: every resolution, 0.41 s (1M: 0.2 s and fewer iteration counts)
