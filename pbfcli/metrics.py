@@ -8,7 +8,10 @@ import numpy as np
 
 #: Per-frame metric names, in the order the trajectory stores them.
 FRAME_METRICS = ("time", "step", "avg_density_error", "max_density_error", "kinetic_energy",
-                 "potential_energy", "outside_domain", "max_speed", "iterations")
+                 "potential_energy", "outside_domain", "max_speed", "iterations",
+                 "solver_fallbacks")
+#: Metrics a file written before they existed may lack (readers give zeros for them).
+OPTIONAL_FRAME_METRICS = ("solver_fallbacks",)
 
 
 @dataclass(frozen=True)
@@ -24,6 +27,7 @@ class FrameMetrics:
     outside_domain: int  # particles outside the domain box
     max_speed: float  # m/s
     iterations: float  # constraint iterations per step since the previous frame (mean)
+    solver_fallbacks: int = 0  # steps since the previous frame whose acceleration fell back
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -80,7 +84,7 @@ def reduce_sums(partials: np.ndarray) -> np.ndarray:
 
 
 def metrics_from_sums(params, sums: np.ndarray, step: int, time: float,
-                      iterations: float) -> FrameMetrics:
+                      iterations: float, solver_fallbacks: int = 0) -> FrameMetrics:
     """A frame's metrics from its :data:`FRAME_SUMS` (one definition for every backend)."""
     s = dict(zip(FRAME_SUMS, (float(value) for value in sums)))
     count = s["excess_count"]
@@ -97,6 +101,7 @@ def metrics_from_sums(params, sums: np.ndarray, step: int, time: float,
         outside_domain=int(s["outside"]),
         max_speed=float(np.sqrt(max(s["speed2_max"], 0.0))),
         iterations=float(iterations),
+        solver_fallbacks=int(solver_fallbacks),
     )
 
 
@@ -110,12 +115,13 @@ def density_error(density: np.ndarray, rest_density: float) -> tuple[float, floa
 
 
 def frame_metrics(params, step: int, positions, velocities, density,
-                  time: float | None = None, iterations: float | None = None) -> FrameMetrics:
+                  time: float | None = None, iterations: float | None = None,
+                  solver_fallbacks: int = 0) -> FrameMetrics:
     """All per-frame metrics of one state on the host (solver coordinates)."""
     return metrics_from_sums(
         params, frame_sums(positions, velocities, density, params), step,
         step * params.dt if time is None else time,
-        params.iterations if iterations is None else iterations)
+        params.iterations if iterations is None else iterations, solver_fallbacks)
 
 
 def surge_front(positions: np.ndarray, spacing: float) -> float:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .scene import Scene
+from .solver import SolverSettings
 
 POLY6 = 315.0 / (64.0 * math.pi)  # K1: W = POLY6 / h^9 * (h^2 - r^2)^3
 SPIKY = -45.0 / math.pi  # K2: grad W = SPIKY / h^6 * (h - r)^2 * r/|r|
@@ -72,6 +73,7 @@ class SimParams:
     tensile: Tensile | None = None
     vorticity_epsilon: float | None = None
     xsph: float | None = None
+    solver: SolverSettings | None = None  # accelerated iterations (pbfcli.solver); None = plain
     obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
 
     @property
@@ -158,13 +160,18 @@ class SimParams:
     def stages(self) -> list[str]:
         """The stages one step runs, in order (what ``pbf run --explain`` lists)."""
         out = ["predict", "find_neighbors"]
+        if self.solver is not None and self.solver.warm_start:
+            out.append("warm_start (E6 with the previous step's summed lambda)")
         if self.target_density_error is not None:
             out.append(f"until avg density error < {100 * self.target_density_error:g} % (at most "
-                       f"{self.max_iterations}) x [compute_lambda (E1-E4), apply_delta]")
+                       f"{self.max_iterations}) x [compute_lambda (E1-E4), "
+                       f"{self._solver_check()}apply_delta{self._solver_options(' (', ')')}]")
         elif self.iterations:
             delta = "apply_delta (E5 s_corr, E6" if self.tensile else "apply_delta (E6"
-            delta += ", walls" + (", obstacles" if self.obstacles else "") + ")"
-            out.append(f"{self.iterations} x [compute_lambda (E1-E4), {delta}]")
+            delta += ", walls" + (", obstacles" if self.obstacles else "") \
+                + self._solver_options("; ", "") + ")"
+            out.append(f"{self.iterations} x [compute_lambda (E1-E4), "
+                       f"{self._solver_check()}{delta}]")
         out.append("update_velocity")
         if self.vorticity_epsilon is not None:
             out.append("apply_vorticity (E7)")
@@ -172,6 +179,15 @@ class SimParams:
             out.append("apply_viscosity (E8)")
         out.append("commit_positions")
         return out
+
+    def _solver_check(self) -> str:
+        """The stage the Chebyshev iteration adds before each apply_delta (none otherwise)."""
+        on = self.solver is not None and self.solver.chebyshev
+        return "solver_check (Chebyshev weight, fallback), " if on else ""
+
+    def _solver_options(self, before: str, after: str) -> str:
+        """The accelerated iterations' options, for apply_delta's description."""
+        return "" if self.solver is None else f"{before}{self.solver.describe()}{after}"
 
     @classmethod
     def from_scene(cls, scene: Scene) -> "SimParams":
@@ -247,6 +263,7 @@ class SimParams:
             vorticity_epsilon=g("physics.vorticity.epsilon") if scene.enabled(
                 "physics.vorticity") else None,
             xsph=g("physics.viscosity.xsph") if scene.enabled("physics.viscosity") else None,
+            solver=SolverSettings.from_scene(scene),
             obstacles=tuple(obstacles),
         )
 

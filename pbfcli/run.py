@@ -535,6 +535,7 @@ class FrameRecord:
     time: float
     iterations: float
     params: SimParams  # the step's parameters at this frame (dt varies under dt = "auto")
+    solver_fallbacks: int = 0  # steps since the previous frame whose acceleration fell back
 
 
 def take_frame(sim: Simulation, buffers: FrameBuffers | None = None) -> FrameRecord:
@@ -545,7 +546,8 @@ def take_frame(sim: Simulation, buffers: FrameBuffers | None = None) -> FrameRec
     iterations = sim.mean_iterations()
     ready = sim.backend.export_frame(buffers)
     return FrameRecord(buffers=buffers, ready=ready, step=sim.step_count, time=sim.time,
-                       iterations=iterations, params=sim.params)
+                       iterations=iterations, params=sim.params,
+                       solver_fallbacks=sim.backend.solver_fallbacks())
 
 
 def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
@@ -557,7 +559,8 @@ def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
         raise RunError(f"step {frame.step}: NaN or Inf in the particle state; likely cause: "
                        "dt too large for the speeds reached, or relaxation too small; "
                        f"the {writer.frames} complete frames are kept")
-    metrics = metrics_from_sums(params, sums, frame.step, frame.time, frame.iterations)
+    metrics = metrics_from_sums(params, sums, frame.step, frame.time, frame.iterations,
+                                frame.solver_fallbacks)
     if metrics.max_speed * params.dt > RUNAWAY_H_PER_STEP * params.h:
         raise RunError(f"step {frame.step}: runaway velocity ({metrics.max_speed:.3g} m/s, "
                        f"{metrics.max_speed * params.dt / params.h:.0f} h per step); likely "

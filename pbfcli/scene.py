@@ -81,6 +81,9 @@ def _fmt(x: float) -> str:
 
 SECTIONS: dict[str, Section] = {s.key: s for s in [
     Section("simulation", False, "time stepping, solver and precision"),
+    Section("simulation.solver", False, "faster-converging constraint iterations: "
+            "over-relaxation (Macklin et al. 2014), Chebyshev semi-iteration (Wang 2015); "
+            "absent = plain Jacobi", "solver"),
     Section("fluid", False, "the fluid material and its initial lattice"),
     Section("fluid.block[]", True, "boxes of fluid on a cubic lattice"),
     Section("fluid.sphere[]", True, "balls of fluid on a cubic lattice"),
@@ -115,6 +118,25 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
           "the average density error over the run exceeds this", 0.0, 100.0),
     Param("simulation.max_iterations", "int", 100, "", "adaptive solve: most iterations per "
           "step", 1, 10000),
+    Param("simulation.solver.omega", "float", 1.0, "", "scale of every Jacobi correction "
+          "Δp (over-relaxation omega of Macklin et al. 2014; under Chebyshev, Wang's "
+          "under-relaxation gamma); above 1 over-relaxes", 0.0, 64.0, low_open=True),
+    Param("simulation.solver.average", "bool", False, "", "divide each correction by the "
+          "particle's constraint count n_i (its neighbours + 1), as Macklin et al. 2014 Eq. 11; "
+          "omega then needs to be of the order of n_i"),
+    Param("simulation.solver.warm_start", "bool", False, "", "start every step with one "
+          "correction by the previous step's multipliers (the sum of its iterations' lambda, "
+          "carried in particle order); costs a Δp pass; needs iterations >= 2 and no "
+          "max_density_error"),
+    Param("simulation.solver.chebyshev", "bool", False, "", "Chebyshev semi-iterative "
+          "acceleration (Wang 2015); where an accelerated iteration grows the density error, "
+          "the rest of that step runs plain and the frame's solver_fallbacks counts it"),
+    Param("simulation.solver.rho", "float_or_auto", "auto", "", "Chebyshev: spectral radius "
+          "estimate of the Jacobi iteration; \"auto\": per step, the largest residual ratio of "
+          "the plain iterations before the first accelerated one (at most 0.95)", 0.0, 1.0,
+          high_open=True),
+    Param("simulation.solver.delay", "int", 1, "", "Chebyshev: plain iterations before the "
+          "first accelerated one (rho = \"auto\" measures rho on them)", 1, 1000),
     Param("simulation.precision", "str", "float32", "", "floating-point precision of the state",
           choices=("float32", "float64")),
     Param("simulation.backend", "str", "auto", "", "where the stages run; auto takes a GPU if "
@@ -489,7 +511,24 @@ def validate_document(doc: dict, source: str = "<scene>") -> dict:
                          "[x, y, z])", source)
     _check_geometry(resolved, source)
     _check_magnitudes(resolved, source)
+    _check_solver(resolved, source)
     return resolved
+
+
+def _check_solver(doc: dict, source: str) -> None:
+    """Solver options that cannot be stable together (measured, docs/accuracy.md)."""
+    sim = doc["simulation"]
+    if not (sim.get("solver") or {}).get("warm_start"):
+        return
+    if sim.get("max_density_error") is not None:
+        raise SceneError("simulation.solver.warm_start", True, "cannot be combined with "
+                         "simulation.max_density_error (the adaptive solve's quiet steps use no "
+                         "iteration, and the warm start they hand on overshoots); use "
+                         "simulation.solver.chebyshev there", source)
+    if sim["iterations"] < 2:
+        raise SceneError("simulation.solver.warm_start", True, "needs simulation.iterations "
+                         f">= 2 (it is {sim['iterations']}): with one iteration the warm start "
+                         "overshoots (energy grows)", source)
 
 
 def _check_magnitudes(doc: dict, source: str) -> None:

@@ -24,6 +24,7 @@ from typing import Any, Callable, NamedTuple
 import numpy as np
 
 from ..metrics import FRAME_SUMS
+from ..solver import RHO_AUTO_MAX
 
 
 class Grid(NamedTuple):
@@ -52,6 +53,15 @@ def _tensile(attr: str):
 
 #: The fields of ``struct PbfConsts``, in order. Doubles first, then reals, then ints: numpy's
 #: aligned record (:func:`consts_dtype`) and the C struct then have the same layout.
+def _solver(attr: str, off):
+    return lambda p, g: getattr(p.solver, attr) if p.solver is not None else off
+
+
+def _chebyshev_rho(p, g) -> float:
+    """rho of the Chebyshev iteration; -1 for "auto" (measured per step on the device)."""
+    return -1.0 if p.solver is None or p.solver.rho is None else p.solver.rho
+
+
 CONSTS = (
     Const("pair_h2", "double", lambda p, g: p.h2,
           "h*h in double: the pair test |p0_i - p0_j|^2 <= h^2 (as cKDTree)"),
@@ -63,6 +73,9 @@ CONSTS = (
     Const("origin_z", "double", lambda p, g: p.origin[2], "domain.min"),
     Const("rest_density_exact", "double", lambda p, g: p.rest_density,
           "rho0 in double, for the frame's density error (metrics.FRAME_SUMS)"),
+    Const("cheb_rho", "double", _chebyshev_rho,
+          "Chebyshev rho (pbfcli.solver); -1: auto, measured per step"),
+    Const("cheb_rho_max", "double", lambda p, g: RHO_AUTO_MAX, "the most rho = auto takes"),
     Const("h", "real", lambda p, g: p.h, "smoothing radius"),
     Const("h2", "real", lambda p, g: p.kernel_h2,
           "h*h in the working precision (K1)"),
@@ -100,7 +113,11 @@ CONSTS = (
           "rho0 * wall_scale: density of the fluid continued beyond a wall"),
     Const("wall_number", "real", lambda p, g: p.wall_number_density,
           "rho0 / m * wall_scale: its number density (sum_j grad W -> integral)"),
+    Const("solver_omega", "real", _solver("omega", 1.0),
+          "scale of the Jacobi correction (over-relaxation, pbfcli.solver)"),
     Const("tensile_n", "int", _tensile("n"), "E5 n"),
+    Const("cheb_delay", "int", _solver("delay", 1),
+          "Chebyshev: plain iterations before the first accelerated one"),
     Const("n_obstacles", "int", lambda p, g: len(p.obstacles), "obstacle records"),
     Const("nx", "int", lambda p, g: g.dims[0], "cells along x (clamped)"),
     Const("ny", "int", lambda p, g: g.dims[1], "cells along y"),
@@ -165,6 +182,9 @@ NEIGHBOR_CAPACITY = 48
 def frame_sum_threads(n_particles: int) -> int:
     """Rows of partial frame sums for a particle count (one per thread of pbf_frame_sums)."""
     return max(1, min(int(n_particles), FRAME_SUM_THREADS))
+RESIDUAL_CHUNK = 32  # values each thread of the residual sums adds, in order (lambda.cu)
+#: The Chebyshev iteration's state on the device (doubles, pbf_solver_check), slot by slot
+SOLVER_SLOTS = ("residual", "weight", "rho", "plain", "fallbacks")
 
 
 # ---------------------------------------------------------------------------------- kernels
@@ -173,7 +193,7 @@ class Arg:
     """One kernel parameter: an int value or a pointer to ``elem`` items."""
 
     name: str
-    elem: str  # "int" value, or the pointee: "PbfConsts", "real", "real4", "int"
+    elem: str  # "int" value, or the pointee: "PbfConsts", "real", "real4", "int", "double"
     access: str = "value"  # "value", "in" (const pointer), "out" or "inout"
     per_particle: bool = False  # one row per particle: checked against the launch's n
     nullable: bool = False  # None may be passed (a null pointer: the output is not wanted)
@@ -286,7 +306,21 @@ KERNELS: dict[str, Kernel] = {k.name: k for k in (
         N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
         NEIGHBOR_COUNT,
         _in("lambdas", "real"), _out("p_out", "real4", nullable=True),
-        _out("delta_out", "real4", nullable=True))),
+        _out("delta_out", "real4", nullable=True),
+        Arg("p_prev", "real4", "in", True, True), Arg("solver", "double", "in", False, True),
+        Arg("lambda_sum", "real", "inout", True, True))),
+    Kernel("pbf_gather_lambda", PER_PARTICLE, (
+        N, _in("order", "int"), _inout("lambda_sum", "real"), _out("lambda_out", "real")),
+        term="warm_start"),
+    Kernel("pbf_residual_parts", Shape("parts"), (
+        N, CONSTS_ARG, Arg("parts", "int"), _in("rho", "real"),
+        _out("parts_out", "double", False)), term="chebyshev"),
+    Kernel("pbf_sum_parts", Shape("outputs"), (
+        Arg("n_parts", "int"), Arg("outputs", "int"), _in("parts", "double", False),
+        _out("parts_out", "double", False)), term="chebyshev"),
+    Kernel("pbf_solver_check", Shape(None), (
+        Arg("n_parts", "int"), Arg("iteration", "int"), CONSTS_ARG, _in("parts", "double", False),
+        _inout("solver", "double", False)), term="chebyshev"),
     Kernel("pbf_collide", PER_PARTICLE, (
         N, CONSTS_ARG, OBSTACLES_ARG, _in("p", "real4"), _out("p_out", "real4"))),
     Kernel("pbf_update_velocity", PER_PARTICLE, (
@@ -366,6 +400,12 @@ def cuda_header() -> str:
         f"#define PBF_SCAN_THREADS {SCAN_THREADS}",
         f"#define PBF_SCAN_ITEMS {SCAN_ITEMS}",
         f"#define PBF_SCAN_TILE {SCAN_TILE}",
+        "",
+        "// the residual sums of the Chebyshev iteration (lambda.cu): values per thread, and the",
+        "// slots of its state array (doubles)",
+        f"#define PBF_RESIDUAL_CHUNK {RESIDUAL_CHUNK}",
+        *[f"#define PBF_SOLVER_{name.upper()} {k}" for k, name in enumerate(SOLVER_SLOTS)],
+        f"#define PBF_SOLVER_SLOTS {len(SOLVER_SLOTS)}",
         "",
         "// kernel signatures: a kernel is defined as PBF_KERNEL(pbf_name) { body }",
         "#define PBF_KERNEL(name) PBF_KERNEL_##name",

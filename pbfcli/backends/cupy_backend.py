@@ -30,8 +30,8 @@ from ..errors import InputError
 from ..metrics import FRAME_SUMS, reduce_sums
 from ..params import SimParams
 from .base import READABLE, Backend, FrameBuffers
-from .abi import (NEIGHBOR_CAPACITY, SCAN_TILE, Grid, frame_sum_threads, pack_consts,
-                  pack_obstacles)
+from .abi import (NEIGHBOR_CAPACITY, RESIDUAL_CHUNK, SCAN_TILE, SOLVER_SLOTS, Grid,
+                  frame_sum_threads, pack_consts, pack_obstacles)
 from .device import Device
 from .kernels import DEFAULT_BLOCK, KernelVariant, lanes_for
 
@@ -71,8 +71,11 @@ def bytes_needed(params: SimParams, n_particles: int, frames: bool = False,
     ``frames`` what writing frames adds (the frame density and the export arrays, allocated at
     the first frame); with ``neighbor_list`` the step's pair list."""
     real = params.dtype.itemsize
-    vectors = 6 + (1 if params.vorticity_epsilon is not None else 0)  # [N, 4] arrays
-    scalars_real = 2  # lambda, rho
+    chebyshev = params.solver is not None and params.solver.chebyshev
+    vectors = 6 + (1 if params.vorticity_epsilon is not None else 0) \
+        + (1 if chebyshev else 0)  # [N, 4] arrays; Chebyshev keeps one more iterate
+    warm = params.solver is not None and params.solver.warm_start
+    scalars_real = 2 + (2 if warm else 0)  # lambda, rho (+ warm start's two)
     scalars_int = 5  # id, spare id, key, unsorted, order
     if frames:
         scalars_real += 1 + 3 * 3 + 1  # frame density; exported state, world, velocity, density
@@ -80,8 +83,9 @@ def bytes_needed(params: SimParams, n_particles: int, frames: bool = False,
         scalars_int += NEIGHBOR_CAPACITY + 1
     _, buckets, _, _ = grid_layout(params, n_particles)
     tiles = -(-(buckets + 1) // SCAN_TILE)
+    residual_parts = 2 * 8 * (n_particles // RESIDUAL_CHUNK + 1) if chebyshev else 0
     return (n_particles * (vectors * 4 * real + scalars_real * real + scalars_int * 4)
-            + (2 * buckets + 1 + tiles) * 4 + (1 << 16))
+            + (2 * buckets + 1 + tiles) * 4 + residual_parts + (1 << 16))
 
 
 def use_neighbor_list(params: SimParams, n_particles: int, free_bytes: int) -> bool:
@@ -172,6 +176,20 @@ class CupyBackend(Backend):
         self._frame_out_copied = None  # the mark of its last copies to the host
         self._speed_sums = None  # max_speed's rows (on use)
         self.p = self.p0  # current predicted / corrected positions (one of p0, p_a, spare_x)
+        # Chebyshev (pbfcli.solver): the iterate before p (p_b: a fourth position buffer), the
+        # residual's partial sums and the iteration's state on the device
+        self.p_prev = self.p0
+        self.p_b = self.parts_a = self.parts_b = self.solver_state = None
+        self._fallbacks_reported = 0
+        if self.variant.chebyshev:
+            self.p_b = vec()
+            self.parts_a = dev.zeros(-(-n // RESIDUAL_CHUNK), np.float64)
+            self.parts_b = dev.zeros(-(-self.parts_a.shape[0] // RESIDUAL_CHUNK), np.float64)
+            self.solver_state = dev.zeros(len(SOLVER_SLOTS), np.float64)
+        # warm start: this step's summed lambda (storage order) and the previous step's, sorted
+        self.lam_sum = self.lam_warm = None
+        if self.variant.warm_start:
+            self.lam_sum, self.lam_warm = dev.zeros(n, dt), dev.zeros(n, dt)
         self._delta_source = None  # positions the last apply_delta started from, while intact
         self._grid_valid = False
         self._graphs: dict[tuple, object] = {}
@@ -197,6 +215,8 @@ class CupyBackend(Backend):
     def memory_bytes(self) -> int:
         """Device bytes held by this backend's arrays."""
         arrays = [self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a, self.omega,
+                  self.p_b, self.parts_a, self.parts_b, self.solver_state, self.lam_sum,
+                  self.lam_warm,
                   self.lam, self.rho, self.id, self.spare_id, self.key, self.unsorted, self.order,
                   self.count, self.start, self.tile_sums, self.consts, self.obstacles,
                   self.frame_rho, self._speed_sums, self.neighbors, self.neighbor_count]
@@ -212,7 +232,7 @@ class CupyBackend(Backend):
 
     def _buffer_state(self) -> tuple:
         return tuple(id(a) for a in (self.x, self.v, self.spare_x, self.spare_v, self.id,
-                                     self.spare_id, self.p))
+                                     self.spare_id, self.p, self.p_prev))
 
     def _require_grid(self) -> None:
         if not self._grid_valid:
@@ -255,7 +275,7 @@ class CupyBackend(Backend):
         self._upload(self.v, velocities)
         self._upload_identity(self.id)
         self.dev.copy(self.p0, self.x)
-        self.p = self.p0
+        self.p = self.p_prev = self.p0
         self._grid_valid = False
         self._delta_source = None
         self.dev.synchronize()
@@ -286,7 +306,7 @@ class CupyBackend(Backend):
             raise RuntimeError("delta is readable only right after apply_delta")
         delta = self.dev.zeros((self.n, 4), self.params.dtype)
         self._launch("pbf_delta", p0=self.p0, p=self._delta_source, lambdas=self.lam,
-                     p_out=None, delta_out=delta)
+                     p_out=None, delta_out=delta, p_prev=None, solver=None, lambda_sum=None)
         return delta
 
     def _sort_frame_density(self) -> None:
@@ -378,7 +398,7 @@ class CupyBackend(Backend):
         self.x, self.spare_x = self.spare_x, self.x
         self.v, self.spare_v = self.spare_v, self.v
         self.id, self.spare_id = self.spare_id, self.id
-        self.p = self.p0
+        self.p = self.p_prev = self.p0
         if self.neighbor_list:
             self._launch("pbf_neighbors", p0=self.p0)
         self._grid_valid = True
@@ -387,13 +407,51 @@ class CupyBackend(Backend):
         self._require_grid()
         self._launch("pbf_lambda", p0=self.p0, p=self.p, lambda_out=self.lam, rho_out=self.rho)
 
+    def _next_positions(self):
+        """The buffer an iteration writes: never p (Jacobi), nor the iterate before it when
+        Chebyshev reads that too, nor p0 (the step's pair set)."""
+        if self.p_b is None:
+            return self.p_a if self.p is not self.p_a else self.spare_x
+        return next(b for b in (self.p_a, self.spare_x, self.p_b)
+                    if b is not self.p and b is not self.p_prev)
+
     def apply_delta(self):
         self._require_grid()
-        dest = self.p_a if self.p is not self.p_a else self.spare_x  # Jacobi: never in place
+        dest = self._next_positions()
         self._launch("pbf_delta", p0=self.p0, p=self.p, lambdas=self.lam, p_out=dest,
-                     delta_out=None)
+                     delta_out=None, p_prev=self.p_prev, solver=self.solver_state,
+                     lambda_sum=self.lam_sum)
         self._delta_source = self.p
-        self.p = dest
+        self.p_prev, self.p = self.p, dest
+
+    def warm_start(self):
+        self._require_grid()
+        self._launch("pbf_gather_lambda", order=self.order, lambda_sum=self.lam_sum,
+                     lambda_out=self.lam_warm)
+        dest = self._next_positions()
+        self._launch("pbf_delta", p0=self.p0, p=self.p, lambdas=self.lam_warm, p_out=dest,
+                     delta_out=None, p_prev=None, solver=None, lambda_sum=None)
+        self._delta_source = None  # "delta" is readable after an iteration's apply_delta only
+        self.p_prev, self.p = self.p, dest
+
+    def solver_check(self, iteration):
+        self._launch("pbf_residual_parts", rho=self.rho,
+                     parts=self.parts_a.shape[0], parts_out=self.parts_a)
+        parts, spare, count = self.parts_a, self.parts_b, self.parts_a.shape[0]
+        while count > RESIDUAL_CHUNK:
+            outputs = -(-count // RESIDUAL_CHUNK)
+            self._launch("pbf_sum_parts", n_parts=count, outputs=outputs, parts=parts,
+                         parts_out=spare)
+            parts, spare, count = spare, parts, outputs
+        self._launch("pbf_solver_check", n_parts=count, iteration=iteration, parts=parts,
+                     solver=self.solver_state)
+
+    def solver_fallbacks(self):
+        if self.solver_state is None:
+            return 0
+        total = int(self.dev.download(self.solver_state)[SOLVER_SLOTS.index("fallbacks")])
+        new, self._fallbacks_reported = total - self._fallbacks_reported, total
+        return new
 
     def enforce_boundaries(self):
         dest = self.p_a if self.p is not self.p_a else self.spare_x  # p0 keeps the pair set
@@ -452,7 +510,8 @@ class CupyBackend(Backend):
         self.dev.replay(graph)
 
     def _host_state(self) -> dict:
-        names = ("x", "v", "spare_x", "spare_v", "id", "spare_id", "p", "_delta_source")
+        names = ("x", "v", "spare_x", "spare_v", "id", "spare_id", "p", "p_prev",
+                 "_delta_source")
         state = {name: getattr(self, name) for name in names}
         state["_grid_valid"] = self._grid_valid
         return state

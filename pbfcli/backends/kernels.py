@@ -47,6 +47,10 @@ class KernelVariant:
     obstacles: bool = False
     hashed_grid: bool = False
     neighbor_list: bool = False  # the step's pairs listed once (pbf_neighbors) for the iterations
+    solver_scale: bool = False  # Δp scaled by omega (over-relaxation, pbfcli.solver)
+    solver_average: bool = False  # ... and divided by the constraint count n_i
+    chebyshev: bool = False  # Chebyshev semi-iteration: pbf_solver_check and its sums exist
+    warm_start: bool = False  # lambda summed per step and carried to the next (pbf_gather_lambda)
     block: int = DEFAULT_BLOCK
     lanes: int = 1  # threads per particle in the neighbour loops (common.cuh, lane groups)
 
@@ -59,8 +63,12 @@ class KernelVariant:
                    vorticity=params.vorticity_epsilon is not None,
                    viscosity=params.xsph is not None,
                    obstacles=bool(params.obstacles),
-                   hashed_grid=hashed_grid, neighbor_list=neighbor_list, block=block,
-                   lanes=lanes)
+                   hashed_grid=hashed_grid, neighbor_list=neighbor_list,
+                   solver_scale=params.solver is not None and params.solver.scaled,
+                   solver_average=params.solver is not None and params.solver.average,
+                   chebyshev=params.solver is not None and params.solver.chebyshev,
+                   warm_start=params.solver is not None and params.solver.warm_start,
+                   block=block, lanes=lanes)
 
     def __post_init__(self):
         if self.lanes not in LANE_CHOICES:
