@@ -44,6 +44,8 @@ class BenchRow:
     timed_steps: int
     bytes_per_particle: float  # peak device (GPU) or 0 (CPU) memory per particle
     end_to_end_ms: float | None = None  # ms per step of `pbf run` with a frame every 10 steps
+    jit_seconds: float | None = None  # cpu backend: compiling (or loading from the cache) its loops
+    jit_compiled: bool | None = None  # whether they were compiled rather than loaded
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -98,7 +100,7 @@ def scene_with(scene, overrides: list[str]):
 
 def bench_one(scene, backend: str, steps: int, interval: int,
               end_to_end: bool = False) -> BenchRow:
-    """Time one scene on one backend ("cpu" or "gpu"); with ``end_to_end``, also
+    """Time one scene on one backend ("cpu", "numpy" or "gpu"); with ``end_to_end``, also
     :func:`end_to_end_ms`."""
     from .simulation import Simulation
 
@@ -107,13 +109,15 @@ def bench_one(scene, backend: str, steps: int, interval: int,
     ms, peak, timed = time_steps(sim, steps, interval)
     avg_error, _ = density_error(sim.backend.frame_density(), params.rest_density)
     n, name, card = sim.n_particles, sim.backend_name, sim.backend.device
+    jit = getattr(sim.backend, "jit_seconds", None), getattr(sim.backend, "jit_compiled", None)
     del sim  # its memory back to the pool before the end-to-end run
     return BenchRow(particles=n, ms_per_step=ms, steps_per_s=1e3 / ms,
                     avg_density_error=avg_error, backend=name,
                     precision=params.precision, card=card,
                     iterations=params.iterations, timed_steps=timed,
                     bytes_per_particle=peak / max(1, n),
-                    end_to_end_ms=end_to_end_ms(scene, backend, steps) if end_to_end else None)
+                    end_to_end_ms=end_to_end_ms(scene, backend, steps) if end_to_end else None,
+                    jit_seconds=jit[0], jit_compiled=jit[1])
 
 
 #: steps between two frames of the end-to-end run (DESIGN §8: what users run)
@@ -172,7 +176,8 @@ def run_bench(counts: list[int], backend: str = "auto", precision: str = "float3
               iterations: int = 4, steps: int = 100, interval: int = 10,
               scene_path: str | Path | None = None, progress=None,
               end_to_end: bool = False) -> list[BenchRow]:
-    """The bench table: every count on every asked backend ("cpu", "gpu", "both", "auto")."""
+    """The bench table: every count on every asked backend ("cpu", "numpy", "gpu", "both",
+    "auto")."""
     from .backends import resolve_backend_name
     from .scene import load_scene
 
@@ -222,6 +227,21 @@ def format_row(row: BenchRow) -> str:
             f"{row.card}")
 
 
+def format_jit(rows: list[BenchRow]) -> str | None:
+    """The cpu backend's compile time, in words (None when no row has one)."""
+    timed = [r for r in rows if r.jit_seconds is not None]
+    if not timed:
+        return None
+    compiled = [r.jit_seconds for r in timed if r.jit_compiled]
+    loaded = [r.jit_seconds for r in timed if not r.jit_compiled]
+    parts = []
+    if compiled:
+        parts.append(f"compiled in {sum(compiled):.1f} s (cached for the next run)")
+    if loaded:
+        parts.append(f"loaded from the cache in {sum(loaded):.2f} s")
+    return "cpu backend JIT: " + ", ".join(parts) + " (before the warm-up, not timed)"
+
+
 def format_reference() -> str:
     lines = [f"reference: {REFERENCE_CARD}, per frame (1 step, 4 iterations)"]
     lines += [f"{n:>10,} {ms:9.3f} {1e3 / ms:9.1f}" for n, ms in REFERENCE_MS.items()]
@@ -230,4 +250,6 @@ def format_reference() -> str:
 
 def format_table(rows: list[BenchRow]) -> str:
     header = HEADER_END_TO_END if rows and rows[0].end_to_end_ms is not None else HEADER
-    return "\n".join([header, *(format_row(r) for r in rows), "", format_reference()])
+    jit = format_jit(rows)
+    return "\n".join([header, *(format_row(r) for r in rows), *([jit] if jit else []), "",
+                      format_reference()])

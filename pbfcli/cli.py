@@ -141,8 +141,9 @@ _set_opt = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE"
 @_scene_arg
 @click.option("-o", "--output", type=click.Path(path_type=str), help="Trajectory file (.h5).")
 @_set_opt
-@click.option("--backend", type=click.Choice(["auto", "gpu", "cpu"]), default=None,
-              help="Override simulation.backend.")
+@click.option("--backend", type=click.Choice(["auto", "gpu", "cpu", "numpy"]), default=None,
+              help="Override simulation.backend (numpy: the NumPy/SciPy reference; cpu: Numba "
+                   "on every core, NUMBA_NUM_THREADS threads if set).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
 @click.option("--resume", is_flag=True,
               help="Continue the output file of an interrupted run of the same scene from its "
@@ -219,8 +220,9 @@ def render(trajectory, output, frames, color_by, size, fps, camera, quiet):
 @main.command()
 @click.option("--counts", default="2k,12k,27k,80k", show_default=True,
               help="Particle counts, comma-separated; k and M suffixes (80k, 1M).")
-@click.option("--backend", type=click.Choice(["auto", "gpu", "cpu", "both"]), default="auto",
-              show_default=True, help="Where to run; both = cpu and gpu.")
+@click.option("--backend", type=click.Choice(["auto", "gpu", "cpu", "numpy", "both"]),
+              default="auto", show_default=True, help="Where to run; both = cpu and gpu; numpy = "
+              "the NumPy/SciPy reference.")
 @click.option("--iterations", type=click.IntRange(0, 1000), default=4, show_default=True,
               help="Constraint iterations per step.")
 @click.option("--steps", type=click.IntRange(1, 100000), default=100, show_default=True,
@@ -238,8 +240,8 @@ def bench(counts, backend, iterations, steps, precision, scene_path, json_path, 
     """Time steps of the bench scene scaled to each particle count."""
     import json
 
-    from .bench import HEADER, HEADER_END_TO_END, format_reference, format_row, parse_counts, \
-        run_bench
+    from .bench import HEADER, HEADER_END_TO_END, format_jit, format_reference, format_row, \
+        parse_counts, run_bench
 
     printed = []
 
@@ -252,6 +254,8 @@ def bench(counts, backend, iterations, steps, precision, scene_path, json_path, 
     rows = run_bench(parse_counts(counts), backend=backend, precision=precision,
                      iterations=iterations, steps=steps, scene_path=scene_path, progress=show,
                      end_to_end=end_to_end)
+    if format_jit(rows):
+        click.echo(format_jit(rows))
     click.echo("\n" + format_reference())
     if json_path:
         with open(json_path, "w", encoding="utf-8") as fh:

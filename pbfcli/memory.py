@@ -10,6 +10,12 @@ from .scene import Scene
 # Host bytes one particle needs on the NumPy backend: ~20 per-particle float64 arrays of 3 and
 # ~40 neighbour pairs of (two int64 indices + distance + W + 3 gradient components + scratch).
 CPU_BYTES_PER_PARTICLE = 20 * 3 * 8 + 40 * 120
+# Host bytes one particle needs on the Numba cpu backend: about 12 arrays of 3 reals (state,
+# sorted copies, scratch) and 12 of one index or real (grid, lambda, density), in float64, and
+# the initial lattice's float64 temporaries.
+NUMBA_BYTES_PER_PARTICLE = 12 * 3 * 8 + 12 * 8 + 200
+#: the host bytes per particle of each CPU backend, by resolved name
+HOST_BYTES_PER_PARTICLE = {"numpy": CPU_BYTES_PER_PARTICLE, "cpu": NUMBA_BYTES_PER_PARTICLE}
 # Host bytes to build the initial lattice and hand it to any backend (float64 temporaries).
 SETUP_BYTES_PER_PARTICLE = 200
 
@@ -29,12 +35,13 @@ def available_memory() -> int:
 def check_memory(scene: Scene, backend: str = "cpu") -> int:
     """Refuse a scene whose particle count needs more host memory than the machine has.
 
-    ``backend`` is the resolved one ("cpu" or "gpu"); the GPU backend checks device memory itself.
+    ``backend`` is the resolved one ("cpu", "numpy" or "gpu"); the GPU backend checks device
+    memory itself.
     """
     from .lattice import estimate_particle_count
 
     count = estimate_particle_count(scene)
-    per_particle = CPU_BYTES_PER_PARTICLE if backend == "cpu" else SETUP_BYTES_PER_PARTICLE
+    per_particle = HOST_BYTES_PER_PARTICLE.get(backend, SETUP_BYTES_PER_PARTICLE)
     need, have = count * per_particle, available_memory()
     if need > have:
         raise SceneError("fluid.spacing", scene.get("fluid.spacing"),

@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import InputError, PbfError, RunError
 from .lattice import estimate_particle_count
-from .memory import CPU_BYTES_PER_PARTICLE
+from .memory import HOST_BYTES_PER_PARTICLE
 from .metrics import FrameMetrics, frame_metrics
 from .params import SimParams
 from .scene import Scene
@@ -203,8 +203,8 @@ def explain(scene: Scene, backend: str | None = None) -> str:
     params = SimParams.from_scene(scene)
     name, reason = resolve_backend_name(backend or scene.get("simulation.backend"))
     count = len(initial_particles(scene, params, name)[0])
-    if name == "cpu":
-        per_particle = CPU_BYTES_PER_PARTICLE
+    if name != "gpu":
+        per_particle = HOST_BYTES_PER_PARTICLE[name]
     else:  # the GPU backend's own allocation plan (no CuPy import needed)
         from .backends.cupy_backend import bytes_needed
         per_particle = round(bytes_needed(params, count) / max(1, count))

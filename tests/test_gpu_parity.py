@@ -93,7 +93,7 @@ def all_terms_scene(precision: str, size: float = 1.0):
 def pair(scene, backend="gpu"):
     params = SimParams.from_scene(scene)
     gpu = Simulation(scene, backend=backend, params=params)
-    cpu = Simulation(scene, backend="cpu", params=params)
+    cpu = Simulation(scene, backend="numpy", params=params)
     return params, gpu, cpu
 
 

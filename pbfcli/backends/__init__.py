@@ -1,7 +1,10 @@
 """Backends behind one stage interface (:class:`~pbfcli.backends.base.Backend`), chosen once.
 
-CuPy is imported only when the GPU backend is asked for or probed (``auto``), so a CPU machine
-does not need it installed. The GPU backend's kernels run on a :class:`~pbfcli.backends.device.Device`:
+Names: ``gpu`` (CUDA kernels through CuPy), ``cpu`` (the same stages compiled by Numba, on every
+core; NumPy/SciPy where Numba cannot be imported), ``numpy`` (the NumPy/SciPy reference, asked
+for by name), ``auto`` (gpu where CuPy sees a device, else cpu). CuPy is imported only when the
+GPU backend is asked for or probed (``auto``), Numba only when the cpu backend is, so a machine
+needs neither installed. The GPU backend's kernels run on a :class:`~pbfcli.backends.device.Device`:
 CuPy's CUDA device, unless :func:`set_kernel_device` swaps in another (the tests run the same
 kernels built for the host that way).
 """
@@ -14,7 +17,7 @@ from ..errors import BackendUnavailable
 from ..params import SimParams
 from .base import Backend
 
-BACKEND_NAMES = ("auto", "gpu", "cpu")
+BACKEND_NAMES = ("auto", "gpu", "cpu", "numpy")
 
 _device_factory: Callable[[], object] | None = None
 
@@ -73,12 +76,43 @@ def gpu_fallback_warning(requested: str) -> str | None:
             "pip install 'pbfcli[gpu]' (in a checkout: pip install '.[gpu]')")
 
 
+def numba_available() -> tuple[bool, str]:
+    """Whether the Numba cpu backend can run (Numba importable), with the reason when not."""
+    try:
+        import numba  # noqa: F401
+    except Exception as exc:  # ImportError, or a broken llvmlite raising at import
+        return False, f"Numba cannot be imported ({type(exc).__name__}: {exc})".splitlines()[0]
+    return True, ""
+
+
+def cpu_path() -> str:
+    """Which CPU path the cpu backend takes here, and on how many threads, in words."""
+    ok, why = numba_available()
+    if not ok:
+        return f"NumPy/SciPy on one core: {why}; pip install numba for every core"
+    import os
+
+    import numba
+
+    source = "NUMBA_NUM_THREADS" if os.environ.get("NUMBA_NUM_THREADS") else "the cores"
+    return (f"Numba {numba.__version__} parallel JIT, {numba.get_num_threads()} threads "
+            f"(of {numba.config.NUMBA_NUM_THREADS}, from {source})")
+
+
+def _resolve_cpu(prefix: str) -> tuple[str, str]:
+    ok, _ = numba_available()
+    return ("cpu" if ok else "numpy"), f"{prefix} ({cpu_path()})"
+
+
 def resolve_backend_name(requested: str) -> tuple[str, str]:
-    """Map auto|gpu|cpu to the backend that will run, and a line saying why."""
+    """Map auto|gpu|cpu|numpy to the backend that will run ("gpu", "cpu" for the Numba path,
+    "numpy"), and a line saying why."""
     if requested not in BACKEND_NAMES:
         raise BackendUnavailable(f"backend = {requested!r}: one of {', '.join(BACKEND_NAMES)}")
+    if requested == "numpy":
+        return "numpy", "numpy backend (NumPy/SciPy, the reference), as asked"
     if requested == "cpu":
-        return "cpu", "cpu backend (NumPy/SciPy), as asked"
+        return _resolve_cpu("cpu backend, as asked")
     ok, why = gpu_available()
     if requested == "gpu":
         if not ok:
@@ -86,16 +120,20 @@ def resolve_backend_name(requested: str) -> tuple[str, str]:
         return "gpu", "gpu backend (CUDA through CuPy), as asked"
     if ok:
         return "gpu", "auto: took the gpu backend (CuPy sees a CUDA device)"
-    return "cpu", f"auto: took the cpu backend ({why})"
+    return _resolve_cpu(f"auto: took the cpu backend ({why})")
 
 
 def create_backend(name: str, params: SimParams, n_particles: int, **options) -> Backend:
-    """Build the backend called ``name`` ("cpu" or "gpu") for ``n_particles`` particles;
-    ``options`` are the backend's own keywords (the GPU backend's ``lanes``)."""
+    """Build the backend called ``name`` ("cpu", "numpy" or "gpu") for ``n_particles``
+    particles; ``options`` are the backend's own keywords (the GPU backend's ``lanes``, the cpu
+    backend's ``threads``)."""
     if name == "cpu":
+        from .numba_backend import NumbaBackend
+        return NumbaBackend(params, n_particles, **options)
+    if name == "numpy":
         from .numpy_backend import NumpyBackend
         return NumpyBackend(params, n_particles, **options)
     if name == "gpu":
         from .cupy_backend import CupyBackend
         return CupyBackend(params, n_particles, **options)
-    raise BackendUnavailable(f"backend = {name!r}: one of cpu, gpu")
+    raise BackendUnavailable(f"backend = {name!r}: one of cpu, numpy, gpu")
