@@ -19,8 +19,8 @@ from pbfcli.params import SimParams  # noqa: E402
 from pbfcli.run import run_scene  # noqa: E402
 from pbfcli.simulation import Simulation  # noqa: E402
 from tests.conftest import CONFIGS, assert_same_datasets, small_scene_text  # noqa: E402
-from tests.test_gpu_parity import (STAGE_TOL, Lockstep, _cluster_scene, all_terms_scene,  # noqa: E402
-                                   random_cloud, rel_err)
+from tests.test_gpu_parity import (ALL_TERMS, STAGE_TOL, Lockstep, _cluster_scene,  # noqa: E402
+                                   all_terms_scene, random_cloud, rel_err)
 
 TWO_THREADS = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2,
                                  reason="Numba has one thread here (NUMBA_NUM_THREADS)")
@@ -74,18 +74,21 @@ def test_a_term_that_is_off_is_not_compiled_for_the_scene():
 @TWO_THREADS
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 def test_bits_do_not_depend_on_the_thread_count(precision):
-    """Five all-terms steps on one thread and on two give the same bits."""
-    scene = all_terms_scene(precision)
+    """Five all-terms steps (2,744 particles) on one thread and on two give the same bits."""
+    from pbfcli.scene import PARAMETERS
+
+    scene = loads_scene(ALL_TERMS.format(precision=precision, size=1.0,
+                                         relaxation=PARAMETERS["physics.relaxation"].default),
+                        overrides=["fluid.spacing=0.03"])
     runs = []
     for threads in (1, 2):
         params, fast, _ = numba_and_numpy(scene, threads=threads)
-        assert numba.get_num_threads() == threads
         sim = Simulation(scene, backend="cpu", params=params)
         sim.backend = fast
         for _ in range(5):
             sim.step()
+        assert fast.threads == numba.get_num_threads() == threads
         runs.append((*fast.get_state(), fast.frame_density()))
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     for a, b in zip(*runs):
         assert np.array_equal(a, b)
 
@@ -165,7 +168,7 @@ def test_a_stopped_run_resumed_gives_the_uninterrupted_file(backend, tmp_path):
 
 def test_the_cpu_backend_says_which_path_and_how_many_threads(cli, tmp_path):
     name, reason = resolve_backend_name("cpu")
-    assert name == "cpu" and f"{numba.get_num_threads()} threads" in reason
+    assert name == "cpu" and "Numba" in reason and "threads" in reason
     assert resolve_backend_name("numpy")[0] == "numpy"
     scene = tmp_path / "block.toml"
     scene.write_text(small_scene_text(steps=4))

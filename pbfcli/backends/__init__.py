@@ -85,8 +85,9 @@ def numba_available() -> tuple[bool, str]:
     return True, ""
 
 
-def cpu_path() -> str:
-    """Which CPU path the cpu backend takes here, and on how many threads, in words."""
+def cpu_path(threads: int | None = None) -> str:
+    """Which CPU path the cpu backend takes here, and on how many threads (``threads``, or
+    Numba's count for this thread), in words."""
     ok, why = numba_available()
     if not ok:
         return f"NumPy/SciPy on one core: {why}; pip install numba for every core"
@@ -95,7 +96,8 @@ def cpu_path() -> str:
     import numba
 
     source = "NUMBA_NUM_THREADS" if os.environ.get("NUMBA_NUM_THREADS") else "the cores"
-    return (f"Numba {numba.__version__} parallel JIT, {numba.get_num_threads()} threads "
+    threads = numba.get_num_threads() if threads is None else threads
+    return (f"Numba {numba.__version__} parallel JIT, {threads} threads "
             f"(of {numba.config.NUMBA_NUM_THREADS}, from {source})")
 
 

@@ -87,6 +87,9 @@ _OFFSET = dict(zip([name for name, _ in OBSTACLE_FIELDS],
                    np.cumsum([0] + [width for _, width in OBSTACLE_FIELDS[:-1]]).tolist()))
 _OB_KIND, _OB_A, _OB_B = _OFFSET["kind"], _OFFSET["a"], _OFFSET["b"]
 _SPHERE, _PLANE = OBSTACLE_KINDS["sphere"], OBSTACLE_KINDS["plane"]
+#: Fewest particles per thread: below it a parallel loop's start and join cost more than the work
+#: they share (and a busy machine can make each join wait a whole time slice).
+PARTICLES_PER_THREAD = 1000
 #: largest cell number of the sorted cell numbers (sparse grid): int64 must hold nx * ny * nz
 _MAX_CELLS = 1 << 62
 
@@ -632,15 +635,16 @@ class NumbaBackend(Backend):
     name = "cpu"
 
     def __init__(self, params: SimParams, n_particles: int, threads: int | None = None):
-        """``threads``: Numba threads for the parallel loops (None: NUMBA_NUM_THREADS or every
-        core; at most NUMBA_NUM_THREADS)."""
+        """``threads``: Numba threads for the parallel loops (None: numba.get_num_threads(),
+        NUMBA_NUM_THREADS or every core; at most NUMBA_NUM_THREADS); fewer where the scene has
+        less than PARTICLES_PER_THREAD particles a thread."""
         super().__init__(params, n_particles)
-        if threads is not None:
-            if not 1 <= int(threads) <= numba.config.NUMBA_NUM_THREADS:
-                raise InputError(f"threads = {threads}: 1 to {numba.config.NUMBA_NUM_THREADS} "
-                                 "(NUMBA_NUM_THREADS, this machine's cores unless set)")
-            numba.set_num_threads(int(threads))
-        self.threads = numba.get_num_threads()
+        if threads is not None and not 1 <= int(threads) <= numba.config.NUMBA_NUM_THREADS:
+            raise InputError(f"threads = {threads}: 1 to {numba.config.NUMBA_NUM_THREADS} "
+                             "(NUMBA_NUM_THREADS, this machine's cores unless set)")
+        asked = numba.get_num_threads() if threads is None else int(threads)
+        #: threads the loops run on (set before each stage: Numba's count is per calling thread)
+        self.threads = max(1, min(asked, self.n // PARTICLES_PER_THREAD))
         n, dt = self.n, params.dtype
         self.layout = grid_layout(params, n)
         if self.layout.hashed and np.prod(self.layout.dims, dtype=float) >= _MAX_CELLS:
@@ -669,7 +673,7 @@ class NumbaBackend(Backend):
     @property
     def device(self) -> str:
         from . import cpu_path
-        return (f"CPU ({platform.processor() or platform.machine()}, {cpu_path()}, "
+        return (f"CPU ({platform.processor() or platform.machine()}, {cpu_path(self.threads)}, "
                 f"{threading_layer()} layer)")
 
     def _kernels(self) -> list:
@@ -742,6 +746,7 @@ class NumbaBackend(Backend):
             self._frame = (_Grid(self.n, self.layout), np.zeros((self.n, 3), self.params.dtype),
                            np.zeros(self.n, self.params.dtype), np.zeros(self.n, np.int64))
         grid, pos, rho, ids = self._frame
+        self._threads_on()
         order = grid.sort(self.consts, self.x, self.ids)
         _gather(order, self.x, pos)
         _gather_ids(order, self.ids, ids)
@@ -750,7 +755,12 @@ class NumbaBackend(Backend):
         out[ids] = rho
         return out
 
+    def _threads_on(self) -> None:
+        if numba.get_num_threads() != self.threads:
+            numba.set_num_threads(self.threads)
+
     def _require_grid(self) -> None:
+        self._threads_on()
         if not self._grid_valid:
             raise RuntimeError("find_neighbors must run before this stage")
 
@@ -760,12 +770,14 @@ class NumbaBackend(Backend):
 
     # ------------------------------------------------------------------ stages
     def predict(self):
+        self._threads_on()
         dest = self._pa
         _predict(self.consts, self.x, self.v, dest)
         self.p = dest
         self._grid_valid = False
 
     def find_neighbors(self):
+        self._threads_on()
         order = self._grid.sort(self.consts, self.p, self.ids)
         # the state in sorted order; p0 keeps the predicted positions (the step's pair set)
         _gather(order, self.x, self._spare_x)
@@ -793,11 +805,13 @@ class NumbaBackend(Backend):
         self.p = dest
 
     def enforce_boundaries(self):
+        self._threads_on()
         dest = self._next_positions()
         _collide_all(self.consts, self.obstacles, self.p, dest)
         self.p = dest
 
     def update_velocity(self):
+        self._threads_on()
         _update_velocity(self.consts, self.obstacles, self.x, self.p, self.v)
 
     def apply_vorticity(self):
@@ -816,6 +830,7 @@ class NumbaBackend(Backend):
         self.v, self._spare_v = self._spare_v, self.v
 
     def commit_positions(self):
+        self._threads_on()
         _copy(self.p, self.x)
 
     def set_time_step(self, dt):
