@@ -11,9 +11,9 @@ from .scene import Scene
 # ~40 neighbour pairs of (two int64 indices + distance + W + 3 gradient components + scratch).
 CPU_BYTES_PER_PARTICLE = 20 * 3 * 8 + 40 * 120
 # Host bytes one particle needs on the Numba cpu backend: about 12 arrays of 3 reals (state,
-# sorted copies, scratch) and 12 of one index or real (grid, lambda, density), in float64, and
-# the initial lattice's float64 temporaries.
-NUMBA_BYTES_PER_PARTICLE = 12 * 3 * 8 + 12 * 8 + 200
+# sorted copies, scratch) and 12 of one index or real (grid, lambda, density), in float64, the
+# step's neighbour lists (~40 int32 indices) and the initial lattice's float64 temporaries.
+NUMBA_BYTES_PER_PARTICLE = 12 * 3 * 8 + 12 * 8 + 45 * 4 + 200
 #: the host bytes per particle of each CPU backend, by resolved name
 HOST_BYTES_PER_PARTICLE = {"numpy": CPU_BYTES_PER_PARTICLE, "cpu": NUMBA_BYTES_PER_PARTICLE}
 # Host bytes to build the initial lattice and hand it to any backend (float64 temporaries).

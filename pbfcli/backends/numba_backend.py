@@ -4,10 +4,13 @@ particles.
 The same grid and the same loops as the CUDA kernels (``kernels/*.cu``, ``common.cuh``), with the
 scene's constants in the same ``struct PbfConsts`` record (:mod:`pbfcli.backends.abi`): every
 step sorts the particles by grid cell (cell size h (1 + 1e-6), the GPU's ``grid_layout``), ties
-ordered by the particle's original index, and keeps the state in that order; each neighbour sum
-is one particle's loop over the 9 rows of 3 cells around its predicted position p0, candidates in
-sorted order, taken when ``|p0_i - p0_j| <= h`` (tested in double as SciPy's cKDTree does), the
-kernels evaluated at the current positions. No neighbour list, so no capacity.
+ordered by the particle's original index, and keeps the state in that order; then one pass per
+particle walks the 9 rows of 3 cells around its predicted position p0 and takes each j (in sorted
+order) with ``|p0_i - p0_j| <= h``, tested in double as SciPy's cKDTree does. That walk counts
+every particle's neighbours, and a second one writes them into the step's neighbour lists (sized
+by the count: no capacity to overflow), so that the iterations' loops, which the GPU runs over
+the cells again, visit the ~30 neighbours instead of the ~200 candidates of 27 cells; the kernels
+are evaluated at the current positions.
 
 Deterministic: the loops run in parallel over particles (``numba.prange``) and every particle
 writes only its own outputs; no sum crosses particles, so each sum has one fixed order and the
@@ -145,12 +148,25 @@ def _cell_of(c, pos, i):
 
 
 @_jit
+def _first_above(sorted_values, value):
+    """The first index whose value is greater than ``value`` (binary search)."""
+    lo, hi = 0, sorted_values.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if sorted_values[mid] <= value:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@_jit
 def _row_range(start, cell_numbers, sparse, row, x0, x1):
     """Sorted slots [b, e) of the cells row + x0 .. row + x1 (contiguous along x): from the
     dense cell table, or by binary search over the sorted cell numbers."""
     if sparse:
-        return (np.searchsorted(cell_numbers, row + x0, "left"),
-                np.searchsorted(cell_numbers, row + x1, "right"))
+        return (_first_above(cell_numbers, row + x0 - 1),
+                _first_above(cell_numbers, row + x1))
     return start[row + x0], start[row + x1 + 1]
 
 
@@ -291,14 +307,16 @@ def _cell_numbers(consts, pos, number):
 def _sort_dense(number, ids, start, by_id, cursor, order):
     """Counting sort by cell, ties by original id: order[t] = the storage slot of sorted slot t;
     start[k] .. start[k + 1] the sorted range of cell k. Serial, O(n + cells)."""
-    start[:] = 0
+    for k in range(start.shape[0]):
+        start[k] = 0
     for s in range(number.shape[0]):
         start[number[s] + 1] += 1
     for k in range(1, start.shape[0]):
         start[k] += start[k - 1]
     for s in range(ids.shape[0]):
         by_id[ids[s]] = s
-    cursor[:] = start[:-1]
+    for k in range(cursor.shape[0]):
+        cursor[k] = start[k]
     for o in range(by_id.shape[0]):  # particles in original order: the sort is stable by id
         s = by_id[o]
         k = number[s]
@@ -322,6 +340,42 @@ def _gather_ids(order, src, dst):
         dst[t] = src[order[t]]
 
 
+@_parallel
+def _count_neighbors(consts, start, cells, sparse, p0, counts):
+    """counts[i + 1] = the number of j != i with |p0_i - p0_j| <= h: the 9 rows of 3 cells
+    around p0_i, as the GPU's for_each_pair walks them."""
+    for i in prange(p0.shape[0]):
+        c = consts[0]
+        xi, yi, zi = np.float64(p0[i, 0]), np.float64(p0[i, 1]), np.float64(p0[i, 2])
+        cx, cy, cz = _cell_of(c, p0, i)
+        found = 0
+        for z in range(max(cz - 1, 0), min(cz + 2, c.nz)):
+            for y in range(max(cy - 1, 0), min(cy + 2, c.ny)):
+                b, e = _row_range(start, cells, sparse, (z * c.ny + y) * c.nx,
+                                  max(cx - 1, 0), min(cx + 1, c.nx - 1))
+                for j in range(b, e):
+                    found += (j != i) * _is_pair(p0, j, xi, yi, zi, c.pair_h2)
+        counts[i + 1] = found
+
+
+@_parallel
+def _fill_neighbors(consts, start, cells, sparse, p0, first, neighbors):
+    """neighbors[first[i] .. first[i + 1]] = those j, in sorted order (the same walk)."""
+    for i in prange(p0.shape[0]):
+        c = consts[0]
+        xi, yi, zi = np.float64(p0[i, 0]), np.float64(p0[i, 1]), np.float64(p0[i, 2])
+        cx, cy, cz = _cell_of(c, p0, i)
+        k = first[i]
+        for z in range(max(cz - 1, 0), min(cz + 2, c.nz)):
+            for y in range(max(cy - 1, 0), min(cy + 2, c.ny)):
+                b, e = _row_range(start, cells, sparse, (z * c.ny + y) * c.nx,
+                                  max(cx - 1, 0), min(cx + 1, c.nx - 1))
+                for j in range(b, e):
+                    if j != i and _is_pair(p0, j, xi, yi, zi, c.pair_h2):
+                        neighbors[k] = j
+                        k += 1
+
+
 # ---------------------------------------------------------------------------------- stages
 @_parallel
 def _predict(consts, x, v, p):
@@ -338,7 +392,7 @@ def _predict(consts, x, v, p):
 
 
 @_parallel
-def _lambda(consts, obstacles, start, cells, sparse, p0, p, lambda_out, rho_out):
+def _lambda(consts, obstacles, first, neighbors, p, lambda_out, rho_out):
     """rho_i = m (W(0) + sum_j W(p_i - p_j)) + walls                        (E1, K1)
     C_i = max(rho_i / rho0 - 1, 0)                                           (E2, unilateral)
     grad_i = (m/rho0) (sum_j gradW(p_i - p_j) + walls), grad_j = -(m/rho0) gradW  (E3, K2)
@@ -346,25 +400,18 @@ def _lambda(consts, obstacles, start, cells, sparse, p0, p, lambda_out, rho_out)
     for i in prange(p.shape[0]):
         c = consts[0]
         real = type(c.h)
-        xi, yi, zi = np.float64(p0[i, 0]), np.float64(p0[i, 1]), np.float64(p0[i, 2])
         pix, piy, piz = p[i, 0], p[i, 1], p[i, 2]
         w_sum = grad_sq = gx = gy = gz = real(0)
-        cx, cy, cz = _cell_of(c, p0, i)
-        for z in range(max(cz - 1, 0), min(cz + 2, c.nz)):
-            for y in range(max(cy - 1, 0), min(cy + 2, c.ny)):
-                b, e = _row_range(start, cells, sparse, (z * c.ny + y) * c.nx,
-                                  max(cx - 1, 0), min(cx + 1, c.nx - 1))
-                for j in range(b, e):
-                    if j == i or not _is_pair(p0, j, xi, yi, zi, c.pair_h2):
-                        continue
-                    dx, dy, dz = pix - p[j, 0], piy - p[j, 1], piz - p[j, 2]
-                    r2 = dx * dx + dy * dy + dz * dz
-                    w_sum += _poly6(c, r2)
-                    s = _spiky_scale(c, r2)
-                    gx += s * dx
-                    gy += s * dy
-                    gz += s * dz
-                    grad_sq += (s * dx) * (s * dx) + (s * dy) * (s * dy) + (s * dz) * (s * dz)
+        for k in range(first[i], first[i + 1]):
+            j = neighbors[k]
+            dx, dy, dz = pix - p[j, 0], piy - p[j, 1], piz - p[j, 2]
+            r2 = dx * dx + dy * dy + dz * dz
+            w_sum += _poly6(c, r2)
+            s = _spiky_scale(c, r2)
+            gx += s * dx
+            gy += s * dy
+            gz += s * dz
+            grad_sq += (s * dx) * (s * dx) + (s * dy) * (s * dy) + (s * dz) * (s * dz)
         wall_rho, wx, wy, wz = _wall_terms(c, obstacles, pix, piy, piz)
         gx += wx  # the wall does not move: it adds to i's own gradient only
         gy += wy
@@ -377,7 +424,7 @@ def _lambda(consts, obstacles, start, cells, sparse, p0, p, lambda_out, rho_out)
 
 
 @_parallel
-def _delta(consts, obstacles, start, cells, sparse, p0, p, lambdas, p_out, delta_out):
+def _delta(consts, obstacles, first, neighbors, p, lambdas, p_out, delta_out):
     """s_corr_ij = -k (W(p_i - p_j) / W(dq))^n                              (E5, if enabled)
     dp_i = (m/rho0) [sum_j (lambda_i + lambda_j + s_corr_ij) gradW + lambda_i wall_grad_i]  (E6)
     p_out_i = collide(p_i + dp_i). Jacobi: every dp from the same p, p_out never aliases p."""
@@ -385,31 +432,24 @@ def _delta(consts, obstacles, start, cells, sparse, p0, p, lambdas, p_out, delta
         c = consts[0]
         real = type(c.h)
         tensile = c.tensile_n > 0
-        xi, yi, zi = np.float64(p0[i, 0]), np.float64(p0[i, 1]), np.float64(p0[i, 2])
         pix, piy, piz = p[i, 0], p[i, 1], p[i, 2]
         lambda_i = lambdas[i]
         sx = sy = sz = real(0)
-        cx, cy, cz = _cell_of(c, p0, i)
-        for z in range(max(cz - 1, 0), min(cz + 2, c.nz)):
-            for y in range(max(cy - 1, 0), min(cy + 2, c.ny)):
-                b, e = _row_range(start, cells, sparse, (z * c.ny + y) * c.nx,
-                                  max(cx - 1, 0), min(cx + 1, c.nx - 1))
-                for j in range(b, e):
-                    if j == i or not _is_pair(p0, j, xi, yi, zi, c.pair_h2):
-                        continue
-                    dx, dy, dz = pix - p[j, 0], piy - p[j, 1], piz - p[j, 2]
-                    r2 = dx * dx + dy * dy + dz * dz
-                    weight = lambda_i + lambdas[j]
-                    if tensile:
-                        ratio = _poly6(c, r2) * c.tensile_inv_wdq
-                        power = real(1)
-                        for _ in range(c.tensile_n):
-                            power *= ratio
-                        weight += -c.tensile_k * power
-                    s = _spiky_scale(c, r2)
-                    sx += weight * (s * dx)
-                    sy += weight * (s * dy)
-                    sz += weight * (s * dz)
+        for k in range(first[i], first[i + 1]):
+            j = neighbors[k]
+            dx, dy, dz = pix - p[j, 0], piy - p[j, 1], piz - p[j, 2]
+            r2 = dx * dx + dy * dy + dz * dz
+            weight = lambda_i + lambdas[j]
+            if tensile:
+                ratio = _poly6(c, r2) * c.tensile_inv_wdq
+                power = real(1)
+                for _ in range(c.tensile_n):
+                    power *= ratio
+                weight += -c.tensile_k * power
+            s = _spiky_scale(c, r2)
+            sx += weight * (s * dx)
+            sy += weight * (s * dy)
+            sz += weight * (s * dz)
         _, wx, wy, wz = _wall_terms(c, obstacles, pix, piy, piz)
         sx += lambda_i * wx
         sy += lambda_i * wy
@@ -460,37 +500,30 @@ def _update_velocity(consts, obstacles, x, p, v_out):
 
 
 @_parallel
-def _vorticity_omega(consts, start, cells, sparse, p0, p, v, omega_out, omega_norm):
+def _vorticity_omega(consts, first, neighbors, p, v, omega_out, omega_norm):
     """omega_i = (m/rho0) sum_j gradW(p_i - p_j) x (v_j - v_i), |omega_i|          (E7)"""
     for i in prange(p.shape[0]):
         c = consts[0]
         real = type(c.h)
-        xi, yi, zi = np.float64(p0[i, 0]), np.float64(p0[i, 1]), np.float64(p0[i, 2])
         pix, piy, piz = p[i, 0], p[i, 1], p[i, 2]
         vix, viy, viz = v[i, 0], v[i, 1], v[i, 2]
         ox = oy = oz = real(0)
-        cx, cy, cz = _cell_of(c, p0, i)
-        for z in range(max(cz - 1, 0), min(cz + 2, c.nz)):
-            for y in range(max(cy - 1, 0), min(cy + 2, c.ny)):
-                b, e = _row_range(start, cells, sparse, (z * c.ny + y) * c.nx,
-                                  max(cx - 1, 0), min(cx + 1, c.nx - 1))
-                for j in range(b, e):
-                    if j == i or not _is_pair(p0, j, xi, yi, zi, c.pair_h2):
-                        continue
-                    dx, dy, dz = pix - p[j, 0], piy - p[j, 1], piz - p[j, 2]
-                    s = _spiky_scale(c, dx * dx + dy * dy + dz * dz)
-                    gx, gy, gz = s * dx, s * dy, s * dz
-                    ux, uy, uz = v[j, 0] - vix, v[j, 1] - viy, v[j, 2] - viz
-                    ox += gy * uz - gz * uy
-                    oy += gz * ux - gx * uz
-                    oz += gx * uy - gy * ux
+        for k in range(first[i], first[i + 1]):
+            j = neighbors[k]
+            dx, dy, dz = pix - p[j, 0], piy - p[j, 1], piz - p[j, 2]
+            s = _spiky_scale(c, dx * dx + dy * dy + dz * dz)
+            gx, gy, gz = s * dx, s * dy, s * dz
+            ux, uy, uz = v[j, 0] - vix, v[j, 1] - viy, v[j, 2] - viz
+            ox += gy * uz - gz * uy
+            oy += gz * ux - gx * uz
+            oz += gx * uy - gy * ux
         ox, oy, oz = c.volume * ox, c.volume * oy, c.volume * oz
         omega_out[i, 0], omega_out[i, 1], omega_out[i, 2] = ox, oy, oz
         omega_norm[i] = np.sqrt(ox * ox + oy * oy + oz * oz)
 
 
 @_parallel
-def _vorticity_apply(consts, start, cells, sparse, p0, p, omega, omega_norm, v):
+def _vorticity_apply(consts, first, neighbors, p, omega, omega_norm, v):
     """eta_i = (m/rho0) sum_j (|omega_j| - |omega_i|) gradW(p_i - p_j) (SPH difference form of
     grad |omega|); N = eta / |eta| (no force where |eta| <= eta_floor max(1, |omega_i|));
     v_i += dt eps (N x omega_i), |v_i| <= speed_limit                                   (E7)
@@ -498,24 +531,17 @@ def _vorticity_apply(consts, start, cells, sparse, p0, p, omega, omega_norm, v):
     for i in prange(p.shape[0]):
         c = consts[0]
         real = type(c.h)
-        xi, yi, zi = np.float64(p0[i, 0]), np.float64(p0[i, 1]), np.float64(p0[i, 2])
         pix, piy, piz = p[i, 0], p[i, 1], p[i, 2]
         mag_i = omega_norm[i]
         ex = ey = ez = real(0)
-        cx, cy, cz = _cell_of(c, p0, i)
-        for z in range(max(cz - 1, 0), min(cz + 2, c.nz)):
-            for y in range(max(cy - 1, 0), min(cy + 2, c.ny)):
-                b, e = _row_range(start, cells, sparse, (z * c.ny + y) * c.nx,
-                                  max(cx - 1, 0), min(cx + 1, c.nx - 1))
-                for j in range(b, e):
-                    if j == i or not _is_pair(p0, j, xi, yi, zi, c.pair_h2):
-                        continue
-                    dx, dy, dz = pix - p[j, 0], piy - p[j, 1], piz - p[j, 2]
-                    s = _spiky_scale(c, dx * dx + dy * dy + dz * dz)
-                    w = omega_norm[j] - mag_i
-                    ex += w * (s * dx)
-                    ey += w * (s * dy)
-                    ez += w * (s * dz)
+        for k in range(first[i], first[i + 1]):
+            j = neighbors[k]
+            dx, dy, dz = pix - p[j, 0], piy - p[j, 1], piz - p[j, 2]
+            s = _spiky_scale(c, dx * dx + dy * dy + dz * dz)
+            w = omega_norm[j] - mag_i
+            ex += w * (s * dx)
+            ey += w * (s * dy)
+            ez += w * (s * dz)
         ex, ey, ez = c.volume * ex, c.volume * ey, c.volume * ez
         eta_len = np.sqrt(ex * ex + ey * ey + ez * ez)
         vx, vy, vz = v[i, 0], v[i, 1], v[i, 2]
@@ -529,28 +555,21 @@ def _vorticity_apply(consts, start, cells, sparse, p0, p, omega, omega_norm, v):
 
 
 @_parallel
-def _viscosity(consts, start, cells, sparse, p0, p, v, v_out):
+def _viscosity(consts, first, neighbors, p, v, v_out):
     """v_out_i = v_i + c (m/rho0) sum_j (v_j - v_i) W(p_i - p_j), |v_out_i| <= speed_limit (E8)"""
     for i in prange(p.shape[0]):
         c = consts[0]
         real = type(c.h)
-        xi, yi, zi = np.float64(p0[i, 0]), np.float64(p0[i, 1]), np.float64(p0[i, 2])
         pix, piy, piz = p[i, 0], p[i, 1], p[i, 2]
         vix, viy, viz = v[i, 0], v[i, 1], v[i, 2]
         sx = sy = sz = real(0)
-        cx, cy, cz = _cell_of(c, p0, i)
-        for z in range(max(cz - 1, 0), min(cz + 2, c.nz)):
-            for y in range(max(cy - 1, 0), min(cy + 2, c.ny)):
-                b, e = _row_range(start, cells, sparse, (z * c.ny + y) * c.nx,
-                                  max(cx - 1, 0), min(cx + 1, c.nx - 1))
-                for j in range(b, e):
-                    if j == i or not _is_pair(p0, j, xi, yi, zi, c.pair_h2):
-                        continue
-                    dx, dy, dz = pix - p[j, 0], piy - p[j, 1], piz - p[j, 2]
-                    w = _poly6(c, dx * dx + dy * dy + dz * dz)
-                    sx += w * (v[j, 0] - vix)
-                    sy += w * (v[j, 1] - viy)
-                    sz += w * (v[j, 2] - viz)
+        for k in range(first[i], first[i + 1]):
+            j = neighbors[k]
+            dx, dy, dz = pix - p[j, 0], piy - p[j, 1], piz - p[j, 2]
+            w = _poly6(c, dx * dx + dy * dy + dz * dz)
+            sx += w * (v[j, 0] - vix)
+            sy += w * (v[j, 1] - viy)
+            sz += w * (v[j, 2] - viz)
         v_out[i, 0], v_out[i, 1], v_out[i, 2] = _limit_speed(
             c, vix + c.xsph_scale * sx, viy + c.xsph_scale * sy, viz + c.xsph_scale * sz)
 
@@ -577,12 +596,6 @@ def _density(consts, obstacles, start, cells, sparse, pos, rho_out):
                     w_sum += _poly6(c, dx * dx + dy * dy + dz * dz)
         wall_rho, _, _, _ = _wall_terms(c, obstacles, pix, piy, piz)
         rho_out[i] = c.mass * (c.w_self + w_sum) + wall_rho
-
-
-@_parallel
-def _copy(src, dst):
-    for i in prange(src.shape[0]):
-        dst[i, 0], dst[i, 1], dst[i, 2] = src[i, 0], src[i, 1], src[i, 2]
 
 
 # ---------------------------------------------------------------------------------- the backend
@@ -661,6 +674,9 @@ class NumbaBackend(Backend):
         self._spare_ids = np.zeros(n, dtype=np.int64)
         self.lam, self.rho = np.zeros(n, dtype=dt), np.zeros(n, dtype=dt)
         self._grid = _Grid(n, self.layout)
+        # the step's neighbour lists (CSR): built from the sorted grid by find_neighbors
+        self._first = np.zeros(n + 1, dtype=np.int64)
+        self._neighbor_list = np.zeros(0, dtype=np.int32 if n < 2**31 else np.int64)
         self._frame = None  # the frame density's own grid and scratch, made when first asked
         self.vorticity = params.vorticity_epsilon is not None
         self.viscosity = params.xsph is not None
@@ -677,9 +693,10 @@ class NumbaBackend(Backend):
                 f"{threading_layer()} layer)")
 
     def _kernels(self) -> list:
-        """The compiled functions this scene runs (a term that is off: not among them)."""
-        out = [_cell_numbers, _sort_dense, _gather, _gather_ids, _predict, _lambda, _delta,
-               _collide_all, _update_velocity, _density, _copy]
+        """The compiled functions this scene runs (a term that is off: not among them; the
+        collision response alone, for a solve of zero iterations, compiles when first used)."""
+        out = [_cell_numbers, _sort_dense, _gather, _gather_ids, _count_neighbors,
+               _fill_neighbors, _predict, _lambda, _delta, _update_velocity, _density]
         if self.vorticity:
             out += [_vorticity_omega, _vorticity_apply]
         if self.viscosity:
@@ -702,17 +719,18 @@ class NumbaBackend(Backend):
         _gather(ei, e3, e3)
         _gather_ids(ei, ei, ei)
         _predict(c, e3, e3, e3)
-        _lambda(c, ob, start, cells, sparse, e3, e3, e1, e1)
-        _delta(c, ob, start, cells, sparse, e3, e3, e1, e3, e3)
-        _collide_all(c, ob, e3, e3)
+        first, listed = np.zeros(1, dtype=np.int64), self._neighbor_list[:0]
+        _count_neighbors(c, start, cells, sparse, e3, first)
+        _fill_neighbors(c, start, cells, sparse, e3, first, listed)
+        _lambda(c, ob, first, listed, e3, e1, e1)
+        _delta(c, ob, first, listed, e3, e1, e3, e3)
         _update_velocity(c, ob, e3, e3, e3)
         _density(c, ob, start, cells, sparse, e3, e1)
-        _copy(e3, e3)
         if self.vorticity:
-            _vorticity_omega(c, start, cells, sparse, e3, e3, e3, e3, e1)
-            _vorticity_apply(c, start, cells, sparse, e3, e3, e3, e1, e3)
+            _vorticity_omega(c, first, listed, e3, e3, e3, e1)
+            _vorticity_apply(c, first, listed, e3, e3, e1, e3)
         if self.viscosity:
-            _viscosity(c, start, cells, sparse, e3, e3, e3, e3)
+            _viscosity(c, first, listed, e3, e3, e3)
         after = sum(sum(k.stats.cache_misses.values()) for k in self._kernels())
         return time.perf_counter() - t0, after > before
 
@@ -765,8 +783,9 @@ class NumbaBackend(Backend):
             raise RuntimeError("find_neighbors must run before this stage")
 
     def _neighbors(self) -> tuple:
+        """(first, neighbour list) of the step, as the neighbour loops take them."""
         self._require_grid()
-        return self._grid.arrays()
+        return self._first, self._neighbor_list
 
     # ------------------------------------------------------------------ stages
     def predict(self):
@@ -788,11 +807,18 @@ class NumbaBackend(Backend):
         self.v, self._spare_v = self._spare_v, self.v
         self.ids, self._spare_ids = self._spare_ids, self.ids
         self.p = self.p0
+        # every particle's neighbours j (j in sorted order), counted, then written: no capacity
+        grid = self._grid.arrays()
+        _count_neighbors(self.consts, *grid, self.p0, self._first)
+        np.cumsum(self._first[1:], out=self._first[1:])
+        total = int(self._first[-1])
+        if len(self._neighbor_list) < total or len(self._neighbor_list) > 2 * total + 1024:
+            self._neighbor_list = np.empty(total + total // 8, dtype=self._neighbor_list.dtype)
+        _fill_neighbors(self.consts, *grid, self.p0, self._first, self._neighbor_list)
         self._grid_valid = True
 
     def compute_lambda(self):
-        _lambda(self.consts, self.obstacles, *self._neighbors(), self.p0, self.p, self.lam,
-                self.rho)
+        _lambda(self.consts, self.obstacles, *self._neighbors(), self.p, self.lam, self.rho)
 
     def _next_positions(self) -> np.ndarray:
         """A positions buffer that is neither p0 (the pair set) nor the current p (Jacobi)."""
@@ -800,7 +826,7 @@ class NumbaBackend(Backend):
 
     def apply_delta(self):
         dest = self._next_positions()
-        _delta(self.consts, self.obstacles, *self._neighbors(), self.p0, self.p, self.lam, dest,
+        _delta(self.consts, self.obstacles, *self._neighbors(), self.p, self.lam, dest,
                self._delta)
         self.p = dest
 
@@ -818,20 +844,18 @@ class NumbaBackend(Backend):
         if not self.vorticity:
             return
         grid = self._neighbors()
-        _vorticity_omega(self.consts, *grid, self.p0, self.p, self.v, self._omega,
-                         self._omega_norm)
-        _vorticity_apply(self.consts, *grid, self.p0, self.p, self._omega, self._omega_norm,
-                         self.v)
+        _vorticity_omega(self.consts, *grid, self.p, self.v, self._omega, self._omega_norm)
+        _vorticity_apply(self.consts, *grid, self.p, self._omega, self._omega_norm, self.v)
 
     def apply_viscosity(self):
         if not self.viscosity:
             return
-        _viscosity(self.consts, *self._neighbors(), self.p0, self.p, self.v, self._spare_v)
+        _viscosity(self.consts, *self._neighbors(), self.p, self.v, self._spare_v)
         self.v, self._spare_v = self._spare_v, self.v
 
     def commit_positions(self):
         self._threads_on()
-        _copy(self.p, self.x)
+        self.x[:] = self.p
 
     def set_time_step(self, dt):
         super().set_time_step(dt)
