@@ -341,12 +341,24 @@ def _gather_ids(order, src, dst):
 
 
 @_parallel
-def _count_neighbors(consts, start, cells, sparse, p0, counts):
+def _gather_predicted(order, p, p0, rows):
+    """p0[t] = p[order[t]], and the same positions in double as rows ([3, N], one contiguous
+    array per axis, so that the neighbour walks' pair tests run several candidates at once)."""
+    for t in prange(order.shape[0]):
+        s = order[t]
+        for a in range(3):
+            p0[t, a] = p[s, a]
+            rows[a, t] = np.float64(p[s, a])
+
+
+@_parallel
+def _count_neighbors(consts, start, cells, sparse, p0, rows, counts):
     """counts[i + 1] = the number of j != i with |p0_i - p0_j| <= h: the 9 rows of 3 cells
-    around p0_i, as the GPU's for_each_pair walks them."""
+    around p0_i, as the GPU's for_each_pair walks them (``rows``: p0 in double, [3, N])."""
     for i in prange(p0.shape[0]):
         c = consts[0]
-        xi, yi, zi = np.float64(p0[i, 0]), np.float64(p0[i, 1]), np.float64(p0[i, 2])
+        qx, qy, qz = rows[0], rows[1], rows[2]
+        xi, yi, zi = qx[i], qy[i], qz[i]
         cx, cy, cz = _cell_of(c, p0, i)
         found = 0
         for z in range(max(cz - 1, 0), min(cz + 2, c.nz)):
@@ -354,26 +366,31 @@ def _count_neighbors(consts, start, cells, sparse, p0, counts):
                 b, e = _row_range(start, cells, sparse, (z * c.ny + y) * c.nx,
                                   max(cx - 1, 0), min(cx + 1, c.nx - 1))
                 for j in range(b, e):
-                    found += (j != i) * _is_pair(p0, j, xi, yi, zi, c.pair_h2)
+                    dx, dy, dz = xi - qx[j], yi - qy[j], zi - qz[j]
+                    found += (j != i) * (dx * dx + dy * dy + dz * dz <= c.pair_h2)
         counts[i + 1] = found
 
 
 @_parallel
-def _fill_neighbors(consts, start, cells, sparse, p0, first, neighbors):
-    """neighbors[first[i] .. first[i + 1]] = those j, in sorted order (the same walk)."""
+def _fill_neighbors(consts, start, cells, sparse, p0, rows, first, neighbors):
+    """neighbors[first[i] .. first[i + 1]] = those j, in sorted order (the same walk). Every
+    candidate is written to the next free slot, which only a neighbour keeps (no branch to
+    mispredict); the last slot is never passed, so no particle writes into another's list."""
     for i in prange(p0.shape[0]):
         c = consts[0]
-        xi, yi, zi = np.float64(p0[i, 0]), np.float64(p0[i, 1]), np.float64(p0[i, 2])
+        qx, qy, qz = rows[0], rows[1], rows[2]
+        xi, yi, zi = qx[i], qy[i], qz[i]
         cx, cy, cz = _cell_of(c, p0, i)
-        k = first[i]
+        k, end = first[i], first[i + 1]
         for z in range(max(cz - 1, 0), min(cz + 2, c.nz)):
             for y in range(max(cy - 1, 0), min(cy + 2, c.ny)):
                 b, e = _row_range(start, cells, sparse, (z * c.ny + y) * c.nx,
                                   max(cx - 1, 0), min(cx + 1, c.nx - 1))
                 for j in range(b, e):
-                    if j != i and _is_pair(p0, j, xi, yi, zi, c.pair_h2):
+                    dx, dy, dz = xi - qx[j], yi - qy[j], zi - qz[j]
+                    if k < end:
                         neighbors[k] = j
-                        k += 1
+                    k += (j != i) * (dx * dx + dy * dy + dz * dz <= c.pair_h2)
 
 
 # ---------------------------------------------------------------------------------- stages
@@ -676,6 +693,7 @@ class NumbaBackend(Backend):
         self._grid = _Grid(n, self.layout)
         # the step's neighbour lists (CSR): built from the sorted grid by find_neighbors
         self._first = np.zeros(n + 1, dtype=np.int64)
+        self._p0_rows = np.zeros((3, n), dtype=np.float64)
         self._neighbor_list = np.zeros(0, dtype=np.int32 if n < 2**31 else np.int64)
         self._frame = None  # the frame density's own grid and scratch, made when first asked
         self.vorticity = params.vorticity_epsilon is not None
@@ -695,7 +713,8 @@ class NumbaBackend(Backend):
     def _kernels(self) -> list:
         """The compiled functions this scene runs (a term that is off: not among them; the
         collision response alone, for a solve of zero iterations, compiles when first used)."""
-        out = [_cell_numbers, _sort_dense, _gather, _gather_ids, _count_neighbors,
+        out = [_cell_numbers, _sort_dense, _gather, _gather_ids, _gather_predicted,
+               _count_neighbors,
                _fill_neighbors, _predict, _lambda, _delta, _update_velocity, _density]
         if self.vorticity:
             out += [_vorticity_omega, _vorticity_apply]
@@ -720,8 +739,10 @@ class NumbaBackend(Backend):
         _gather_ids(ei, ei, ei)
         _predict(c, e3, e3, e3)
         first, listed = np.zeros(1, dtype=np.int64), self._neighbor_list[:0]
-        _count_neighbors(c, start, cells, sparse, e3, first)
-        _fill_neighbors(c, start, cells, sparse, e3, first, listed)
+        rows = np.zeros((3, 0), dtype=np.float64)
+        _gather_predicted(ei, e3, e3, rows)
+        _count_neighbors(c, start, cells, sparse, e3, rows, first)
+        _fill_neighbors(c, start, cells, sparse, e3, rows, first, listed)
         _lambda(c, ob, first, listed, e3, e1, e1)
         _delta(c, ob, first, listed, e3, e1, e3, e3)
         _update_velocity(c, ob, e3, e3, e3)
@@ -801,7 +822,7 @@ class NumbaBackend(Backend):
         # the state in sorted order; p0 keeps the predicted positions (the step's pair set)
         _gather(order, self.x, self._spare_x)
         _gather(order, self.v, self._spare_v)
-        _gather(order, self.p, self.p0)
+        _gather_predicted(order, self.p, self.p0, self._p0_rows)
         _gather_ids(order, self.ids, self._spare_ids)
         self.x, self._spare_x = self._spare_x, self.x
         self.v, self._spare_v = self._spare_v, self.v
@@ -809,12 +830,13 @@ class NumbaBackend(Backend):
         self.p = self.p0
         # every particle's neighbours j (j in sorted order), counted, then written: no capacity
         grid = self._grid.arrays()
-        _count_neighbors(self.consts, *grid, self.p0, self._first)
+        _count_neighbors(self.consts, *grid, self.p0, self._p0_rows, self._first)
         np.cumsum(self._first[1:], out=self._first[1:])
         total = int(self._first[-1])
         if len(self._neighbor_list) < total or len(self._neighbor_list) > 2 * total + 1024:
             self._neighbor_list = np.empty(total + total // 8, dtype=self._neighbor_list.dtype)
-        _fill_neighbors(self.consts, *grid, self.p0, self._first, self._neighbor_list)
+        _fill_neighbors(self.consts, *grid, self.p0, self._p0_rows, self._first,
+                        self._neighbor_list)
         self._grid_valid = True
 
     def compute_lambda(self):
