@@ -11,12 +11,12 @@
 #   sweep     the dam break's iterations x substeps trade on GPU 0 (needs dask.distributed)
 #   lanes     ms/step for every lane count of the neighbour loops (scripts/lanes_sweep.py)
 #   profile   time per stage (scripts/stage_profile.py)
-#   wheels    nothing but the wheel install below (a call that carries .whl-llvmlite/ alone)
+#   wheels    nothing but the wheel install below (a call that carries .whl-numba/ alone)
 #   cpu_scaling  the cpu backend (Numba) against SPlisHSPlasH's PBF at 1, 2, 4, 8, 16 threads
 #             (PBF_THREADS), 16,200 and ~250k particles (PBF_SCALING_SIZES 30,75 = a/30, a/75;
 #             PBF_SCALING_STEPS 100,20): scripts/cpu_scaling.py, its table in cpu_scaling.md
 # Each step's output goes to $PBF_LOGS/STEP.log (default ./gpu_check_logs) as it runs, its
-# other files (JSON, CSV, plots) beside it. Wheels in .whl/ and .whl-llvmlite/
+# other files (JSON, CSV, plots) beside it. Wheels in .whl/ and .whl-numba/
 # (scripts/fetch_device_wheels.sh) are installed first into /tmp/pbf-wheels, for a machine
 # without internet; what an earlier call installed there stays.
 set -u -o pipefail
@@ -28,7 +28,7 @@ COUNTS=${PBF_COUNTS:-2k,12k,27k,80k,1M}
 steps=${*:-install test bench}
 PY=python3
 
-for wheels in "$REPO/.whl" "$REPO/.whl-llvmlite"; do
+for wheels in "$REPO/.whl" "$REPO/.whl-numba"; do
     if compgen -G "$wheels/*.whl" >/dev/null; then
         python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
             --target /tmp/pbf-wheels "$wheels"/*.whl
@@ -82,6 +82,7 @@ for step in $steps; do
         python3 -c "import numba, llvmlite; print('numba', numba.__version__, 'llvmlite', llvmlite.__version__)" ;;
     cpu_scaling)
         nproc
+        "$PY" -c "import numba; print('numba', numba.__version__)"
         (cd "$out" && PBF_LOGS="$out" timeout "${PBF_SCALING_TIMEOUT:-570}" "$PY" -P \
             "$REPO/scripts/cpu_scaling.py" --threads "${PBF_THREADS:-1,2,4,8,16}" \
             --sizes "${PBF_SCALING_SIZES:-30,75}" --steps "${PBF_SCALING_STEPS:-100,20}") ;;
