@@ -202,3 +202,16 @@ def test_the_cache_falls_back_to_a_temporary_folder(monkeypatch):
     monkeypatch.setattr(numba.config, "CACHE_DIR", "/given")
     nb._cache_folder_fallback()
     assert numba.config.CACHE_DIR == "/given"
+
+
+def test_a_nan_position_is_sorted_into_a_cell_of_the_table():
+    """A NaN (a blown-up run, stopped by the run's checks) must not index outside the cell
+    table: it goes to cell 0 and the step finishes."""
+    scene = loads_scene(small_scene_text(steps=2))
+    sim = Simulation(scene, backend="cpu")
+    x, v = sim.state()
+    x[3] = np.nan
+    sim.set_state(x, v)
+    sim.step()
+    x, _ = sim.state()
+    assert np.isnan(x[3]).all() and np.isfinite(np.delete(x, 3, axis=0)).all()

@@ -132,9 +132,9 @@ def _limit_speed(c, vx, vy, vz):
 @_jit
 def _cell_axis(x, inv_cell, n):
     """floor(x / cell) in double, clamped to the domain's cells (1-Lipschitz: particles outside
-    the box still find every neighbour in the 27 cells)."""
+    the box still find every neighbour in the 27 cells); NaN gives cell 0."""
     f = np.floor(np.float64(x) * inv_cell)
-    if f < 0.0:
+    if not f >= 0.0:  # below the box, or NaN: cell 0 (a NaN must not index the tables)
         f = 0.0
     if f > n - 1:
         f = np.float64(n - 1)
