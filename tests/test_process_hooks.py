@@ -21,6 +21,8 @@ from tests.conftest import (REPO, assert_same_datasets, frames_now, pbf_process,
 API_RUNS = r"""
 import atexit, resource, signal, sys
 import click, h5py, numpy, scipy, yaml  # what pbfcli imports: their effects are not its own
+import multiprocessing.util, numba  # the cpu backend's Numba, and what its thread pool imports
+numba.njit(lambda: None)  # a Numba function's weakref.finalize (Python's exit hook for them)
 
 
 def hooks():
