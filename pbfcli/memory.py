@@ -16,8 +16,10 @@ CPU_BYTES_PER_PARTICLE = 20 * 3 * 8 + 40 * 120
 NUMBA_BYTES_PER_PARTICLE = 12 * 3 * 8 + 12 * 8 + 45 * 4 + 200
 #: the host bytes per particle of each CPU backend, by resolved name
 HOST_BYTES_PER_PARTICLE = {"numpy": CPU_BYTES_PER_PARTICLE, "cpu": NUMBA_BYTES_PER_PARTICLE}
-# Host bytes to build the initial lattice and hand it to any backend (float64 temporaries).
-SETUP_BYTES_PER_PARTICLE = 200
+# Host bytes to build the initial lattice and hand it to the GPU: x and v in the working
+# precision (the lattice is made and uploaded in chunks), plus the ids uploaded with them.
+SETUP_VALUES_PER_PARTICLE = 6
+SETUP_INT_BYTES_PER_PARTICLE = 4
 
 
 def available_memory() -> int:
@@ -32,6 +34,13 @@ def available_memory() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
+def setup_bytes_per_particle(precision: str) -> int:
+    """Host bytes a particle needs while a GPU simulation is set up."""
+    import numpy as np
+
+    return SETUP_VALUES_PER_PARTICLE * np.dtype(precision).itemsize + SETUP_INT_BYTES_PER_PARTICLE
+
+
 def check_memory(scene: Scene, backend: str = "cpu") -> int:
     """Refuse a scene whose particle count needs more host memory than the machine has.
 
@@ -41,7 +50,8 @@ def check_memory(scene: Scene, backend: str = "cpu") -> int:
     from .lattice import estimate_particle_count
 
     count = estimate_particle_count(scene)
-    per_particle = HOST_BYTES_PER_PARTICLE.get(backend, SETUP_BYTES_PER_PARTICLE)
+    per_particle = HOST_BYTES_PER_PARTICLE.get(backend) or setup_bytes_per_particle(
+        scene.get("simulation.precision"))
     need, have = count * per_particle, available_memory()
     if need > have:
         raise SceneError("fluid.spacing", scene.get("fluid.spacing"),
