@@ -10,9 +10,14 @@ from .scene import Scene
 # Host bytes one particle needs on the NumPy backend: ~20 per-particle float64 arrays of 3 and
 # ~40 neighbour pairs of (two int64 indices + distance + W + 3 gradient components + scratch).
 CPU_BYTES_PER_PARTICLE = 20 * 3 * 8 + 40 * 120
+# Host bytes one particle needs on the Numba cpu backend: about 12 arrays of 3 reals (state,
+# sorted copies, scratch) and 12 of one index or real (grid, lambda, density), in float64, the
+# step's neighbour lists (~40 int32 indices) and the initial lattice's float64 temporaries.
+NUMBA_BYTES_PER_PARTICLE = 12 * 3 * 8 + 12 * 8 + 45 * 4 + 200
+#: the host bytes per particle of each CPU backend, by resolved name
+HOST_BYTES_PER_PARTICLE = {"numpy": CPU_BYTES_PER_PARTICLE, "cpu": NUMBA_BYTES_PER_PARTICLE}
 # Host bytes to build the initial lattice and hand it to the GPU: x and v in the working
-# precision (the lattice is made, and the state uploaded, in chunks), plus a margin for the
-# chunks' temporaries.
+# precision (the lattice is made and uploaded in chunks), plus the ids uploaded with them.
 SETUP_VALUES_PER_PARTICLE = 6
 SETUP_INT_BYTES_PER_PARTICLE = 4
 
@@ -39,12 +44,13 @@ def setup_bytes_per_particle(precision: str) -> int:
 def check_memory(scene: Scene, backend: str = "cpu") -> int:
     """Refuse a scene whose particle count needs more host memory than the machine has.
 
-    ``backend`` is the resolved one ("cpu" or "gpu"); the GPU backend checks device memory itself.
+    ``backend`` is the resolved one ("cpu", "numpy" or "gpu"); the GPU backend checks device
+    memory itself.
     """
     from .lattice import estimate_particle_count
 
     count = estimate_particle_count(scene)
-    per_particle = CPU_BYTES_PER_PARTICLE if backend == "cpu" else setup_bytes_per_particle(
+    per_particle = HOST_BYTES_PER_PARTICLE.get(backend) or setup_bytes_per_particle(
         scene.get("simulation.precision"))
     need, have = count * per_particle, available_memory()
     if need > have:

@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import InputError, PbfError, RunError
 from .lattice import estimate_particle_count
-from .memory import CPU_BYTES_PER_PARTICLE
+from .memory import HOST_BYTES_PER_PARTICLE
 from .backends.base import FrameBuffers
 from .metrics import FRAME_SUMS, FrameMetrics, metrics_from_sums, reduce_sums
 from .params import SimParams
@@ -205,8 +205,8 @@ def explain(scene: Scene, backend: str | None = None) -> str:
     name, reason = resolve_backend_name(backend or scene.get("simulation.backend"))
     count = len(initial_particles(scene, params, name)[0])
     capacity = None
-    if name == "cpu":
-        per_particle = CPU_BYTES_PER_PARTICLE
+    if name != "gpu":
+        per_particle = HOST_BYTES_PER_PARTICLE[name]
         memory = f"about {count * per_particle / 2**20:.1f} MiB ({per_particle} B/particle)"
     else:  # the GPU backend's own allocation plan (no CuPy import needed)
         from .backends.cupy_backend import bytes_needed
