@@ -202,7 +202,7 @@ def explain(scene: Scene, backend: str | None = None) -> str:
     from .lattice import initial_particles
 
     params = SimParams.from_scene(scene)
-    name, reason = resolve_backend_name(backend or scene.get("simulation.backend"))
+    name, reason = resolve_backend_name(backend or scene.get("simulation.backend"), params)
     count = len(initial_particles(scene, params, name)[0])
     capacity = None
     if name != "gpu":

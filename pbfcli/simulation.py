@@ -20,7 +20,7 @@ class Simulation:
         self.scene = scene
         params = params or SimParams.from_scene(scene)
         self.backend_name, self.backend_reason = resolve_backend_name(
-            backend or scene.get("simulation.backend"))
+            backend or scene.get("simulation.backend"), params)
         positions, velocities = initial_particles(scene, params, self.backend_name)
         self.n_particles = len(positions)
         self.backend = create_backend(self.backend_name, params, self.n_particles,

@@ -213,3 +213,21 @@ def test_a_file_without_the_fallback_metric_reads_as_zero_fallbacks(tmp_path):
         check = traj.verify()
     assert check.damage is None and check.verified == check.frames == 6
     assert (metrics["solver_fallbacks"] == 0).all() and len(metrics["solver_fallbacks"]) == 6
+
+
+def test_solver_options_run_on_the_numpy_backend_where_numba_has_none():
+    """The Numba cpu path has no solver options: a scene with them runs on the numpy backend,
+    and says so, instead of silently dropping them."""
+    from pbfcli.backends import numba_available, resolve_backend_name
+    from pbfcli.params import SimParams
+    from pbfcli.scene import loads_scene
+    from tests.conftest import small_scene_text
+
+    plain = SimParams.from_scene(loads_scene(small_scene_text()))
+    accelerated = SimParams.from_scene(loads_scene(
+        small_scene_text() + "\n[simulation.solver]\nchebyshev = true\n"))
+    assert accelerated.solver is not None and plain.solver is None
+    name, reason = resolve_backend_name("cpu", accelerated)
+    assert name == "numpy" and "[simulation.solver]" in reason
+    if numba_available()[0]:
+        assert resolve_backend_name("cpu", plain)[0] == "cpu"

@@ -106,9 +106,18 @@ def _resolve_cpu(prefix: str) -> tuple[str, str]:
     return ("cpu" if ok else "numpy"), f"{prefix} ({cpu_path()})"
 
 
-def resolve_backend_name(requested: str) -> tuple[str, str]:
+def resolve_backend_name(requested: str, params=None) -> tuple[str, str]:
     """Map auto|gpu|cpu|numpy to the backend that will run ("gpu", "cpu" for the Numba path,
-    "numpy"), and a line saying why."""
+    "numpy"), and a line saying why. With the scene's ``params``, a scene the Numba path
+    cannot run (``[simulation.solver]`` options) goes to the numpy backend, which can."""
+    name, reason = _resolve(requested)
+    if name == "cpu" and params is not None and getattr(params, "solver", None) is not None:
+        return "numpy", (f"{reason}; the Numba path has no [simulation.solver] options, so the "
+                         "numpy backend (the reference) runs this scene")
+    return name, reason
+
+
+def _resolve(requested: str) -> tuple[str, str]:
     if requested not in BACKEND_NAMES:
         raise BackendUnavailable(f"backend = {requested!r}: one of {', '.join(BACKEND_NAMES)}")
     if requested == "numpy":
