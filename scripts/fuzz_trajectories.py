@@ -18,9 +18,13 @@ damaged copy to
   the time limit with exit 0, 1 or 2.
 
 Each command runs in a child forked from this process, which has pbfcli imported already (the
-command's own time, without the interpreter's start). Prints the hangs, crashes (an exit other
-than 0, 1, 2) and silently wrong results found, the longest time a command took, and exits 1
-if any was found. tests/test_trajectory_fuzz.py runs a small sample of it.
+command's own time, without the interpreter's start). The child leads a session (process group)
+of its own: at the time limit the whole group is killed, the processes the command forked
+(pbf checks a file in a forked child) with it, and the command counts as a hang. Prints the
+hangs, crashes (an exit other than 0, 1, 2, an "internal error", an error of more than one
+line) and silently wrong results found, the exit codes per command and the longest time a
+command took, and exits 1 if any hang, crash or wrong result was found.
+tests/test_trajectory_fuzz.py runs a small sample of it.
 """
 
 from __future__ import annotations
@@ -77,14 +81,16 @@ class Outcome:
 
 
 def in_child(work, timeout: float) -> Outcome:
-    """``work()`` (its return value the exit status) in a forked child, its output captured;
-    killed after ``timeout`` seconds."""
+    """``work()`` (its return value the exit status) in a forked child that leads a process
+    group of its own, its output captured; the whole group killed after ``timeout`` seconds
+    (then ``rc`` is None), and whatever of it outlived the child once it ended."""
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         start = time.monotonic()
         pid = os.fork()
         if pid == 0:
             code = 70
             try:
+                os.setsid()  # as start_new_session: the group is this child and all it forks
                 os.dup2(out.fileno(), 1)
                 os.dup2(err.fileno(), 2)
                 code = work()
@@ -106,13 +112,22 @@ def in_child(work, timeout: float) -> Outcome:
                 break
             time.sleep(0.005)
         else:
-            os.kill(pid, signal.SIGKILL)
+            kill_group(pid)
             os.waitpid(pid, 0)
         seconds = time.monotonic() - start
+        kill_group(pid)  # a grandchild left running after the child ended
         out.seek(0)
         err.seek(0)
         return Outcome(rc, seconds, out.read().decode("utf-8", "replace"),
                        err.read().decode("utf-8", "replace"))
+
+
+def kill_group(pgid: int) -> None:
+    """SIGKILL every process of the process group ``pgid`` (none left: nothing to do)."""
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
 
 
 def pbf(*args, timeout: float) -> Outcome:
@@ -129,16 +144,21 @@ def make_sources(work: Path, kills: int, rng: random.Random) -> tuple[Path, Path
     scene = work / "scene.toml"
     scene.write_text(SCENE)
     reference = work / "reference.h5"
-    run = subprocess.run([sys.executable, "-m", "pbfcli.cli", "run", str(scene), "-o",
-                          str(reference), "-q"], capture_output=True, text=True, timeout=300)
+    run = subprocess.Popen([sys.executable, "-m", "pbfcli.cli", "run", str(scene), "-o",
+                            str(reference), "-q"], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        _, err = run.communicate(timeout=300)
+    finally:
+        kill_group(run.pid)
     if run.returncode != 0:
-        raise SystemExit(f"the reference run failed: {run.stderr.strip()}")
+        raise SystemExit(f"the reference run failed: {err.strip()}")
     sources = [reference]
     for i in range(kills):
         out = work / f"killed{i}.h5"
         proc = subprocess.Popen([sys.executable, "-m", "pbfcli.cli", "run", str(scene), "-o",
                                  str(out), "-q"], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
+                                stderr=subprocess.DEVNULL, start_new_session=True)
         wait_frames = rng.randrange(0, 31)
         deadline = time.monotonic() + 120
         while proc.poll() is None and time.monotonic() < deadline:
@@ -146,7 +166,7 @@ def make_sources(work: Path, kills: int, rng: random.Random) -> tuple[Path, Path
                 break
             time.sleep(0.002)
         time.sleep(rng.uniform(0, 0.01))
-        proc.kill()
+        kill_group(proc.pid)
         proc.wait()
         if out.exists():
             sources.append(out)
@@ -285,6 +305,10 @@ def wrong_info(text: str, ref: Reference) -> list[str]:
     if verified > len(ref.times):
         return [f"{verified} frames verified, the run wrote {len(ref.times)}"]
     wrong = []
+    if info.get("n_particles") not in (None, ref.n):
+        wrong.append(f"{info['n_particles']} particles, the run has {ref.n}")
+    if verified and info.get("time") is not None and info["time"] != ref.times[verified - 1]:
+        wrong.append(f"time {info['time']} of frame {verified - 1}")
     for name, summary in (info.get("metrics") or {}).items():
         values = ref.metrics[name][:verified]
         if not len(values):
@@ -294,7 +318,9 @@ def wrong_info(text: str, ref: Reference) -> list[str]:
                           ("min", finite.min() if len(finite) else None),
                           ("max", finite.max() if len(finite) else None)):
             got = summary.get(key)
-            if want is not None and got is not None and got != want.item():
+            if want is None or (got is None and not np.isfinite(want)):
+                continue  # info gives a value that is not a number as null
+            if got is None or got != want.item():
                 wrong.append(f"metric {name} {key}")
     return wrong
 
