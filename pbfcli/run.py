@@ -24,6 +24,7 @@ from .scene import Scene
 from .simulation import Simulation
 from .trajectory import (IsolationFailed, OutputLock, ResumePoint, Trajectory, TrajectoryWriter,
                          isolated, writer_alive)
+from .trajectory.writer import failure_cause
 
 
 class RunWarning(UserWarning):
@@ -522,10 +523,10 @@ def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
     except (OSError, RuntimeError, KeyError) as exc:  # h5py: KeyError for a damaged object
         errno_text = getattr(exc, "strerror", None) or str(exc).splitlines()[0] or \
             type(exc).__name__
+        cause = getattr(exc, "cause", None) or failure_cause(exc)
         raise RunError(f"step {frame.step}: writing frame {writer.frames} to "
-                       f"{str(writer.path)!r} failed ({errno_text}); likely cause: the disk is "
-                       f"full or the file system failed; the {writer.frames} complete frames are "
-                       "kept") from None
+                       f"{str(writer.path)!r} failed ({errno_text}); {cause}; the "
+                       f"{writer.frames} complete frames are kept") from None
     return metrics
 
 

@@ -130,3 +130,48 @@ def test_a_nan_time_is_damage_that_info_names(cli, copy):
     with h5py.File(copy, "r+") as f:
         f["pbf/metrics/time"][4] = np.nan
     assert_one_line_error(cli("info", copy), "time of frame 4", code=2)
+
+
+#: what h5py raises where HDF5 finds the file's own structure damaged while it writes: no errno
+DAMAGED_WRITE = OSError("Can't synchronously write data (incorrect metadata checksum after all "
+                        "read attempts)")
+
+
+def test_a_frame_write_that_meets_damage_names_it_not_a_full_disk(cli, tmp_path, monkeypatch):
+    (tmp_path / "scene.toml").write_text(small_scene_text(steps=STEPS))
+    real_put = layout.put_rows
+
+    def put_rows(dataset, start, rows):  # frame 3's points meet a damaged chunk index
+        if dataset.name == "/VTKHDF/Points" and start == 3 * 216:
+            raise DAMAGED_WRITE
+        return real_put(dataset, start, rows)
+
+    monkeypatch.setattr(layout, "put_rows", put_rows)
+    out = tmp_path / "out.h5"
+    err = assert_one_line_error(cli("run", tmp_path / "scene.toml", "-o", out, "-q"),
+                                "writing frame 3", "incorrect metadata checksum",
+                                "structure for /VTKHDF/Points is damaged", code=1)
+    assert "disk" not in err
+    with Trajectory(out) as traj:
+        assert traj.n_frames == 3 and traj.status == "interrupted"
+
+
+def test_a_resume_whose_reopen_meets_damage_names_it_not_a_full_disk(cli, copy, scene_file,
+                                                                    monkeypatch):
+    interrupted(copy)
+    real_modify = h5py.AttributeManager.modify
+
+    def modify(attrs, name, value):  # the run's own attributes do not write
+        if name == "status":
+            raise KeyError("Unable to synchronously modify attribute (bad object header "
+                           "version number)")
+        return real_modify(attrs, name, value)
+
+    monkeypatch.setattr(h5py.AttributeManager, "modify", modify)
+    err = assert_one_line_error(resume(cli, copy), "reopening", "bad object header",
+                                "structure for /pbf (its attributes) is damaged",
+                                "complete frames are kept", code=1)
+    assert "disk" not in err
+    monkeypatch.undo()
+    with Trajectory(copy) as traj:  # and its frames are kept
+        assert traj.n_frames == 6

@@ -27,6 +27,7 @@ becomes the one an uninterrupted run writes without ever being cut.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -184,22 +185,54 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     f.flush()
 
 
+class WriteFailed(OSError):
+    """A write to the trajectory's object ``obj`` (a dataset, or a group's attributes) failed;
+    ``cause`` is what HDF5 or the system raised."""
+
+    def __init__(self, obj: str, cause: BaseException):
+        text = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
+        super().__init__(f"{obj}: {text}")
+        self.obj, self.cause = obj, cause
+
+
+#: what a failed write raises: h5py's errors of HDF5 (KeyError for an object that does not
+#: open), and the system's
+WRITE_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError)
+
+
+@contextlib.contextmanager
+def writing(obj: str):
+    """Within: a failed write is a :class:`WriteFailed` naming ``obj``."""
+    try:
+        yield
+    except WriteFailed:
+        raise
+    except WRITE_ERRORS as exc:
+        raise WriteFailed(obj, exc) from exc
+
+
+def _modify(file: h5py.File, group: str, values) -> None:
+    """Rewrite attributes of ``group`` in place: ``values`` of (name, value)."""
+    with writing(f"/{group} (its attributes)"):
+        attrs = file[group].attrs
+        for name, value in values:
+            attrs.modify(name, value)
+
+
 def mark_running(pbf: h5py.Group, resumed: int) -> None:
     """Record that this process writes the file now: fixed-size values, created with the layout
     and rewritten in place (which SWMR allows) when a run resumes it."""
-    for name, value in (("status", fixed_text("running", STATUS_LEN)),
-                        ("message", fixed_text("", MESSAGE_LEN)),
-                        ("writer_pid", np.int64(os.getpid())),
-                        ("writer_host", fixed_text(socket.gethostname(), HOST_LEN)),
-                        ("resumed", np.int64(resumed))):
-        pbf.attrs.modify(name, value)
+    _modify(pbf.file, PBF, (("status", fixed_text("running", STATUS_LEN)),
+                            ("message", fixed_text("", MESSAGE_LEN)),
+                            ("writer_pid", np.int64(os.getpid())),
+                            ("writer_host", fixed_text(socket.gethostname(), HOST_LEN)),
+                            ("resumed", np.int64(resumed))))
 
 
 def mark_status(file: h5py.File, status: str, message: str) -> None:
     """Rewrite the run's status (running, complete, interrupted) and message in place."""
-    pbf = file[PBF]
-    pbf.attrs.modify("status", fixed_text(status, STATUS_LEN))
-    pbf.attrs.modify("message", fixed_text(message, MESSAGE_LEN))
+    _modify(file, PBF, (("status", fixed_text(status, STATUS_LEN)),
+                        ("message", fixed_text(message, MESSAGE_LEN))))
 
 
 def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
@@ -207,45 +240,40 @@ def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
     """Append frame ``frame``'s rows: points in world coordinates, the ``fields`` taken from
     ``values``, VTK's step rows and the metrics. It counts only once :func:`count_frame` marks
     it, after a flush."""
-    root, k, n = file[VTKHDF], frame, n_particles
-    put_rows(root["Points"], k * n, world)
-    for name in fields:
-        put_rows(root["PointData"][name], k * n, values[name])
-    steps = root["Steps"]
-    put_rows(steps["Values"], k, metrics.time)
-    put_rows(steps["PartOffsets"], k, 0)
-    put_rows(steps["NumberOfParts"], k, 1)
-    put_rows(steps["PointOffsets"], k, k * n)
-    put_rows(steps["CellOffsets"], k, np.zeros(4))
-    put_rows(steps["ConnectivityIdOffsets"], k, np.zeros(4))
-    for name in fields:
-        put_rows(steps["PointDataOffsets"][name], k, k * n)
-    for name, value in metrics.as_dict().items():
-        put_rows(file[METRICS][name], k, value)
+    k, n = frame, n_particles
+    rows = [(POINTS, k * n, world)]
+    rows += [(f"{POINT_DATA}/{name}", k * n, values[name]) for name in fields]
+    rows += [(TIMES, k, metrics.time), (f"{STEPS}/PartOffsets", k, 0),
+             (f"{STEPS}/NumberOfParts", k, 1), (f"{STEPS}/PointOffsets", k, k * n),
+             (f"{STEPS}/CellOffsets", k, np.zeros(4)),
+             (f"{STEPS}/ConnectivityIdOffsets", k, np.zeros(4))]
+    rows += [(f"{STEPS}/PointDataOffsets/{name}", k, k * n) for name in fields]
+    rows += [(f"{METRICS}/{name}", k, value) for name, value in metrics.as_dict().items()]
+    for name, start, data in rows:
+        with writing(f"/{name}"):
+            put_rows(file[name], start, data)
 
 
 def write_resume_state(file: h5py.File, frame: int, positions: np.ndarray,
                        velocities: np.ndarray) -> None:
     """Store frame ``frame``'s exact solver state (solver coordinates) in its resume slot."""
-    x_name, v_name = resume_names(frame)
-    file[RESUME][x_name][...] = positions
-    file[RESUME][v_name][...] = velocities
+    for name, values in zip(resume_names(frame), (positions, velocities)):
+        with writing(f"/{RESUME}/{name}"):
+            file[RESUME][name][...] = values
 
 
 def count_frame(file: h5py.File, frame: int, step: int) -> None:
     """Mark frame ``frame`` (and every one before it) complete, in place."""
-    pbf = file[PBF]
-    pbf["resume"].attrs.modify("slot", np.int64(frame % 2))
-    pbf["resume"].attrs.modify("step", np.int64(step))
-    pbf[FRAMES_COMPLETE][()] = np.int64(frame + 1)  # the frame counts from here on
-    file[STEPS].attrs.modify("NSteps", np.int64(frame + 1))  # and VTK's readers see it
+    _modify(file, RESUME, (("slot", np.int64(frame % 2)), ("step", np.int64(step))))
+    set_frame_count(file, frame + 1)  # the frame counts from here on, and VTK's readers see it
 
 
 def set_frame_count(file: h5py.File, frames: int) -> None:
     """Set the complete-frame marker and VTK's step count in place (a resume that writes frame
     ``frames`` again: it and those after it stop counting)."""
-    file[PBF][FRAMES_COMPLETE][()] = np.int64(frames)
-    file[STEPS].attrs.modify("NSteps", np.int64(frames))
+    with writing(f"/{PBF}/{FRAMES_COMPLETE}"):
+        file[PBF][FRAMES_COMPLETE][()] = np.int64(frames)
+    _modify(file, STEPS, (("NSteps", np.int64(frames)),))
 
 
 def frames_counted(file: h5py.File) -> int:

@@ -15,6 +15,7 @@ import contextlib
 import errno
 import gc
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -72,8 +73,7 @@ class TrajectoryWriter:
             part.unlink(missing_ok=True)
             if isinstance(exc, (OSError, RuntimeError)):
                 raise RunError(f"output {str(self.path)!r}: creating the file failed "
-                               f"({write_error(exc).strerror}); likely cause: the disk is full "
-                               "or the file system failed") from None
+                               f"({write_error(exc).strerror}); {failure_cause(exc)}") from None
             raise
 
     @classmethod
@@ -102,11 +102,10 @@ class TrajectoryWriter:
         except BaseException as exc:
             if self.file is not None:
                 self._close_or_abandon()
-            if isinstance(exc, (OSError, RuntimeError)):
+            if isinstance(exc, layout.WRITE_ERRORS):
                 raise RunError(f"--resume: reopening {str(self.path)!r} failed "
-                               f"({write_error(exc).strerror}); likely cause: the disk is full "
-                               "or the file system failed; its complete frames are kept") \
-                    from None
+                               f"({write_error(exc).strerror}); {failure_cause(exc)}; its "
+                               "complete frames are kept") from None
             raise
         self.frames = frames
         return self
@@ -217,8 +216,8 @@ class TrajectoryWriter:
             layout.count_frame(self.file, k, metrics.step)
             self.frames = k + 1
             self.file.flush()
-        except (OSError, RuntimeError) as exc:
-            raise write_error(exc) from None
+        except layout.WRITE_ERRORS as exc:
+            raise FrameWriteFailed(exc) from None
         if self.identity is None:
             self._place()
 
@@ -248,9 +247,8 @@ class TrajectoryWriter:
             self._abandon()
             if status == "complete":
                 raise RunError(f"closing {str(self.path)!r} failed "
-                               f"({write_error(exc).strerror}); likely cause: the disk is full "
-                               f"or the file system failed; its {self.frames} complete frames "
-                               "are kept") from None
+                               f"({write_error(exc).strerror}); {failure_cause(exc)}; its "
+                               f"{self.frames} complete frames are kept") from None
         if lost is not None:
             raise lost
 
@@ -291,20 +289,49 @@ class TrajectoryWriter:
         return False
 
 
+_ERRNO_IN_TEXT = re.compile(r"errno = (\d+), error message = '([^']*)'")
+
+
 def write_error(exc: BaseException) -> OSError:
     """An HDF5 write failure as an OSError of its cause: HDF5 puts the errno and its message
     inside a text that runs over lines (``file write failed: time = ..., errno = 5, error
     message = 'Input/output error', ...``)."""
-    import re
-
+    if isinstance(exc, layout.WriteFailed):
+        exc = exc.cause
     text = str(exc)
-    found = re.search(r"errno = (\d+), error message = '([^']*)'", text)
+    found = _ERRNO_IN_TEXT.search(text)
     if found:
         return OSError(int(found[1]), found[2])
     if isinstance(exc, OSError) and exc.strerror:
         return exc
     first = text.splitlines()[0] if text else type(exc).__name__
     return OSError(getattr(exc, "errno", None) or errno.EIO, first)
+
+
+def failure_cause(exc: BaseException) -> str:
+    """What likely made a write to a trajectory fail, in words for its error line.
+
+    The operating system refused a write (HDF5's report carries its errno, or the OSError
+    does: a full disk, a file-size limit, a failing file system); or HDF5 found the file's own
+    structure damaged where it had to write (an object header or chunk index that fails its
+    checksum or does not parse: no errno), which no amount of disk space mends.
+    """
+    cause = exc.cause if isinstance(exc, layout.WriteFailed) else exc
+    if _ERRNO_IN_TEXT.search(str(cause)) or (isinstance(cause, OSError) and cause.errno):
+        return "likely cause: the disk is full or the file system failed"
+    if isinstance(exc, layout.WriteFailed):
+        return f"the file's HDF5 structure for {exc.obj} is damaged"
+    return "the file's HDF5 structure is damaged"
+
+
+class FrameWriteFailed(OSError):
+    """Writing a frame failed: ``strerror`` says how (the system's error, or HDF5's first
+    line), :attr:`cause` what is likely behind it (:func:`failure_cause`)."""
+
+    def __init__(self, exc: BaseException):
+        error = write_error(exc)
+        super().__init__(error.errno, error.strerror)
+        self.cause = failure_cause(exc)
 
 
 #: (path, file) of every trajectory this process gave up writing, kept referenced so that
