@@ -1,7 +1,7 @@
 """Damaged trajectories against `pbf info`, `pbf run --resume` and the reader.
 
 Usage: python scripts/fuzz_trajectories.py [--files 1000] [--seed 1] [--timeout 30]
-       [--kills 8] [--render-every 20] [--work DIR]
+       [--kills 8] [--render-every 20] [--work DIR] [--log FILE.jsonl]
 
 Makes a small trajectory run to the end and several left by runs killed (SIGKILL) at random
 moments, then damages copies of them (byte flips, zeroed blocks, truncations) and gives each
@@ -30,6 +30,7 @@ tests/test_trajectory_fuzz.py runs a small sample of it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
@@ -333,11 +334,18 @@ class Tally:
     wrong: list = field(default_factory=list)
     longest: tuple = (0.0, "")
     exits: dict = field(default_factory=dict)
+    slowest: dict = field(default_factory=dict)  # {command: its longest time}
+    log: object = None  # a text file: one JSON line per command run
 
     def took(self, what: str, outcome: Outcome, case: str):
         if outcome.seconds > self.longest[0]:
             self.longest = (outcome.seconds, f"{what} on {case}")
+        self.slowest[what] = max(self.slowest.get(what, 0.0), outcome.seconds)
         self.exits[(what, outcome.rc)] = self.exits.get((what, outcome.rc), 0) + 1
+        if self.log is not None:
+            self.log.write(json.dumps({"command": what, "case": case, "rc": outcome.rc,
+                                       "seconds": round(outcome.seconds, 3),
+                                       "stderr": outcome.err.strip()[-400:]}) + "\n")
         if outcome.rc is None:
             self.hangs.append(f"{what} on {case}")
         elif outcome.rc not in (0, 1, 2):
@@ -404,7 +412,8 @@ def check_one(i: int, source: Path, scene: Path, ref: Reference, work: Path,
 
 
 def fuzz(files: int, seed: int = 1, timeout: float = 30.0, kills: int = 8,
-         work: Path | None = None, progress=None, render_every: int = 0) -> Tally:
+         work: Path | None = None, progress=None, render_every: int = 0,
+         log=None) -> Tally:
     """Damage ``files`` copies of trajectories and judge what pbf makes of each (see above)."""
     import pbfcli.backends.numpy_backend  # noqa: F401 (imported once, not in every child)
     import pbfcli.cli  # noqa: F401
@@ -417,7 +426,7 @@ def fuzz(files: int, seed: int = 1, timeout: float = 30.0, kills: int = 8,
     try:
         scene, reference, sources = make_sources(work, kills, rng)
         ref = Reference.load(reference)
-        tally = Tally()
+        tally = Tally(log=log)
         pristine = work / "pristine"
         pristine.mkdir(exist_ok=True)
         copies = []
@@ -442,10 +451,12 @@ def report(tally: Tally) -> str:
     exits = ", ".join(f"{what} exit {rc}: {n}" for (what, rc), n in
                       sorted(tally.exits.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))))
     lines.append(f"exits: {exits}")
+    lines.append("longest per command: " + ", ".join(f"{what} {seconds:.2f} s" for what, seconds
+                                                      in sorted(tally.slowest.items())))
     for title, items in (("hang", tally.hangs), ("crash", tally.crashes),
                          ("wrong", tally.wrong)):
         lines += [f"{title}: {item}" for item in items[:50]]
-    return "\n".join(lines[2:] + lines[:2])  # the counts last, where a tail shows them
+    return "\n".join(lines[3:] + lines[:3])  # the counts last, where a tail shows them
 
 
 def main(argv=None) -> int:
@@ -458,6 +469,8 @@ def main(argv=None) -> int:
     parser.add_argument("--render-every", type=int, default=20,
                         help="render every N-th damaged file too (0: never)")
     parser.add_argument("--work", type=Path, default=None, help="folder to work in (kept)")
+    parser.add_argument("--log", type=Path, default=None,
+                        help="write one JSON line per command run to this file")
     args = parser.parse_args(argv)
 
     def progress(done, tally):
@@ -465,8 +478,9 @@ def main(argv=None) -> int:
             print(f"{done} files: hangs {len(tally.hangs)}, crashes {len(tally.crashes)}, "
                   f"wrong {len(tally.wrong)}, longest {tally.longest[0]:.2f} s", flush=True)
 
-    tally = fuzz(args.files, args.seed, args.timeout, args.kills, args.work, progress,
-                 args.render_every)
+    with open(args.log, "w") if args.log else contextlib.nullcontext() as log:
+        tally = fuzz(args.files, args.seed, args.timeout, args.kills, args.work, progress,
+                     args.render_every, log)
     print(report(tally))
     return 1 if tally.hangs or tally.crashes or tally.wrong else 0
 
