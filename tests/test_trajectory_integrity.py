@@ -175,3 +175,62 @@ def test_a_resume_whose_reopen_meets_damage_names_it_not_a_full_disk(cli, copy, 
     monkeypatch.undo()
     with Trajectory(copy) as traj:  # and its frames are kept
         assert traj.n_frames == 6
+
+
+def mark_open_for_writing(path):
+    """Set the superblock's "open for (SWMR) write" flags, as a killed writer leaves them."""
+    from pbfcli.trajectory import lookup3
+
+    data = bytearray(path.read_bytes())
+    size = data[9]
+    end = 12 + 4 * size
+    data[11] = 5
+    data[end:end + 4] = lookup3(bytes(data[:end])).to_bytes(4, "little")
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("left_by", ["an interrupted run", "a killed run"])
+def test_a_reader_that_has_the_file_open_does_not_stop_its_resume(cli, copy, reference,
+                                                                  scene_file, left_by):
+    import subprocess
+    import sys
+
+    interrupted(copy)
+    with h5py.File(copy, "r+") as f:  # frame 5 was in flight: the resume writes it again
+        layout.set_frame_count(f, 5)
+    if left_by == "a killed run":
+        mark_open_for_writing(copy)
+    reader = subprocess.Popen(  # holds the file open (and so HDF5's shared lock on it)
+        [sys.executable, "-c", "import sys; from pbfcli import Trajectory; "
+         "t = Trajectory(sys.argv[1]); print(t.n_frames, flush=True); sys.stdin.read()",
+         str(copy)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert reader.stdout.readline().strip() == "5"
+        result = resume(cli, copy)
+        assert result.exit_code == 0, result.output
+    finally:
+        reader.communicate("", timeout=60)
+    assert reader.returncode == 0
+    assert_same_datasets(reference, copy)
+
+
+def test_a_resume_leaves_alone_a_file_another_program_has_open_for_writing(copy):
+    import fcntl
+    import os
+    from types import SimpleNamespace
+
+    from pbfcli.trajectory import TrajectoryWriter
+
+    interrupted(copy)
+    before = sha(copy)
+    fd = os.open(copy, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # as HDF5 locks a file it opens for (plain) writing
+    try:
+        with pytest.raises(InputError, match="open for writing in another program"):
+            TrajectoryWriter.reopen(copy, 6, scene=loads_scene(small_scene_text(steps=STEPS)),
+                                    params=SimpleNamespace(precision="float64",
+                                                           origin=(0.0, 0.0, 0.0)),
+                                    n_particles=216, backend="cpu", device="cpu")
+    finally:
+        os.close(fd)
+    assert sha(copy) == before

@@ -113,6 +113,31 @@ def file_access(locking: bool | None = None, attempts: int = METADATA_READ_ATTEM
     return fapl
 
 
+def locked_for_writing(path: str | Path) -> bool:
+    """Whether a process holds HDF5's exclusive lock on ``path``: the file is open for writing
+    (not SWMR writing, which drops the lock once the file is open) by a program other than a
+    pbf run, whose writers exclude each other through :class:`~.lock.OutputLock`.
+
+    HDF5 locks a file with ``flock``: shared for reading (SWMR readers too, for as long as
+    the file is open), exclusive for writing. A shared lock taken here, and dropped at once,
+    is refused only while a writer holds the exclusive one; readers' shared locks do not stand
+    in its way.
+    """
+    import fcntl
+
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return False  # nothing to lock: opening the file will say what is wrong
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    finally:
+        os.close(fd)  # (drops the lock taken)
+    return False
+
+
 def open_file(path: str | Path, mode: str = "r", *, swmr: bool = False,
               locking: bool | None = None) -> h5py.File:
     """``h5py.File(path, mode, swmr=swmr)`` with bounded metadata reads.

@@ -25,7 +25,7 @@ import numpy as np
 from ..errors import InputError, RunError
 from ..metrics import FrameMetrics
 from . import layout
-from .hdf5 import LIBVER, open_file
+from .hdf5 import LIBVER, locked_for_writing, open_file
 from .repair import clear_write_flags
 
 
@@ -89,10 +89,16 @@ class TrajectoryWriter:
         """
         self = cls(path, scene=scene, params=params, n_particles=n_particles, backend=backend,
                    device=device, _reopen=True)
+        if locked_for_writing(self.path):
+            raise InputError(f"--resume: {str(self.path)!r} is open for writing in another "
+                             "program (it holds HDF5's lock on the file); close it there first")
         part_path(self.path).unlink(missing_ok=True)
         try:
             clear_write_flags(self.path, room=2 * self._frame_bytes(saved_state=True) + (1 << 20))
-            self.file = open_file(self.path, "r+", swmr=True)
+            # without taking HDF5's lock: a reader that has the file open (pbf info, a
+            # notebook's Trajectory) holds a shared one, which would refuse this open; SWMR
+            # writing keeps the file readable to it, and writers were ruled out above
+            self.file = open_file(self.path, "r+", swmr=True, locking=False)
             if layout.frames_counted(self.file) != frames:
                 layout.set_frame_count(self.file, frames)  # the frames after it: written again
             pbf = self.file[layout.PBF]
@@ -317,6 +323,8 @@ def failure_cause(exc: BaseException) -> str:
     checksum or does not parse: no errno), which no amount of disk space mends.
     """
     cause = exc.cause if isinstance(exc, layout.WriteFailed) else exc
+    if "unable to lock file" in str(cause).lower():
+        return "another program has the file open (it holds HDF5's lock on it)"
     if _ERRNO_IN_TEXT.search(str(cause)) or (isinstance(cause, OSError) and cause.errno):
         return "likely cause: the disk is full or the file system failed"
     if isinstance(exc, layout.WriteFailed):
