@@ -234,3 +234,37 @@ def test_a_resume_leaves_alone_a_file_another_program_has_open_for_writing(copy)
     finally:
         os.close(fd)
     assert sha(copy) == before
+
+
+def zero_bytes(path, start: int, count: int):
+    data = bytearray(path.read_bytes())
+    data[start:start + count] = bytes(count)
+    path.write_bytes(bytes(data))
+
+
+def test_a_zeroed_global_heap_that_makes_hdf5_loop_is_damage_not_a_hang(copy):
+    """The attributes' variable-length strings live in HDF5's global heap, which no checksum
+    covers; zeroed, HDF5 loops reading them where no signal reaches Python. The reader checks
+    in a child, killed once it stalls (here after 2 s)."""
+    import subprocess
+    import sys
+
+    heap = copy.read_bytes().find(b"GCOL")
+    assert heap > 0
+    zero_bytes(copy, heap + 16, 64)  # its first objects
+    code = ("import sys; from pbfcli import Trajectory; from pbfcli.errors import InputError; "
+            "from pbfcli.trajectory import repair; repair.STALL_SECONDS = 2\n"
+            "try:\n    Trajectory(sys.argv[1])\nexcept InputError as exc:\n    print(exc)")
+    done = subprocess.run([sys.executable, "-c", code, str(copy)], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0 and "damaged pbf trajectory" in done.stdout, done
+
+
+def test_a_zeroed_saved_state_is_refused_by_the_reader(copy):
+    with h5py.File(copy, "r") as f:  # the last frame's (5) slot: zeros, checksum and all
+        info = f["pbf/resume/positions_1"].id.get_chunk_info(0)
+    zero_bytes(copy, info.byte_offset, info.size)
+    with Trajectory(copy) as traj:
+        with pytest.raises(InputError, match="saved positions of frame 5"):
+            traj.resume_state()
+        traj.resume_state(4)  # the other slot reads

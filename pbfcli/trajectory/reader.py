@@ -17,7 +17,9 @@ from ..errors import InputError
 from ..metrics import FRAME_METRICS
 from . import layout
 from .hdf5 import open_file
-from .repair import has_hdf5_signature, superblock_state
+from . import repair
+from .repair import (IsolationFailed, has_hdf5_signature, in_isolated_child, isolated,
+                     superblock_state)
 
 #: read errors of a damaged file: all become one InputError line
 _READ_ERRORS = (KeyError, TypeError, ValueError, OSError, RuntimeError, AttributeError,
@@ -55,8 +57,11 @@ class Trajectory:
     trajectory, damaged, truncated) is an :class:`InputError`, one line.
     """
 
-    def __init__(self, path: str | Path, *, locking: bool | None = None):
+    def __init__(self, path: str | Path, *, locking: bool | None = None,
+                 _check_first: bool = True):
         self.path = Path(path)
+        if _check_first:
+            _check_in_child(self.path, locking)
         self.file = open_hdf5(self.path, locking)
         try:
             self._check()
@@ -267,12 +272,16 @@ class Trajectory:
 
     def resume_state(self, frame: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
         """(step, positions, velocities) in solver coordinates of complete frame ``frame``,
-        by default the last; only the last two frames have one."""
+        by default the last; only the last two frames have one. A state that does not verify,
+        or is not that frame's written data, is refused (:class:`InputError`)."""
         if self.n_frames == 0:
             raise InputError(f"{str(self.path)!r} holds no complete frame to resume from")
         k = self.n_frames - 1 if frame is None else frame
         if not max(0, self.n_frames - 2) <= k < self.n_frames:
             raise IndexError(f"frame {k} has no saved state: only the last two frames have one")
+        why = self._state_problem(k)  # (zeros pass Fletcher-32: checked against the frame too)
+        if why:
+            raise self._damaged_at(why)
 
         def fetch():
             resume = self.file[layout.RESUME]
@@ -304,6 +313,27 @@ class Trajectory:
     def __exit__(self, *exc):
         self.close()
         return False
+
+
+def _check_in_child(path: Path, locking: bool | None) -> None:
+    """Open the trajectory and read its metadata (every attribute) in a forked child first
+    (:func:`.repair.isolated`), raising what that raised. Some of HDF5's metadata carries no
+    checksum, and HDF5 can loop on it for ever where no signal reaches Python: a zeroed block
+    in the global heap that holds the variable-length strings of the attributes was seen to.
+    There the child is killed once it stalls, and the file is reported damaged. Frames are
+    chunked datasets under checksums, read here directly. A process that is such a child
+    already, or runs other threads (no safe fork), opens the file directly."""
+    if in_isolated_child():
+        return
+
+    def check(alive):
+        with Trajectory(path, locking=locking, _check_first=False) as traj:
+            traj.attrs  # noqa: B018 (read, to see that it reads)
+
+    try:
+        isolated(check, stall=repair.STALL_SECONDS)
+    except IsolationFailed as exc:
+        raise InputError(f"{str(path)!r}: damaged pbf trajectory ({exc})") from None
 
 
 def open_hdf5(path: Path, locking: bool | None = None) -> h5py.File:

@@ -182,6 +182,8 @@ def isolated(work, stall: float = STALL_SECONDS):
     read_end, write_end = os.pipe()
     pid = os.fork()
     if pid == 0:  # the child: quiet (the parent reports), no cleanup of the parent's state
+        global _IN_CHILD
+        _IN_CHILD = True
         try:
             os.close(read_end)
             faulthandler.disable()
@@ -237,6 +239,15 @@ def isolated(work, stall: float = STALL_SECONDS):
     if done:
         raise IsolationFailed("the process reading it ended without an answer")
     raise IsolationFailed(f"reading it made no progress for {stall:g} s")
+
+
+#: whether this process is a child doing :func:`isolated` work (whose reads are guarded already)
+_IN_CHILD = False
+
+
+def in_isolated_child() -> bool:
+    """Whether this process is the child of an :func:`isolated` call."""
+    return _IN_CHILD
 
 
 def _kill(pid: int) -> None:
