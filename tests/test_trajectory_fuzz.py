@@ -58,7 +58,7 @@ def reference(fuzz, tmp_path_factory):
     (("VTKHDF/PointData/density", 5 * 216 + 7), "frame 5 density"),
     (("VTKHDF/Steps/Values", 3), "times"),
     (("pbf/metrics/kinetic_energy", 4), "metric kinetic_energy"),
-    (("pbf/resume/velocities_0", 9), "resume state"),
+    (("pbf/resume/velocities_0", 9), None),  # not the frame's velocities: the reader refuses it
 ])
 def test_the_judge_finds_a_frame_that_reads_as_good_but_is_not_the_run_s(
         fuzz, reference, tmp_path, change, found):
@@ -72,7 +72,7 @@ def test_the_judge_finds_a_frame_that_reads_as_good_but_is_not_the_run_s(
             f[name][row] = f[name][row] * 2.0 + 1000.0
     wrong = fuzz.wrong_reads(copy, reference)
     assert (found in wrong) if found else wrong == [], wrong
-    assert bool(fuzz.differing(copy, reference)) == bool(found)
+    assert bool(fuzz.differing(copy, reference)) == (change is not None)
     # what `pbf info` reports of the copy, judged against the run: a rewritten metric is wrong
     claimed = json.dumps(trajectory_info(copy))
     assert bool(fuzz.wrong_info(claimed, reference)) == (found == "metric kinetic_energy")
