@@ -1,7 +1,7 @@
 """Damaged trajectories against `pbf info`, `pbf run --resume` and the reader.
 
 Usage: python scripts/fuzz_trajectories.py [--files 1000] [--seed 1] [--timeout 30]
-       [--kills 8] [--render-every 20] [--work DIR]
+       [--kills 8] [--render-every 20] [--work DIR] [--log FILE.jsonl]
 
 Makes a small trajectory run to the end and several left by runs killed (SIGKILL) at random
 moments, then damages copies of them (byte flips, zeroed blocks, truncations) and gives each
@@ -18,14 +18,19 @@ damaged copy to
   the time limit with exit 0, 1 or 2.
 
 Each command runs in a child forked from this process, which has pbfcli imported already (the
-command's own time, without the interpreter's start). Prints the hangs, crashes (an exit other
-than 0, 1, 2) and silently wrong results found, the longest time a command took, and exits 1
-if any was found. tests/test_trajectory_fuzz.py runs a small sample of it.
+command's own time, without the interpreter's start). The child leads a session (process group)
+of its own: at the time limit the whole group is killed, the processes the command forked
+(pbf checks a file in a forked child) with it, and the command counts as a hang. Prints the
+hangs, crashes (an exit other than 0, 1, 2, an "internal error", an error of more than one
+line) and silently wrong results found, the exit codes per command and the longest time a
+command took, and exits 1 if any hang, crash or wrong result was found.
+tests/test_trajectory_fuzz.py runs a small sample of it.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
@@ -77,14 +82,16 @@ class Outcome:
 
 
 def in_child(work, timeout: float) -> Outcome:
-    """``work()`` (its return value the exit status) in a forked child, its output captured;
-    killed after ``timeout`` seconds."""
+    """``work()`` (its return value the exit status) in a forked child that leads a process
+    group of its own, its output captured; the whole group killed after ``timeout`` seconds
+    (then ``rc`` is None), and whatever of it outlived the child once it ended."""
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         start = time.monotonic()
         pid = os.fork()
         if pid == 0:
             code = 70
             try:
+                os.setsid()  # as start_new_session: the group is this child and all it forks
                 os.dup2(out.fileno(), 1)
                 os.dup2(err.fileno(), 2)
                 code = work()
@@ -106,13 +113,22 @@ def in_child(work, timeout: float) -> Outcome:
                 break
             time.sleep(0.005)
         else:
-            os.kill(pid, signal.SIGKILL)
+            kill_group(pid)
             os.waitpid(pid, 0)
         seconds = time.monotonic() - start
+        kill_group(pid)  # a grandchild left running after the child ended
         out.seek(0)
         err.seek(0)
         return Outcome(rc, seconds, out.read().decode("utf-8", "replace"),
                        err.read().decode("utf-8", "replace"))
+
+
+def kill_group(pgid: int) -> None:
+    """SIGKILL every process of the process group ``pgid`` (none left: nothing to do)."""
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
 
 
 def pbf(*args, timeout: float) -> Outcome:
@@ -129,16 +145,21 @@ def make_sources(work: Path, kills: int, rng: random.Random) -> tuple[Path, Path
     scene = work / "scene.toml"
     scene.write_text(SCENE)
     reference = work / "reference.h5"
-    run = subprocess.run([sys.executable, "-m", "pbfcli.cli", "run", str(scene), "-o",
-                          str(reference), "-q"], capture_output=True, text=True, timeout=300)
+    run = subprocess.Popen([sys.executable, "-m", "pbfcli.cli", "run", str(scene), "-o",
+                            str(reference), "-q"], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        _, err = run.communicate(timeout=300)
+    finally:
+        kill_group(run.pid)
     if run.returncode != 0:
-        raise SystemExit(f"the reference run failed: {run.stderr.strip()}")
+        raise SystemExit(f"the reference run failed: {err.strip()}")
     sources = [reference]
     for i in range(kills):
         out = work / f"killed{i}.h5"
         proc = subprocess.Popen([sys.executable, "-m", "pbfcli.cli", "run", str(scene), "-o",
                                  str(out), "-q"], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
+                                stderr=subprocess.DEVNULL, start_new_session=True)
         wait_frames = rng.randrange(0, 31)
         deadline = time.monotonic() + 120
         while proc.poll() is None and time.monotonic() < deadline:
@@ -146,7 +167,7 @@ def make_sources(work: Path, kills: int, rng: random.Random) -> tuple[Path, Path
                 break
             time.sleep(0.002)
         time.sleep(rng.uniform(0, 0.01))
-        proc.kill()
+        kill_group(proc.pid)
         proc.wait()
         if out.exists():
             sources.append(out)
@@ -285,6 +306,10 @@ def wrong_info(text: str, ref: Reference) -> list[str]:
     if verified > len(ref.times):
         return [f"{verified} frames verified, the run wrote {len(ref.times)}"]
     wrong = []
+    if info.get("n_particles") not in (None, ref.n):
+        wrong.append(f"{info['n_particles']} particles, the run has {ref.n}")
+    if verified and info.get("time") is not None and info["time"] != ref.times[verified - 1]:
+        wrong.append(f"time {info['time']} of frame {verified - 1}")
     for name, summary in (info.get("metrics") or {}).items():
         values = ref.metrics[name][:verified]
         if not len(values):
@@ -294,7 +319,9 @@ def wrong_info(text: str, ref: Reference) -> list[str]:
                           ("min", finite.min() if len(finite) else None),
                           ("max", finite.max() if len(finite) else None)):
             got = summary.get(key)
-            if want is not None and got is not None and got != want.item():
+            if want is None or (got is None and not np.isfinite(want)):
+                continue  # info gives a value that is not a number as null
+            if got is None or got != want.item():
                 wrong.append(f"metric {name} {key}")
     return wrong
 
@@ -307,11 +334,18 @@ class Tally:
     wrong: list = field(default_factory=list)
     longest: tuple = (0.0, "")
     exits: dict = field(default_factory=dict)
+    slowest: dict = field(default_factory=dict)  # {command: its longest time}
+    log: object = None  # a text file: one JSON line per command run
 
     def took(self, what: str, outcome: Outcome, case: str):
         if outcome.seconds > self.longest[0]:
             self.longest = (outcome.seconds, f"{what} on {case}")
+        self.slowest[what] = max(self.slowest.get(what, 0.0), outcome.seconds)
         self.exits[(what, outcome.rc)] = self.exits.get((what, outcome.rc), 0) + 1
+        if self.log is not None:
+            self.log.write(json.dumps({"command": what, "case": case, "rc": outcome.rc,
+                                       "seconds": round(outcome.seconds, 3),
+                                       "stderr": outcome.err.strip()[-400:]}) + "\n")
         if outcome.rc is None:
             self.hangs.append(f"{what} on {case}")
         elif outcome.rc not in (0, 1, 2):
@@ -378,7 +412,8 @@ def check_one(i: int, source: Path, scene: Path, ref: Reference, work: Path,
 
 
 def fuzz(files: int, seed: int = 1, timeout: float = 30.0, kills: int = 8,
-         work: Path | None = None, progress=None, render_every: int = 0) -> Tally:
+         work: Path | None = None, progress=None, render_every: int = 0,
+         log=None) -> Tally:
     """Damage ``files`` copies of trajectories and judge what pbf makes of each (see above)."""
     import pbfcli.backends.numpy_backend  # noqa: F401 (imported once, not in every child)
     import pbfcli.cli  # noqa: F401
@@ -391,7 +426,7 @@ def fuzz(files: int, seed: int = 1, timeout: float = 30.0, kills: int = 8,
     try:
         scene, reference, sources = make_sources(work, kills, rng)
         ref = Reference.load(reference)
-        tally = Tally()
+        tally = Tally(log=log)
         pristine = work / "pristine"
         pristine.mkdir(exist_ok=True)
         copies = []
@@ -416,10 +451,12 @@ def report(tally: Tally) -> str:
     exits = ", ".join(f"{what} exit {rc}: {n}" for (what, rc), n in
                       sorted(tally.exits.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))))
     lines.append(f"exits: {exits}")
+    lines.append("longest per command: " + ", ".join(f"{what} {seconds:.2f} s" for what, seconds
+                                                      in sorted(tally.slowest.items())))
     for title, items in (("hang", tally.hangs), ("crash", tally.crashes),
                          ("wrong", tally.wrong)):
         lines += [f"{title}: {item}" for item in items[:50]]
-    return "\n".join(lines[2:] + lines[:2])  # the counts last, where a tail shows them
+    return "\n".join(lines[3:] + lines[:3])  # the counts last, where a tail shows them
 
 
 def main(argv=None) -> int:
@@ -432,6 +469,8 @@ def main(argv=None) -> int:
     parser.add_argument("--render-every", type=int, default=20,
                         help="render every N-th damaged file too (0: never)")
     parser.add_argument("--work", type=Path, default=None, help="folder to work in (kept)")
+    parser.add_argument("--log", type=Path, default=None,
+                        help="write one JSON line per command run to this file")
     args = parser.parse_args(argv)
 
     def progress(done, tally):
@@ -439,8 +478,9 @@ def main(argv=None) -> int:
             print(f"{done} files: hangs {len(tally.hangs)}, crashes {len(tally.crashes)}, "
                   f"wrong {len(tally.wrong)}, longest {tally.longest[0]:.2f} s", flush=True)
 
-    tally = fuzz(args.files, args.seed, args.timeout, args.kills, args.work, progress,
-                 args.render_every)
+    with open(args.log, "w") if args.log else contextlib.nullcontext() as log:
+        tally = fuzz(args.files, args.seed, args.timeout, args.kills, args.work, progress,
+                     args.render_every, log)
     print(report(tally))
     return 1 if tally.hangs or tally.crashes or tally.wrong else 0
 

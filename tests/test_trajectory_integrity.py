@@ -130,3 +130,141 @@ def test_a_nan_time_is_damage_that_info_names(cli, copy):
     with h5py.File(copy, "r+") as f:
         f["pbf/metrics/time"][4] = np.nan
     assert_one_line_error(cli("info", copy), "time of frame 4", code=2)
+
+
+#: what h5py raises where HDF5 finds the file's own structure damaged while it writes: no errno
+DAMAGED_WRITE = OSError("Can't synchronously write data (incorrect metadata checksum after all "
+                        "read attempts)")
+
+
+def test_a_frame_write_that_meets_damage_names_it_not_a_full_disk(cli, tmp_path, monkeypatch):
+    (tmp_path / "scene.toml").write_text(small_scene_text(steps=STEPS))
+    real_put = layout.put_rows
+
+    def put_rows(dataset, start, rows):  # frame 3's points meet a damaged chunk index
+        if dataset.name == "/VTKHDF/Points" and start == 3 * 216:
+            raise DAMAGED_WRITE
+        return real_put(dataset, start, rows)
+
+    monkeypatch.setattr(layout, "put_rows", put_rows)
+    out = tmp_path / "out.h5"
+    err = assert_one_line_error(cli("run", tmp_path / "scene.toml", "-o", out, "-q"),
+                                "writing frame 3", "incorrect metadata checksum",
+                                "structure for /VTKHDF/Points is damaged", code=1)
+    assert "disk" not in err
+    with Trajectory(out) as traj:
+        assert traj.n_frames == 3 and traj.status == "interrupted"
+
+
+def test_a_resume_whose_reopen_meets_damage_names_it_not_a_full_disk(cli, copy, scene_file,
+                                                                    monkeypatch):
+    interrupted(copy)
+    real_modify = h5py.AttributeManager.modify
+
+    def modify(attrs, name, value):  # the run's own attributes do not write
+        if name == "status":
+            raise KeyError("Unable to synchronously modify attribute (bad object header "
+                           "version number)")
+        return real_modify(attrs, name, value)
+
+    monkeypatch.setattr(h5py.AttributeManager, "modify", modify)
+    err = assert_one_line_error(resume(cli, copy), "reopening", "bad object header",
+                                "structure for /pbf (its attributes) is damaged",
+                                "complete frames are kept", code=1)
+    assert "disk" not in err
+    monkeypatch.undo()
+    with Trajectory(copy) as traj:  # and its frames are kept
+        assert traj.n_frames == 6
+
+
+def mark_open_for_writing(path):
+    """Set the superblock's "open for (SWMR) write" flags, as a killed writer leaves them."""
+    from pbfcli.trajectory import lookup3
+
+    data = bytearray(path.read_bytes())
+    size = data[9]
+    end = 12 + 4 * size
+    data[11] = 5
+    data[end:end + 4] = lookup3(bytes(data[:end])).to_bytes(4, "little")
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("left_by", ["an interrupted run", "a killed run"])
+def test_a_reader_that_has_the_file_open_does_not_stop_its_resume(cli, copy, reference,
+                                                                  scene_file, left_by):
+    import subprocess
+    import sys
+
+    interrupted(copy)
+    with h5py.File(copy, "r+") as f:  # frame 5 was in flight: the resume writes it again
+        layout.set_frame_count(f, 5)
+    if left_by == "a killed run":
+        mark_open_for_writing(copy)
+    reader = subprocess.Popen(  # holds the file open (and so HDF5's shared lock on it)
+        [sys.executable, "-c", "import sys; from pbfcli import Trajectory; "
+         "t = Trajectory(sys.argv[1]); print(t.n_frames, flush=True); sys.stdin.read()",
+         str(copy)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert reader.stdout.readline().strip() == "5"
+        result = resume(cli, copy)
+        assert result.exit_code == 0, result.output
+    finally:
+        reader.communicate("", timeout=60)
+    assert reader.returncode == 0
+    assert_same_datasets(reference, copy)
+
+
+def test_a_resume_leaves_alone_a_file_another_program_has_open_for_writing(copy):
+    import fcntl
+    import os
+    from types import SimpleNamespace
+
+    from pbfcli.trajectory import TrajectoryWriter
+
+    interrupted(copy)
+    before = sha(copy)
+    fd = os.open(copy, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # as HDF5 locks a file it opens for (plain) writing
+    try:
+        with pytest.raises(InputError, match="open for writing in another program"):
+            TrajectoryWriter.reopen(copy, 6, scene=loads_scene(small_scene_text(steps=STEPS)),
+                                    params=SimpleNamespace(precision="float64",
+                                                           origin=(0.0, 0.0, 0.0)),
+                                    n_particles=216, backend="cpu", device="cpu")
+    finally:
+        os.close(fd)
+    assert sha(copy) == before
+
+
+def zero_bytes(path, start: int, count: int):
+    data = bytearray(path.read_bytes())
+    data[start:start + count] = bytes(count)
+    path.write_bytes(bytes(data))
+
+
+def test_a_zeroed_global_heap_that_makes_hdf5_loop_is_damage_not_a_hang(copy):
+    """The attributes' variable-length strings live in HDF5's global heap, which no checksum
+    covers; zeroed, HDF5 loops reading them where no signal reaches Python. The reader checks
+    in a child, killed once it stalls (here after 2 s)."""
+    import subprocess
+    import sys
+
+    heap = copy.read_bytes().find(b"GCOL")
+    assert heap > 0
+    zero_bytes(copy, heap + 16, 64)  # its first objects
+    code = ("import sys; from pbfcli import Trajectory; from pbfcli.errors import InputError; "
+            "from pbfcli.trajectory import repair; repair.STALL_SECONDS = 2\n"
+            "try:\n    Trajectory(sys.argv[1])\nexcept InputError as exc:\n    print(exc)")
+    done = subprocess.run([sys.executable, "-c", code, str(copy)], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0 and "damaged pbf trajectory" in done.stdout, done
+
+
+def test_a_zeroed_saved_state_is_refused_by_the_reader(copy):
+    with h5py.File(copy, "r") as f:  # the last frame's (5) slot: zeros, checksum and all
+        info = f["pbf/resume/positions_1"].id.get_chunk_info(0)
+    zero_bytes(copy, info.byte_offset, info.size)
+    with Trajectory(copy) as traj:
+        with pytest.raises(InputError, match="saved positions of frame 5"):
+            traj.resume_state()
+        traj.resume_state(4)  # the other slot reads
