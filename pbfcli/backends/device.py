@@ -116,6 +116,7 @@ class CupyDevice(Device):
         self._props = cupy.cuda.runtime.getDeviceProperties(self.id)
         self.stream = cupy.cuda.Stream(non_blocking=True)
         self._copy_stream = None  # frames' copies to the host, beside the stream (made on use)
+        self._async_copies = True
 
     @property
     def name(self) -> str:
@@ -191,16 +192,24 @@ class CupyDevice(Device):
             return np.empty(shape, dtype=dtype)
 
     def download_async(self, copies):
-        if self._copy_stream is None:
-            self._copy_stream = self._cp.cuda.Stream(non_blocking=True)
-        copy_stream = self._copy_stream
-        copy_stream.wait_event(self.stream.record())
-        for device_array, host_array in copies:
-            # a page-locked destination (host_array's) is copied asynchronously, any other
-            # at once
-            pinned = isinstance(host_array.base, self._cp.cuda.PinnedMemoryPointer)
-            device_array.get(stream=copy_stream, out=host_array, blocking=not pinned)
-        return _CupyMark(copy_stream.record(), copy_stream)
+        if not self._async_copies:
+            return super().download_async(copies)
+        try:
+            if self._copy_stream is None:
+                self._copy_stream = self._cp.cuda.Stream(non_blocking=True)
+            copy_stream = self._copy_stream
+            copy_stream.wait_event(self.stream.record())
+            for device_array, host_array in copies:
+                # a page-locked destination (host_array's) is copied asynchronously, any other
+                # at once
+                pinned = isinstance(host_array.base, self._cp.cuda.PinnedMemoryPointer)
+                device_array.get(stream=copy_stream, out=host_array, blocking=not pinned)
+            return _CupyMark(copy_stream.record(), copy_stream)
+        except (TypeError, AttributeError, self._cp.cuda.runtime.CUDARuntimeError):
+            # a CuPy without asynchronous copies into a given array: copy at once from now on
+            self._async_copies = False
+            self.stream.synchronize()
+            return super().download_async(copies)
 
     def wait_for(self, mark):
         if isinstance(mark, _CupyMark):
