@@ -440,11 +440,19 @@ def _check_same_run(path: Path, sim: Simulation) -> None:
         attrs = traj.attrs
         if attrs.get("backend") != sim.backend_name:
             raise InputError(f"--resume: {str(path)!r} was written on the {attrs.get('backend')} "
-                             f"backend, this run would use {sim.backend_name}; pass --backend "
-                             f"{attrs.get('backend')} to continue it identically")
+                             f"backend, this run would use {sim.backend_name}; "
+                             f"{_backend_advice(attrs.get('backend'), sim)}")
         if traj.n_particles != sim.n_particles:
             raise InputError(f"--resume: {str(path)!r} holds {traj.n_particles} particles, the "
                              f"scene gives {sim.n_particles}")
+
+
+def _backend_advice(written_on, sim: Simulation) -> str:
+    """How to continue a file on the backend it was written on."""
+    if written_on == "cpu" and sim.backend_name == "numpy" and "Numba" in sim.backend_reason:
+        return ("install Numba (pip install numba) to continue it identically on the cpu "
+                "backend")
+    return f"pass --backend {written_on} to continue it identically"
 
 
 def _differences(a, b, prefix: str = "") -> list[str]:

@@ -140,7 +140,8 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
     Param("simulation.precision", "str", "float32", "", "floating-point precision of the state",
           choices=("float32", "float64")),
     Param("simulation.backend", "str", "auto", "", "where the stages run; auto takes a GPU if "
-          "CuPy sees one", choices=("auto", "gpu", "cpu")),
+          "CuPy sees one; cpu is every core (Numba), numpy the reference on one",
+          choices=("auto", "gpu", "cpu", "numpy")),
     Param("simulation.seed", "int", 0, "", "seed of the initial lattice jitter (1 % of spacing); "
           "0 = no jitter", 0, 2**63 - 1),
     # fluid
