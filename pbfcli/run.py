@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -494,39 +495,38 @@ def _build(scene: Scene, backend: str | None) -> Simulation:
         raise
 
 
-def _advance(sim: Simulation) -> None:
-    """One frame interval of solver steps; a GPU out of memory becomes a RunError."""
+@contextlib.contextmanager
+def _out_of_memory_stops(sim: Simulation, doing: str, advice: str):
+    """An out-of-memory error of the solver or its frames becomes a RunError (one line)."""
     try:
-        sim.advance_frame()
+        yield
     except PbfError:
         raise
     except Exception as exc:
         if _is_out_of_memory(exc):
             where = "GPU" if sim.backend_name == "gpu" else "host"
-            raise RunError(f"step {sim.step_count}: {where} out of memory "
-                           f"({type(exc).__name__}); likely cause: too many particles or "
-                           "neighbours for the card; use a larger fluid.spacing or "
-                           "--backend cpu; complete frames are kept") from None
+            raise RunError(f"step {sim.step_count}: {where} out of memory{doing} "
+                           f"({type(exc).__name__}); likely cause: {advice}; complete frames "
+                           "are kept") from None
         raise
 
 
-NONFINITE = FRAME_SUMS.index("nonfinite")
+def _advance(sim: Simulation) -> None:
+    """One frame interval of solver steps; a GPU out of memory becomes a RunError."""
+    with _out_of_memory_stops(sim, "", "too many particles or neighbours for the card; use a "
+                                       "larger fluid.spacing or --backend cpu"):
+        sim.advance_frame()
+
 
 def _take(frames: "FramePipeline", sim: Simulation) -> None:
     """Export the current frame into the pipeline; a GPU out of memory becomes a RunError."""
-    try:
+    with _out_of_memory_stops(sim, " taking a frame", "too many particles for the card with "
+                              "frames (`pbf run --explain` says how many fit); use a larger "
+                              "fluid.spacing"):
         frames.take(sim)
-    except PbfError:
-        raise
-    except Exception as exc:
-        if _is_out_of_memory(exc):
-            where = "GPU" if sim.backend_name == "gpu" else "host"
-            raise RunError(f"step {sim.step_count}: {where} out of memory taking a frame "
-                           f"({type(exc).__name__}); likely cause: too many particles for the "
-                           "card with frames (`pbf run --explain` says how many fit); use a "
-                           "larger fluid.spacing; complete frames are kept") from None
-        raise
 
+
+NONFINITE = FRAME_SUMS.index("nonfinite")
 
 #: a solver step moving a particle farther than this many smoothing lengths is a blow-up
 #: (checked at every frame: the fastest particle's speed times the dt of the steps taken)

@@ -47,28 +47,8 @@ from compare_trajectories import digests  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: 216 particles, 31 frames (one every 2 steps): a run of about a second
-SCENE = """
-[simulation]
-steps = 60
-dt = 0.004
-iterations = 4
-precision = "float64"
-backend = "cpu"
-
-[fluid]
-spacing = 0.05
-
-[[fluid.block]]
-min = [0.0, 0.0, 0.0]
-max = [0.3, 0.3, 0.3]
-
-[domain]
-max = [0.6, 0.6, 0.3]
-
-[output]
-fps = 125
-"""
+# the fuzz's scene (216 particles, 31 frames, one every 2 steps: a run of about a second)
+from fuzz_trajectories import SCENE  # noqa: E402
 
 #: the fault library of tests/io_faults.c with its write counter readable (ctypes)
 FAULTS_SOURCE = """#include "{source}"
