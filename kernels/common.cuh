@@ -10,7 +10,11 @@
 //   PBF_TENSILE     1: s_corr (E5) is compiled into pbf_delta
 //   PBF_VORTICITY   1: pbf_vorticity_* kernels exist (E7)
 //   PBF_VISCOSITY   1: pbf_viscosity exists (E8)
-//   PBF_OBSTACLES   1: static obstacles are compiled into pbf_delta and pbf_update_velocity
+//   PBF_OBSTACLES   1: obstacles are compiled into pbf_delta and pbf_update_velocity
+//   PBF_MOTION      1: obstacles may move: a record's pad names its frame block (pose and
+//                   velocity, rewritten every step by pbf_move_boundaries), and the surface
+//                   velocity enters the response of pbf_update_velocity
+//   PBF_MESH        1: mesh obstacles: a trilinear signed distance field in the obstacle buffer
 //   PBF_HASHED_GRID 1: cell keys are a hash of the cell coordinates (domain large relative to h)
 //   PBF_NEIGHBOR_LIST 1: find_neighbors lists each step's pairs (pbf_neighbors) and the
 //                   iterations read the list instead of walking the cells
@@ -226,15 +230,69 @@ __device__ __forceinline__ void for_each_step_pair(const PbfConsts& c, const rea
 }
 
 // ---------------------------------------------------------------------------------- collisions
+__device__ __forceinline__ real clamp_real(real x, real lo, real hi) {
+    return x < lo ? lo : (x > hi ? hi : x);
+}
+
 // Obstacles are uploaded as records of PBF_OBSTACLE_STRIDE reals: kind, a[3], b[3], pad (the
 // layout and kind codes are generated from abi.py). sphere: a = centre, b.x = radius; box: a =
 // centre, b = half extent (both computed on the host as NumPy does); plane: a = point, b = unit
 // normal (towards the fluid).
 
-// Signed distance (negative inside) and outward unit normal of obstacle o at p (as NumPy's
-// obstacle_distance).
-__device__ __forceinline__ real obstacle_distance(const real* __restrict__ o, real3 p, real3& normal) {
+#if PBF_MESH
+// A mesh's signed distance (as pbfcli.mesh.MeshSDF.distance): record a = the grid's first point,
+// b = (spacing, offset of its block); the block is [nx, ny, nz, 0] then the values, z fastest.
+// u = (p - origin) / dx clamped to the grid; d = trilinear blend of the 8 corners (z, then y,
+// then x); normal = the normalised gradient of the blend; outside the grid, the distance to it
+// is added and the normal points away from it.
+__device__ __forceinline__ real mesh_distance(const real* __restrict__ obstacles,
+                                              const real* __restrict__ o, real3 p, real3& normal) {
+    const real dx = o[PBF_OBSTACLE_B];
+    const int head = int(o[PBF_OBSTACLE_B + 1]);
+    const int nx = int(obstacles[head]), ny = int(obstacles[head + 1]), nz = int(obstacles[head + 2]);
+    const real* __restrict__ values = obstacles + head + PBF_MESH_HEADER;
+    const real inv = real(1) / dx;
+    const real ux = (p.x - o[PBF_OBSTACLE_A]) * inv;
+    const real uy = (p.y - o[PBF_OBSTACLE_A + 1]) * inv;
+    const real uz = (p.z - o[PBF_OBSTACLE_A + 2]) * inv;
+    const real cx = clamp_real(ux, real(0), real(nx - 1));
+    const real cy = clamp_real(uy, real(0), real(ny - 1));
+    const real cz = clamp_real(uz, real(0), real(nz - 1));
+    const int ix = min(int(floor(cx)), nx - 2), iy = min(int(floor(cy)), ny - 2),
+              iz = min(int(floor(cz)), nz - 2);
+    const real fx = cx - real(ix), fy = cy - real(iy), fz = cz - real(iz);
+    const real gx = real(1) - fx, gy = real(1) - fy, gz = real(1) - fz;
+    const int i00 = (ix * ny + iy) * nz + iz, i01 = i00 + nz, i10 = i00 + ny * nz, i11 = i10 + nz;
+    const real c000 = values[i00], c001 = values[i00 + 1], c010 = values[i01], c011 = values[i01 + 1];
+    const real c100 = values[i10], c101 = values[i10 + 1], c110 = values[i11], c111 = values[i11 + 1];
+    const real z00 = c000 * gz + c001 * fz, z01 = c010 * gz + c011 * fz;
+    const real z10 = c100 * gz + c101 * fz, z11 = c110 * gz + c111 * fz;
+    const real y0 = z00 * gy + z01 * fy, y1 = z10 * gy + z11 * fy;
+    const real dist = y0 * gx + y1 * fx;
+    const real ax = y1 - y0;
+    const real ay = (z01 - z00) * gx + (z11 - z10) * fx;
+    const real az = ((c001 - c000) * gy + (c011 - c010) * fy) * gx
+                  + ((c101 - c100) * gy + (c111 - c110) * fy) * fx;
+    const real ox = (ux - cx) * dx, oy = (uy - cy) * dx, oz = (uz - cz) * dx;
+    const real out = sqrt(ox * ox + oy * oy + oz * oz);
+    if (out > real(0)) {
+        normal = make3(ox / out, oy / out, oz / out);
+    } else {
+        const real length = sqrt(ax * ax + ay * ay + az * az);
+        normal = length > real(0) ? make3(ax / length, ay / length, az / length) : make3(0, 1, 0);
+    }
+    return dist + out;
+}
+#endif
+
+// Signed distance (negative inside) and outward unit normal of the shape of record o at p, in
+// the obstacle's own frame (as NumPy's _shape_distance).
+__device__ __forceinline__ real shape_distance(const real* __restrict__ obstacles,
+                                               const real* __restrict__ o, real3 p, real3& normal) {
     const int kind = int(o[PBF_OBSTACLE_KIND]);
+#if PBF_MESH
+    if (kind == PBF_OBSTACLE_MESH) return mesh_distance(obstacles, o, p, normal);
+#endif
     const real3 a = make3(o[PBF_OBSTACLE_A], o[PBF_OBSTACLE_A + 1], o[PBF_OBSTACLE_A + 2]);
     const real3 b = make3(o[PBF_OBSTACLE_B], o[PBF_OBSTACLE_B + 1], o[PBF_OBSTACLE_B + 2]);
     if (kind == PBF_OBSTACLE_SPHERE) {
@@ -263,6 +321,44 @@ __device__ __forceinline__ real obstacle_distance(const real* __restrict__ o, re
     return outside + (dmax < real(0) ? dmax : real(0));
 }
 
+// Signed distance (negative inside) and outward unit normal of obstacle k at p (as NumPy's
+// obstacle_distance). A moving obstacle (PBF_MOTION, pad = offset of its frame block: R row-major,
+// t, v, omega) is evaluated in its body frame at R^T (p - t), its normal turned back by R.
+__device__ __forceinline__ real obstacle_distance(const real* __restrict__ obstacles, int k, real3 p,
+                                                  real3& normal) {
+    const real* __restrict__ o = obstacles + PBF_OBSTACLE_STRIDE * k;
+#if PBF_MOTION
+    const int f = int(o[PBF_OBSTACLE_PAD]);
+    if (f != 0) {
+        const real* __restrict__ r = obstacles + f;
+        const real3 rel = make3(p.x - r[9], p.y - r[10], p.z - r[11]);
+        const real3 body = make3(r[0] * rel.x + r[3] * rel.y + r[6] * rel.z,
+                                 r[1] * rel.x + r[4] * rel.y + r[7] * rel.z,
+                                 r[2] * rel.x + r[5] * rel.y + r[8] * rel.z);
+        real3 nb;
+        const real dist = shape_distance(obstacles, o, body, nb);
+        normal = make3(r[0] * nb.x + r[1] * nb.y + r[2] * nb.z, r[3] * nb.x + r[4] * nb.y + r[5] * nb.z,
+                       r[6] * nb.x + r[7] * nb.y + r[8] * nb.z);
+        return dist;
+    }
+#endif
+    return shape_distance(obstacles, o, p, normal);
+}
+
+#if PBF_MOTION
+// Whether obstacle k moves, and its surface velocity v + omega x (p - t) at p (pbfcli.motion).
+__device__ __forceinline__ bool surface_velocity(const real* __restrict__ obstacles, int k, real3 p,
+                                                 real3& velocity) {
+    const int f = int(obstacles[PBF_OBSTACLE_STRIDE * k + PBF_OBSTACLE_PAD]);
+    if (f == 0) return false;
+    const real* __restrict__ r = obstacles + f;
+    const real3 rel = make3(p.x - r[9], p.y - r[10], p.z - r[11]);
+    velocity = make3(r[12] + (r[16] * rel.z - r[17] * rel.y), r[13] + (r[17] * rel.x - r[15] * rel.z),
+                     r[14] + (r[15] * rel.y - r[16] * rel.x));
+    return true;
+}
+#endif
+
 // Distance and unit normal (into the fluid) of boundary k: the six domain walls, then obstacles.
 __device__ __forceinline__ real boundary_distance(const PbfConsts& c, const real* __restrict__ obstacles,
                                                   int k, real3 p, real3& normal) {
@@ -275,11 +371,7 @@ __device__ __forceinline__ real boundary_distance(const PbfConsts& c, const real
         const real top = axis == 0 ? c.upper_x : (axis == 1 ? c.upper_y : c.upper_z);
         return upper ? top - x : x;
     }
-    return obstacle_distance(obstacles + (k - 6) * PBF_OBSTACLE_STRIDE, p, normal);
-}
-
-__device__ __forceinline__ real clamp_real(real x, real lo, real hi) {
-    return x < lo ? lo : (x > hi ? hi : x);
+    return obstacle_distance(obstacles, k - 6, p, normal);
 }
 
 // Fraction F(d) of the kernel support (K1) beyond a plane at distance d (params.wall_density):
@@ -332,7 +424,7 @@ __device__ __forceinline__ real3 collide(const PbfConsts& c, const real* __restr
 #if PBF_OBSTACLES
     for (int k = 0; k < c.n_obstacles; ++k) {
         real3 normal;
-        const real dist = obstacle_distance(obstacles + PBF_OBSTACLE_STRIDE * k, p, normal);
+        const real dist = obstacle_distance(obstacles, k, p, normal);
         if (dist < real(0)) p = p - dist * normal;
     }
 #endif

@@ -7,6 +7,8 @@
 //       v_a *= -restitution, the two other components *= (1 - friction)
 //   each obstacle (scene order), touching and moving into it (v . n <= 0):
 //       v = (1 - friction) (v - (v.n) n) - restitution (v.n) n
+//   a moving one (PBF_MOTION) relative to its surface velocity v_s = v + omega x (p - t):
+//       u = v - v_s, touching and u . n <= 0: v = v_s + (1 - friction) (u - (u.n) n) - restitution (u.n) n
 //   then |v| is limited to speed_limit = h / dt (direction kept)
 // x, p: [n] real4; v_out: [n] real4; obstacles: [n_obstacles * 8] real.
 PBF_KERNEL(pbf_update_velocity) {
@@ -35,7 +37,19 @@ PBF_KERNEL(pbf_update_velocity) {
 #if PBF_OBSTACLES
     for (int k = 0; k < c.n_obstacles; ++k) {
         real3 normal;
-        const real dist = obstacle_distance(obstacles + PBF_OBSTACLE_STRIDE * k, pi, normal);
+        const real dist = obstacle_distance(obstacles, k, pi, normal);
+#if PBF_MOTION
+        real3 moving;
+        if (surface_velocity(obstacles, k, pi, moving)) {
+            const real3 rel = vel - moving;
+            const real un = rel.x * normal.x + rel.y * normal.y + rel.z * normal.z;
+            if (dist <= c.contact_tol && un <= real(0)) {
+                const real3 tangent = rel - un * normal;
+                vel = moving + (c.keep_tangent * tangent + (c.keep_normal * un) * normal);
+            }
+            continue;
+        }
+#endif
         const real vn = dot(vel, normal);
         if (dist <= c.contact_tol && vn <= real(0)) {
             const real3 tangent = vel - vn * normal;

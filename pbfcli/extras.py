@@ -12,6 +12,7 @@ EXTRA_OF = {
     "imageio_ffmpeg": "render", "PIL": "render", "pysplashsurf": "render",
     "dask": "dist", "distributed": "dist", "matplotlib": "dist",
     "cupy": "gpu", "cupy_backends": "gpu",
+    "trimesh": "mesh", "rtree": "mesh",
 }
 
 

@@ -32,7 +32,12 @@ def estimate_particle_count(scene: Scene) -> int:
 
 
 def obstacle_sdf(obs: Obstacle, p: np.ndarray) -> np.ndarray:
-    """Signed distance of points p [N, 3] to an obstacle (negative inside)."""
+    """Signed distance of points p [N, 3] to an obstacle (negative inside), where it is at
+    time 0 (float64)."""
+    if obs.kind == "mesh" or obs.motion is not None:
+        from .backends.numpy_backend import obstacle_distance
+        return obstacle_distance(obs, np.ascontiguousarray(p.T, dtype=np.float64),
+                                 obs.pose(0.0))[0]
     a = np.asarray(obs.a)
     if obs.kind == "sphere":
         return np.linalg.norm(p - a, axis=1) - obs.b[0]
@@ -180,10 +185,13 @@ def _place(scene: Scene, params: SimParams, chunks, capacity: int):
         x_out[count:count + len(x)] = x
         v_out[count:count + len(x)] = velocity
         count += len(x)
+    listed = scene.get("obstacle") or []
     for i, covers in enumerate(covers_all):
-        if covers:
-            raise SceneError(f"obstacle[{i}]", scene.get("obstacle")[i],
-                             "covers all the fluid; no particle would be left", scene.source)
+        if covers:  # beyond the scene's obstacles: the piston (params.piston_obstacle)
+            key, value = ((f"obstacle[{i}]", listed[i]) if i < len(listed)
+                          else ("domain.piston", scene.get("domain.piston")))
+            raise SceneError(key, value, "covers all the fluid; no particle would be left",
+                             scene.source)
     if not count:
         raise SceneError("obstacle", scene.get("obstacle"),
                          "together the obstacles cover all the fluid; no particle would be left",

@@ -15,7 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .scene import Scene
+from .mesh import MeshSDF, mesh_sdf, resolve_mesh_path
+from .motion import IDENTITY, Motion, Pose
+from .scene import Scene, piston_travel
 from .solver import SolverSettings
 
 POLY6 = 315.0 / (64.0 * math.pi)  # K1: W = POLY6 / h^9 * (h^2 - r^2)^3
@@ -35,11 +37,17 @@ class Tensile:
 
 @dataclass(frozen=True)
 class Obstacle:
-    """A static obstacle in solver coordinates."""
+    """An obstacle in solver coordinates (its body frame: where it is at time 0, when moving)."""
 
-    kind: str  # "sphere" | "box" | "plane"
-    a: tuple[float, float, float]  # sphere centre | box min | plane point
-    b: tuple[float, float, float]  # (radius, 0, 0) | box max | unit normal
+    kind: str  # "sphere" | "box" | "plane" | "mesh"
+    a: tuple[float, float, float]  # sphere centre | box min | plane point | mesh grid origin
+    b: tuple[float, float, float]  # (radius, 0, 0) | box max | unit normal | (grid spacing, 0, 0)
+    motion: Motion | None = None  # prescribed motion (pbfcli.motion); None = static
+    sdf: MeshSDF | None = field(default=None, compare=False)  # mesh: its distance field
+
+    def pose(self, t: float) -> Pose:
+        """Body -> solver pose and its velocity at time t (the identity when static)."""
+        return IDENTITY if self.motion is None else self.motion.pose(t)
 
 
 @dataclass(frozen=True)
@@ -157,9 +165,19 @@ class SimParams:
         """Cells of size h covering the domain (at least one per axis)."""
         return tuple(max(1, int(math.ceil(s / self.h))) for s in self.domain_size)
 
+    @property
+    def moving(self) -> bool:
+        """Whether an obstacle or wall moves (the step then starts with move_boundaries)."""
+        return any(obs.motion is not None for obs in self.obstacles)
+
+    @property
+    def has_mesh(self) -> bool:
+        return any(obs.kind == "mesh" for obs in self.obstacles)
+
     def stages(self) -> list[str]:
         """The stages one step runs, in order (what ``pbf run --explain`` lists)."""
-        out = ["predict", "find_neighbors"]
+        out = ["move_boundaries (obstacle poses at the step's end)"] if self.moving else []
+        out += ["predict", "find_neighbors"]
         if self.solver is not None and self.solver.warm_start:
             out.append("warm_start (E6 with the previous step's summed lambda)")
         if self.target_density_error is not None:
@@ -223,17 +241,28 @@ class SimParams:
             tensile = Tensile(g("physics.tensile.k") / resting, g("physics.tensile.n"),
                               1.0 / w_dq)
         obstacles = []
-        for obs in g("obstacle") or []:
-            if obs["type"] == "sphere":
+        for i, obs in enumerate(g("obstacle") or []):
+            motion = Motion.from_table(obs["motion"], origin) if "motion" in obs else None
+            if obs["type"] == "mesh":
+                sdf = mesh_sdf(resolve_mesh_path(obs["path"], scene.source),
+                               f"obstacle[{i}].path", scene.source, h, origin,
+                               scale=obs.get("scale", 1.0),
+                               rotate=tuple(obs.get("rotate", (0.0, 0.0, 0.0))),
+                               translate=tuple(obs.get("translate", (0.0, 0.0, 0.0))))
+                obstacles.append(Obstacle("mesh", sdf.origin, (sdf.spacing, 0.0, 0.0), motion,
+                                          sdf))
+            elif obs["type"] == "sphere":
                 obstacles.append(Obstacle("sphere", _vec(np.array(obs["center"]) - origin),
-                                          (float(obs["radius"]), 0.0, 0.0)))
+                                          (float(obs["radius"]), 0.0, 0.0), motion))
             elif obs["type"] == "box":
                 obstacles.append(Obstacle("box", _vec(np.array(obs["min"]) - origin),
-                                          _vec(np.array(obs["max"]) - origin)))
+                                          _vec(np.array(obs["max"]) - origin), motion))
             else:
                 n = np.array(obs["normal"], dtype=np.float64)
                 obstacles.append(Obstacle("plane", _vec(np.array(obs["point"]) - origin),
-                                          _vec(n / np.linalg.norm(n))))
+                                          _vec(n / np.linalg.norm(n)), motion))
+        if scene.enabled("domain.piston"):
+            obstacles.append(piston_obstacle(g("domain.piston"), size, origin))
         return cls(
             precision=g("simulation.precision"),
             origin=_vec(origin),
@@ -266,6 +295,20 @@ class SimParams:
             solver=SolverSettings.from_scene(scene),
             obstacles=tuple(obstacles),
         )
+
+
+def piston_obstacle(piston: dict, size: np.ndarray, origin: np.ndarray) -> Obstacle:
+    """A moving tank face as a plane obstacle (always the last obstacle): at ``position``
+    from the face, normal into the tank, moving with the piston's motion."""
+    axis = "xyz".index(piston["face"][1])
+    lower = piston["face"][0] == "-"
+    normal = np.zeros(3)
+    normal[axis] = 1.0 if lower else -1.0
+    position = piston.get("position", piston_travel(piston)[0])
+    point = np.zeros(3)
+    point[axis] = position if lower else size[axis] - position
+    return Obstacle("plane", _vec(point), _vec(normal),
+                    Motion.from_table(piston["motion"], origin))
 
 
 def _vec(a) -> tuple[float, float, float]:

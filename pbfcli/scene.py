@@ -34,7 +34,7 @@ class Param:
     """One scene key: its type, unit, default, allowed range and meaning."""
 
     key: str  # dotted path; "[]" marks an array of tables, e.g. "fluid.block[].min"
-    kind: str  # float | int | str | bool | vec3 | size2 | fields | float_or_auto
+    kind: str  # float | int | str | bool | vec3 | size2 | fields | float_or_auto | floats | vec3s
     default: Any
     unit: str
     description: str
@@ -52,6 +52,10 @@ class Param:
             return "a list drawn from " + ", ".join(repr(c) for c in self.choices)
         if self.kind == "vec3":
             return "a list of 3 finite numbers"
+        if self.kind == "floats":
+            return "a list of finite numbers"
+        if self.kind == "vec3s":
+            return "a list of [x, y, z] lists of finite numbers"
         if self.kind == "size2":
             return (f"a list of 2 integers [width, height], each {MIN_IMAGE_SIDE} to "
                     f"{MAX_IMAGE_SIDE} (what the renderer draws)")
@@ -92,11 +96,53 @@ SECTIONS: dict[str, Section] = {s.key: s for s in [
     Section("physics.vorticity", False, "vorticity confinement (E7)", "vorticity"),
     Section("physics.viscosity", False, "XSPH viscosity (E8)", "viscosity"),
     Section("domain", False, "the tank: particles stay inside this box"),
-    Section("obstacle[]", True, "static obstacles (signed distance, same response as walls)",
+    Section("obstacle[]", True, "obstacles (signed distance, same response as walls)",
             "obstacles"),
+    # ---- kinematic motion and moving walls (pbfcli.motion)
+    Section("obstacle[].motion", False, "the obstacle's prescribed motion (pbfcli.motion: its "
+            "surface velocity enters the collision response)", "motion"),
+    Section("domain.piston", False, "one face of the tank moves as a piston (a wave maker): a "
+            "plane at that face, `position` from it, with the motion given", "motion"),
+    Section("domain.piston.motion", False, "the piston's prescribed motion", "motion"),
+    # ---- end of motion
     Section("output", False, "the HDF5 trajectory"),
     Section("render", False, "defaults for `pbf render`"),
 ]}
+
+MOTION_TYPES = ("oscillate", "rotate", "keyframes")
+#: keys each motion type needs, and those it may take
+MOTION_KEYS = {"oscillate": (("axis", "amplitude", "period"), ()),
+               "rotate": (("axis", "center", "angular_velocity"), ()),
+               "keyframes": (("times",), ("positions", "angles", "axis", "center",
+                                          "interpolation"))}
+
+
+def _motion_params(prefix: str) -> list[Param]:
+    """The keys of one motion table (``obstacle[].motion``, ``domain.piston.motion``)."""
+    return [
+        Param(f"{prefix}.type", "str", REQUIRED, "", "oscillate: x = axis A sin(2 pi t / T); "
+              "rotate: about axis through center; keyframes: interpolated keys",
+              choices=MOTION_TYPES),
+        Param(f"{prefix}.axis", "vec3", None, "", "oscillate: direction of travel; rotate and "
+              "keyframes' angles: rotation axis (normalised)"),
+        Param(f"{prefix}.amplitude", "float", None, "m", "oscillate: amplitude A (half the "
+              "stroke)", 0.0, None),
+        Param(f"{prefix}.period", "float", None, "s", "oscillate: period T", 0.0, None,
+              low_open=True),
+        Param(f"{prefix}.center", "vec3", None, "m", "rotate and keyframes: a point on the "
+              "rotation axis"),
+        Param(f"{prefix}.angular_velocity", "float", None, "rad/s", "rotate: angular "
+              "velocity (right-handed about axis)"),
+        Param(f"{prefix}.times", "floats", None, "s", "keyframes: key times, increasing"),
+        Param(f"{prefix}.positions", "vec3s", None, "m", "keyframes: displacement at each key "
+              "time"),
+        Param(f"{prefix}.angles", "floats", None, "deg", "keyframes: rotation about axis "
+              "through center at each key time"),
+        Param(f"{prefix}.interpolation", "str", None, "", "keyframes: between keys, linear or "
+              "smooth (smoothstep: velocity zero at the keys; absent = linear)",
+              choices=("linear", "smooth")),
+    ]
+
 
 PARAMETERS: dict[str, Param] = {p.key: p for p in [
     # simulation
@@ -181,13 +227,32 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
           0.0, 1.0),
     # obstacles
     Param("obstacle[].type", "str", REQUIRED, "", "shape of the obstacle",
-          choices=("sphere", "box", "plane")),
+          choices=("sphere", "box", "plane", "mesh")),
     Param("obstacle[].center", "vec3", None, "m", "sphere: centre"),
     Param("obstacle[].radius", "float", None, "m", "sphere: radius", 0.0, None, low_open=True),
     Param("obstacle[].min", "vec3", None, "m", "box: lower corner"),
     Param("obstacle[].max", "vec3", None, "m", "box: upper corner"),
     Param("obstacle[].point", "vec3", None, "m", "plane: a point on it"),
     Param("obstacle[].normal", "vec3", None, "", "plane: normal pointing to the fluid side"),
+    # ---- mesh obstacles (pbfcli.mesh)
+    Param("obstacle[].path", "str", None, "", "mesh: triangle mesh file (.obj, .stl, .ply; "
+          "watertight), relative to the scene file"),
+    Param("obstacle[].scale", "float", None, "", "mesh: uniform scale applied first "
+          "(absent = 1)", 0.0, None, low_open=True),
+    Param("obstacle[].rotate", "vec3", None, "deg", "mesh: rotation about x, then y, then z "
+          "(fixed axes), after the scale (absent = none)"),
+    Param("obstacle[].translate", "vec3", None, "m", "mesh: translation applied last "
+          "(absent = none)"),
+    # ---- end of mesh obstacles
+    # ---- kinematic motion (pbfcli.motion): the same keys under each motion table
+    *[param for prefix in ("obstacle[].motion", "domain.piston.motion")
+      for param in _motion_params(prefix)],
+    Param("domain.piston.face", "str", REQUIRED, "", "the face of the tank that moves",
+          choices=("-x", "+x", "-y", "+y", "-z", "+z")),
+    Param("domain.piston.position", "float", None, "m", "mean distance of the piston from its "
+          "face (absent: the motion's largest displacement out of the tank, so that it sweeps "
+          "from the face inwards)", 0.0, None),
+    # ---- end of motion
     # output
     Param("output.path", "str", None, "", "trajectory file (default: the scene's name + .h5 "
           "in the current folder); -o overrides"),
@@ -204,7 +269,10 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
           choices=("iso", "front", "side", "top")),
 ]}
 
-OBSTACLE_KEYS = {"sphere": ("center", "radius"), "box": ("min", "max"), "plane": ("point", "normal")}
+OBSTACLE_KEYS = {"sphere": ("center", "radius"), "box": ("min", "max"), "plane": ("point", "normal"),
+                 "mesh": ("path",)}
+#: keys an obstacle of a type may take beyond those it needs (motion: every type)
+OBSTACLE_OPTIONAL = {"mesh": ("scale", "rotate", "translate")}
 
 
 # --------------------------------------------------------------------------- loading
@@ -451,6 +519,17 @@ def _check_value(p: Param, value: Any, shown: str, source: str) -> Any:
                            for x in value)):
             fail()
         return list(value)
+    elif p.kind == "floats":
+        if (not isinstance(value, list) or not value
+                or not all(_is_number(x) and _finite(x) for x in value)):
+            fail()
+        return [float(x) for x in value]
+    elif p.kind == "vec3s":
+        if (not isinstance(value, list) or not value or not all(
+                isinstance(v, list) and len(v) == 3 and all(_is_number(x) and _finite(x)
+                                                             for x in v) for v in value)):
+            fail()
+        return [[float(x) for x in v] for v in value]
     elif p.kind == "fields":
         if (not isinstance(value, list) or not all(isinstance(x, str) for x in value)
                 or any(x not in p.choices for x in value)):
@@ -511,6 +590,7 @@ def validate_document(doc: dict, source: str = "<scene>") -> dict:
         raise SceneError("domain", None, "missing; required (the tank: [domain] with max = "
                          "[x, y, z])", source)
     _check_geometry(resolved, source)
+    _check_piston(resolved, source)
     _check_magnitudes(resolved, source)
     _check_solver(resolved, source)
     return resolved
@@ -620,17 +700,103 @@ def _check_geometry(doc: dict, source: str) -> None:
                 raise SceneError(f"obstacle[{i}].{name}", None,
                                  f"missing; a {obs['type']} obstacle needs "
                                  + " and ".join(needed), source)
+        takes = needed + OBSTACLE_OPTIONAL.get(obs["type"], ()) + ("motion",)
         for name in obs:
-            if name != "type" and name not in needed:
+            if name != "type" and name not in takes:
                 raise SceneError(f"obstacle[{i}].{name}", obs[name],
                                  f"not a key of a {obs['type']} obstacle (it takes "
-                                 + " and ".join(needed) + ")", source)
+                                 + ", ".join(takes) + ")", source)
+        if "motion" in obs:
+            _check_motion(obs["motion"], f"obstacle[{i}].motion", source)
+        if obs["type"] == "mesh":
+            _check_mesh(obs, i, source)
         if obs["type"] == "box" and not all(obs["max"][a] > obs["min"][a] for a in range(3)):
             raise SceneError(f"obstacle[{i}].max", obs["max"],
                              f"must exceed obstacle[{i}].min on every axis", source)
         if obs["type"] == "plane" and math.sqrt(sum(x * x for x in obs["normal"])) < 1e-12:
             raise SceneError(f"obstacle[{i}].normal", obs["normal"], "must be a non-zero vector",
                              source)
+
+
+def _check_motion(motion: dict, key: str, source: str) -> None:
+    """The keys a motion type needs (and only those it takes); keyframes that make sense."""
+    needed, optional = MOTION_KEYS[motion["type"]]
+    for name in needed:
+        if name not in motion:
+            raise SceneError(f"{key}.{name}", None, f"missing; a {motion['type']} motion needs "
+                             + ", ".join(needed), source)
+    for name in motion:
+        if name != "type" and name not in needed + optional:
+            raise SceneError(f"{key}.{name}", motion[name], f"not a key of a {motion['type']} "
+                             "motion (it takes " + ", ".join(needed + optional) + ")", source)
+    if "axis" in motion and math.sqrt(sum(x * x for x in motion["axis"])) < 1e-12:
+        raise SceneError(f"{key}.axis", motion["axis"], "must be a non-zero vector", source)
+    if motion["type"] != "keyframes":
+        return
+    times = motion["times"]
+    if any(b <= a for a, b in zip(times, times[1:])) or times[0] < 0:
+        raise SceneError(f"{key}.times", times, "must be increasing, from 0 or later", source)
+    if "positions" not in motion and "angles" not in motion:
+        raise SceneError(key, None, "keyframes need positions or angles (or both)", source)
+    for name in ("positions", "angles"):
+        if name in motion and len(motion[name]) != len(times):
+            raise SceneError(f"{key}.{name}", motion[name], f"must have one entry per key time "
+                             f"({len(times)})", source)
+    if "angles" in motion:
+        for name in ("axis", "center"):
+            if name not in motion:
+                raise SceneError(f"{key}.{name}", None, "missing; keyframes with angles need "
+                                 "axis and center", source)
+
+
+def _check_mesh(obs: dict, i: int, source: str) -> None:
+    """A mesh obstacle's file: there, readable, non-empty and watertight (pbfcli.mesh)."""
+    from .mesh import load_mesh, resolve_mesh_path
+
+    load_mesh(resolve_mesh_path(obs["path"], source), f"obstacle[{i}].path", source)
+
+
+def _check_piston(doc: dict, source: str) -> None:
+    """The piston's motion keys and its travel: it must stay inside the tank."""
+    piston = doc["domain"].get("piston")
+    if piston is None:
+        return
+    if "motion" not in piston:
+        raise SceneError("domain.piston.motion", None, "missing; a piston needs a motion "
+                         "(e.g. motion = { type = \"oscillate\", axis = [1, 0, 0], "
+                         "amplitude = 0.02, period = 1.0 })", source)
+    _check_motion(piston["motion"], "domain.piston.motion", source)
+    if piston["motion"]["type"] == "rotate":
+        raise SceneError("domain.piston.motion.type", "rotate", "a piston translates: "
+                         "oscillate or keyframes with positions", source)
+    if piston["motion"].get("angles") is not None:
+        raise SceneError("domain.piston.motion.angles", piston["motion"]["angles"],
+                         "a piston translates: give positions, not angles", source)
+    axis = "xyz".index(piston["face"][1])
+    dom = doc["domain"]
+    size = dom["max"][axis] - dom["min"][axis]
+    travel = piston_travel(piston)
+    position = piston.get("position", travel[0])
+    if position < travel[0] - 1e-12 or position + travel[1] > size:
+        raise SceneError("domain.piston.position", position, f"the piston travels "
+                         f"{travel[0]:g} m out of and {travel[1]:g} m into the tank from its "
+                         f"mean position: it must stay within the tank's {size:g} m (position "
+                         f">= {travel[0]:g})", source)
+
+
+def piston_travel(piston: dict) -> tuple[float, float]:
+    """(largest displacement out of the tank, largest into it) of a piston's motion, along its
+    face's inward normal."""
+    sign = 1.0 if piston["face"][0] == "-" else -1.0
+    inward = [0.0, 0.0, 0.0]
+    inward["xyz".index(piston["face"][1])] = sign
+    motion = piston["motion"]
+    if motion["type"] == "oscillate":
+        axis = motion["axis"]
+        along = abs(sum(a * b for a, b in zip(axis, inward))) / math.sqrt(sum(a * a for a in axis))
+        return motion["amplitude"] * along, motion["amplitude"] * along
+    shifts = [sum(a * b for a, b in zip(p, inward)) for p in motion.get("positions", [[0, 0, 0]])]
+    return max(0.0, -min(shifts)), max(0.0, max(shifts))
 
 
 # --------------------------------------------------------------------------- the scene object

@@ -35,6 +35,7 @@ class Simulation:
         solver = self.params.solver
         self._chebyshev = solver is not None and solver.chebyshev
         self._warm_start = solver is not None and solver.warm_start
+        self._moving = self.params.moving
         self.iterations_used: list[int] = []  # per step, since the last frame (adaptive solve)
 
     @property
@@ -46,6 +47,8 @@ class Simulation:
     def step(self) -> None:
         """One PBF solver step (Macklin & Müller 2013, Algorithm 1)."""
         b = self.backend
+        if self._moving:
+            b.move_boundaries()  # obstacle poses and velocities at the step's end (motion)
         b.predict()  # v += dt f_ext; p = x + dt v
         b.find_neighbors()  # neighbours of p, fixed for the step
         if self._warm_start:
@@ -102,6 +105,8 @@ class Simulation:
         """Run ``steps`` solver steps (a GPU backend may replay them as one graph)."""
         if steps <= 0:
             return
+        if self._moving:  # the steps' times, a pure function of the interval's start
+            self.backend.schedule_motion(self.time, self.params.dt, steps)
         if self._adaptive:  # decisions on the host between iterations: nothing to capture
             for _ in range(steps):
                 self.step()
@@ -127,6 +132,8 @@ class Simulation:
         self.backend.set_state(positions, velocities)
         self.step_count = int(step)
         self.time = float(time) if time is not None else step * self.params.dt
+        if self._moving:
+            self.backend.place_boundaries(self.time)
 
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """(positions, velocities) on the host, solver coordinates (origin = domain.min)."""

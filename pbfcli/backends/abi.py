@@ -147,24 +147,69 @@ def pack_consts(params, grid: Grid) -> np.ndarray:
 # ---------------------------------------------------------------------------------- obstacles
 #: One obstacle record: (field, reals) in order; sphere: a = centre, b.x = radius; box: a =
 #: centre, b = half extent (computed on the host as NumPy does); plane: a = point, b = unit
-#: normal (towards the fluid).
+#: normal (towards the fluid); mesh: a = its distance grid's first point, b = (grid spacing,
+#: offset of the grid's block, 0). ``pad`` is 0, or for a moving obstacle the offset of its
+#: frame block (both offsets in reals from the buffer's start, exact in float32 below 2^24).
 OBSTACLE_FIELDS = (("kind", 1), ("a", 3), ("b", 3), ("pad", 1))
-OBSTACLE_KINDS = {"sphere": 0, "box": 1, "plane": 2}
+OBSTACLE_KINDS = {"sphere": 0, "box": 1, "plane": 2, "mesh": 3}
 OBSTACLE_STRIDE = sum(width for _, width in OBSTACLE_FIELDS)
+#: A moving obstacle's frame block (after every record, moving obstacles in scene order, so that
+#: one step's blocks are one contiguous row: motion_rows): R (body -> solver, row-major), t, the
+#: velocity of t and the angular velocity omega (pbfcli.motion.Pose).
+FRAME_FIELDS = (("rotation", 9), ("translation", 3), ("velocity", 3), ("omega", 3))
+FRAME_STRIDE = sum(width for _, width in FRAME_FIELDS)
+#: A mesh's grid block: [nx, ny, nz, 0] then the nx*ny*nz distances, z fastest.
+MESH_HEADER = 4
+#: the most reals an obstacle buffer may hold (its offsets are reals, exact in float32 below)
+OBSTACLE_BUFFER_MAX = 1 << 24
 
 
-def pack_obstacles(params) -> np.ndarray:
-    """[n_obstacles * OBSTACLE_STRIDE] reals (one zero record when there are none)."""
+def motion_start(params) -> int:
+    """Offset of the first frame block (the records end there)."""
+    return len(params.obstacles) * OBSTACLE_STRIDE
+
+
+def motion_rows(params, poses) -> np.ndarray:
+    """The frame blocks of the moving obstacles at their ``poses`` (one per obstacle, None
+    for a static one), concatenated: [n_moving * FRAME_STRIDE] reals."""
+    rows = [np.concatenate([pose.rotation.reshape(9), pose.translation, pose.velocity,
+                            pose.omega]) for obs, pose in zip(params.obstacles, poses)
+            if obs.motion is not None]
+    return np.concatenate(rows).astype(params.dtype) if rows else np.zeros(0, params.dtype)
+
+
+def pack_obstacles(params, poses=None) -> np.ndarray:
+    """The obstacle buffer: [n_obstacles * OBSTACLE_STRIDE] records, then (only when an
+    obstacle moves or is a mesh) the frame blocks at ``poses`` (their pose at time 0 unless
+    given) and the meshes' grid blocks; one zero record when there are none."""
+    from ..errors import InputError
+
     dt = params.dtype
+    n = len(params.obstacles)
+    if poses is None:
+        poses = [obs.pose(0.0) if obs.motion is not None else None for obs in params.obstacles]
+    moving = [i for i, obs in enumerate(params.obstacles) if obs.motion is not None]
+    frames = motion_rows(params, poses)
+    tail = [frames]
+    offset = motion_start(params) + len(frames)
     rows = []
-    for obs in params.obstacles:
-        a, b = np.asarray(obs.a, dtype=dt), np.asarray(obs.b, dtype=dt)
+    for i, obs in enumerate(params.obstacles):
+        a, b = np.asarray(obs.a, dtype=np.float64), np.asarray(obs.b, dtype=np.float64)
         if obs.kind == "box":
             a, b = (a + b) / 2, (b - a) / 2
-        rows.append(np.concatenate([[OBSTACLE_KINDS[obs.kind]], a, b, [0]]).astype(dt))
+        if obs.kind == "mesh":
+            values = obs.sdf.values
+            b = np.array([obs.sdf.spacing, offset, 0.0])
+            tail.append(np.concatenate([[*values.shape, 0], values.reshape(-1)]).astype(dt))
+            offset += MESH_HEADER + values.size
+        frame = motion_start(params) + FRAME_STRIDE * moving.index(i) if i in moving else 0
+        rows.append(np.concatenate([[OBSTACLE_KINDS[obs.kind]], a, b, [frame]]).astype(dt))
+    if offset > OBSTACLE_BUFFER_MAX:
+        raise InputError(f"the obstacles' distance grids hold {offset:,} values, more than "
+                         f"{OBSTACLE_BUFFER_MAX:,}; use a larger fluid.spacing or fewer meshes")
     if not rows:
         return np.zeros(OBSTACLE_STRIDE, dtype=dt)
-    return np.concatenate(rows)
+    return np.concatenate(rows + tail)
 
 
 # ---------------------------------------------------------------------------------- tile sizes
@@ -327,6 +372,10 @@ KERNELS: dict[str, Kernel] = {k.name: k for k in (
         N, CONSTS_ARG, OBSTACLES_ARG, _in("x", "real4"), _in("p", "real4"),
         _out("v_out", "real4"))),
     Kernel("pbf_commit", PER_PARTICLE, (N, _out("x", "real4"), _in("p", "real4"))),
+    # ---- moving obstacles (pbfcli.motion)
+    Kernel("pbf_move_boundaries", Shape("width"), (
+        Arg("width", "int"), Arg("first", "int"), Arg("row", "int"),
+        _in("table", "real", False), _out("obstacles_out", "real", False)), term="motion"),
     Kernel("pbf_density", PER_PARTICLE_GROUP, (
         N, CONSTS_ARG, OBSTACLES_ARG, _in("pos", "real4"), START, _out("rho_out", "real"))),
     Kernel("pbf_frame_export", PER_PARTICLE, (
@@ -389,6 +438,7 @@ def cuda_header() -> str:
         "",
         f"// obstacle records: {OBSTACLE_STRIDE} reals each, offsets of their fields, kind codes",
         f"#define PBF_OBSTACLE_STRIDE {OBSTACLE_STRIDE}", *offsets, *kinds,
+        f"#define PBF_MESH_HEADER {MESH_HEADER}",
         "",
         "// a row of the frame's sums (frame.cu; pbfcli/metrics.py FRAME_SUMS): column indices",
         f"#define PBF_FRAME_SUMS {len(FRAME_SUMS)}",

@@ -87,6 +87,33 @@ class Backend(ABC):
     def frame_density(self) -> np.ndarray:
         """rho (E1) at the current positions x, with a neighbour search of its own [N]."""
 
+    # ------------------------------------------------------------------ moving boundaries
+    #: the pose (pbfcli.motion.Pose) of every obstacle now, None for a static one
+    poses: list = []
+
+    def place_boundaries(self, t: float) -> None:
+        """Put every moving obstacle at its pose at time t now (construction, resume)."""
+        self._motion_times: list[float] = []
+        self.place_boundaries_at(t)
+
+    def schedule_motion(self, t0: float, dt: float, steps: int) -> None:
+        """The times of the next ``steps`` steps' ends, t0 + k dt (k = 1..steps, in double):
+        each :meth:`move_boundaries` takes the next. A pure function of time, so a resumed run
+        moves its obstacles exactly as the uninterrupted one."""
+        self._motion_times = [t0 + k * dt for k in range(steps, 0, -1)]
+
+    def move_boundaries(self) -> None:
+        """The moving obstacles' poses and velocities at the end of this step (first stage of
+        a step when the scene has motion)."""
+        if self._motion_times:
+            self.place_boundaries_at(self._motion_times.pop())
+
+    def place_boundaries_at(self, t: float) -> None:
+        """Set the poses at time t, keeping the schedule (a backend with its own copy of the
+        obstacle records overrides this to update them)."""
+        self.poses = [None if obs.motion is None else obs.pose(t)
+                      for obs in self.params.obstacles]
+
     # ------------------------------------------------------------------ stages (Algorithm 1)
     @abstractmethod
     def predict(self) -> None:

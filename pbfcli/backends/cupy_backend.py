@@ -30,8 +30,9 @@ from ..errors import InputError
 from ..metrics import FRAME_SUMS, reduce_sums
 from ..params import SimParams
 from .base import READABLE, Backend, FrameBuffers
+from .abi import FRAME_STRIDE as OBSTACLE_FRAME_WIDTH
 from .abi import (NEIGHBOR_CAPACITY, RESIDUAL_CHUNK, SCAN_TILE, SOLVER_SLOTS, Grid,
-                  frame_sum_threads, pack_consts, pack_obstacles)
+                  frame_sum_threads, motion_rows, motion_start, pack_consts, pack_obstacles)
 from .device import Device
 from .kernels import DEFAULT_BLOCK, KernelVariant, lanes_for
 
@@ -171,6 +172,13 @@ class CupyBackend(Backend):
         dev.upload(self.consts, host_consts)
         dev.upload(self.obstacles, host_obstacles)
         self._upload_identity(self.id)
+        # moving obstacles: the interval's frame blocks, a row per step, which
+        # pbf_move_boundaries copies into the obstacle buffer at the start of each step
+        self._motion_first = motion_start(params)
+        self._motion_width = OBSTACLE_FRAME_WIDTH * sum(
+            obs.motion is not None for obs in params.obstacles)
+        self.motion_table = None
+        self._motion_row = self._motion_rows = 0
         self.frame_rho = None
         self._frame_out: FrameBuffers | None = None  # the device side of export_frame (on use)
         self._frame_out_copied = None  # the mark of its last copies to the host
@@ -200,6 +208,7 @@ class CupyBackend(Backend):
             "count": self.count, "m": self.n_buckets, "tiles": self.tiles,
             "tile_sums": self.tile_sums, "neighbors": self.neighbors,
             "neighbor_count": self.neighbor_count})
+        self.place_boundaries(0.0)
         dev.synchronize()
 
     # ------------------------------------------------------------------ description
@@ -215,6 +224,7 @@ class CupyBackend(Backend):
     def memory_bytes(self) -> int:
         """Device bytes held by this backend's arrays."""
         arrays = [self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a, self.omega,
+                  self.motion_table,
                   self.p_b, self.parts_a, self.parts_b, self.solver_state, self.lam_sum,
                   self.lam_warm,
                   self.lam, self.rho, self.id, self.spare_id, self.key, self.unsorted, self.order,
@@ -232,7 +242,7 @@ class CupyBackend(Backend):
 
     def _buffer_state(self) -> tuple:
         return tuple(id(a) for a in (self.x, self.v, self.spare_x, self.spare_v, self.id,
-                                     self.spare_id, self.p, self.p_prev))
+                                     self.spare_id, self.p, self.p_prev, self.motion_table))
 
     def _require_grid(self) -> None:
         if not self._grid_valid:
@@ -372,6 +382,35 @@ class CupyBackend(Backend):
         self._launch("pbf_frame_sums", threads=len(self._speed_sums), x=self.x, v=self.v,
                      rho=self.rho, sums_out=self._speed_sums)
         return float(np.sqrt(reduce_sums(self.dev.download(self._speed_sums))[SPEED2_MAX]))
+
+    # ------------------------------------------------------------------ moving boundaries
+    def place_boundaries_at(self, t):
+        super().place_boundaries_at(t)
+        if self._motion_width:
+            self.dev.upload(self.obstacles[self._motion_first:
+                                           self._motion_first + self._motion_width],
+                            motion_rows(self.params, self.poses))
+
+    def schedule_motion(self, t0, dt, steps):
+        """Upload the interval's frame blocks, one row per step (the steps' end times
+        t0 + k dt, as the base class's schedule): a captured interval replays them."""
+        if not self._motion_width or steps <= 0:
+            return
+        obstacles = self.params.obstacles
+        table = np.stack([motion_rows(self.params, [None if o.motion is None else o.pose(t)
+                                                    for o in obstacles])
+                          for t in (t0 + k * dt for k in range(1, steps + 1))]).reshape(-1)
+        if self.motion_table is None or self.motion_table.shape[0] < table.shape[0]:
+            self.motion_table = self.dev.zeros(table.shape, table.dtype)
+        self.dev.upload(self.motion_table[:table.shape[0]], table)
+        self._motion_row, self._motion_rows = 0, steps
+
+    def move_boundaries(self):
+        if not self._motion_width or self._motion_row >= self._motion_rows:
+            return  # no step scheduled (a step outside Simulation.advance): the poses stay
+        self._launch("pbf_move_boundaries", width=self._motion_width, first=self._motion_first,
+                     row=self._motion_row, table=self.motion_table, obstacles_out=self.obstacles)
+        self._motion_row += 1
 
     # ------------------------------------------------------------------ stages
     def predict(self):

@@ -76,8 +76,8 @@ from numba import prange  # noqa: E402
 
 from ..errors import InputError  # noqa: E402
 from ..params import SimParams  # noqa: E402
-from .abi import (OBSTACLE_FIELDS, OBSTACLE_KINDS, OBSTACLE_STRIDE, Grid, consts_dtype,  # noqa: E402
-                  pack_consts, pack_obstacles)
+from .abi import (MESH_HEADER, OBSTACLE_FIELDS, OBSTACLE_KINDS, OBSTACLE_STRIDE, Grid,  # noqa: E402
+                  consts_dtype, motion_rows, motion_start, pack_consts, pack_obstacles)
 from .base import READABLE, Backend  # noqa: E402
 from .cupy_backend import grid_layout  # noqa: E402  (a pure function: CuPy is not imported)
 
@@ -88,8 +88,9 @@ _parallel = partial(numba.njit, cache=True, nogil=True, error_model="numpy", par
 
 _OFFSET = dict(zip([name for name, _ in OBSTACLE_FIELDS],
                    np.cumsum([0] + [width for _, width in OBSTACLE_FIELDS[:-1]]).tolist()))
-_OB_KIND, _OB_A, _OB_B = _OFFSET["kind"], _OFFSET["a"], _OFFSET["b"]
-_SPHERE, _PLANE = OBSTACLE_KINDS["sphere"], OBSTACLE_KINDS["plane"]
+_OB_KIND, _OB_A, _OB_B, _OB_PAD = _OFFSET["kind"], _OFFSET["a"], _OFFSET["b"], _OFFSET["pad"]
+_SPHERE, _PLANE, _MESH = OBSTACLE_KINDS["sphere"], OBSTACLE_KINDS["plane"], OBSTACLE_KINDS["mesh"]
+_MESH_HEADER = MESH_HEADER
 #: Fewest particles per thread: below it a parallel loop's start and join cost more than the work
 #: they share (and a busy machine can make each join wait a whole time slice).
 PARTICLES_PER_THREAD = 1000
@@ -182,10 +183,86 @@ def _is_pair(pos, j, xi, yi, zi, pair_h2):
 @_jit
 def _obstacle_distance(obstacles, k, px, py, pz):
     """Signed distance (negative inside) and outward unit normal of obstacle k at p (the
-    record layout of abi.pack_obstacles; as NumPy's obstacle_distance)."""
-    real = type(px)
+    record layout of abi.pack_obstacles; as NumPy's obstacle_distance): a moving obstacle's
+    (its record's pad names its frame block) in its body frame, R^T (p - t), normal turned
+    back by R."""
     o = k * OBSTACLE_STRIDE
+    f = int(obstacles[o + _OB_PAD])
+    if f == 0:
+        return _shape_distance(obstacles, o, px, py, pz)
+    r = obstacles[f:f + 9]
+    rx, ry, rz = px - obstacles[f + 9], py - obstacles[f + 10], pz - obstacles[f + 11]
+    bx = r[0] * rx + r[3] * ry + r[6] * rz
+    by = r[1] * rx + r[4] * ry + r[7] * rz
+    bz = r[2] * rx + r[5] * ry + r[8] * rz
+    d, nx, ny, nz = _shape_distance(obstacles, o, bx, by, bz)
+    return (d, r[0] * nx + r[1] * ny + r[2] * nz, r[3] * nx + r[4] * ny + r[5] * nz,
+            r[6] * nx + r[7] * ny + r[8] * nz)
+
+
+@_jit
+def _surface_velocity(obstacles, k, px, py, pz):
+    """(whether obstacle k moves, its surface velocity v + omega x (p - t) at p)."""
+    f = int(obstacles[k * OBSTACLE_STRIDE + _OB_PAD])
+    real = type(px)
+    if f == 0:
+        return False, real(0), real(0), real(0)
+    rx, ry, rz = px - obstacles[f + 9], py - obstacles[f + 10], pz - obstacles[f + 11]
+    vx, vy, vz = obstacles[f + 12], obstacles[f + 13], obstacles[f + 14]
+    wx, wy, wz = obstacles[f + 15], obstacles[f + 16], obstacles[f + 17]
+    return True, vx + (wy * rz - wz * ry), vy + (wz * rx - wx * rz), vz + (wx * ry - wy * rx)
+
+
+@_jit
+def _mesh_distance(obstacles, o, px, py, pz):
+    """Trilinear distance and normalised gradient of a mesh's grid at p (body frame; as
+    pbfcli.mesh.MeshSDF.distance)."""
+    real = type(px)
+    zero, one = real(0), real(1)
+    dx = obstacles[o + _OB_B]
+    head = int(obstacles[o + _OB_B + 1])
+    nx, ny, nz = int(obstacles[head]), int(obstacles[head + 1]), int(obstacles[head + 2])
+    base = head + _MESH_HEADER
+    inv = one / dx
+    ux = (px - obstacles[o + _OB_A]) * inv
+    uy = (py - obstacles[o + _OB_A + 1]) * inv
+    uz = (pz - obstacles[o + _OB_A + 2]) * inv
+    cx, cy, cz = min(max(ux, zero), real(nx - 1)), min(max(uy, zero), real(ny - 1)), \
+        min(max(uz, zero), real(nz - 1))
+    ix, iy, iz = min(int(np.floor(cx)), nx - 2), min(int(np.floor(cy)), ny - 2), \
+        min(int(np.floor(cz)), nz - 2)
+    fx, fy, fz = cx - real(ix), cy - real(iy), cz - real(iz)
+    gx, gy, gz = one - fx, one - fy, one - fz
+    i00 = base + (ix * ny + iy) * nz + iz
+    i01, i10 = i00 + nz, i00 + ny * nz
+    i11 = i10 + nz
+    c000, c001, c010, c011 = obstacles[i00], obstacles[i00 + 1], obstacles[i01], obstacles[i01 + 1]
+    c100, c101, c110, c111 = obstacles[i10], obstacles[i10 + 1], obstacles[i11], obstacles[i11 + 1]
+    z00, z01 = c000 * gz + c001 * fz, c010 * gz + c011 * fz
+    z10, z11 = c100 * gz + c101 * fz, c110 * gz + c111 * fz
+    y0, y1 = z00 * gy + z01 * fy, z10 * gy + z11 * fy
+    dist = y0 * gx + y1 * fx
+    ax = y1 - y0
+    ay = (z01 - z00) * gx + (z11 - z10) * fx
+    az = ((c001 - c000) * gy + (c011 - c010) * fy) * gx + ((c101 - c100) * gy
+                                                           + (c111 - c110) * fy) * fx
+    ox, oy, oz = (ux - cx) * dx, (uy - cy) * dx, (uz - cz) * dx
+    out = np.sqrt(ox * ox + oy * oy + oz * oz)
+    if out > 0:
+        return dist + out, ox / out, oy / out, oz / out
+    length = np.sqrt(ax * ax + ay * ay + az * az)
+    if length > 0:
+        return dist + out, ax / length, ay / length, az / length
+    return dist + out, zero, one, zero  # a flat spot of the field: leave upwards
+
+
+@_jit
+def _shape_distance(obstacles, o, px, py, pz):
+    """Signed distance and outward unit normal of the shape of the record at o, body frame."""
+    real = type(px)
     kind = int(obstacles[o + _OB_KIND])
+    if kind == _MESH:
+        return _mesh_distance(obstacles, o, px, py, pz)
     ax, ay, az = obstacles[o + _OB_A], obstacles[o + _OB_A + 1], obstacles[o + _OB_A + 2]
     bx, by, bz = obstacles[o + _OB_B], obstacles[o + _OB_B + 1], obstacles[o + _OB_B + 2]
     rx, ry, rz = px - ax, py - ay, pz - az
@@ -507,6 +584,17 @@ def _update_velocity(consts, obstacles, x, p, v_out):
                 v2 *= c.keep_normal if a == 2 else c.keep_tangent
         for k in range(c.n_obstacles):
             dist, nx, ny, nz = _obstacle_distance(obstacles, k, p[i, 0], p[i, 1], p[i, 2])
+            moves, sx, sy, sz = _surface_velocity(obstacles, k, p[i, 0], p[i, 1], p[i, 2])
+            if moves:  # restitution and friction relative to the moving surface
+                rx, ry, rz = v0 - sx, v1 - sy, v2 - sz
+                vn = rx * nx + ry * ny + rz * nz
+                if dist <= c.contact_tol and vn <= 0:
+                    tx, ty, tz = rx - vn * nx, ry - vn * ny, rz - vn * nz
+                    kn = c.keep_normal * vn
+                    v0 = sx + (c.keep_tangent * tx + kn * nx)
+                    v1 = sy + (c.keep_tangent * ty + kn * ny)
+                    v2 = sz + (c.keep_tangent * tz + kn * nz)
+                continue
             vn = v0 * nx + v1 * ny + v2 * nz
             if dist <= c.contact_tol and vn <= 0:
                 tx, ty, tz = v0 - vn * nx, v1 - vn * ny, v2 - vn * nz
@@ -701,6 +789,8 @@ class NumbaBackend(Backend):
         if self.vorticity:
             self._omega, self._omega_norm = vec(), np.zeros(n, dtype=dt)
         self._grid_valid = False
+        self._motion_start = motion_start(params)
+        self.place_boundaries(0.0)
         self.jit_seconds, self.jit_compiled = self._warm_up()
 
     # ------------------------------------------------------------------ description
@@ -878,6 +968,11 @@ class NumbaBackend(Backend):
     def commit_positions(self):
         self._threads_on()
         self.x[:] = self.p
+
+    def place_boundaries_at(self, t):
+        super().place_boundaries_at(t)
+        rows = motion_rows(self.params, self.poses)
+        self.obstacles[self._motion_start:self._motion_start + len(rows)] = rows
 
     def set_time_step(self, dt):
         super().set_time_step(dt)

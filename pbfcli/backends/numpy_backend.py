@@ -12,6 +12,7 @@ import platform
 import numpy as np
 
 from ..neighbors import NeighborPairs
+from ..motion import Pose
 from ..params import Obstacle, SimParams, wall_density, wall_gradient
 from ..solver import ChebyshevSchedule
 from .base import READABLE, Backend
@@ -48,9 +49,36 @@ class PairKernels:
         self.grad = self.d * scale  # [3, M]
 
 
-def obstacle_distance(obs: Obstacle, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Signed distance (negative inside) and outward unit normal of an obstacle at p [3, K]."""
+def obstacle_distance(obs: Obstacle, p: np.ndarray,
+                      pose: Pose | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (negative inside) and outward unit normal of an obstacle at p [3, K];
+    a moving one's at its ``pose`` (body -> solver, :mod:`pbfcli.motion`): the distance is
+    evaluated in its body frame, at R^T (p - t), and the normal turned back by R."""
+    if obs.motion is None or pose is None:
+        return _shape_distance(obs, p)
+    rot = pose.rotation.astype(p.dtype)
+    rel = p - pose.translation.astype(p.dtype)[:, None]
+    body = np.stack([rot[0, a] * rel[0] + rot[1, a] * rel[1] + rot[2, a] * rel[2]
+                     for a in range(3)])
+    dist, n = _shape_distance(obs, body)
+    n = np.broadcast_to(n, p.shape)
+    return dist, np.stack([rot[a, 0] * n[0] + rot[a, 1] * n[1] + rot[a, 2] * n[2]
+                           for a in range(3)])
+
+
+def surface_velocity(pose: Pose, p: np.ndarray) -> np.ndarray:
+    """v + omega x (p - t) of a moving obstacle at p [3, K] (p's dtype), as the kernels."""
+    v, w = pose.velocity.astype(p.dtype), pose.omega.astype(p.dtype)
+    r = p - pose.translation.astype(p.dtype)[:, None]
+    return np.stack([v[0] + (w[1] * r[2] - w[2] * r[1]), v[1] + (w[2] * r[0] - w[0] * r[2]),
+                     v[2] + (w[0] * r[1] - w[1] * r[0])])
+
+
+def _shape_distance(obs: Obstacle, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance and outward normal of an obstacle's shape at p [3, K], body frame."""
     f = p.dtype.type
+    if obs.kind == "mesh":
+        return obs.sdf.distance(p)
     a = np.asarray(obs.a, dtype=p.dtype)[:, None]
     if obs.kind == "sphere":
         rel = p - a
@@ -104,6 +132,7 @@ class NumpyBackend(Backend):
         self._fallbacks_reported = 0
         # warm start: the lambda this step's apply_delta used, summed (handed to the next step)
         self.lam_sum = np.zeros(self.n, dtype=dt) if solver and solver.warm_start else None
+        self.place_boundaries(0.0)
 
     @property
     def device(self) -> str:
@@ -145,8 +174,8 @@ class NumpyBackend(Backend):
             normal[a] = 1
             yield p[a], normal  # lower wall: normal +e_a
             yield upper[a] - p[a], -normal
-        for obs in self.params.obstacles:
-            yield obstacle_distance(obs, p)
+        for obs, pose in zip(self.params.obstacles, self.poses):
+            yield obstacle_distance(obs, p, pose)
 
     def _wall_terms(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Density and sum_j grad W that the fluid beyond walls and obstacles adds (E1, E3).
@@ -258,8 +287,8 @@ class NumpyBackend(Backend):
         self._collide(self.p)
 
     def _collide(self, p: np.ndarray) -> None:
-        for obs in self.params.obstacles:
-            dist, normal = obstacle_distance(obs, p)
+        for obs, pose in zip(self.params.obstacles, self.poses):
+            dist, normal = obstacle_distance(obs, p, pose)
             inside = dist < 0
             p[:, inside] -= dist[inside] * normal[:, inside]
         np.clip(p, 0, self._upper, out=p)
@@ -277,8 +306,19 @@ class NumpyBackend(Backend):
                 if hit.any():
                     v[a, hit] *= keep_normal
                     v[np.ix_(others, np.flatnonzero(hit))] *= keep_tangent
-        for obs in prm.obstacles:
-            dist, normal = obstacle_distance(obs, self.p)
+        for obs, pose in zip(prm.obstacles, self.poses):
+            dist, normal = obstacle_distance(obs, self.p, pose)
+            if obs.motion is not None:  # restitution and friction act relative to the surface
+                moving = surface_velocity(pose, self.p)
+                rel = v - moving
+                vn = rel[0] * normal[0] + rel[1] * normal[1] + rel[2] * normal[2]
+                hit = (dist <= tol) & (vn <= 0)
+                if hit.any():
+                    vn_hit, n_hit = vn[hit], normal[:, hit]
+                    tangent = rel[:, hit] - vn_hit * n_hit
+                    v[:, hit] = moving[:, hit] + (keep_tangent * tangent
+                                                  + keep_normal * vn_hit * n_hit)
+                continue
             vn = np.einsum("ij,ij->j", v, normal)
             hit = (dist <= tol) & (vn <= 0)
             if hit.any():
