@@ -1,0 +1,377 @@
+"""Mesh obstacles and kinematic motion: the distance field against the exact one, a mesh sphere
+against the analytic sphere, motion against its derivative, the three backends against each
+other (NumPy reference, Numba, the CUDA kernels on the host and on a GPU), resume, bad input
+and the extremes."""
+
+from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from pbfcli.backends.kernels import KernelVariant, variant_source
+from pbfcli.backends.numpy_backend import obstacle_distance, surface_velocity
+from pbfcli.mesh import SDF_CELLS_PER_H, mesh_sdf, sample_sdf
+from pbfcli.motion import Motion
+from pbfcli.params import SimParams
+from pbfcli.scene import loads_scene
+from pbfcli.simulation import Simulation
+from tests.conftest import assert_one_line_error
+
+trimesh = pytest.importorskip("trimesh")
+pytest.importorskip("rtree")
+
+NVCC = shutil.which("nvcc")
+
+
+@pytest.fixture(scope="module")
+def sphere_obj(tmp_path_factory):
+    """A unit icosphere (1,280 faces) as OBJ, in a folder of its own (its SDF cache beside)."""
+    folder = tmp_path_factory.mktemp("meshes")
+    path = folder / "ball.obj"
+    path.write_text(trimesh.exchange.obj.export_obj(
+        trimesh.creation.icosphere(subdivisions=3, radius=1.0), include_normals=False))
+    return path
+
+
+BASE = """
+[simulation]
+steps = {steps}
+dt = 0.004
+precision = "{precision}"
+backend = "cpu"
+
+[fluid]
+spacing = 0.04
+
+[[fluid.block]]
+min = [0.0, 0.16, 0.0]
+max = [0.4, 0.32, 0.24]
+
+[domain]
+max = [0.4, 0.44, 0.24]
+
+[output]
+fps = 125
+"""
+
+
+def scene_text(obstacle: str, steps: int = 20, precision: str = "float64", extra: str = "") -> str:
+    return BASE.format(steps=steps, precision=precision) + extra + "\n[[obstacle]]\n" + obstacle
+
+
+def mesh_ball(path, center=(0.2, 0.08, 0.12), radius=0.07, motion: str = "") -> str:
+    return (f'type = "mesh"\npath = "{path}"\nscale = {radius}\n'
+            f"translate = {list(center)}\n" + motion)
+
+
+MOVING = """
+[domain.piston]
+face = "-x"
+motion = { type = "oscillate", axis = [1.0, 0.0, 0.0], amplitude = 0.02, period = 0.5 }
+"""
+PADDLE = ('type = "box"\nmin = [0.15, 0.02, 0.1]\nmax = [0.25, 0.3, 0.14]\n'
+          'motion = { type = "rotate", axis = [0.0, 1.0, 0.0], center = [0.2, 0.0, 0.12], '
+          "angular_velocity = 4.0 }\n")
+
+
+# ---------------------------------------------------------------------------------- the field
+def test_sampled_field_is_the_exact_distance_of_a_sphere(sphere_obj):
+    h = 0.08
+    mesh = trimesh.load_mesh(str(sphere_obj))
+    mesh.apply_scale(0.1)
+    sdf = sample_sdf(mesh, h / SDF_CELLS_PER_H, h, np.zeros(3))
+    rng = np.random.default_rng(1)
+    p = rng.uniform(-0.18, 0.18, size=(3, 4000))
+    dist, normal = sdf.distance(p)
+    r = np.linalg.norm(p, axis=0)
+    near = np.abs(r - 0.1) < h / 2  # the band the collisions and the wall terms read
+    # faceting of the 1,280-face sphere (its faces lie up to 7e-4 m inside the sphere) plus the
+    # trilinear error of a grid of dx = 0.02 m on a radius of 0.1 m: small against h = 0.08 m
+    error = np.abs(dist - (r - 0.1))[near]
+    assert error.max() < 2.5e-3 and error.mean() < 1e-3
+    cos = np.einsum("ij,ij->j", normal, p / r)[near]
+    assert cos.min() > 0.97  # normals within 14 degrees, mostly far better
+    assert np.median(cos) > 0.995  # half within 6 degrees
+    far = np.array([[1.0], [0.0], [0.0]])  # outside the grid: distance keeps growing
+    assert sdf.distance(far)[0][0] == pytest.approx(0.9, abs=2e-3)
+
+
+def test_field_is_cached_by_content_and_transform(sphere_obj, monkeypatch):
+    import pbfcli.mesh as mesh_module
+
+    first = mesh_sdf(sphere_obj, "obstacle[0].path", "<t>", 0.08, (0, 0, 0), scale=0.05)
+    cached = list((sphere_obj.parent / ".pbf-sdf").glob("*.npz"))
+    assert cached
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the cached field was sampled again")
+
+    monkeypatch.setattr(mesh_module, "sample_sdf", refuse)
+    again = mesh_sdf(sphere_obj, "obstacle[0].path", "<t>", 0.08, (0, 0, 0), scale=0.05)
+    np.testing.assert_array_equal(first.values, again.values)
+    with pytest.raises(AssertionError, match="sampled again"):  # another scale: another key
+        mesh_sdf(sphere_obj, "obstacle[0].path", "<t>", 0.08, (0, 0, 0), scale=0.06)
+
+
+# ---------------------------------------------------------------------------------- mesh = sphere
+def test_a_mesh_sphere_behaves_as_the_analytic_sphere(sphere_obj):
+    """The same ball as a mesh and as type = "sphere": wall-density completion at the start
+    within 1 % of rho0, and after 25 steps (0.1 s, the fluid falling onto it) positions within
+    0.1 spacing. The ball is coarse on purpose (radius 1.75 h, grid spacing h / 4): the mesh's
+    faceting and the trilinear field put its surface up to 2.5e-3 m (h / 30) off the sphere."""
+    analytic = 'type = "sphere"\ncenter = [0.2, 0.08, 0.12]\nradius = 0.07\n'
+    runs = {}
+    for name, obstacle in (("sphere", analytic), ("mesh", mesh_ball(sphere_obj))):
+        sim = Simulation(loads_scene(scene_text(obstacle)), backend="cpu")
+        rho = sim.backend.frame_density()
+        sim.advance(25)
+        runs[name] = rho, sim.state()[0]
+    (rho_s, x_s), (rho_m, x_m) = runs["sphere"], runs["mesh"]
+    assert np.abs(rho_s - rho_m).max() < 1e-2 * 1000.0
+    assert np.abs(rho_s - rho_m).mean() < 1e-3 * 1000.0
+    assert np.abs(x_s - x_m).max() < 0.1 * 0.04
+    assert np.abs(x_s - x_s[0]).max() > 0.02  # the fluid did move
+
+
+# ---------------------------------------------------------------------------------- motion
+@pytest.mark.parametrize("table", [
+    {"type": "oscillate", "axis": [1.0, 1.0, 0.0], "amplitude": 0.03, "period": 0.7},
+    {"type": "rotate", "axis": [0.0, 1.0, 1.0], "center": [0.2, 0.1, 0.0],
+     "angular_velocity": 3.0},
+    {"type": "keyframes", "times": [0.0, 0.3, 0.8], "positions": [[0, 0, 0], [0.1, 0, 0],
+                                                                    [0.1, 0.05, 0]],
+     "angles": [0.0, 30.0, 10.0], "axis": [0, 0, 1], "center": [0.1, 0.1, 0.1],
+     "interpolation": "smooth"},
+    {"type": "keyframes", "times": [0.0, 0.3, 0.8], "positions": [[0, 0, 0], [0.1, 0, 0],
+                                                                    [0.1, 0.05, 0]]},
+], ids=["oscillate", "rotate", "keyframes-smooth", "keyframes-linear"])
+def test_motion_velocity_is_the_derivative_of_the_pose(table):
+    motion = Motion.from_table(table, np.zeros(3))
+    rng = np.random.default_rng(2)
+    body = rng.uniform(-0.3, 0.3, size=(3, 20))
+    for t in (0.05, 0.2, 0.5, 0.61):
+        eps = 1e-6
+        pose = motion.pose(t)
+        assert np.allclose(pose.rotation @ pose.rotation.T, np.eye(3), atol=1e-12)
+        moved = (motion.pose(t + eps).to_solver(body) - motion.pose(t - eps).to_solver(body)) \
+            / (2 * eps)
+        at = pose.to_solver(body)
+        np.testing.assert_allclose(pose.surface_velocity(at), moved, atol=1e-6)
+        np.testing.assert_allclose(pose.to_body(at), body, atol=1e-12)
+        assert np.all(np.abs(moved) <= motion.max_speed(1.0) + 1e-6)
+    start = motion.pose(0.0)
+    if table["type"] != "keyframes":  # oscillate and rotate start from the scene's pose
+        np.testing.assert_allclose(start.rotation, np.eye(3), atol=1e-15)
+        np.testing.assert_allclose(start.translation, 0, atol=1e-15)
+
+
+def test_a_moving_surface_carries_the_fluid_it_touches():
+    """A particle resting on a piston that moves into the fluid leaves with the piston's
+    velocity (restitution and friction relative to the surface)."""
+    scene = loads_scene(scene_text(PADDLE, extra=MOVING))
+    params = SimParams.from_scene(scene)
+    piston = params.obstacles[-1]
+    pose = piston.pose(0.0)  # at t = 0 the piston moves at its fastest, +x
+    p = np.array([[0.02], [0.3], [0.1]])
+    dist, normal = obstacle_distance(piston, p, pose)
+    assert dist[0] == pytest.approx(0.0, abs=1e-12) and normal[0, 0] == 1.0
+    assert surface_velocity(pose, p)[0, 0] == pytest.approx(0.02 * 2 * math.pi / 0.5)
+
+
+# ---------------------------------------------------------------------------------- parity
+def _parity_scene(sphere_obj, precision):
+    ball = mesh_ball(sphere_obj, center=(0.3, 0.08, 0.12), radius=0.06, motion=(
+        'motion = { type = "keyframes", times = [0.0, 0.05, 0.1], positions = [[0, 0, 0], '
+        "[-0.02, 0.01, 0], [0, 0.03, 0]], interpolation = \"smooth\" }\n"))
+    return loads_scene(scene_text(PADDLE, steps=20, precision=precision, extra=MOVING)
+                       + "\n[[obstacle]]\n" + ball)
+
+
+def _run(scene, backend, frames=2):
+    sim = Simulation(scene, backend=backend)
+    for _ in range(frames):
+        sim.advance(10)  # two intervals: the GPU backend captures and replays each
+    return sim.state(), sim.backend.frame_density()
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_numba_follows_numpy_with_meshes_and_motion(sphere_obj, precision):
+    scene = _parity_scene(sphere_obj, precision)
+    (x, v), rho = _run(scene, "numpy")
+    (xn, vn), rhon = _run(scene, "cpu")
+    tol = 1e-10 if precision == "float64" else 2e-3
+    assert np.abs(x - xn).max() < tol * 0.4
+    assert np.abs(rho - rhon).max() < tol * 1000.0
+
+
+def test_numba_distance_and_normal_equal_numpy(sphere_obj):
+    from pbfcli.backends.numba_backend import NumbaBackend, _obstacle_distance
+
+    params = SimParams.from_scene(_parity_scene(sphere_obj, "float64"))
+    backend = NumbaBackend(params, 1)
+    backend.place_boundaries(0.07)
+    rng = np.random.default_rng(3)
+    p = rng.uniform(0.0, 0.4, size=(3, 500))
+    for k, (obs, pose) in enumerate(zip(params.obstacles, backend.poses)):
+        dist, normal = obstacle_distance(obs, p, pose)
+        for i in range(p.shape[1]):
+            d, *n = _obstacle_distance(backend.obstacles, k, *p[:, i])
+            assert d == pytest.approx(dist[i], abs=1e-12)
+            np.testing.assert_allclose(n, normal[:, i], atol=1e-12)
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_cuda_kernels_follow_numpy_with_meshes_and_motion(sphere_obj, kernel_backend,
+                                                          precision):
+    scene = _parity_scene(sphere_obj, precision)
+    (x, v), rho = _run(scene, "numpy")
+    (xg, vg), rhog = _run(scene, kernel_backend)
+    tol = 1e-10 if precision == "float64" else 2e-3
+    assert np.abs(x - xg).max() < tol * 0.4
+    assert np.abs(rho - rhog).max() < tol * 1000.0
+
+
+def test_a_resumed_moving_scene_continues_bit_for_bit():
+    scene = loads_scene(scene_text(PADDLE, extra=MOVING, precision="float32"))
+    whole = Simulation(scene, backend="cpu")
+    for _ in range(3):
+        whole.advance(7)
+    first = Simulation(scene, backend="cpu")
+    first.advance(7)
+    x, v = first.state()
+    resumed = Simulation(scene, backend="cpu")
+    resumed.set_state(x, v, first.step_count, time=first.time)
+    for _ in range(2):
+        resumed.advance(7)
+    for a, b in zip(whole.state(), resumed.state()):
+        np.testing.assert_array_equal(a, b)
+
+
+# ---------------------------------------------------------------------------------- kernels
+def test_a_scene_without_motion_or_mesh_compiles_none_of_it():
+    plain = KernelVariant(obstacles=True)
+    assert "pbf_move_boundaries" not in plain.kernel_names()
+    assert "#define PBF_MOTION 0" in plain.defines() and "#define PBF_MESH 0" in plain.defines()
+    on = KernelVariant(obstacles=True, motion=True, mesh=True)
+    assert "pbf_move_boundaries" in on.kernel_names()
+    assert set(plain.kernel_names()) == set(on.kernel_names()) - {"pbf_move_boundaries"}
+
+
+def _preprocessed(variant) -> str:
+    from tests.host_device import GXX, PRELUDE
+    if GXX is None:
+        pytest.skip("g++ not on PATH")
+    out = subprocess.run([GXX, "-std=c++20", "-E", "-P", "-x", "c++", "-"],
+                         input=PRELUDE + variant_source(variant), capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+def test_the_preprocessed_kernels_of_a_static_scene_have_no_motion_or_mesh_code():
+    code = _preprocessed(KernelVariant(obstacles=True))
+    assert "mesh_distance" not in code and "surface_velocity" not in code
+    assert "pbf_move_boundaries" not in code
+    code = _preprocessed(KernelVariant(obstacles=True, motion=True, mesh=True))
+    assert "mesh_distance" in code and "surface_velocity" in code
+
+
+@pytest.mark.skipif(NVCC is None, reason="nvcc not on PATH")
+@pytest.mark.parametrize("variant", [KernelVariant(obstacles=True, motion=True),
+                                     KernelVariant(obstacles=True, mesh=True, double=True),
+                                     KernelVariant(obstacles=True, motion=True, mesh=True,
+                                                   lanes=4)], ids=lambda v: v.tag)
+def test_motion_and_mesh_variants_compile_for_sm90(variant, tmp_path):
+    source = tmp_path / f"{variant.tag}.cu"
+    source.write_text(variant_source(variant))
+    result = subprocess.run([NVCC, "-std=c++17", "-arch=sm_90", "-c", str(source), "-o",
+                             str(tmp_path / "k.o")], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+
+
+# ---------------------------------------------------------------------------------- bad input
+def _write_scene(tmp_path, obstacle: str, extra: str = "") -> str:
+    path = tmp_path / "scene.toml"
+    path.write_text(scene_text(obstacle, extra=extra))
+    return str(path)
+
+
+@pytest.mark.parametrize("mesh_text, needles", [
+    (None, ["obstacle[0].path", "no such mesh file"]),
+    ("", ["obstacle[0].path", "no triangles"]),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\n",
+     ["obstacle[0].path", "not watertight"]),
+    ("\x00\xff garbage \x01" * 20, ["obstacle[0].path"]),
+])
+def test_a_bad_mesh_is_one_line(cli, tmp_path, mesh_text, needles):
+    if mesh_text is not None:
+        (tmp_path / "part.obj").write_text(mesh_text, encoding="latin-1")
+    scene = _write_scene(tmp_path, 'type = "mesh"\npath = "part.obj"\n')
+    assert_one_line_error(cli("validate", scene), *needles, code=2)
+    assert_one_line_error(cli("run", scene, "-o", str(tmp_path / "o.h5"), "-q"), *needles,
+                          code=2)
+    assert not (tmp_path / "o.h5").exists()
+
+
+def test_a_mesh_thinner_than_the_spacing_is_refused(cli, tmp_path):
+    plate = trimesh.creation.box(extents=(0.3, 0.005, 0.2))  # 5 mm thick, spacing 40 mm
+    (tmp_path / "plate.stl").write_bytes(trimesh.exchange.stl.export_stl(plate))
+    scene = _write_scene(tmp_path, 'type = "mesh"\npath = "plate.stl"\n'
+                                   "translate = [0.2, 0.08, 0.12]\n")
+    assert_one_line_error(cli("run", scene, "-o", str(tmp_path / "o.h5"), "-q"),
+                          "obstacle[0].path", "thinner", code=2)
+
+
+@pytest.mark.parametrize("obstacle, extra, needles", [
+    ('type = "sphere"\ncenter = [0.2, 0.1, 0.1]\nradius = 0.05\n'
+     'motion = { type = "oscillate", axis = [1.0, 0.0, 0.0], period = 1.0 }\n', "",
+     ["obstacle[0].motion.amplitude", "missing"]),
+    ('type = "sphere"\ncenter = [0.2, 0.1, 0.1]\nradius = 0.05\n'
+     'motion = { type = "spin", axis = [1.0, 0.0, 0.0] }\n', "",
+     ["obstacle[0].motion.type", "'spin'", "'oscillate'"]),
+    ('type = "sphere"\ncenter = [0.2, 0.1, 0.1]\nradius = 0.05\n'
+     'motion = { type = "keyframes", times = [0.0, 0.5, 0.4], positions = [[0, 0, 0], '
+     "[0, 0, 0], [0, 0, 0]] }\n", "", ["obstacle[0].motion.times", "increasing"]),
+    ('type = "sphere"\ncenter = [0.2, 0.1, 0.1]\nradius = 0.05\n'
+     'motion = { type = "rotate", axis = [0.0, 0.0, 0.0], center = [0, 0, 0], '
+     "angular_velocity = 1.0 }\n", "", ["obstacle[0].motion.axis", "non-zero"]),
+    ('type = "sphere"\ncenter = [0.2, 0.1, 0.1]\nradius = 0.05\n', MOVING.replace(
+        "amplitude = 0.02", "amplitude = 0.3"), ["domain.piston.position", "stay within"]),
+    ('type = "sphere"\ncenter = [0.2, 0.1, 0.1]\nradius = 0.05\nscale = 2.0\n', "",
+     ["obstacle[0].scale", "not a key of a sphere"]),
+])
+def test_bad_motion_keys_are_one_line(cli, tmp_path, obstacle, extra, needles):
+    scene = _write_scene(tmp_path, obstacle, extra)
+    assert_one_line_error(cli("validate", scene), *needles, code=2)
+
+
+def test_without_trimesh_a_mesh_scene_names_the_extra(cli, tmp_path, monkeypatch, sphere_obj):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "trimesh", None)  # import trimesh now fails
+    scene = _write_scene(tmp_path, mesh_ball(sphere_obj))
+    assert_one_line_error(cli("validate", scene), "pbfcli[mesh]", code=2)
+
+
+# ---------------------------------------------------------------------------------- extremes
+@pytest.mark.parametrize("obstacle, extra", [
+    # a paddle at 40 rad/s: its tips move 6 m/s, 0.6 h per step, faster than the fluid follows
+    (PADDLE.replace("angular_velocity = 4.0", "angular_velocity = 40.0"), ""),
+    # a ball driven through the floor and out of the tank and back
+    ('type = "sphere"\ncenter = [0.2, 0.15, 0.12]\nradius = 0.06\n'
+     'motion = { type = "oscillate", axis = [0.0, 1.0, 0.0], amplitude = 0.3, period = 0.2 }\n',
+     ""),
+], ids=["fast-paddle", "through-the-wall"])
+def test_extreme_motion_stays_finite_and_inside(obstacle, extra):
+    scene = loads_scene(scene_text(obstacle, extra=extra, precision="float32"))
+    sim = Simulation(scene, backend="cpu")
+    for _ in range(5):
+        sim.advance(10)
+    x, v = sim.state()
+    assert np.isfinite(x).all() and np.isfinite(v).all()
+    upper = np.asarray(sim.params.domain_size, dtype=x.dtype)
+    assert (x >= 0).all() and (x <= upper).all()
