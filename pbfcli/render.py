@@ -476,8 +476,12 @@ class FrameRenderer:
 
     def __init__(self, scene: dict, n_particles: int, size, camera: str = "iso",
                  coloring: Coloring | None = None, caption: str = "", surface: bool = False,
-                 particles_beneath: bool = False):
+                 particles_beneath: bool = False, scene_source: str = ""):
+        """``scene_source``: the scene file's path, which mesh obstacles' paths are relative
+        to."""
         check_opengl()
+        self.scene_source = scene_source
+        self._moving: list = []  # (actor, motion) of the obstacles drawn where they are
         pv = _pyvista()
         self.scene, self.size = scene, (int(size[0]), int(size[1]))
         self.coloring = coloring or Coloring("none")
@@ -686,6 +690,10 @@ class FrameRenderer:
                 b = np.asarray(ob["min"], float), np.asarray(ob["max"], float)
                 mesh = pv.Box(bounds=(b[0][0], b[1][0], b[0][1], b[1][1], b[0][2], b[1][2]))
                 style["smooth_shading"] = False
+            elif kind == "mesh":
+                mesh = self._mesh_obstacle(pv, ob)
+                if mesh is None:
+                    continue
             elif kind == "plane":
                 big = 4.0 * float(np.linalg.norm(hi - lo))
                 plane = pv.Plane(center=ob["point"], direction=ob["normal"], i_size=big,
@@ -697,7 +705,62 @@ class FrameRenderer:
                 style.update(opacity=0.55, smooth_shading=False)
             else:
                 continue
-            self.plotter.add_mesh(mesh, **style)
+            actor = self.plotter.add_mesh(mesh, **style)
+            if "motion" in ob:
+                self._track(actor, ob["motion"])
+        piston = (self.scene.get("domain") or {}).get("piston")
+        if piston and "motion" in piston:  # the moving face: a translucent plate
+            self._add_piston(pv, piston)
+
+    def _mesh_obstacle(self, pv, ob: dict):
+        """A mesh obstacle as PyVista's PolyData, transformed as the scene says (None: its
+        file cannot be read here; the frames are drawn without it)."""
+        from .errors import InputError
+        from .mesh import load_mesh, resolve_mesh_path
+
+        try:
+            tri = load_mesh(resolve_mesh_path(ob["path"], self.scene_source), "obstacle.path",
+                            self.scene_source, ob.get("scale", 1.0),
+                            ob.get("rotate", (0.0, 0.0, 0.0)), ob.get("translate", (0.0, 0.0, 0.0)))
+        except (InputError, OSError):
+            return None
+        faces = np.hstack([np.full((len(tri.faces), 1), 3), tri.faces]).reshape(-1)
+        return pv.PolyData(np.asarray(tri.vertices, dtype=np.float64), faces)
+
+    def _add_piston(self, pv, piston: dict) -> None:
+        axis = "xyz".index(piston["face"][1])
+        lower = piston["face"][0] == "-"
+        from .scene import piston_travel
+
+        position = piston.get("position", piston_travel(piston)[0])
+        centre = (self.lo + self.hi) / 2
+        centre[axis] = self.lo[axis] + position if lower else self.hi[axis] - position
+        normal = np.zeros(3)
+        normal[axis] = 1.0
+        sizes = [self.hi[a] - self.lo[a] for a in range(3) if a != axis]
+        plate = pv.Plane(center=centre, direction=normal, i_size=sizes[1], j_size=sizes[0],
+                         i_resolution=1, j_resolution=1)
+        actor = self.plotter.add_mesh(plate, color=OBSTACLE, opacity=0.7, ambient=0.5,
+                                      diffuse=0.6, reset_camera=False)
+        self._track(actor, piston["motion"])
+
+    def _track(self, actor, motion_table: dict) -> None:
+        from .motion import Motion
+
+        try:  # the scene as resolved in the file; one that is not understood stays put
+            self._moving.append((actor, Motion.from_table(motion_table, self.lo)))
+        except (KeyError, TypeError, ValueError):
+            pass
+
+    def _place_moving(self, time_s: float) -> None:
+        """Put each moving obstacle where its motion has it at ``time_s`` (world coordinates:
+        the motion's pose is in solver coordinates, origin = domain.min)."""
+        for actor, motion in self._moving:
+            pose = motion.pose(time_s)
+            matrix = np.eye(4)
+            matrix[:3, :3] = pose.rotation
+            matrix[:3, 3] = pose.translation + self.lo - pose.rotation @ self.lo
+            actor.user_matrix = matrix
 
     def point_size(self) -> float:
         """Sphere diameter in pixels: a little over the particle spacing, at the domain centre."""
@@ -727,6 +790,7 @@ class FrameRenderer:
                     self.mesh.set_active_scalars(name)
         if time_s is not None:
             self.time_text.input = f"t = {time_s:.3f} s"
+            self._place_moving(time_s)
         self.plotter.render()  # screenshot() reads the window back, it does not render
         return np.asarray(self.plotter.screenshot(return_img=True))
 
@@ -944,7 +1008,8 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
         name = Path(source).stem if source and not source.startswith("<") else path.stem
         caption = f"{name} \u00b7 {traj.n_particles:,} particles"
         renderer = FrameRenderer(scene, traj.n_particles, (w, h), camera, coloring, caption,
-                                 surface=surface, particles_beneath=particles)
+                                 surface=surface, particles_beneath=particles,
+                                 scene_source=source)
         writer = (_Mp4Writer(out, (w, h), fps) if kind == "mp4" else
                   _GifWriter(out, (w, h), fps) if kind == "gif" else
                   _PngWriter(out, single=(kind == "png")))

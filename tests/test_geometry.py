@@ -375,3 +375,38 @@ def test_extreme_motion_stays_finite_and_inside(obstacle, extra):
     assert np.isfinite(x).all() and np.isfinite(v).all()
     upper = np.asarray(sim.params.domain_size, dtype=x.dtype)
     assert (x >= 0).all() and (x <= upper).all()
+
+
+# ---------------------------------------------------------------------------------- render
+@pytest.mark.skipif(__import__("os").environ.get("PBF_SKIP_RENDER") == "1",
+                    reason="PBF_SKIP_RENDER=1: no offscreen rendering here")
+def test_render_draws_the_mesh_and_moves_the_paddle(sphere_obj, tmp_path):
+    from PIL import Image
+
+    from pbfcli.render import render
+    from pbfcli.run import run_scene
+    from tests.test_render import project
+
+    text = scene_text(mesh_ball(sphere_obj, center=(0.3, 0.08, 0.12), radius=0.06), steps=4,
+                      extra="") + "\n[[obstacle]]\n" + PADDLE
+    path = tmp_path / "t.h5"
+    run_scene(loads_scene(text), path, backend="cpu")
+    out = tmp_path / "o.png"
+    render(path, out, frames="0", color_by="none", camera="front", size=(320, 240))
+    img = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    from pbfcli.render import Coloring, FrameRenderer
+    from pbfcli.trajectory import Trajectory
+    with Trajectory(path) as traj:
+        fr = FrameRenderer(traj.scene, traj.n_particles, (320, 240), "front", Coloring("none"),
+                           scene_source=str(tmp_path / "scene.toml"))
+    try:
+        (col, row), = project(fr, [[0.3, 0.08, 0.18]]).round().astype(int)  # the ball's front
+        r, g, b = img[row, col]
+        assert r > b + 10 and r > 90, img[row, col]  # the obstacles' stone colour
+        assert len(fr._moving) == 1  # the paddle follows its motion; the ball is static
+        actor, motion = fr._moving[0]
+        fr._place_moving(0.25)
+        rotation = np.asarray(actor.user_matrix)[:3, :3]
+        np.testing.assert_allclose(rotation, motion.pose(0.25).rotation, atol=1e-12)
+    finally:
+        fr.close()

@@ -1,0 +1,173 @@
+"""The piston wave maker against linear wave-maker theory (Biesel & Suquet 1951).
+
+A piston of stroke S (displacement (S/2) sin(omega t)) in water of depth d makes progressive
+waves of height H far from it (beyond the evanescent modes, a few d), with
+
+    H / S = 2 (cosh 2kd - 1) / (sinh 2kd + 2kd)          (Biesel's transfer function)
+    omega^2 = g k tanh(kd)                              (linear dispersion)
+
+:func:`simulate_piston` runs a flume of that depth with ``[domain.piston]`` and measures H at
+gauges between 3 d and about one wavelength from the piston. The water height over a gauge is
+the particles' volume (s^3 each, the lattice's) weighted by a triangle of half-width b = 4 s
+around the gauge, over the flume's width times b: by continuity that is the free surface
+averaged with the same weight, whose amplitude is the wave's times sinc^2(k b / 2) (divided
+out). A column of particles moving in and out then changes the height smoothly, where a count
+in a slab or the highest particle would jump by whole columns. H is twice the amplitude of the
+least-squares fit a cos(omega t) + b sin(omega t) + c of that height over a window after the
+wave front has passed and before the reflection from the far wall returns (both travel at the
+group velocity).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+G = 9.81
+
+
+def wavenumber(omega: float, depth: float, g: float = G) -> float:
+    """k of omega^2 = g k tanh(kd), by Newton's method from the deep-water guess."""
+    k = max(omega * omega / g, omega / math.sqrt(g * depth))
+    for _ in range(100):
+        f = g * k * math.tanh(k * depth) - omega * omega
+        df = g * math.tanh(k * depth) + g * k * depth / math.cosh(k * depth) ** 2
+        step = f / df
+        k -= step
+        if abs(step) < 1e-14 * k:
+            break
+    return k
+
+
+def period_for(kd: float, depth: float, g: float = G) -> float:
+    """The wave period T whose wavenumber gives k d = ``kd`` in water ``depth`` deep."""
+    k = kd / depth
+    return 2.0 * math.pi / math.sqrt(g * k * math.tanh(kd))
+
+
+def biesel_ratio(kd: float) -> float:
+    """H / S of a piston wave maker (Biesel's transfer function)."""
+    return 2.0 * (math.cosh(2 * kd) - 1.0) / (math.sinh(2 * kd) + 2 * kd)
+
+
+def group_velocity(kd: float, depth: float, g: float = G) -> float:
+    """c_g = (c / 2) (1 + 2kd / sinh 2kd)."""
+    k = kd / depth
+    c = math.sqrt(g * math.tanh(kd) / k)
+    return 0.5 * c * (1.0 + 2 * kd / math.sinh(2 * kd))
+
+
+@dataclass
+class WaveResult:
+    kd: float
+    period: float
+    stroke: float
+    theory: float  # H of Biesel's transfer function (m)
+    measured: float  # H fitted at the gauges (m), their mean
+    spread: float  # the gauges' standard deviation (m)
+    window: tuple[float, float]
+    particles: int
+
+    @property
+    def error(self) -> float:
+        return self.measured / self.theory - 1.0
+
+
+def flume_scene(kd: float, depth: float, spacing: float, length: float, width_layers: int,
+                wave_steepness: float, backend: str, iterations: int = 4):
+    """The flume of one case as a validated Scene: water ``depth`` deep, a piston at -x whose
+    stroke gives H = steepness x wavelength by Biesel's ratio, ``width_layers`` particles
+    across (a slice with frictionless side walls: the waves are two-dimensional)."""
+    from .scene import scene_from_document
+
+    period = period_for(kd, depth)
+    wavelength = 2 * math.pi * depth / kd
+    stroke = wave_steepness * wavelength / biesel_ratio(kd)
+    width = width_layers * spacing
+    cg = group_velocity(kd, depth)
+    duration = (2 * length - 1.0 * wavelength) / cg  # the reflection is back at the gauges
+    dt = min(0.004, 0.25 * spacing / math.sqrt(G * depth))  # CFL 0.25 on the shallow-water speed
+    doc = {
+        "simulation": {"duration": duration, "dt": dt, "iterations": iterations,
+                       "precision": "float32", "backend": backend},
+        "fluid": {"spacing": spacing},
+        "fluid.block": None,
+        "physics": {"gravity": [0.0, -G, 0.0], "viscosity": {"xsph": 0.01}},
+        "domain": {"max": [length, 2.5 * depth, width],
+                   "piston": {"face": "-x", "motion": {
+                       "type": "oscillate", "axis": [1.0, 0.0, 0.0], "amplitude": stroke / 2,
+                       "period": period}}},
+        "output": {"fps": max(25.0, 16.0 / period)},
+    }
+    del doc["fluid.block"]
+    doc["fluid"]["block"] = [{"min": [0.0, 0.0, 0.0], "max": [length, depth, width]}]
+    return scene_from_document(doc, source=f"<flume kd={kd:g}>"), period, stroke
+
+
+def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
+                    length: float = 4.0, width_layers: int = 4, steepness: float = 0.01,
+                    backend: str = "cpu", progress=None) -> WaveResult:
+    """Run the flume of one k d and measure the wave height (see the module docstring)."""
+    from .simulation import Simulation
+
+    scene, period, stroke = flume_scene(kd, depth, spacing, length, width_layers, steepness,
+                                        backend)
+    sim = Simulation(scene)
+    params = sim.params
+    wavelength = 2 * math.pi * depth / kd
+    cg = group_velocity(kd, depth)
+    piston_mean = stroke / 2  # the piston's plane sweeps from the face to a stroke inwards
+    gauges = piston_mean + np.linspace(max(3 * depth, 0.4 * wavelength), 0.9 * wavelength, 4)
+    start = gauges[-1] / cg + 2 * period  # the front and the start-up transient have passed
+    end = (2 * length - gauges[-1]) / cg - 0.5 * period  # the reflection has not yet come back
+    width = width_layers * spacing
+    reach = 4 * spacing  # the triangle window's half-width b
+    transfer = _sinc(kd / depth * reach / 2) ** 2
+    times, heights = [], []
+    origin_x = params.origin[0]
+    for frame in range(params.n_frames + 1):
+        if frame:
+            sim.advance_frame()
+        if progress:
+            progress(frame, params.n_frames)
+        if sim.time < start - period:
+            continue
+        x, _ = sim.state()
+        xs = np.asarray(x[:, 0], dtype=np.float64) + origin_x
+        weights = [np.maximum(0.0, 1.0 - np.abs(xs - g) / reach).sum() for g in gauges]
+        heights.append([w * spacing**3 / (reach * width) for w in weights])
+        times.append(sim.time)
+    t, eta = np.asarray(times), np.asarray(heights)
+    inside = (t >= start) & (t <= end)
+    if inside.sum() < 8:
+        raise ValueError(f"k d = {kd}: the measuring window {start:.2f}..{end:.2f} s holds "
+                         f"{int(inside.sum())} frames; lengthen the flume")
+    omega = 2 * math.pi / period
+    basis = np.stack([np.cos(omega * t[inside]), np.sin(omega * t[inside]),
+                      np.ones(inside.sum())], axis=1)
+    fitted = []
+    for k in range(len(gauges)):
+        (a, b, _), *_ = np.linalg.lstsq(basis, eta[inside, k], rcond=None)
+        fitted.append(2.0 * math.hypot(a, b) / transfer)
+    return WaveResult(kd, period, stroke, biesel_ratio(kd) * stroke, float(np.mean(fitted)),
+                      float(np.std(fitted)), (float(start), float(end)), sim.n_particles)
+
+
+def _sinc(x: float) -> float:
+    return 1.0 if x == 0 else math.sin(x) / x
+
+
+def table(results: list[WaveResult], header: str = "") -> str:
+    """The Markdown table of a set of cases."""
+    lines = [header] if header else []
+    lines += ["| k d | T (s) | stroke S (mm) | H theory (mm) | H measured (mm) | error | "
+              "gauge spread (mm) | window (s) | particles |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in results:
+        lines.append(f"| {r.kd:.2f} | {r.period:.3f} | {1e3 * r.stroke:.2f} | "
+                     f"{1e3 * r.theory:.2f} | {1e3 * r.measured:.2f} | {100 * r.error:+.1f} % | "
+                     f"{1e3 * r.spread:.2f} | {r.window[0]:.1f}-{r.window[1]:.1f} | "
+                     f"{r.particles:,} |")
+    return "\n".join(lines)
