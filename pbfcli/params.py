@@ -17,7 +17,7 @@ import numpy as np
 
 from .mesh import MeshSDF, mesh_sdf, resolve_mesh_path
 from .motion import IDENTITY, Motion, Pose
-from .scene import Scene, piston_travel
+from .scene import Scene, piston_position
 from .solver import SolverSettings
 
 POLY6 = 315.0 / (64.0 * math.pi)  # K1: W = POLY6 / h^9 * (h^2 - r^2)^3
@@ -262,7 +262,7 @@ class SimParams:
                 obstacles.append(Obstacle("plane", _vec(np.array(obs["point"]) - origin),
                                           _vec(n / np.linalg.norm(n)), motion))
         if scene.enabled("domain.piston"):
-            obstacles.append(piston_obstacle(g("domain.piston"), size, origin))
+            obstacles.append(piston_obstacle(g("domain.piston"), size, origin, h))
         return cls(
             precision=g("simulation.precision"),
             origin=_vec(origin),
@@ -297,14 +297,15 @@ class SimParams:
         )
 
 
-def piston_obstacle(piston: dict, size: np.ndarray, origin: np.ndarray) -> Obstacle:
+def piston_obstacle(piston: dict, size: np.ndarray, origin: np.ndarray, h: float) -> Obstacle:
     """A moving tank face as a plane obstacle (always the last obstacle): at ``position``
-    from the face, normal into the tank, moving with the piston's motion."""
+    from the face (scene.piston_position), normal into the tank, moving with the piston's
+    motion. The fixed face stays behind it, out of the fluid's reach by default."""
     axis = "xyz".index(piston["face"][1])
     lower = piston["face"][0] == "-"
     normal = np.zeros(3)
     normal[axis] = 1.0 if lower else -1.0
-    position = piston.get("position", piston_travel(piston)[0])
+    position = piston_position(piston, h)
     point = np.zeros(3)
     point[axis] = position if lower else size[axis] - position
     return Obstacle("plane", _vec(point), _vec(normal),

@@ -730,9 +730,11 @@ class FrameRenderer:
     def _add_piston(self, pv, piston: dict) -> None:
         axis = "xyz".index(piston["face"][1])
         lower = piston["face"][0] == "-"
-        from .scene import piston_travel
+        from .scene import piston_position
 
-        position = piston.get("position", piston_travel(piston)[0])
+        fluid = self.scene.get("fluid") or {}
+        h = float(fluid.get("spacing", 0.02)) * float(fluid.get("smoothing_ratio", 2.0))
+        position = piston_position(piston, h)
         centre = (self.lo + self.hi) / 2
         centre[axis] = self.lo[axis] + position if lower else self.hi[axis] - position
         normal = np.zeros(3)

@@ -250,8 +250,9 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
     Param("domain.piston.face", "str", REQUIRED, "", "the face of the tank that moves",
           choices=("-x", "+x", "-y", "+y", "-z", "+z")),
     Param("domain.piston.position", "float", None, "m", "mean distance of the piston from its "
-          "face (absent: the motion's largest displacement out of the tank, so that it sweeps "
-          "from the face inwards)", 0.0, None),
+          "face (absent: the motion's largest displacement out of the tank plus h, so that the "
+          "fixed face behind it never comes within reach of the fluid and adds no density)",
+          0.0, None),
     # ---- end of motion
     # output
     Param("output.path", "str", None, "", "trajectory file (default: the scene's name + .h5 "
@@ -776,12 +777,19 @@ def _check_piston(doc: dict, source: str) -> None:
     dom = doc["domain"]
     size = dom["max"][axis] - dom["min"][axis]
     travel = piston_travel(piston)
-    position = piston.get("position", travel[0])
+    position = piston_position(piston, doc["fluid"]["spacing"] * doc["fluid"]["smoothing_ratio"])
     if position < travel[0] - 1e-12 or position + travel[1] > size:
         raise SceneError("domain.piston.position", position, f"the piston travels "
                          f"{travel[0]:g} m out of and {travel[1]:g} m into the tank from its "
                          f"mean position: it must stay within the tank's {size:g} m (position "
                          f">= {travel[0]:g})", source)
+
+
+def piston_position(piston: dict, h: float) -> float:
+    """The piston's mean distance from its face: as given, or its outward travel plus h."""
+    if piston.get("position") is not None:
+        return piston["position"]
+    return piston_travel(piston)[0] + h
 
 
 def piston_travel(piston: dict) -> tuple[float, float]:

@@ -118,7 +118,7 @@ def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
     params = sim.params
     wavelength = 2 * math.pi * depth / kd
     cg = group_velocity(kd, depth)
-    piston_mean = stroke / 2  # the piston's plane sweeps from the face to a stroke inwards
+    piston_mean = stroke / 2 + params.h  # the piston's mean position (scene.piston_position)
     gauges = piston_mean + np.linspace(max(3 * depth, 0.4 * wavelength), 0.9 * wavelength, 4)
     start = gauges[-1] / cg + 2 * period  # the front and the start-up transient have passed
     end = (2 * length - gauges[-1]) / cg - 0.5 * period  # the reflection has not yet come back

@@ -23,6 +23,9 @@
 #   cpu_scaling  the cpu backend (Numba) against SPlisHSPlasH's PBF at 1, 2, 4, 8, 16 threads
 #             (PBF_THREADS), 16,200 and ~250k particles (PBF_SCALING_SIZES 30,75 = a/30, a/75;
 #             PBF_SCALING_STEPS 100,20): scripts/cpu_scaling.py, its table in cpu_scaling.md
+#   wavemaker the piston wave maker against Biesel's transfer function at k d = 0.6, 1.0, 1.6
+#             (scripts/wave_maker.py --backend gpu, PBF_WAVEMAKER_SPACING default 0.004 m: 38
+#             particles over the 0.15 m depth, ~150k particles a case): wave_maker.md
 # Each step's output goes to $PBF_LOGS/STEP.log (default ./gpu_check_logs) as it runs, its
 # other files (JSON, CSV, plots) beside it. Wheels in .whl/ and .whl-numba/
 # (scripts/fetch_device_wheels.sh) are installed first into /tmp/pbf-wheels, for a machine
@@ -123,6 +126,9 @@ for step in $steps; do
         (cd "$out" && PBF_LOGS="$out" timeout "${PBF_SCALING_TIMEOUT:-570}" "$PY" -P \
             "$REPO/scripts/cpu_scaling.py" --threads "${PBF_THREADS:-1,2,4,8,16}" \
             --sizes "${PBF_SCALING_SIZES:-30,75}" --steps "${PBF_SCALING_STEPS:-100,20}") ;;
+    wavemaker)
+        (cd "$out" && timeout "${PBF_WAVEMAKER_TIMEOUT:-570}" "$PY" -P "$REPO/scripts/wave_maker.py" \
+            --backend gpu --spacing "${PBF_WAVEMAKER_SPACING:-0.004}" --out "$out/wave_maker.md") ;;
     *)
         echo "unknown step $step" ;;
     esac

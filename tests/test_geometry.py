@@ -176,7 +176,8 @@ def test_a_moving_surface_carries_the_fluid_it_touches():
     params = SimParams.from_scene(scene)
     piston = params.obstacles[-1]
     pose = piston.pose(0.0)  # at t = 0 the piston moves at its fastest, +x
-    p = np.array([[0.02], [0.3], [0.1]])
+    # its mean position: its outward travel plus h (the fixed face stays out of reach)
+    p = np.array([[0.02 + params.h], [0.3], [0.1]])
     dist, normal = obstacle_distance(piston, p, pose)
     assert dist[0] == pytest.approx(0.0, abs=1e-12) and normal[0, 0] == 1.0
     assert surface_velocity(pose, p)[0, 0] == pytest.approx(0.02 * 2 * math.pi / 0.5)
