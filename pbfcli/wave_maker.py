@@ -7,7 +7,7 @@ waves of height H far from it (beyond the evanescent modes, a few d), with
     omega^2 = g k tanh(kd)                              (linear dispersion)
 
 :func:`simulate_piston` runs a flume of that depth with ``[domain.piston]`` and measures H at
-gauges between 3 d and about one wavelength from the piston. The water height over a gauge is
+four gauges over 0.4 wavelength from max(3 d, 0.3 L) from the piston. The water height over a gauge is
 the particles' volume (s^3 each, the lattice's) weighted by a triangle of half-width b = 4 s
 around the gauge, over the flume's width times b: by continuity that is the free surface
 averaged with the same weight, whose amplitude is the wave's times sinc^2(k b / 2) (divided
@@ -94,7 +94,8 @@ def flume_scene(kd: float, depth: float, spacing: float, length: float, width_la
                        "precision": "float32", "backend": backend},
         "fluid": {"spacing": spacing},
         "fluid.block": None,
-        "physics": {"gravity": [0.0, -G, 0.0], "viscosity": {"xsph": 0.01}},
+        # no XSPH: its smoothing damps the waves, and a flume needs no numerical viscosity
+        "physics": {"gravity": [0.0, -G, 0.0]},
         "domain": {"max": [length, 2.5 * depth, width],
                    "piston": {"face": "-x", "motion": {
                        "type": "oscillate", "axis": [1.0, 0.0, 0.0], "amplitude": stroke / 2,
@@ -107,7 +108,7 @@ def flume_scene(kd: float, depth: float, spacing: float, length: float, width_la
 
 
 def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
-                    length: float = 4.0, width_layers: int = 4, steepness: float = 0.01,
+                    length: float = 4.0, width_layers: int = 3, steepness: float = 0.01,
                     backend: str = "cpu", progress=None) -> WaveResult:
     """Run the flume of one k d and measure the wave height (see the module docstring)."""
     from .simulation import Simulation
@@ -119,7 +120,8 @@ def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
     wavelength = 2 * math.pi * depth / kd
     cg = group_velocity(kd, depth)
     piston_mean = stroke / 2 + params.h  # the piston's mean position (scene.piston_position)
-    gauges = piston_mean + np.linspace(max(3 * depth, 0.4 * wavelength), 0.9 * wavelength, 4)
+    first = max(3 * depth, 0.3 * wavelength)  # beyond the evanescent modes (a few d)
+    gauges = piston_mean + np.linspace(first, first + 0.4 * wavelength, 4)
     start = gauges[-1] / cg + 2 * period  # the front and the start-up transient have passed
     end = (2 * length - gauges[-1]) / cg - 0.5 * period  # the reflection has not yet come back
     width = width_layers * spacing

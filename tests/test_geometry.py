@@ -411,3 +411,18 @@ def test_render_draws_the_mesh_and_moves_the_paddle(sphere_obj, tmp_path):
         np.testing.assert_allclose(rotation, motion.pose(0.25).rotation, atol=1e-12)
     finally:
         fr.close()
+
+
+# ---------------------------------------------------------------------------------- wave maker
+def test_wave_maker_theory_limits():
+    from pbfcli.wave_maker import biesel_ratio, group_velocity, period_for, wavenumber
+
+    for kd in (0.5, 1.0, 2.0):
+        period = period_for(kd, 0.15)
+        omega = 2 * math.pi / period
+        assert wavenumber(omega, 0.15) * 0.15 == pytest.approx(kd, rel=1e-12)
+    assert biesel_ratio(8.0) == pytest.approx(2.0, rel=1e-3)  # deep water: H = 2 S
+    assert biesel_ratio(0.01) == pytest.approx(0.01, rel=1e-3)  # shallow water: H / S = k d
+    assert biesel_ratio(1.0) == pytest.approx(2 * (math.cosh(2) - 1) / (math.sinh(2) + 2))
+    shallow = math.sqrt(9.81 * 0.15)  # c_g -> sqrt(g d) in shallow water
+    assert group_velocity(0.01, 0.15) == pytest.approx(shallow, rel=1e-3)
