@@ -231,7 +231,7 @@ def explain(scene: Scene, backend: str | None = None) -> str:
         f"cells of {params.h:g} m",
         f"memory       {memory}",
         *([f"card holds   {capacity}"] if capacity else []),
-        f"obstacles    {len(params.obstacles)}",
+        f"obstacles    {len(params.obstacles)}{_obstacles_text(params)}",
         "stages       " + "\n             ".join(params.stages()),
     ]
     return "\n".join(lines)
@@ -251,6 +251,21 @@ def _card_capacity(params: SimParams) -> str | None:
     return (f"{largest_count(params, free, frames=True):,} particles with frames, "
             f"{largest_count(params, free):,} without ({free / 2**30:.1f} GiB free of "
             f"{total / 2**30:.1f} GiB on {device.name})")
+
+
+def _obstacles_text(params: SimParams) -> str:
+    """What the obstacles are: each kind, a mesh's distance grid, whether it moves."""
+    if not params.obstacles:
+        return ""
+    parts = []
+    for obs in params.obstacles:
+        text = obs.kind
+        if obs.sdf is not None:
+            text += " (grid " + "x".join(map(str, obs.sdf.dims)) + f" of {obs.sdf.spacing:.3g} m)"
+        if obs.motion is not None:
+            text += f", {obs.motion.kind}"
+        parts.append(text)
+    return ": " + "; ".join(parts)
 
 
 def _time_step_text(params: SimParams) -> str:
