@@ -184,6 +184,39 @@ def run_warnings(scene: Scene, backend: str | None = None) -> list[str]:
             lines.append(
                 f"simulation.duration = {asked:g} s is not a whole number of frames: the run "
                 f"simulates {params.n_frames} frames of {params.frame_dt:g} s = {simulated:g} s")
+    lines += _motion_warnings(scene, params)
+    return lines
+
+
+def _reach(obs, params: SimParams) -> float:
+    """The farthest an obstacle's surface lies from its rotation centre (a bound; a plane's is
+    the domain's diagonal)."""
+    centre = np.asarray(obs.motion.center)
+    if obs.kind == "sphere":
+        return float(np.linalg.norm(np.asarray(obs.a) - centre)) + obs.b[0]
+    if obs.kind in ("box", "mesh"):
+        lo = np.asarray(obs.a)
+        hi = np.asarray(obs.b) if obs.kind == "box" else \
+            lo + obs.sdf.spacing * (np.asarray(obs.sdf.dims) - 1)
+        corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T
+        return float(np.linalg.norm(corners - centre, axis=1).max())
+    return float(np.linalg.norm(params.domain_size))
+
+
+def _motion_warnings(scene: Scene, params: SimParams) -> list[str]:
+    """A moving obstacle whose surface crosses more than a smoothing radius per step: the fluid
+    cannot follow it, and particles it sweeps past are pushed out of it only where they end."""
+    lines = []
+    listed = scene.get("obstacle") or []
+    for i, obs in enumerate(params.obstacles):
+        if obs.motion is None:
+            continue
+        speed = obs.motion.max_speed(_reach(obs, params))
+        if speed * params.dt > params.h:
+            key = f"obstacle[{i}].motion" if i < len(listed) else "domain.piston.motion"
+            lines.append(f"{key}: the surface moves up to {speed:.3g} m/s, more than a smoothing "
+                         f"radius per step (h / dt = {params.h / params.dt:.3g} m/s): the fluid "
+                         "cannot follow it; lower simulation.dt or raise simulation.substeps")
     return lines
 
 

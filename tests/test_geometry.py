@@ -426,3 +426,14 @@ def test_wave_maker_theory_limits():
     assert biesel_ratio(1.0) == pytest.approx(2 * (math.cosh(2) - 1) / (math.sinh(2) + 2))
     shallow = math.sqrt(9.81 * 0.15)  # c_g -> sqrt(g d) in shallow water
     assert group_velocity(0.01, 0.15) == pytest.approx(shallow, rel=1e-3)
+
+
+def test_a_surface_faster_than_h_per_step_is_warned_about():
+    from pbfcli.run import run_warnings
+
+    calm = loads_scene(scene_text(PADDLE))
+    fast = loads_scene(scene_text(PADDLE.replace("angular_velocity = 4.0",
+                                                 "angular_velocity = 200.0")))
+    assert not [w for w in run_warnings(calm) if "motion" in w]
+    warned = [w for w in run_warnings(fast) if "obstacle[0].motion" in w]
+    assert len(warned) == 1 and "cannot follow" in warned[0]
