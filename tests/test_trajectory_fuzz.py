@@ -58,7 +58,7 @@ def reference(fuzz, tmp_path_factory):
     (("VTKHDF/PointData/density", 5 * 216 + 7), "frame 5 density"),
     (("VTKHDF/Steps/Values", 3), "times"),
     (("pbf/metrics/kinetic_energy", 4), "metric kinetic_energy"),
-    (("pbf/resume/velocities_0", 9), None),  # not the frame's velocities: the reader refuses it
+    (("VTKHDF/PointData/velocity", 3 * 216 + 5), "frame 3 velocity"),  # also the state's
 ])
 def test_the_judge_finds_a_frame_that_reads_as_good_but_is_not_the_run_s(
         fuzz, reference, tmp_path, change, found):

@@ -78,17 +78,59 @@ def test_a_flipped_bit_in_a_frame_is_named_by_info_and_refused_by_the_reader(cli
             traj.positions(3)
 
 
-def test_a_damaged_saved_state_is_not_continued_but_cut_back_one_frame(cli, copy, reference,
-                                                                     scene_file):
-    interrupted(copy)
-    with h5py.File(copy, "r+") as f:  # the last frame's state (slot 5 % 2), checksum and all
-        x = f["pbf/resume/velocities_1"]
-        x[3, 0] = x[3, 0] + 1.0
-    result = resume(cli, copy)
+def saving_scene_text() -> str:
+    """The small scene with its domain off the world origin and no velocity field: its resume
+    slots hold both positions and velocities (the frame's rows hold neither exactly)."""
+    text = small_scene_text(steps=STEPS)
+    text = text.replace("[domain]\n", "[domain]\nmin = [-0.1, 0.0, 0.0]\n")
+    return text.replace("fps = 125", 'fps = 125\nfields = ["position", "density"]')
+
+
+@pytest.fixture(scope="module")
+def saving_reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("saving") / "ref.h5"
+    run_scene(loads_scene(saving_scene_text()), out)
+    return out
+
+
+@pytest.fixture
+def saving_copy(saving_reference, tmp_path):
+    out = tmp_path / "copy.h5"
+    out.write_bytes(saving_reference.read_bytes())
+    (tmp_path / "scene.toml").write_text(saving_scene_text())
+    return out
+
+
+def test_a_frame_that_holds_its_state_saves_no_second_copy_of_it(reference, saving_reference):
+    with h5py.File(reference) as f:
+        assert layout.state_parts_saved(f) == () and len(f["pbf/resume"]) == 0
+    with h5py.File(saving_reference) as f:
+        assert layout.state_parts_saved(f) == ("positions", "velocities")
+        assert sorted(f["pbf/resume"]) == ["positions_0", "positions_1", "velocities_0",
+                                           "velocities_1"]
+    for path in (reference, saving_reference):  # either way the state is the last frame's
+        with Trajectory(path) as traj:
+            step, x, v = traj.resume_state()
+            assert step == STEPS and x.shape == v.shape == (traj.n_particles, 3)
+            np.testing.assert_array_equal(x + traj.origin, traj.positions(traj.n_frames - 1))
+
+
+@pytest.mark.parametrize("part, damage", [("positions", "rewritten"), ("velocities", "flipped")])
+def test_a_damaged_saved_state_is_not_continued_but_cut_back_one_frame(
+        cli, saving_copy, saving_reference, part, damage):
+    interrupted(saving_copy)
+    name = f"pbf/resume/{part}_1"  # the last frame's state (slot 5 % 2)
+    if damage == "flipped":  # its checksum fails
+        flip_chunk_bit(saving_copy, name, 0)
+    else:  # rewritten through HDF5, checksum and all: it is not the frame's points
+        with h5py.File(saving_copy, "r+") as f:
+            f[name][3, 0] = f[name][3, 0] + 1.0
+    result = resume(cli, saving_copy)
     assert result.exit_code == 0, result.output
-    assert "saved velocities of frame 5" in result.stderr and "continuing from frame 4" in \
+    assert f"saved state of frame 5" in result.stderr or f"saved {part} of frame 5" in \
         result.stderr, result.stderr
-    assert_same_datasets(reference, copy)
+    assert "continuing from frame 4" in result.stderr, result.stderr
+    assert_same_datasets(saving_reference, saving_copy)
 
 
 def test_a_damaged_last_frame_is_written_again_from_the_state_before_it(cli, copy, reference,
@@ -260,7 +302,8 @@ def test_a_zeroed_global_heap_that_makes_hdf5_loop_is_damage_not_a_hang(copy):
     assert done.returncode == 0 and "damaged pbf trajectory" in done.stdout, done
 
 
-def test_a_zeroed_saved_state_is_refused_by_the_reader(copy):
+def test_a_zeroed_saved_state_is_refused_by_the_reader(saving_copy):
+    copy = saving_copy
     with h5py.File(copy, "r") as f:  # the last frame's (5) slot: zeros, checksum and all
         info = f["pbf/resume/positions_1"].id.get_chunk_info(0)
     zero_bytes(copy, info.byte_offset, info.size)

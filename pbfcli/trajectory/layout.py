@@ -6,7 +6,8 @@ dataset, chunked by frame; one vertex per particle stored once and reused by eve
 (``Steps/PartOffsets``, ``CellOffsets`` and ``ConnectivityIdOffsets`` all 0, ``PointOffsets`` =
 frame x N). ``/pbf`` holds the scene as given and as resolved, the software version, backend,
 device and precision, per-frame metrics, and the exact solver state of the last complete frame
-(for ``--resume``).
+(for ``--resume``): only the part of it that the frame's own rows do not hold exactly (see
+:func:`saved_state_parts`), so a frame that holds its state costs no second copy of it.
 
 Live reading (HDF5 SWMR): the writer creates every dataset and attribute first, then switches the
 file to single-writer/multiple-reader mode; from then on it only grows datasets and rewrites
@@ -122,6 +123,36 @@ def resume_names(frame: int) -> tuple[str, str]:
     return f"positions_{slot}", f"velocities_{slot}"
 
 
+STATE_PARTS = ("positions", "velocities")
+
+
+def saved_state_parts(fields: tuple, origin: np.ndarray) -> tuple[str, ...]:
+    """The parts of the solver state a resume slot must hold: those the frame's rows do not.
+
+    Velocities are the frame's ``velocity`` field when it is written (same values, same
+    precision). Positions are the frame's points when the solver's origin is zero: the writer
+    adds the origin in float64 and rounds once, and adding zero is exact, so the points are the
+    solver positions bit for bit. A float32 dam break written with its velocity thus saves
+    nothing twice.
+    """
+    parts = []
+    if np.any(np.asarray(origin, dtype=np.float64) != 0.0):
+        parts.append("positions")
+    if "velocity" not in fields:
+        parts.append("velocities")
+    return tuple(parts)
+
+
+def state_parts_saved(file: h5py.File) -> tuple[str, ...]:
+    """The parts of the state this file's resume slots hold (files written before the slots
+    held only what the frame lacks hold both)."""
+    saved = file[RESUME].attrs.get("saved")
+    if saved is None:
+        return STATE_PARTS
+    saved = saved.decode() if isinstance(saved, (bytes, np.bytes_)) else str(saved)
+    return tuple(part for part in saved.split(",") if part)
+
+
 def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: tuple,
                   dtype: np.dtype, origin: np.ndarray, backend: str, device: str,
                   frames_expected: int | None) -> None:
@@ -178,9 +209,12 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
                                                             "solver_fallbacks")
                    else np.float64, 1024)
     resume = pbf.create_group("resume")
+    saved = saved_state_parts(fields, origin)
+    resume.attrs["saved"] = ascii_text(",".join(saved))
     for frame in (0, 1):
-        for name in resume_names(frame):
-            checksummed(resume, name, shape=(n, 3), dtype=dtype)
+        for part, name in zip(STATE_PARTS, resume_names(frame)):
+            if part in saved:
+                checksummed(resume, name, shape=(n, 3), dtype=dtype)
     resume.attrs["slot"] = np.int64(0)
     resume.attrs["step"] = np.int64(0)
     f.flush()
@@ -258,11 +292,27 @@ def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
 
 
 def write_resume_state(file: h5py.File, frame: int, positions: np.ndarray,
-                       velocities: np.ndarray) -> None:
-    """Store frame ``frame``'s exact solver state (solver coordinates) in its resume slot."""
-    for name, values in zip(resume_names(frame), (positions, velocities)):
-        with writing(f"/{RESUME}/{name}"):
-            file[RESUME][name][...] = values
+                       velocities: np.ndarray, saved: tuple[str, ...] = STATE_PARTS) -> None:
+    """Store the ``saved`` parts of frame ``frame``'s exact solver state (solver coordinates)
+    in its resume slot (the other parts are the frame's rows)."""
+    for part, name, values in zip(STATE_PARTS, resume_names(frame), (positions, velocities)):
+        if part in saved:
+            with writing(f"/{RESUME}/{name}"):
+                file[RESUME][name][...] = values
+
+
+def read_state(file: h5py.File, frame: int, n_particles: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities (solver coordinates) of frame ``frame``'s state: from its
+    resume slot, or from the frame's rows for a part the slot does not hold."""
+    k, n = frame, n_particles
+    saved = state_parts_saved(file)
+    resume = file[RESUME]
+    x_name, v_name = resume_names(k)
+    x = read_rows(resume[x_name]) if "positions" in saved else \
+        read_rows(file[POINTS], k * n, (k + 1) * n)
+    v = read_rows(resume[v_name]) if "velocities" in saved else \
+        read_rows(file[POINT_DATA]["velocity"], k * n, (k + 1) * n)
+    return x, v
 
 
 def count_frame(file: h5py.File, frame: int, step: int) -> None:
@@ -443,9 +493,8 @@ def state_problem(file: h5py.File, frame: int, n_particles: int,
     world coordinates as the writer converts them and velocities as written."""
     k, n = frame, n_particles
     resume = file[RESUME]
-    x_name, v_name = resume_names(k)
     try:
-        x, v = read_rows(resume[x_name]), read_rows(resume[v_name])
+        x, v = read_state(file, k, n)
     except READ_ERRORS as exc:
         return f"{read_problem(f'the saved state of frame {k}', exc)}"
     if x.shape != (n, 3) or v.shape != (n, 3):

@@ -289,10 +289,8 @@ class Trajectory:
             raise self._damaged_at(why)
 
         def fetch():
-            resume = self.file[layout.RESUME]
-            x_name, v_name = layout.resume_names(k)
             step = int(layout.read_rows(self.file[layout.METRICS]["step"], k, k + 1)[0])
-            x, v = layout.read_rows(resume[x_name]), layout.read_rows(resume[v_name])
+            x, v = layout.read_state(self.file, k, self.n_particles)
             if x.shape != (self.n_particles, 3) or v.shape != (self.n_particles, 3):
                 raise ValueError(f"resume state of shape {x.shape}, expected "
                                  f"({self.n_particles}, 3)")

@@ -52,6 +52,7 @@ class TrajectoryWriter:
         self.fields = tuple(f for f in scene.get("output.fields") if f in layout.POINT_FIELDS)
         self.dtype = np.dtype(params.precision)
         self.origin = np.asarray(params.origin, dtype=np.float64)
+        self.saved_state = layout.saved_state_parts(self.fields, self.origin)
         self.frames = 0
         self.overwrite = overwrite
         self.identity: tuple[int, int] | None = None  # (device, inode) once at its path
@@ -99,6 +100,7 @@ class TrajectoryWriter:
             # notebook's Trajectory) holds a shared one, which would refuse this open; SWMR
             # writing keeps the file readable to it, and writers were ruled out above
             self.file = open_file(self.path, "r+", swmr=True, locking=False)
+            self.saved_state = layout.state_parts_saved(self.file)  # as the file was made
             if layout.frames_counted(self.file) != frames:
                 layout.set_frame_count(self.file, frames)  # the frames after it: written again
             pbf = self.file[layout.PBF]
@@ -140,7 +142,8 @@ class TrajectoryWriter:
     def _frame_bytes(self, saved_state: bool = False) -> int:
         """Bytes of one frame's points and fields (and of a saved state)."""
         values = 3 + sum(3 if f == "velocity" else 1 for f in self.fields)
-        return self.n * self.dtype.itemsize * (values + (6 if saved_state else 0))
+        state = 3 * len(self.saved_state) if saved_state else 0
+        return self.n * self.dtype.itemsize * (values + state)
 
     def _check_size_limit(self, need: int) -> None:
         """Refuse a frame the process's file-size limit (``ulimit -f``) has no room for.
@@ -222,7 +225,7 @@ class TrajectoryWriter:
         try:
             layout.append_frame(self.file, k, self.n, self.fields, world,
                                 {"velocity": velocities, "density": density}, metrics)
-            layout.write_resume_state(self.file, k, positions, velocities)
+            layout.write_resume_state(self.file, k, positions, velocities, self.saved_state)
             self.file.flush()  # the frame's data is on disk before it is counted
             layout.count_frame(self.file, k, metrics.step)
             self.frames = k + 1
