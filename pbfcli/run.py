@@ -11,7 +11,7 @@ import tempfile
 import threading
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -313,8 +313,8 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
     frames_total = params.n_frames + 1  # frame 0 is the initial state
     if state is not None:
         _check_same_run(path, sim)
-        step, x, v, t = state
-        sim.set_state(x, v, step, time=t)
+        step, x, v, t, solver_state = state
+        sim.set_state(x, v, step, time=t, solver_state=solver_state)
     _check_stop(stop)  # asked to stop while setting up: nothing written yet
     bar = None
     if progress:
@@ -433,7 +433,7 @@ def _resume_point(path: Path, point: ResumePoint, on_warning):
         return 0, None
     with Trajectory(path) as traj:
         k = point.frames - 1
-        return point.frames, (*traj.resume_state(k), float(traj.times[k]))
+        return point.frames, (*traj.resume_state(k), float(traj.times[k]), traj.solver_state(k))
 
 
 def _check_same_run(path: Path, sim: Simulation) -> None:
@@ -545,6 +545,7 @@ class FrameRecord:
     iterations: float
     params: SimParams  # the step's parameters at this frame (dt varies under dt = "auto")
     solver_fallbacks: int = 0  # steps since the previous frame whose acceleration fell back
+    solver_state: dict = field(default_factory=dict)  # carried to the next step (warm start)
 
 
 def take_frame(sim: Simulation, buffers: FrameBuffers | None = None) -> FrameRecord:
@@ -556,7 +557,8 @@ def take_frame(sim: Simulation, buffers: FrameBuffers | None = None) -> FrameRec
     ready = sim.backend.export_frame(buffers)
     return FrameRecord(buffers=buffers, ready=ready, step=sim.step_count, time=sim.time,
                        iterations=iterations, params=sim.params,
-                       solver_fallbacks=sim.backend.solver_fallbacks())
+                       solver_fallbacks=sim.backend.solver_fallbacks(),
+                       solver_state=sim.backend.carried_state())
 
 
 def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
@@ -577,7 +579,7 @@ def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
                        f"the {writer.frames} complete frames are kept")
     try:
         writer.write_frame(buffers.state, buffers.velocity, buffers.density, metrics,
-                           world=buffers.world)
+                           world=buffers.world, solver_state=frame.solver_state)
     except (OSError, RuntimeError, KeyError) as exc:  # h5py: KeyError for a damaged object
         errno_text = getattr(exc, "strerror", None) or str(exc).splitlines()[0] or \
             type(exc).__name__

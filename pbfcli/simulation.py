@@ -118,13 +118,17 @@ class Simulation:
         return float(np.mean(used)) if used else 0.0
 
     def set_state(self, positions: np.ndarray, velocities: np.ndarray, step: int = 0,
-                  time: float | None = None) -> None:
+                  time: float | None = None, solver_state: dict | None = None) -> None:
         """Replace the particle state (solver coordinates), e.g. to resume a run.
 
         ``time`` is the simulated time of that state; without it, ``step`` steps of the present
         dt (exact only for a fixed dt: under dt = "auto" pass the time, as a resume does).
+        ``solver_state``: what the solver carried past that step (the backend's
+        ``carried_state()``; a warm start's summed lambda), zeros if not given.
         """
         self.backend.set_state(positions, velocities)
+        if solver_state:
+            self.backend.set_carried_state(solver_state)
         self.step_count = int(step)
         self.time = float(time) if time is not None else step * self.params.dt
 

@@ -127,6 +127,51 @@ def test_emulated_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(tmp
     assert len({s for s in seen if s > 0}) >= 3, seen
 
 
+WARM_SOLVER = "\n[simulation.solver]\nwarm_start = true\nchebyshev = true\n"
+
+
+def warm_started_reference(tmp_path, backend: str, module: str = "pbfcli.cli",
+                           steps: int = STEPS):
+    """A scene whose solver carries its summed lambda from step to step (warm start), and its
+    uninterrupted run."""
+    scene = tmp_path / "warm.toml"
+    scene.write_text(small_scene_text(steps=steps).replace('backend = "cpu"',
+                                                           f'backend = "{backend}"')
+                     + WARM_SOLVER)
+    reference = tmp_path / "ref.h5"
+    proc = pbf_process("run", scene, "-o", reference, "-q", module=module)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    with h5py.File(reference, "r") as f:
+        assert "lambda_sum_0" in f["pbf/resume"]
+    return scene, reference
+
+
+def test_a_warm_started_solve_resumes_bit_for_bit(tmp_path):
+    """The summed lambda a warm start hands to the next step is saved with each frame."""
+    scene, reference = warm_started_reference(tmp_path, "cpu")
+    seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=3, seed=5)
+    assert any(s > 0 for s in seen), seen
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(GXX is None, reason="no g++ to build the kernels for the host")
+def test_emulated_gpu_warm_started_solve_resumes_bit_for_bit(tmp_path):
+    scene, reference = warm_started_reference(tmp_path, "gpu", EMULATED)
+    seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=2, seed=3,
+                                      module=EMULATED)
+    assert any(s > 0 for s in seen), seen
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not GPU_OK, reason=f"no GPU: {GPU_WHY}")
+def test_gpu_warm_started_solve_resumes_bit_for_bit(tmp_path):
+    scene, reference = warm_started_reference(tmp_path, "gpu", steps=4 * STEPS)
+    seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=3, seed=9,
+                                      steps=4 * STEPS)
+    assert any(s > 0 for s in seen), seen
+
+
 def test_resume_twice_and_resume_of_a_complete_file(cli, scene, reference, tmp_path):
     out = tmp_path / "again.h5"
     kill_at(scene, out, 20, 0.0)

@@ -120,6 +120,17 @@ class Backend(ABC):
         find_neighbors only when the scene enables it (:mod:`pbfcli.solver`)."""
         raise NotImplementedError(f"{type(self).__name__} has no warm start")
 
+    def carried_state(self) -> dict[str, np.ndarray]:
+        """What the solver carries from one step to the next besides x and v, on the host in
+        original particle order (``lambda_sum`` under warm start), for a resume."""
+        return {}
+
+    def set_carried_state(self, arrays: dict[str, np.ndarray]) -> None:
+        """Load what :meth:`carried_state` returned (a resume)."""
+        if arrays:
+            raise ValueError(f"{type(self).__name__} carries no solver state "
+                             f"({', '.join(arrays)} given)")
+
     def solver_fallbacks(self) -> int:
         """Steps whose accelerated iterations fell back to plain ones since the last call."""
         return 0

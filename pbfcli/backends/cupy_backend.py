@@ -284,6 +284,18 @@ class CupyBackend(Backend):
         ids = self.dev.download(self.id)  # once for both arrays
         return self._download(self.x, host_ids=ids), self._download(self.v, host_ids=ids)
 
+    def carried_state(self):
+        if self.lam_sum is None:
+            return {}
+        return {"lambda_sum": self._download(self.lam_sum, None)}
+
+    def set_carried_state(self, arrays):
+        if self.lam_sum is None:
+            return super().set_carried_state(arrays)
+        # set_state leaves storage order = original order: the sum goes in as it is
+        self.dev.upload(self.lam_sum, np.ascontiguousarray(arrays["lambda_sum"],
+                                                           dtype=self.params.dtype))
+
     def read(self, name):
         if name == "position":
             return self._download(self.x)

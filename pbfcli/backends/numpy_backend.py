@@ -118,6 +118,14 @@ class NumpyBackend(Backend):
     def get_state(self):
         return self.x.T.copy(), self.v.T.copy()
 
+    def carried_state(self):
+        return {} if self.lam_sum is None else {"lambda_sum": self.lam_sum.copy()}
+
+    def set_carried_state(self, arrays):
+        if self.lam_sum is None:
+            return super().set_carried_state(arrays)
+        self.lam_sum[:] = arrays["lambda_sum"]
+
     def read(self, name):
         arrays = {"position": self.x, "velocity": self.v, "predicted": self.p,
                   "lambda": self.lam, "density": self.rho, "delta": self.delta}

@@ -124,9 +124,25 @@ def resume_names(frame: int) -> tuple[str, str]:
 
 
 STATE_PARTS = ("positions", "velocities")
+#: what a solver carries from step to step besides x and v, saved where the scene has it:
+#: the summed lambda of a warm-started solve (pbfcli.solver), one value per particle
+SOLVER_PARTS = ("lambda_sum",)
 
 
-def saved_state_parts(fields: tuple, origin: np.ndarray) -> tuple[str, ...]:
+def solver_names(frame: int) -> dict[str, str]:
+    """Names in ``/pbf/resume`` of frame ``frame``'s solver state (the slots of
+    :func:`resume_names`)."""
+    return {part: f"{part}_{frame % 2}" for part in SOLVER_PARTS}
+
+
+def solver_parts(params) -> tuple[str, ...]:
+    """The solver state a run of ``params`` carries between steps."""
+    solver = getattr(params, "solver", None)
+    return ("lambda_sum",) if solver is not None and solver.warm_start else ()
+
+
+def saved_state_parts(fields: tuple, origin: np.ndarray,
+                      solver: tuple[str, ...] = ()) -> tuple[str, ...]:
     """The parts of the solver state a resume slot must hold: those the frame's rows do not.
 
     Velocities are the frame's ``velocity`` field when it is written (same values, same
@@ -140,7 +156,7 @@ def saved_state_parts(fields: tuple, origin: np.ndarray) -> tuple[str, ...]:
         parts.append("positions")
     if "velocity" not in fields:
         parts.append("velocities")
-    return tuple(parts)
+    return tuple(parts) + tuple(solver)  # no frame holds those
 
 
 def state_parts_saved(file: h5py.File) -> tuple[str, ...]:
@@ -209,12 +225,15 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
                                                             "solver_fallbacks")
                    else np.float64, 1024)
     resume = pbf.create_group("resume")
-    saved = saved_state_parts(fields, origin)
+    saved = saved_state_parts(fields, origin, solver_parts(params))
     resume.attrs["saved"] = ascii_text(",".join(saved))
     for frame in (0, 1):
         for part, name in zip(STATE_PARTS, resume_names(frame)):
             if part in saved:
                 checksummed(resume, name, shape=(n, 3), dtype=dtype)
+        for part, name in solver_names(frame).items():
+            if part in saved:  # its step says which frame's it is: no frame row to check it by
+                checksummed(resume, name, shape=(n,), dtype=dtype).attrs["step"] = np.int64(-1)
     resume.attrs["slot"] = np.int64(0)
     resume.attrs["step"] = np.int64(0)
     f.flush()
@@ -292,13 +311,25 @@ def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
 
 
 def write_resume_state(file: h5py.File, frame: int, positions: np.ndarray,
-                       velocities: np.ndarray, saved: tuple[str, ...] = STATE_PARTS) -> None:
+                       velocities: np.ndarray, saved: tuple[str, ...] = STATE_PARTS,
+                       solver_state: dict | None = None, step: int = -1) -> None:
     """Store the ``saved`` parts of frame ``frame``'s exact solver state (solver coordinates)
-    in its resume slot (the other parts are the frame's rows)."""
-    for part, name, values in zip(STATE_PARTS, resume_names(frame), (positions, velocities)):
-        if part in saved:
-            with writing(f"/{RESUME}/{name}"):
-                file[RESUME][name][...] = values
+    in its resume slot (the other parts are the frame's rows); ``solver_state``: the
+    backend's :meth:`~pbfcli.backends.base.Backend.carried_state`, marked with ``step``."""
+    values = {"positions": positions, "velocities": velocities, **(solver_state or {})}
+    names = dict(zip(STATE_PARTS, resume_names(frame)), **solver_names(frame))
+    for part in saved:
+        with writing(f"/{RESUME}/{names[part]}"):
+            file[RESUME][names[part]][...] = values[part]
+        if part in SOLVER_PARTS:
+            _modify(file, f"{RESUME}/{names[part]}", (("step", np.int64(step)),))
+
+
+def read_solver_state(file: h5py.File, frame: int) -> dict[str, np.ndarray]:
+    """Frame ``frame``'s saved solver state (empty for a run that carries none)."""
+    saved = state_parts_saved(file)
+    return {part: read_rows(file[RESUME][name])
+            for part, name in solver_names(frame).items() if part in saved}
 
 
 def read_state(file: h5py.File, frame: int, n_particles: int) -> tuple[np.ndarray, np.ndarray]:
@@ -495,8 +526,16 @@ def state_problem(file: h5py.File, frame: int, n_particles: int,
     resume = file[RESUME]
     try:
         x, v = read_state(file, k, n)
+        solver = read_solver_state(file, k)  # checksums only: no frame holds it
     except READ_ERRORS as exc:
         return f"{read_problem(f'the saved state of frame {k}', exc)}"
+    if any(values.shape != (n,) for values in solver.values()):
+        return f"the saved solver state of frame {k} does not hold {n} values"
+    written = int(read_rows(file[METRICS]["step"], k, k + 1)[0])
+    for part, name in solver_names(k).items():
+        if part in solver and int(resume[name].attrs["step"]) != written:
+            return (f"the saved {part} of frame {k} is of step {int(resume[name].attrs['step'])}"
+                    f", the frame's is {written}")
     if x.shape != (n, 3) or v.shape != (n, 3):
         return f"the saved state of frame {k} has shape {x.shape}, expected ({n}, 3)"
     points = file[POINTS]

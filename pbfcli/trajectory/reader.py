@@ -297,6 +297,12 @@ class Trajectory:
             return step, x, v
         return self._read(fetch)
 
+    def solver_state(self, frame: int) -> dict[str, np.ndarray]:
+        """What the solver carried past complete frame ``frame`` besides x and v (the summed
+        lambda of a warm-started solve), for a resume; empty for a run that carries none. Call
+        after :meth:`resume_state` of the same frame, which verifies it."""
+        return self._read(lambda: layout.read_solver_state(self.file, frame))
+
     @property
     def resume_time(self) -> float:
         """Simulated time of the last complete frame, exactly as the solver accumulated it

@@ -52,7 +52,8 @@ class TrajectoryWriter:
         self.fields = tuple(f for f in scene.get("output.fields") if f in layout.POINT_FIELDS)
         self.dtype = np.dtype(params.precision)
         self.origin = np.asarray(params.origin, dtype=np.float64)
-        self.saved_state = layout.saved_state_parts(self.fields, self.origin)
+        self.saved_state = layout.saved_state_parts(self.fields, self.origin,
+                                                    layout.solver_parts(params))
         self.frames = 0
         self.overwrite = overwrite
         self.identity: tuple[int, int] | None = None  # (device, inode) once at its path
@@ -142,7 +143,8 @@ class TrajectoryWriter:
     def _frame_bytes(self, saved_state: bool = False) -> int:
         """Bytes of one frame's points and fields (and of a saved state)."""
         values = 3 + sum(3 if f == "velocity" else 1 for f in self.fields)
-        state = 3 * len(self.saved_state) if saved_state else 0
+        state = sum(3 if part in layout.STATE_PARTS else 1 for part in self.saved_state) \
+            if saved_state else 0
         return self.n * self.dtype.itemsize * (values + state)
 
     def _check_size_limit(self, need: int) -> None:
@@ -212,11 +214,14 @@ class TrajectoryWriter:
 
     def write_frame(self, positions: np.ndarray, velocities: np.ndarray,
                     density: np.ndarray | None, metrics: FrameMetrics,
-                    world: np.ndarray | None = None) -> None:
+                    world: np.ndarray | None = None,
+                    solver_state: dict | None = None) -> None:
         """Append one complete frame (positions in solver coordinates) and flush.
 
         ``world``: the positions in world coordinates if the caller has them already (they must
-        equal ``positions + origin`` added in float64 and rounded to the file's precision)."""
+        equal ``positions + origin`` added in float64 and rounded to the file's precision).
+        ``solver_state``: what the solver carries to the next step (the backend's
+        ``carried_state()``), saved for a resume."""
         self._check_output()
         self._check_space()
         k = self.frames
@@ -225,7 +230,8 @@ class TrajectoryWriter:
         try:
             layout.append_frame(self.file, k, self.n, self.fields, world,
                                 {"velocity": velocities, "density": density}, metrics)
-            layout.write_resume_state(self.file, k, positions, velocities, self.saved_state)
+            layout.write_resume_state(self.file, k, positions, velocities, self.saved_state,
+                                      solver_state, metrics.step)
             self.file.flush()  # the frame's data is on disk before it is counted
             layout.count_frame(self.file, k, metrics.step)
             self.frames = k + 1
