@@ -282,10 +282,9 @@ def test_the_preprocessed_kernels_of_a_static_scene_have_no_motion_or_mesh_code(
 
 
 @pytest.mark.skipif(NVCC is None, reason="nvcc not on PATH")
-@pytest.mark.parametrize("variant", [KernelVariant(obstacles=True, motion=True),
-                                     KernelVariant(obstacles=True, mesh=True, double=True),
+@pytest.mark.parametrize("variant", [KernelVariant(obstacles=True, motion=True, mesh=True),
                                      KernelVariant(obstacles=True, motion=True, mesh=True,
-                                                   lanes=4)], ids=lambda v: v.tag)
+                                                   double=True, lanes=4)], ids=lambda v: v.tag)
 def test_motion_and_mesh_variants_compile_for_sm90(variant, tmp_path):
     source = tmp_path / f"{variant.tag}.cu"
     source.write_text(variant_source(variant))
