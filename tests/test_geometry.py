@@ -252,6 +252,23 @@ def test_a_resumed_moving_scene_continues_bit_for_bit():
         np.testing.assert_array_equal(a, b)
 
 
+def test_a_stopped_moving_run_resumed_gives_the_uninterrupted_file(tmp_path):
+    from pbfcli.run import run_scene
+    from pbfcli.trajectory import Trajectory
+    from tests.conftest import assert_same_datasets
+    from tests.test_numba_parity import _StopAfter
+
+    scene = loads_scene(scene_text(PADDLE, steps=30, extra=MOVING, precision="float32"))
+    whole, part = tmp_path / "whole.h5", tmp_path / "part.h5"
+    run_scene(scene, whole, backend="cpu", on_warning=lambda line: None)
+    with pytest.raises(KeyboardInterrupt):
+        run_scene(scene, part, backend="cpu", stop=_StopAfter(4), on_warning=lambda line: None)
+    with Trajectory(part) as traj:
+        assert 0 < traj.n_frames < 16
+    run_scene(scene, part, backend="cpu", resume=True, on_warning=lambda line: None)
+    assert_same_datasets(whole, part)
+
+
 # ---------------------------------------------------------------------------------- kernels
 def test_a_scene_without_motion_or_mesh_compiles_none_of_it():
     plain = KernelVariant(obstacles=True)
