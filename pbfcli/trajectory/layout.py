@@ -40,7 +40,7 @@ import numpy as np
 
 from .. import __version__
 from ..metrics import FRAME_METRICS, OPTIONAL_FRAME_METRICS, FrameMetrics
-from . import hdf5
+from . import checksum, hdf5
 
 FORMAT_VERSION = 1
 POINT_FIELDS = ("velocity", "density")
@@ -102,16 +102,40 @@ def checksummed(group: h5py.Group, name: str, data=None, *, shape=None, dtype=No
                                 maxshape=(None, *shape[1:]), fletcher32=True)
 
 
+#: rows of at least this many bytes that fill one chunk are written as the chunk, checksummed
+#: here (:mod:`.checksum`); smaller ones go through HDF5's filter, where the call costs more
+DIRECT_CHUNK_BYTES = 1 << 16
+
+
 def put_rows(dataset: h5py.Dataset, start: int, rows) -> None:
     """Write one row (or several) of an :func:`appendable` dataset at row ``start``, growing it
-    to hold them (rows already there, of a frame a killed run left in flight, are replaced)."""
+    to hold them (rows already there, of a frame a killed run left in flight, are replaced).
+
+    Rows that fill one whole chunk (a frame's points and fields) are stored as that chunk with
+    its Fletcher-32 checksum computed here: the same stored bytes as HDF5's filter writes, at a
+    fraction of its cost."""
     rows = np.asarray(rows, dtype=dataset.dtype)
     if rows.ndim == len(dataset.shape) - 1:
         rows = rows[None]
     end = start + len(rows)
     if dataset.shape[0] < end:
         dataset.resize(end, axis=0)
-    dataset[start:end] = rows
+    if _whole_chunk(dataset, start, rows):
+        dataset.id.write_direct_chunk((start,) + (0,) * (rows.ndim - 1),
+                                      checksum.chunk_bytes(rows))
+    else:
+        dataset[start:end] = rows
+
+
+def _whole_chunk(dataset: h5py.Dataset, start: int, rows: np.ndarray) -> bool:
+    """Whether ``rows`` at ``start`` are exactly one chunk of a dataset whose only filter is
+    Fletcher-32 (so that its stored bytes are the rows and their checksum)."""
+    chunks = dataset.chunks
+    return (checksum.available() and chunks is not None and rows.nbytes >= DIRECT_CHUNK_BYTES
+            and dataset.fletcher32 and dataset.compression is None and not dataset.shuffle
+            and dataset.scaleoffset is None and len(rows) == chunks[0]
+            and start % chunks[0] == 0 and tuple(chunks[1:]) == rows.shape[1:]
+            and rows.dtype == dataset.dtype and rows.dtype.byteorder in "=<|")
 
 
 def resume_names(frame: int) -> tuple[str, str]:
