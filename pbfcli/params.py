@@ -43,6 +43,21 @@ class Obstacle:
 
 
 @dataclass(frozen=True)
+class Emitter:
+    """An inlet in solver coordinates (pbfcli.inflow resolves its lattice and speed)."""
+
+    shape: str  # "disc" | "rectangle"
+    center: tuple[float, float, float]
+    direction: tuple[float, float, float]  # as given (pbfcli.inflow normalises it)
+    radius: float | None  # disc
+    size: tuple[float, float] | None  # rectangle: (width, height)
+    speed: float | None  # m/s, or None where the rate sets it
+    rate: float | None  # m^3/s
+    start: float
+    stop: float | None
+
+
+@dataclass(frozen=True)
 class SimParams:
     """Derived, immutable parameters of one simulation (see module docstring)."""
 
@@ -75,6 +90,16 @@ class SimParams:
     xsph: float | None = None
     solver: SolverSettings | None = None  # accelerated iterations (pbfcli.solver); None = plain
     obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
+    # inflow and outflow (pbfcli.inflow); empty: the particle count never changes
+    emitters: tuple[Emitter, ...] = field(default_factory=tuple)
+    sinks: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = \
+        field(default_factory=tuple)  # (min, max) boxes in solver coordinates
+    capacity: int | None = None  # simulation.capacity as declared (None: derived)
+
+    @property
+    def varying_count(self) -> bool:
+        """Whether emitters or sinks change the particle count during the run."""
+        return bool(self.emitters or self.sinks)
 
     @property
     def dtype(self) -> np.dtype:
@@ -265,7 +290,21 @@ class SimParams:
             xsph=g("physics.viscosity.xsph") if scene.enabled("physics.viscosity") else None,
             solver=SolverSettings.from_scene(scene),
             obstacles=tuple(obstacles),
+            **_inflow_params(scene, origin),
         )
+
+
+def _inflow_params(scene: Scene, origin: np.ndarray) -> dict:
+    """The emitters, sinks and capacity of a scene, in solver coordinates."""
+    emitters = tuple(
+        Emitter(shape=em["shape"], center=_vec(np.array(em["center"]) - origin),
+                direction=_vec(em["direction"]), radius=em.get("radius"),
+                size=tuple(em["size"]) if "size" in em else None, speed=em.get("speed"),
+                rate=em.get("rate"), start=float(em["start"]), stop=em.get("stop"))
+        for em in scene.get("emitter") or [])
+    sinks = tuple((_vec(np.array(b["min"]) - origin), _vec(np.array(b["max"]) - origin))
+                  for b in scene.get("sink") or [])
+    return {"emitters": emitters, "sinks": sinks, "capacity": scene.get("simulation.capacity")}
 
 
 def _vec(a) -> tuple[float, float, float]:

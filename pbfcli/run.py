@@ -147,6 +147,11 @@ def expected_speed(scene: Scene, params: SimParams) -> float:
     for ball in scene.get("fluid.sphere") or []:
         v0 = max(v0, float(np.linalg.norm(ball["velocity"])))
         near = min(near, float(np.asarray(ball["center"]) @ down) - ball["radius"])
+    if params.emitters:  # inflow: as fast as the fastest inlet, from as high as the highest
+        from .inflow import inlets
+        for inlet in inlets(params):
+            v0 = max(v0, inlet.speed)
+            near = min(near, float((inlet.center + np.asarray(params.origin)) @ down))
     lo, hi = scene.get("domain.min"), scene.get("domain.max")
     domain = np.array(np.meshgrid(*zip(lo, hi))).reshape(3, -1).T
     drop = max(0.0, float((domain @ down).max()) - near) if math.isfinite(near) else 0.0
@@ -232,9 +237,31 @@ def explain(scene: Scene, backend: str | None = None) -> str:
         f"memory       {memory}",
         *([f"card holds   {capacity}"] if capacity else []),
         f"obstacles    {len(params.obstacles)}",
+        *_inflow_text(params, count),
         "stages       " + "\n             ".join(params.stages()),
     ]
     return "\n".join(lines)
+
+
+def _inflow_text(params: SimParams, count: int) -> list[str]:
+    """``--explain``'s lines on emitters, sinks and the capacity (none without them)."""
+    if not params.varying_count:
+        return []
+    from .inflow import emitted_capacity, inlets
+
+    declared = "simulation.capacity" if params.capacity is not None else \
+        "derived: the initial fluid and the emitters' flow over the run"
+    lines = [f"capacity     {emitted_capacity(params, count):,} particles ({declared})"]
+    s3 = params.spacing ** 3
+    for i, inlet in enumerate(inlets(params)):
+        window = f"{inlet.start:g} s to " + ("the end" if math.isinf(inlet.stop)
+                                             else f"{inlet.stop:g} s")
+        lines.append(f"emitter[{i}]   {inlet.per_layer} particles a layer, {inlet.speed:.4g} "
+                     f"m/s, {inlet.speed * inlet.per_layer * s3 / params.spacing:.4g} m^3/s, "
+                     f"{window}")
+    if params.sinks:
+        lines.append(f"sinks        {len(params.sinks)} (particles inside are removed)")
+    return lines
 
 
 def _card_capacity(params: SimParams) -> str | None:
@@ -313,8 +340,10 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
     frames_total = params.n_frames + 1  # frame 0 is the initial state
     if state is not None:
         _check_same_run(path, sim)
-        step, x, v, t = state
+        step, x, v, t, inflow = state
         sim.set_state(x, v, step, time=t)
+        if sim.inflow is not None:
+            sim.inflow.set_state(inflow)
     _check_stop(stop)  # asked to stop while setting up: nothing written yet
     bar = None
     if progress:
@@ -324,7 +353,8 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
                    desc=f"{sim.n_particles:,} particles ({sim.backend_name})")
     start = time.perf_counter()
     common = dict(scene=scene, params=params, n_particles=sim.n_particles,
-                  backend=sim.backend_name, device=sim.backend.device)
+                  backend=sim.backend_name, device=sim.backend.device,
+                  capacity=sim.capacity if sim.inflow is not None else None)
     if state is not None:
         if start_frame >= frames_total:
             writer = TrajectoryWriter.reopen(path, frames_total, **common)
@@ -347,6 +377,9 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
                 except Exception:  # a frame already queued may have failed first (NaN)
                     frames.drain()
                     raise
+                if sim.inflow is not None:  # an emitter held back: capacity, a full tank
+                    for line in sim.inflow.take_messages():
+                        _warn(on_warning, line)
                 _check_stop(stop)
                 _take(frames, sim)  # waits while every buffer set is in use
                 submitted += 1
@@ -433,7 +466,8 @@ def _resume_point(path: Path, point: ResumePoint, on_warning):
         return 0, None
     with Trajectory(path) as traj:
         k = point.frames - 1
-        return point.frames, (*traj.resume_state(k), float(traj.times[k]))
+        return point.frames, (*traj.resume_state(k), float(traj.times[k]),
+                              traj.resume_inflow(k))
 
 
 def _check_same_run(path: Path, sim: Simulation) -> None:
@@ -443,6 +477,9 @@ def _check_same_run(path: Path, sim: Simulation) -> None:
             raise InputError(f"--resume: {str(path)!r} was written on the {attrs.get('backend')} "
                              f"backend, this run would use {sim.backend_name}; "
                              f"{_backend_advice(attrs.get('backend'), sim)}")
+        if traj.capacity != (sim.capacity if sim.inflow is not None else None):
+            raise InputError(f"--resume: {str(path)!r} was written with a capacity of "
+                             f"{traj.capacity} particles, this run has {sim.capacity}")
         if traj.n_particles != sim.n_particles:
             raise InputError(f"--resume: {str(path)!r} holds {traj.n_particles} particles, the "
                              f"scene gives {sim.n_particles}")
@@ -545,6 +582,7 @@ class FrameRecord:
     iterations: float
     params: SimParams  # the step's parameters at this frame (dt varies under dt = "auto")
     solver_fallbacks: int = 0  # steps since the previous frame whose acceleration fell back
+    inflow: np.ndarray | None = None  # the emitters' state at this frame (pbfcli.inflow)
 
 
 def take_frame(sim: Simulation, buffers: FrameBuffers | None = None) -> FrameRecord:
@@ -556,7 +594,8 @@ def take_frame(sim: Simulation, buffers: FrameBuffers | None = None) -> FrameRec
     ready = sim.backend.export_frame(buffers)
     return FrameRecord(buffers=buffers, ready=ready, step=sim.step_count, time=sim.time,
                        iterations=iterations, params=sim.params,
-                       solver_fallbacks=sim.backend.solver_fallbacks())
+                       solver_fallbacks=sim.backend.solver_fallbacks(),
+                       inflow=None if sim.inflow is None else sim.inflow.state())
 
 
 def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
@@ -577,7 +616,7 @@ def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
                        f"the {writer.frames} complete frames are kept")
     try:
         writer.write_frame(buffers.state, buffers.velocity, buffers.density, metrics,
-                           world=buffers.world)
+                           world=buffers.world, inflow=frame.inflow)
     except (OSError, RuntimeError, KeyError) as exc:  # h5py: KeyError for a damaged object
         errno_text = getattr(exc, "strerror", None) or str(exc).splitlines()[0] or \
             type(exc).__name__
@@ -648,11 +687,20 @@ class FramePipeline:
             return sim.backend.frame_buffers()
         return self._free.get()
 
+    def _sized(self, buffers: FrameBuffers, sim: Simulation) -> FrameBuffers:
+        """``buffers``, or a new set in their place where the particle count changed since
+        they were made (emitters, sinks)."""
+        if len(buffers.density) == sim.backend.n:
+            return buffers
+        return sim.backend.frame_buffers()
+
     def take(self, sim: Simulation) -> None:
         """Export the solver's current frame and queue it for writing (waits while every
         buffer set is in use); raises an earlier frame's failure."""
         self._raise()
         buffers = self._buffers(sim)
+        if sim.inflow is not None:
+            buffers = self._sized(buffers, sim)
         self._raise()
         self._queue.put(take_frame(sim, buffers))
 

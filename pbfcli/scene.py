@@ -52,6 +52,8 @@ class Param:
             return "a list drawn from " + ", ".join(repr(c) for c in self.choices)
         if self.kind == "vec3":
             return "a list of 3 finite numbers"
+        if self.kind == "vec2":
+            return "a list of 2 finite numbers > 0"
         if self.kind == "size2":
             return (f"a list of 2 integers [width, height], each {MIN_IMAGE_SIDE} to "
                     f"{MAX_IMAGE_SIDE} (what the renderer draws)")
@@ -94,6 +96,10 @@ SECTIONS: dict[str, Section] = {s.key: s for s in [
     Section("domain", False, "the tank: particles stay inside this box"),
     Section("obstacle[]", True, "static obstacles (signed distance, same response as walls)",
             "obstacles"),
+    # inflow and outflow (pbfcli.inflow)
+    Section("emitter[]", True, "inlets that add fluid: a disc or rectangle emitting layers of "
+            "particles at the fluid spacing along its direction", "emitters"),
+    Section("sink[]", True, "outlets: boxes that remove every particle entering them", "sinks"),
     Section("output", False, "the HDF5 trajectory"),
     Section("render", False, "defaults for `pbf render`"),
 ]}
@@ -142,6 +148,9 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
     Param("simulation.backend", "str", "auto", "", "where the stages run; auto takes a GPU if "
           "CuPy sees one; cpu is every core (Numba), numpy the reference on one",
           choices=("auto", "gpu", "cpu", "numpy")),
+    Param("simulation.capacity", "int", None, "", "most particles the run holds at once "
+          "(emitters add up to it; memory is allocated for it once); absent: the initial "
+          "fluid plus what the emitters add over the run", 1, 2**31 - 1),
     Param("simulation.seed", "int", 0, "", "seed of the initial lattice jitter (1 % of spacing); "
           "0 = no jitter", 0, 2**63 - 1),
     # fluid
@@ -188,6 +197,26 @@ PARAMETERS: dict[str, Param] = {p.key: p for p in [
     Param("obstacle[].max", "vec3", None, "m", "box: upper corner"),
     Param("obstacle[].point", "vec3", None, "m", "plane: a point on it"),
     Param("obstacle[].normal", "vec3", None, "", "plane: normal pointing to the fluid side"),
+    # inflow and outflow (pbfcli.inflow)
+    Param("emitter[].shape", "str", "disc", "", "shape of the inlet face",
+          choices=("disc", "rectangle")),
+    Param("emitter[].center", "vec3", REQUIRED, "m", "centre of the inlet face"),
+    Param("emitter[].direction", "vec3", REQUIRED, "", "direction of the inflow (the face's "
+          "normal; any length but zero)"),
+    Param("emitter[].radius", "float", None, "m", "disc: radius of the inlet", 0.0, None,
+          low_open=True),
+    Param("emitter[].size", "vec2", None, "m", "rectangle: [width, height] of the inlet; width "
+          "along the direction crossed with the world axis least aligned with it"),
+    Param("emitter[].speed", "float", None, "m/s", "inflow speed along direction (give speed "
+          "or rate)", 0.0, None, low_open=True),
+    Param("emitter[].rate", "float", None, "m^3/s", "volume flow rate; sets the speed to rate "
+          "/ (particles per layer x spacing^2) (give speed or rate)", 0.0, None,
+          low_open=True),
+    Param("emitter[].start", "float", 0.0, "s", "time the emission starts", 0.0, None),
+    Param("emitter[].stop", "float", None, "s", "time the emission stops (absent: the end of "
+          "the run)", 0.0, None, low_open=True),
+    Param("sink[].min", "vec3", REQUIRED, "m", "lower corner of the box"),
+    Param("sink[].max", "vec3", REQUIRED, "m", "upper corner of the box"),
     # output
     Param("output.path", "str", None, "", "trajectory file (default: the scene's name + .h5 "
           "in the current folder); -o overrides"),
@@ -445,6 +474,11 @@ def _check_value(p: Param, value: Any, shown: str, source: str) -> Any:
                 or not all(_is_number(x) and _finite(x) for x in value)):
             fail()
         return [float(x) for x in value]
+    elif p.kind == "vec2":
+        if (not isinstance(value, list) or len(value) != 2
+                or not all(_is_number(x) and _finite(x) and x > 0 for x in value)):
+            fail()
+        return [float(x) for x in value]
     elif p.kind == "size2":
         if (not isinstance(value, list) or len(value) != 2
                 or not all(isinstance(x, int) and not isinstance(x, bool) and MIN_IMAGE_SIDE <= x <= MAX_IMAGE_SIDE
@@ -513,6 +547,9 @@ def validate_document(doc: dict, source: str = "<scene>") -> dict:
     _check_geometry(resolved, source)
     _check_magnitudes(resolved, source)
     _check_solver(resolved, source)
+    if resolved.get("emitter") or resolved.get("sink"):
+        from .inflow import check_inflow
+        check_inflow(resolved, source)
     return resolved
 
 
@@ -594,9 +631,9 @@ def _check_geometry(doc: dict, source: str) -> None:
         raise SceneError("simulation.steps", sim["steps"], "cannot be combined with dt = "
                          "\"auto\" (steps of varying length); give simulation.duration", source)
     fluid = doc["fluid"]
-    if not fluid.get("block") and not fluid.get("sphere"):
-        raise SceneError("fluid", None, "no fluid: give at least one [[fluid.block]] or "
-                         "[[fluid.sphere]]", source)
+    if not fluid.get("block") and not fluid.get("sphere") and not doc.get("emitter"):
+        raise SceneError("fluid", None, "no fluid: give at least one [[fluid.block]], "
+                         "[[fluid.sphere]] or [[emitter]]", source)
     for i, block in enumerate(fluid.get("block", [])):
         bmin, bmax = block["min"], block["max"]
         for a in range(3):

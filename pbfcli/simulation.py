@@ -7,6 +7,8 @@ import numpy as np
 from .backends import create_backend, resolve_backend_name
 from .lattice import initial_particles
 from .metrics import FrameMetrics, frame_metrics
+from .errors import SceneError
+from .inflow import Inflow, emitted_capacity
 from .params import SimParams
 from .scene import Scene
 
@@ -23,6 +25,15 @@ class Simulation:
             backend or scene.get("simulation.backend"), params)
         positions, velocities = initial_particles(scene, params, self.backend_name)
         self.n_particles = len(positions)
+        # inflow and outflow: the count changes between steps, up to a capacity fixed here
+        self.inflow: Inflow | None = None
+        self.capacity = self.n_particles
+        if params.varying_count:
+            self.capacity = emitted_capacity(params, self.n_particles)
+            if self.capacity < self.n_particles:
+                raise SceneError("simulation.capacity", self.capacity, "at least the initial "
+                                 f"fluid's {self.n_particles:,} particles", scene.source)
+            self.inflow = Inflow(params, self.capacity)
         self.backend = create_backend(self.backend_name, params, self.n_particles,
                                       **(backend_options or {}))
         self.backend.set_state(positions, velocities)
@@ -102,13 +113,32 @@ class Simulation:
         """Run ``steps`` solver steps (a GPU backend may replay them as one graph)."""
         if steps <= 0:
             return
-        if self._adaptive:  # decisions on the host between iterations: nothing to capture
+        if self.inflow is not None:  # the count may change after any step: one at a time
+            for i in range(steps):
+                self.step()
+                self._exchange(self.time + i * self.params.dt,
+                               self.time + (i + 1) * self.params.dt)
+        elif self._adaptive:  # decisions on the host between iterations: nothing to capture
             for _ in range(steps):
                 self.step()
         else:
             self.backend.run_steps(steps, self.step)
         self.step_count += steps
         self.time += steps * self.params.dt
+
+    def _exchange(self, t0: float, t1: float) -> None:
+        """Sinks remove, emitters add (pbfcli.inflow) after the step from t0 to t1."""
+        x, v = self.backend.get_state()
+        changed = self.inflow.apply(x, v, t0, t1)
+        if changed is not None:
+            self._load(*changed)
+
+    def _load(self, positions: np.ndarray, velocities: np.ndarray) -> None:
+        """A state of any count up to the capacity into the backend."""
+        if len(positions) != self.backend.n:
+            self.backend.resize(len(positions))
+        self.backend.set_state(positions, velocities)
+        self.n_particles = len(positions)
 
     def mean_iterations(self) -> float:
         """Iterations per step since the last call (the fixed count unless adaptive)."""
@@ -123,8 +153,12 @@ class Simulation:
 
         ``time`` is the simulated time of that state; without it, ``step`` steps of the present
         dt (exact only for a fixed dt: under dt = "auto" pass the time, as a resume does).
+        A scene with emitters or sinks takes any count up to its capacity.
         """
-        self.backend.set_state(positions, velocities)
+        if len(positions) != self.backend.n and self.inflow is None:
+            raise ValueError(f"{len(positions)} particles given, the scene has "
+                             f"{self.backend.n}")
+        self._load(np.asarray(positions), np.asarray(velocities))
         self.step_count = int(step)
         self.time = float(time) if time is not None else step * self.params.dt
 

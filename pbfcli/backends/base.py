@@ -75,6 +75,11 @@ class Backend(ABC):
     def set_state(self, positions: np.ndarray, velocities: np.ndarray) -> None:
         """Load x and v ([N, 3], solver coordinates) from the host."""
 
+    def resize(self, n_particles: int) -> None:
+        """Hold ``n_particles`` from now on (emitters and sinks change the count between
+        steps); the state is undefined until the next :meth:`set_state`."""
+        raise NotImplementedError(f"{type(self).__name__} has a fixed particle count")
+
     @abstractmethod
     def get_state(self) -> tuple[np.ndarray, np.ndarray]:
         """x and v on the host ([N, 3] each, ``params.dtype``, original particle order)."""

@@ -672,9 +672,7 @@ class NumbaBackend(Backend):
         if threads is not None and not 1 <= int(threads) <= numba.config.NUMBA_NUM_THREADS:
             raise InputError(f"threads = {threads}: 1 to {numba.config.NUMBA_NUM_THREADS} "
                              "(NUMBA_NUM_THREADS, this machine's cores unless set)")
-        asked = numba.get_num_threads() if threads is None else int(threads)
-        #: threads the loops run on (set before each stage: Numba's count is per calling thread)
-        self.threads = max(1, min(asked, self.n // PARTICLES_PER_THREAD))
+        self._asked_threads = numba.get_num_threads() if threads is None else int(threads)
         n, dt = self.n, params.dtype
         self.layout = grid_layout(params, n)
         if self.layout.hashed and np.prod(self.layout.dims, dtype=float) >= _MAX_CELLS:
@@ -683,6 +681,16 @@ class NumbaBackend(Backend):
                              "use a smaller domain or a larger fluid.spacing")
         self.consts = pack_consts(params, self.layout).view(consts_dtype(dt))
         self.obstacles = pack_obstacles(params)
+        self.vorticity = params.vorticity_epsilon is not None
+        self.viscosity = params.xsph is not None
+        self._allocate(n)
+        self.jit_seconds, self.jit_compiled = self._warm_up()
+
+    def _allocate(self, n: int) -> None:
+        """The particle arrays, the sorted grid and the neighbour lists for ``n`` particles."""
+        self.n, dt = int(n), self.params.dtype
+        #: threads the loops run on (set before each stage: Numba's count is per calling thread)
+        self.threads = max(1, min(self._asked_threads, self.n // PARTICLES_PER_THREAD))
         vec = lambda: np.zeros((n, 3), dtype=dt)  # noqa: E731
         self.x, self.v, self.p0, self._pa, self._pb, self._delta = (vec() for _ in range(6))
         self.p = self.p0  # current predicted / corrected positions (p0, _pa or _pb)
@@ -696,12 +704,12 @@ class NumbaBackend(Backend):
         self._p0_rows = np.zeros((3, n), dtype=np.float64)
         self._neighbor_list = np.zeros(0, dtype=np.int32 if n < 2**31 else np.int64)
         self._frame = None  # the frame density's own grid and scratch, made when first asked
-        self.vorticity = params.vorticity_epsilon is not None
-        self.viscosity = params.xsph is not None
         if self.vorticity:
             self._omega, self._omega_norm = vec(), np.zeros(n, dtype=dt)
         self._grid_valid = False
-        self.jit_seconds, self.jit_compiled = self._warm_up()
+
+    def resize(self, n_particles):
+        self._allocate(n_particles)
 
     # ------------------------------------------------------------------ description
     @property

@@ -86,13 +86,7 @@ class NumpyBackend(Backend):
     def __init__(self, params: SimParams, n_particles: int):
         super().__init__(params, n_particles)
         dt = params.dtype
-        self.x = np.zeros((3, self.n), dtype=dt)
-        self.v = np.zeros((3, self.n), dtype=dt)
-        self.p = np.zeros((3, self.n), dtype=dt)
-        self.lam = np.zeros(self.n, dtype=dt)
-        self.rho = np.zeros(self.n, dtype=dt)
-        self.delta = np.zeros((3, self.n), dtype=dt)
-        self.pairs: NeighborPairs | None = None
+        self._allocate(self.n)
         self._gravity = np.asarray(params.gravity, dtype=dt)[:, None]
         self._upper = np.asarray(params.domain_size, dtype=dt)[:, None]
         self._f = dt.type  # scalar constructor in the working precision
@@ -104,6 +98,24 @@ class NumpyBackend(Backend):
         self._fallbacks_reported = 0
         # warm start: the lambda this step's apply_delta used, summed (handed to the next step)
         self.lam_sum = np.zeros(self.n, dtype=dt) if solver and solver.warm_start else None
+
+    def _allocate(self, n: int) -> None:
+        """The particle arrays for ``n`` particles (state, lambda, density, delta)."""
+        dt = self.params.dtype
+        self.n = int(n)
+        self.x = np.zeros((3, self.n), dtype=dt)
+        self.v = np.zeros((3, self.n), dtype=dt)
+        self.p = np.zeros((3, self.n), dtype=dt)
+        self.p_prev = self.p
+        self.lam = np.zeros(self.n, dtype=dt)
+        self.rho = np.zeros(self.n, dtype=dt)
+        self.delta = np.zeros((3, self.n), dtype=dt)
+        self.pairs: NeighborPairs | None = None
+        if getattr(self, "lam_sum", None) is not None:
+            self.lam_sum = np.zeros(self.n, dtype=dt)
+
+    def resize(self, n_particles):
+        self._allocate(n_particles)
 
     @property
     def device(self) -> str:

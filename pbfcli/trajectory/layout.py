@@ -122,26 +122,101 @@ def resume_names(frame: int) -> tuple[str, str]:
     return f"positions_{slot}", f"velocities_{slot}"
 
 
+# --------------------------------------------------------------------------- varying counts
+# A run with emitters or sinks has a particle count of its own in every frame. VTKHDF holds that
+# as one part per step: ``NumberOfPoints`` and each topology's ``NumberOfCells`` and
+# ``NumberOfConnectivityIds`` grow by one row per frame (``Steps/PartOffsets`` = frame), and
+# ``Steps/PointOffsets`` says where the frame's points start. The ``Vertices`` topology is
+# stored once for the capacity (one vertex per particle, ``Offsets`` 0..capacity) and every
+# step reads its first N vertices (``CellOffsets`` and ``ConnectivityIdOffsets`` all 0): seen
+# with VTK 9.7.2's vtkHDFReader, which returns each step's own count, empty steps included
+# (a per-step topology after an empty step is misread there). Each frame's points start on
+# a chunk of their own (``PointOffsets`` rounded up to the chunk), so that writing a frame
+# never rewrites a chunk of the frame before it.
+
+def inflow_name(frame: int) -> str:
+    """Name in ``/pbf/resume`` of frame ``frame``'s count and emitter state (varying files)."""
+    return f"inflow_{frame % 2}"
+
+
+def point_chunk(capacity: int) -> int:
+    """Rows of a point chunk of a file whose count varies (up to 65,536)."""
+    return max(1, min(int(capacity), 1 << 16))
+
+
+def aligned(row: int, chunk: int) -> int:
+    """The first chunk boundary at or after ``row``."""
+    return -(-int(row) // chunk) * chunk
+
+
+def capacity_of(file: h5py.File) -> int | None:
+    """The capacity of a file whose particle count varies; None for a fixed count."""
+    value = file[PBF].attrs.get("capacity")
+    return None if value is None else int(value)
+
+
+def varying_layout(root: h5py.Group, capacity: int, dtype) -> None:
+    """The point count and topology datasets of a file whose count varies."""
+    appendable(root, "NumberOfPoints", (), np.int64, 1024)
+    appendable(root, "Points", (3,), dtype, point_chunk(capacity))
+    for topo in TOPOLOGIES:
+        g = root.create_group(topo)
+        cells = capacity if topo == "Vertices" else 0
+        appendable(g, "NumberOfCells", (), np.int64, 1024)
+        appendable(g, "NumberOfConnectivityIds", (), np.int64, 1024)
+        checksummed(g, "Offsets", np.arange(cells + 1, dtype=np.int64))
+        checksummed(g, "Connectivity", np.arange(cells, dtype=np.int64))
+
+
+def frame_points(file: h5py.File, frame: int, n_particles: int) -> tuple[int, int]:
+    """(first row, count) of frame ``frame``'s points in ``Points`` and the point fields."""
+    capacity = capacity_of(file)
+    if capacity is None:
+        return frame * n_particles, n_particles
+    start = int(read_rows(file[f"{STEPS}/PointOffsets"], frame, frame + 1)[0])
+    count = int(read_rows(file[f"{VTKHDF}/NumberOfPoints"], frame, frame + 1)[0])
+    if not (0 <= count <= capacity and start >= 0):
+        raise ValueError(f"frame {frame} says {count} points from row {start} (capacity "
+                         f"{capacity})")
+    return start, count
+
+
+def next_point_row(file: h5py.File, frames: int) -> int:
+    """Where the points of frame ``frames`` start in a file whose count varies (after the
+    first ``frames`` frames, on a chunk boundary)."""
+    if frames == 0:
+        return 0
+    start, count = frame_points(file, frames - 1, 0)
+    return aligned(start + count, point_chunk(capacity_of(file)))
+
+
 def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: tuple,
                   dtype: np.dtype, origin: np.ndarray, backend: str, device: str,
-                  frames_expected: int | None) -> None:
-    """Create every group, dataset and attribute of a new trajectory (no frame yet) and flush."""
+                  frames_expected: int | None, capacity: int | None = None) -> None:
+    """Create every group, dataset and attribute of a new trajectory (no frame yet) and flush.
+
+    ``capacity``: a run whose particle count varies (emitters, sinks) holds at most this
+    many; its frames then carry their own counts (see :func:`varying_layout`)."""
     n, f = n_particles, file
     root = f.create_group(VTKHDF)
     root.attrs["Version"] = np.array([2, 2], dtype=np.int64)
     root.attrs["Type"] = ascii_text("PolyData")
-    checksummed(root, "NumberOfPoints", np.array([n], dtype=np.int64))
-    appendable(root, "Points", (3,), dtype, n)
-    for topo in TOPOLOGIES:
-        g = root.create_group(topo)
-        cells = n if topo == "Vertices" else 0
-        checksummed(g, "NumberOfCells", np.array([cells], dtype=np.int64))
-        checksummed(g, "NumberOfConnectivityIds", np.array([cells], dtype=np.int64))
-        checksummed(g, "Offsets", np.arange(cells + 1, dtype=np.int64))
-        checksummed(g, "Connectivity", np.arange(cells, dtype=np.int64))
+    if capacity is None:
+        checksummed(root, "NumberOfPoints", np.array([n], dtype=np.int64))
+        appendable(root, "Points", (3,), dtype, n)
+        for topo in TOPOLOGIES:
+            g = root.create_group(topo)
+            cells = n if topo == "Vertices" else 0
+            checksummed(g, "NumberOfCells", np.array([cells], dtype=np.int64))
+            checksummed(g, "NumberOfConnectivityIds", np.array([cells], dtype=np.int64))
+            checksummed(g, "Offsets", np.arange(cells + 1, dtype=np.int64))
+            checksummed(g, "Connectivity", np.arange(cells, dtype=np.int64))
+    else:
+        varying_layout(root, capacity, dtype)
+    point_rows_chunk = n if capacity is None else point_chunk(capacity)
     pdata = root.create_group("PointData")
     for name in fields:
-        appendable(pdata, name, (3,) if name == "velocity" else (), dtype, n)
+        appendable(pdata, name, (3,) if name == "velocity" else (), dtype, point_rows_chunk)
     steps = root.create_group("Steps")
     steps.attrs["NSteps"] = np.int64(0)
     for name in ("Values",):
@@ -161,6 +236,8 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     pbf.attrs["device"] = device
     pbf.attrs["precision"] = params.precision
     pbf.attrs["n_particles"] = n
+    if capacity is not None:
+        pbf.attrs["capacity"] = np.int64(capacity)
     pbf.attrs["origin"] = origin
     pbf.attrs["scene_given"] = scene.given_text
     pbf.attrs["scene_given_format"] = scene.given_format
@@ -180,7 +257,11 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     resume = pbf.create_group("resume")
     for frame in (0, 1):
         for name in resume_names(frame):
-            checksummed(resume, name, shape=(n, 3), dtype=dtype)
+            checksummed(resume, name, shape=(n if capacity is None else capacity, 3),
+                        dtype=dtype)
+        if capacity is not None:  # the frame's count, then the emitters' state (pbfcli.inflow)
+            checksummed(resume, inflow_name(frame), shape=(1 + len(params.emitters), 3),
+                        dtype=np.float64)
     resume.attrs["slot"] = np.int64(0)
     resume.attrs["step"] = np.int64(0)
     f.flush()
@@ -242,13 +323,22 @@ def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
     ``values``, VTK's step rows and the metrics. It counts only once :func:`count_frame` marks
     it, after a flush."""
     k, n = frame, n_particles
-    rows = [(POINTS, k * n, world)]
-    rows += [(f"{POINT_DATA}/{name}", k * n, values[name]) for name in fields]
-    rows += [(TIMES, k, metrics.time), (f"{STEPS}/PartOffsets", k, 0),
-             (f"{STEPS}/NumberOfParts", k, 1), (f"{STEPS}/PointOffsets", k, k * n),
+    start, part = k * n, 0
+    rows = []
+    if capacity_of(file) is not None:  # this frame's count, its points from the next chunk
+        n, start, part = len(world), next_point_row(file, k), k
+        rows += [(f"{VTKHDF}/NumberOfPoints", k, n)]
+        for topo in TOPOLOGIES:
+            cells = n if topo == "Vertices" else 0
+            rows += [(f"{VTKHDF}/{topo}/NumberOfCells", k, cells),
+                     (f"{VTKHDF}/{topo}/NumberOfConnectivityIds", k, cells)]
+    rows += [(POINTS, start, world)]
+    rows += [(f"{POINT_DATA}/{name}", start, values[name]) for name in fields]
+    rows += [(TIMES, k, metrics.time), (f"{STEPS}/PartOffsets", k, part),
+             (f"{STEPS}/NumberOfParts", k, 1), (f"{STEPS}/PointOffsets", k, start),
              (f"{STEPS}/CellOffsets", k, np.zeros(4)),
              (f"{STEPS}/ConnectivityIdOffsets", k, np.zeros(4))]
-    rows += [(f"{STEPS}/PointDataOffsets/{name}", k, k * n) for name in fields]
+    rows += [(f"{STEPS}/PointDataOffsets/{name}", k, start) for name in fields]
     rows += [(f"{METRICS}/{name}", k, value) for name, value in metrics.as_dict().items()
              # a file written before an optional metric existed (resumed) is left without it
              if name not in OPTIONAL_FRAME_METRICS or name in file[METRICS]]
@@ -258,11 +348,25 @@ def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
 
 
 def write_resume_state(file: h5py.File, frame: int, positions: np.ndarray,
-                       velocities: np.ndarray) -> None:
-    """Store frame ``frame``'s exact solver state (solver coordinates) in its resume slot."""
+                       velocities: np.ndarray, inflow: np.ndarray | None = None) -> None:
+    """Store frame ``frame``'s exact solver state (solver coordinates) in its resume slot;
+    ``inflow``: the emitters' state (:meth:`pbfcli.inflow.Inflow.state`) of a file whose count
+    varies, saved with the frame's count."""
+    count = len(positions)
     for name, values in zip(resume_names(frame), (positions, velocities)):
+        dataset = file[RESUME][name]
+        if len(values) != dataset.shape[0]:  # a varying count: the rows after it are zeros
+            values = np.concatenate([values, np.zeros((dataset.shape[0] - count, 3),
+                                                      dtype=dataset.dtype)])
         with writing(f"/{RESUME}/{name}"):
-            file[RESUME][name][...] = values
+            dataset[...] = values
+    if capacity_of(file) is not None:
+        table = np.zeros(file[RESUME][inflow_name(frame)].shape, dtype=np.float64)
+        table[0, 0] = count
+        if inflow is not None and len(inflow):
+            table[1:] = inflow
+        with writing(f"/{RESUME}/{inflow_name(frame)}"):
+            file[RESUME][inflow_name(frame)][...] = table
 
 
 def count_frame(file: h5py.File, frame: int, step: int) -> None:
@@ -294,11 +398,18 @@ def frames_counted(file: h5py.File) -> int:
     return min(int(marker[()]), steps)
 
 
-def growing_datasets(file: h5py.File, n_particles: int) -> list[tuple[h5py.Dataset, int]]:
-    """(dataset, rows per frame) of every dataset of a trajectory that grows by frame."""
+def growing_datasets(file: h5py.File,
+                     n_particles: int) -> list[tuple[h5py.Dataset, int | None]]:
+    """(dataset, rows per frame) of every dataset of a trajectory that grows by frame; rows
+    per frame None: the frame's points (:func:`frame_points`, in a file whose count varies)."""
     root, pbf = file[VTKHDF], file[PBF]
-    out = [(root["Points"], n_particles)]
-    out += [(root["PointData"][name], n_particles) for name in root["PointData"]]
+    per_point = n_particles if capacity_of(file) is None else None
+    out = [(root["Points"], per_point)]
+    out += [(root["PointData"][name], per_point) for name in root["PointData"]]
+    if per_point is None:
+        out += [(root["NumberOfPoints"], 1)]
+        out += [(root[topo][name], 1) for topo in TOPOLOGIES
+                for name in ("NumberOfCells", "NumberOfConnectivityIds")]
     steps = root["Steps"]
     out += [(steps[name], 1) for name in steps if isinstance(steps[name], h5py.Dataset)]
     out += [(steps["PointDataOffsets"][name], 1) for name in steps["PointDataOffsets"]]
@@ -310,11 +421,27 @@ def counted_datasets(file: h5py.File, fields: tuple,
                      n_particles: int) -> list[tuple[h5py.Dataset, int]]:
     """(dataset, rows per frame) of the datasets a reader counts stored frames by: times,
     points, the point fields and the metrics."""
-    out = [(file[TIMES], 1), (file[POINTS], n_particles)]
-    out += [(file[POINT_DATA][name], n_particles) for name in fields]
+    if capacity_of(file) is not None:  # the points are counted by the frames' own counts
+        out = [(file[TIMES], 1), (file[f"{VTKHDF}/NumberOfPoints"], 1),
+               (file[f"{STEPS}/PointOffsets"], 1)]
+    else:
+        out = [(file[TIMES], 1), (file[POINTS], n_particles)]
+        out += [(file[POINT_DATA][name], n_particles) for name in fields]
     out += [(file[METRICS][m], 1) for m in FRAME_METRICS
             if m not in OPTIONAL_FRAME_METRICS or m in file[METRICS]]
     return out
+
+
+def points_stored(file: h5py.File, fields: tuple, frames: int) -> int:
+    """Of the first ``frames`` frames of a file whose count varies, how many have all their
+    points and point fields stored (a frame in flight may have its counts, not its rows)."""
+    datasets = [file[POINTS], *(file[POINT_DATA][name] for name in fields)]
+    while frames > 0:
+        start, count = frame_points(file, frames - 1, 0)
+        if all(ds.shape[0] >= start + count for ds in datasets):
+            return frames
+        frames -= 1
+    return 0
 
 
 #: what reading a damaged dataset raises (h5py and HDF5's errors of a failed read)
@@ -365,11 +492,14 @@ def fixed_problem(file: h5py.File, n_particles: int) -> str | None:
     """What is wrong with the datasets written once with the layout (VTK's point count and
     topology), read whole so that their checksums are verified; None if nothing."""
     root, n = file[VTKHDF], n_particles
-    want = {"NumberOfPoints": [n]}
+    capacity = capacity_of(file)
+    want = {"NumberOfPoints": [n]} if capacity is None else {}
     for topo in TOPOLOGIES:
-        cells = n if topo == "Vertices" else 0
-        want.update({f"{topo}/NumberOfCells": [cells], f"{topo}/NumberOfConnectivityIds": [cells],
-                     f"{topo}/Offsets": np.arange(cells + 1), f"{topo}/Connectivity":
+        cells = (n if capacity is None else capacity) if topo == "Vertices" else 0
+        if capacity is None:  # a file whose count varies has these per frame
+            want.update({f"{topo}/NumberOfCells": [cells],
+                         f"{topo}/NumberOfConnectivityIds": [cells]})
+        want.update({f"{topo}/Offsets": np.arange(cells + 1), f"{topo}/Connectivity":
                      np.arange(cells)})
     for name, values in want.items():
         try:
@@ -394,13 +524,25 @@ def frame_problem(file: h5py.File, frame: int, n_particles: int,
     :func:`growing_datasets` gives, when the caller has it already.
     """
     k, n = frame, n_particles
+    varying = capacity_of(file) is not None
+    if varying:
+        try:
+            start, n = frame_points(file, k, n)
+            expected_start = next_point_row(file, k)
+        except READ_ERRORS as exc:
+            return f"{read_problem(f'the point count of frame {k}', exc)}", (math.nan, -1)
+        if start != expected_start:
+            return f"/{STEPS}/PointOffsets of frame {k} is not the layout's", (math.nan, -1)
+    else:
+        start = k * n
     rows = {}
     for dataset, per_frame in datasets or growing_datasets(file, n):
+        first, count = (start, n) if per_frame is None else (k * per_frame, per_frame)
         try:
-            got = read_rows(dataset, k * per_frame, (k + 1) * per_frame)
+            got = read_rows(dataset, first, first + count)
         except READ_ERRORS as exc:
             return f"{read_problem(dataset.name, exc)} in frame {k}", (math.nan, -1)
-        if len(got) < per_frame:
+        if len(got) < count:
             return f"{dataset.name} holds no rows of frame {k}", (math.nan, -1)
         rows[dataset.name] = got
     root, steps, metrics = f"/{VTKHDF}", f"/{STEPS}", f"/{METRICS}"
@@ -419,11 +561,15 @@ def frame_problem(file: h5py.File, frame: int, n_particles: int,
              and rows[f"{metrics}/kinetic_energy"][0] > 0):
         return f"frame {k} holds zeros where its data should be (a zeroed block of the " \
                "file)", (time, step)
-    expected = {f"{steps}/PartOffsets": 0, f"{steps}/NumberOfParts": 1,
-                f"{steps}/PointOffsets": k * n, f"{steps}/CellOffsets": 0,
+    expected = {f"{steps}/PartOffsets": k if varying else 0, f"{steps}/NumberOfParts": 1,
+                f"{steps}/PointOffsets": start, f"{steps}/CellOffsets": 0,
                 f"{steps}/ConnectivityIdOffsets": 0}
-    expected.update({name: k * n for name in rows
+    expected.update({name: start for name in rows
                      if name.startswith(f"{steps}/PointDataOffsets/")})
+    if varying:
+        for topo in TOPOLOGIES:
+            for name in ("NumberOfCells", "NumberOfConnectivityIds"):
+                expected[f"{root}/{topo}/{name}"] = n if topo == "Vertices" else 0
     for name, value in expected.items():
         if name in rows and not np.all(rows[name] == value):
             return f"{name} of frame {k} is not the layout's", (time, step)
@@ -448,14 +594,28 @@ def state_problem(file: h5py.File, frame: int, n_particles: int,
         x, v = read_rows(resume[x_name]), read_rows(resume[v_name])
     except READ_ERRORS as exc:
         return f"{read_problem(f'the saved state of frame {k}', exc)}"
+    start, count = k * n, n
+    capacity = capacity_of(file)
+    if capacity is not None:
+        n = capacity
+        try:
+            saved = read_rows(resume[inflow_name(k)])
+            start, count = frame_points(file, k, n)
+        except READ_ERRORS as exc:
+            return f"{read_problem(f'the saved emitter state of frame {k}', exc)}"
+        if saved.ndim != 2 or saved.shape[1:] != (3,) or not np.isfinite(saved).all() \
+                or saved[0, 0] != count:
+            return f"the saved count of frame {k} is not its point count {count}"
     if x.shape != (n, 3) or v.shape != (n, 3):
         return f"the saved state of frame {k} has shape {x.shape}, expected ({n}, 3)"
+    x, v = x[:count], v[:count]
     points = file[POINTS]
     world = (x.astype(np.float64) + origin).astype(points.dtype)
-    if not np.array_equal(world, read_rows(points, k * n, (k + 1) * n)):
+    if not np.array_equal(world, read_rows(points, start, start + count)):
         return f"the saved positions of frame {k} are not its written points"
     velocity = file[POINT_DATA].get("velocity")
-    if velocity is not None and not np.array_equal(v, read_rows(velocity, k * n, (k + 1) * n)):
+    if velocity is not None and not np.array_equal(v, read_rows(velocity, start,
+                                                                start + count)):
         return f"the saved velocities of frame {k} are not its written velocity field"
     slot, step = int(resume.attrs["slot"]), int(resume.attrs["step"])
     written = int(read_rows(file[METRICS]["step"], k, k + 1)[0])
@@ -467,8 +627,11 @@ def state_problem(file: h5py.File, frame: int, n_particles: int,
 def rows_beyond(file: h5py.File, frames: int, n_particles: int) -> str | None:
     """A growing dataset holding more rows than ``frames`` complete frames and one in flight
     (which a writer never leaves), None if none."""
+    capacity = capacity_of(file)
+    point_end = None if capacity is None else next_point_row(file, frames) + capacity
     for dataset, per_frame in growing_datasets(file, n_particles):
-        if dataset.shape[0] > (frames + 1) * per_frame:
+        limit = point_end if per_frame is None else (frames + 1) * per_frame
+        if dataset.shape[0] > limit:
             return f"{dataset.name} holds {dataset.shape[0]} rows, more than its {frames} " \
                    "frames and one in flight"
     return None

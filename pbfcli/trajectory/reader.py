@@ -91,6 +91,11 @@ class Trajectory:
             if self.n_particles < 0:
                 raise ValueError(f"n_particles = {self.n_particles}")
             self.origin = np.asarray(pbf.attrs["origin"], dtype=np.float64).reshape(3)
+            #: the most particles a frame holds where the count varies (emitters, sinks);
+            #: None: every frame has n_particles
+            self.capacity = layout.capacity_of(f)
+            if self.capacity is not None and self.capacity < 0:
+                raise ValueError(f"capacity = {self.capacity}")
             self.fields = tuple(k for k in f[layout.POINT_DATA].keys())
             self._scene = json.loads(layout.attr_value(pbf.attrs["scene_resolved"]))
             if not isinstance(self._scene, dict):
@@ -108,6 +113,8 @@ class Trajectory:
                 ds.refresh()
             stored.append(ds.shape[0] // rows)
         self.n_frames = max(0, min([counted, *stored]))
+        if self.capacity is not None:
+            self.n_frames = layout.points_stored(f, self.fields, self.n_frames)
 
     def refresh(self) -> int:
         """Re-read the frame count (a live run may have completed frames since); returns it."""
@@ -173,11 +180,33 @@ class Trajectory:
             raise IndexError(f"frame {k} out of range: the trajectory has {self.n_frames} frames")
         return k % self.n_frames
 
+    @property
+    def varying(self) -> bool:
+        """Whether the particle count changes from frame to frame (emitters, sinks)."""
+        return self.capacity is not None
+
+    def count(self, k: int) -> int:
+        """The particles of frame k (``n_particles`` in every frame of a fixed count)."""
+        return self._rows(self._check_frame(k))[1]
+
+    @property
+    def counts(self) -> np.ndarray:
+        """The particles of every complete frame [frames]."""
+        if not self.varying:
+            return np.full(self.n_frames, self.n_particles, dtype=np.int64)
+        return self._read(lambda: layout.read_rows(self.file[f"{layout.VTKHDF}/NumberOfPoints"],
+                                                   0, self.n_frames)).astype(np.int64)
+
+    def _rows(self, k: int) -> tuple[int, int]:
+        """(first row, count) of frame k's points (a checked frame index)."""
+        return self._read(lambda: layout.frame_points(self.file, k, self.n_particles))
+
     def positions(self, k: int) -> np.ndarray:
         """World positions of frame k [N, 3]."""
-        k, n = self._check_frame(k), self.n_particles
-        points = self._read(lambda: layout.read_rows(self.file[layout.POINTS], k * n,
-                                                     (k + 1) * n))
+        k = self._check_frame(k)
+        start, n = self._rows(k)
+        points = self._read(lambda: layout.read_rows(self.file[layout.POINTS], start,
+                                                     start + n))
         if n > 1 and not points.any():  # zeros, checksum and all, pass Fletcher-32
             raise self._damaged_at(f"frame {k}'s points are all zeros (a zeroed block)")
         return points
@@ -186,9 +215,10 @@ class Trajectory:
         """A point field ("velocity" [N, 3] or "density" [N]) of frame k."""
         if name not in self.fields:
             raise KeyError(f"field {name!r} was not written; written: {', '.join(self.fields)}")
-        k, n = self._check_frame(k), self.n_particles
-        values = self._read(lambda: layout.read_rows(self.file[layout.POINT_DATA][name], k * n,
-                                                     (k + 1) * n))
+        k = self._check_frame(k)
+        start, n = self._rows(k)
+        values = self._read(lambda: layout.read_rows(self.file[layout.POINT_DATA][name], start,
+                                                     start + n))
         if name == "density" and not values.all():  # no particle is without density
             raise self._damaged_at(f"frame {k}'s density holds zeros (a zeroed block)")
         if name == "velocity" and not values.any():
@@ -293,11 +323,24 @@ class Trajectory:
             x_name, v_name = layout.resume_names(k)
             step = int(layout.read_rows(self.file[layout.METRICS]["step"], k, k + 1)[0])
             x, v = layout.read_rows(resume[x_name]), layout.read_rows(resume[v_name])
-            if x.shape != (self.n_particles, 3) or v.shape != (self.n_particles, 3):
-                raise ValueError(f"resume state of shape {x.shape}, expected "
-                                 f"({self.n_particles}, 3)")
+            rows = self.n_particles if self.capacity is None else self.capacity
+            if x.shape != (rows, 3) or v.shape != (rows, 3):
+                raise ValueError(f"resume state of shape {x.shape}, expected ({rows}, 3)")
+            if self.capacity is not None:  # the frame's own count (state_problem checked it)
+                count = layout.frame_points(self.file, k, 0)[1]
+                x, v = x[:count], v[:count]
             return step, x, v
         return self._read(fetch)
+
+    def resume_inflow(self, frame: int | None = None) -> np.ndarray | None:
+        """The emitters' saved state [E, 3] of complete frame ``frame`` (the last by default;
+        one of the last two), as :meth:`pbfcli.inflow.Inflow.state` gave it; None for a file
+        of a fixed count."""
+        if self.capacity is None:
+            return None
+        k = self.n_frames - 1 if frame is None else frame
+        return self._read(lambda: layout.read_rows(
+            self.file[layout.RESUME][layout.inflow_name(k)])[1:])
 
     @property
     def resume_time(self) -> float:

@@ -45,10 +45,13 @@ class TrajectoryWriter:
 
     def __init__(self, path: str | Path, *, scene, params, n_particles: int, backend: str,
                  device: str, overwrite: bool = False, frames_expected: int | None = None,
-                 _reopen: bool = False):
+                 capacity: int | None = None, _reopen: bool = False):
+        """``capacity``: the most particles of a run whose count varies (emitters, sinks);
+        None: every frame has ``n_particles``."""
         self.path = Path(path)
         self.params = params
         self.n = int(n_particles)
+        self.capacity = None if capacity is None else int(capacity)
         self.fields = tuple(f for f in scene.get("output.fields") if f in layout.POINT_FIELDS)
         self.dtype = np.dtype(params.precision)
         self.origin = np.asarray(params.origin, dtype=np.float64)
@@ -65,7 +68,7 @@ class TrajectoryWriter:
             layout.create_layout(self.file, scene=scene, params=params, n_particles=self.n,
                                  fields=self.fields, dtype=self.dtype, origin=self.origin,
                                  backend=backend, device=device,
-                                 frames_expected=frames_expected)
+                                 frames_expected=frames_expected, capacity=self.capacity)
             self.file.swmr_mode = True  # readers may open the file from here on
         except BaseException as exc:
             if self.file is not None:
@@ -78,7 +81,7 @@ class TrajectoryWriter:
 
     @classmethod
     def reopen(cls, path: str | Path, frames: int, *, scene, params, n_particles: int,
-               backend: str, device: str) -> "TrajectoryWriter":
+               backend: str, device: str, capacity: int | None = None) -> "TrajectoryWriter":
         """Open an existing trajectory to continue after its first ``frames`` complete frames.
 
         Nothing is cut: the rows of a frame that was in flight when the writer died (or of
@@ -88,7 +91,7 @@ class TrajectoryWriter:
         of fixed size are rewritten in place.
         """
         self = cls(path, scene=scene, params=params, n_particles=n_particles, backend=backend,
-                   device=device, _reopen=True)
+                   device=device, capacity=capacity, _reopen=True)
         if locked_for_writing(self.path):
             raise InputError(f"--resume: {str(self.path)!r} is open for writing in another "
                              "program (it holds HDF5's lock on the file); close it there first")
@@ -140,7 +143,8 @@ class TrajectoryWriter:
     def _frame_bytes(self, saved_state: bool = False) -> int:
         """Bytes of one frame's points and fields (and of a saved state)."""
         values = 3 + sum(3 if f == "velocity" else 1 for f in self.fields)
-        return self.n * self.dtype.itemsize * (values + (6 if saved_state else 0))
+        rows = self.n if self.capacity is None else self.capacity
+        return rows * self.dtype.itemsize * (values + (6 if saved_state else 0))
 
     def _check_size_limit(self, need: int) -> None:
         """Refuse a frame the process's file-size limit (``ulimit -f``) has no room for.
@@ -209,11 +213,13 @@ class TrajectoryWriter:
 
     def write_frame(self, positions: np.ndarray, velocities: np.ndarray,
                     density: np.ndarray | None, metrics: FrameMetrics,
-                    world: np.ndarray | None = None) -> None:
+                    world: np.ndarray | None = None, inflow: np.ndarray | None = None) -> None:
         """Append one complete frame (positions in solver coordinates) and flush.
 
         ``world``: the positions in world coordinates if the caller has them already (they must
-        equal ``positions + origin`` added in float64 and rounded to the file's precision)."""
+        equal ``positions + origin`` added in float64 and rounded to the file's precision).
+        ``inflow``: the emitters' state at this frame (a file whose count varies), saved for
+        ``--resume`` beside the positions."""
         self._check_output()
         self._check_space()
         k = self.frames
@@ -222,7 +228,7 @@ class TrajectoryWriter:
         try:
             layout.append_frame(self.file, k, self.n, self.fields, world,
                                 {"velocity": velocities, "density": density}, metrics)
-            layout.write_resume_state(self.file, k, positions, velocities)
+            layout.write_resume_state(self.file, k, positions, velocities, inflow)
             self.file.flush()  # the frame's data is on disk before it is counted
             layout.count_frame(self.file, k, metrics.step)
             self.frames = k + 1

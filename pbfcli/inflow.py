@@ -1,0 +1,304 @@
+"""Inflow and outflow: emitters that add fluid, sinks that remove it.
+
+An emitter is a flat inlet face (a disc or a rectangle) with a direction and a speed. Its face
+holds a square lattice of the fluid spacing s (:func:`inlet_offsets`); one layer of particles on
+that lattice is emitted each time the inflow has advanced one spacing, so that successive layers
+are s apart along the direction, as the initial fluid's lattice is, and nothing overlaps. The
+emitter's *phase* is the distance the inflow has advanced since the last layer: every solver
+step adds ``speed x`` (the part of the step inside the emitter's time window), and while the
+phase is at least s a layer is placed ``phase - s`` in front of the face, moving at ``speed``
+along the direction, and the phase drops by s. The phase starts at s, so the first layer
+appears in the first step of the window.
+
+Flow rate: a layer of K particles every s / speed seconds, each carrying the lattice volume s^3,
+is the volume flow ``Q = speed x K s^2``. A scene that asks for a ``rate`` gets
+``speed = rate / (K s^2)``: the flow it asked for, whatever the face's discretisation.
+
+Two things hold an emission back, each with one line of warning: the particle *capacity* (the
+most particles a run holds at once, declared as ``simulation.capacity`` or derived from the
+emitters' flow over the run; memory is allocated for it once) and a *blocked* inlet (fluid
+within half a spacing of where the next layer would go: a full tank). Either way the emitter
+waits with its phase held at s and emits as soon as it can.
+
+A sink is a box: every particle inside it (bounds included) at the end of a step is removed.
+
+Order and determinism: removal keeps the survivors in their order; new layers are appended
+in lattice order. Everything is computed on the host in float64 from the state and the
+emitter phases, so a run resumed from a frame (its state and its phases, saved with it)
+continues bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError, SceneError
+
+#: fluid closer than this many spacings to the next layer's place blocks the inlet
+BLOCKED_SPACINGS = 0.5
+
+
+# --------------------------------------------------------------------------- geometry
+
+def inlet_axes(direction) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(d, u, w): the unit direction and two unit axes spanning the inlet face.
+
+    u is d crossed with the world axis least aligned with d (the first of x, y, z on a tie),
+    w = d x u; a rectangle's width runs along u and its height along w.
+    """
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    axis = np.zeros(3)
+    axis[int(np.argmin(np.abs(d)))] = 1.0
+    u = np.cross(d, axis)
+    u /= np.linalg.norm(u)
+    return d, u, np.cross(d, u)
+
+
+def _centred(extent: float, s: float) -> np.ndarray:
+    """Lattice coordinates of floor(extent / s) points (at least one) s apart, centred on 0."""
+    n = max(1, int(math.floor(extent / s + 1e-6)))
+    return (np.arange(n) - (n - 1) / 2.0) * s
+
+
+def inlet_offsets(shape: str, spacing: float, radius: float | None, size, u, w) -> np.ndarray:
+    """The inlet face's lattice [K, 3] (offsets from its centre, float64).
+
+    A disc holds the points of the square lattice of spacing s (one on the centre) within its
+    radius; a rectangle of width W and height H holds floor(W/s) x floor(H/s) points centred on
+    it, as a fluid block holds its lattice.
+    """
+    s = spacing
+    if shape == "disc":
+        k = s * np.arange(-math.floor(radius / s), math.floor(radius / s) + 1)
+        a, b = (g.ravel() for g in np.meshgrid(k, k, indexing="ij"))
+        keep = a * a + b * b <= radius * radius * (1 + 1e-9)
+        a, b = a[keep], b[keep]
+    else:
+        a, b = (g.ravel() for g in np.meshgrid(_centred(size[0], s), _centred(size[1], s),
+                                               indexing="ij"))
+    return a[:, None] * np.asarray(u)[None] + b[:, None] * np.asarray(w)[None]
+
+
+# --------------------------------------------------------------------------- validation
+
+def check_inflow(doc: dict, source: str) -> None:
+    """Refuse emitters and sinks that cannot work: missing or foreign keys, a zero direction,
+    a face without a lattice point, a face or a box outside the domain, a window that ends
+    before it starts. One line each, naming the key."""
+    lo, hi = np.asarray(doc["domain"]["min"]), np.asarray(doc["domain"]["max"])
+    s = doc["fluid"]["spacing"]
+    needs = {"disc": ("radius",), "rectangle": ("size",)}
+    for i, em in enumerate(doc.get("emitter", [])):
+        key = f"emitter[{i}]"
+        shape = em["shape"]
+        for name in needs[shape]:
+            if name not in em:
+                raise SceneError(f"{key}.{name}", None, f"missing; a {shape} emitter needs "
+                                 f"{name}", source)
+        other = "size" if shape == "disc" else "radius"
+        if other in em:
+            raise SceneError(f"{key}.{other}", em[other], f"not a key of a {shape} emitter "
+                             f"(it takes {needs[shape][0]})", source)
+        if ("speed" in em) == ("rate" in em):
+            raise SceneError(f"{key}.speed", em.get("speed"), "give exactly one of speed "
+                             "(m/s) and rate (m^3/s)", source)
+        if float(np.linalg.norm(em["direction"])) < 1e-12:
+            raise SceneError(f"{key}.direction", em["direction"], "must be a non-zero vector",
+                             source)
+        if "stop" in em and not em["stop"] > em["start"]:
+            raise SceneError(f"{key}.stop", em["stop"], f"must be after {key}.start = "
+                             f"{em['start']:g}", source)
+        d, u, w = inlet_axes(em["direction"])
+        offsets = inlet_offsets(shape, s, em.get("radius"), em.get("size"), u, w)
+        if shape == "disc" and em["radius"] < s / 2:
+            raise SceneError(f"{key}.radius", em["radius"], f"at least half the fluid "
+                             f"spacing ({s / 2:g} m), so that the inlet holds a particle",
+                             source)
+        if shape == "rectangle" and min(em["size"]) < s:
+            raise SceneError(f"{key}.size", em["size"], f"each side at least the fluid "
+                             f"spacing ({s:g} m), so that the inlet holds a particle", source)
+        sites = np.asarray(em["center"]) + offsets
+        if (sites < lo).any() or (sites > hi).any():
+            raise SceneError(f"{key}.center", em["center"], f"the inlet face (its lattice "
+                             f"of {len(sites)} points) must lie inside the domain {lo.tolist()} "
+                             f".. {hi.tolist()}", source)
+    for i, sink in enumerate(doc.get("sink", [])):
+        if not all(sink["max"][a] > sink["min"][a] for a in range(3)):
+            raise SceneError(f"sink[{i}].max", sink["max"], f"must exceed sink[{i}].min = "
+                             f"{sink['min']} on every axis", source)
+
+
+# --------------------------------------------------------------------------- the run
+
+@dataclass(frozen=True)
+class InletLayer:
+    """An emitter in solver coordinates, with its face's lattice."""
+
+    center: np.ndarray  # [3]
+    direction: np.ndarray  # [3], unit
+    u: np.ndarray
+    w: np.ndarray
+    offsets: np.ndarray  # [K, 3] the face's lattice
+    half_extent: tuple[float, float] | None  # rectangle: (W/2, H/2); disc: None
+    radius: float
+    spacing: float  # the fluid spacing: layers this far apart, the face's lattice too
+    speed: float
+    start: float
+    stop: float  # inf: until the end
+
+    @property
+    def per_layer(self) -> int:
+        return len(self.offsets)
+
+
+def inlets(params) -> list[InletLayer]:
+    """Every emitter of the scene, resolved (the speed from a rate included)."""
+    out = []
+    s = params.spacing
+    for em in params.emitters:
+        d, u, w = inlet_axes(em.direction)
+        offsets = inlet_offsets(em.shape, s, em.radius, em.size, u, w)
+        speed = em.speed if em.speed is not None else em.rate / (len(offsets) * s * s)
+        out.append(InletLayer(center=np.asarray(em.center, dtype=np.float64), direction=d, u=u,
+                              w=w, offsets=offsets,
+                              half_extent=None if em.shape == "disc" else
+                              (em.size[0] / 2, em.size[1] / 2),
+                              radius=em.radius or 0.0, spacing=s, speed=float(speed),
+                              start=em.start, stop=math.inf if em.stop is None else em.stop))
+    return out
+
+
+def emitted_capacity(params, initial: int) -> int:
+    """The most particles a run holds: ``simulation.capacity`` if declared, else the initial
+    fluid plus every layer the emitters emit over the run (sinks ignored), plus one layer each
+    (the first of a window comes at once)."""
+    if params.capacity is not None:
+        return int(params.capacity)
+    duration = params.n_frames * params.frame_dt
+    total = initial
+    for inlet in inlets(params):
+        active = max(0.0, min(inlet.stop, duration) - inlet.start)
+        total += (int(math.floor(inlet.speed * active / params.spacing)) + 2) * inlet.per_layer
+    return total
+
+
+class Inflow:
+    """The emitters' phases and the sinks of one run; :meth:`apply` after every step."""
+
+    #: columns of :meth:`state`: per emitter
+    STATE = ("phase", "emitted", "held_steps")
+
+    def __init__(self, params, capacity: int):
+        self.params = params
+        self.capacity = int(capacity)
+        self.inlets = inlets(params)
+        self.sinks = [(np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64))
+                      for lo, hi in params.sinks]
+        self.phase = np.full(len(self.inlets), params.spacing, dtype=np.float64)
+        self.emitted = np.zeros(len(self.inlets), dtype=np.int64)
+        self.held_steps = np.zeros(len(self.inlets), dtype=np.int64)  # full or blocked
+        self.removed = 0  # particles the sinks took (this process)
+        self.messages: list[str] = []  # warnings not yet handed on (see take_messages)
+        self._said: set[tuple[int, str]] = set()
+
+    def state(self) -> np.ndarray:
+        """[E, 3] float64: phase, emitted count, held steps per emitter (saved per frame)."""
+        return np.stack([self.phase, self.emitted.astype(np.float64),
+                         self.held_steps.astype(np.float64)], axis=1) \
+            if len(self.inlets) else np.zeros((0, 3))
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Continue from a saved :meth:`state` (a resume)."""
+        state = np.asarray(state, dtype=np.float64).reshape(-1, 3)
+        if len(state) != len(self.inlets):
+            raise InputError(f"the saved emitter state holds {len(state)} emitters, the "
+                             f"scene has {len(self.inlets)}")
+        self.phase = state[:, 0].copy()
+        self.emitted = state[:, 1].astype(np.int64)
+        self.held_steps = state[:, 2].astype(np.int64)
+
+    def take_messages(self) -> list[str]:
+        out, self.messages = self.messages, []
+        return out
+
+    def _say(self, i: int, kind: str, text: str) -> None:
+        if (i, kind) not in self._said:  # once per emitter and cause
+            self._said.add((i, kind))
+            self.messages.append(text)
+
+    def apply(self, x: np.ndarray, v: np.ndarray, t0: float, t1: float):
+        """Remove what the sinks hold, emit what is due in the step from t0 to t1.
+
+        ``x``, ``v``: [N, 3] solver coordinates in the working precision. Returns the new
+        (x, v), or None when nothing changed.
+        """
+        changed = False
+        if self.sinks and len(x):
+            inside = np.zeros(len(x), dtype=bool)
+            for lo, hi in self.sinks:
+                inside |= np.all((x >= lo) & (x <= hi), axis=1)
+            if inside.any():
+                keep = ~inside
+                self.removed += int(inside.sum())
+                x, v, changed = x[keep], v[keep], True
+        s, dtype = self.params.spacing, x.dtype
+        for i, inlet in enumerate(self.inlets):
+            active = min(t1, inlet.stop) - max(t0, inlet.start)
+            if active <= 0:
+                continue
+            self.phase[i] += inlet.speed * active
+            new_x, new_v = [], []
+            count = len(x)
+            while self.phase[i] >= s:
+                ahead = self.phase[i] - s
+                if count + inlet.per_layer > self.capacity:
+                    self._say(i, "full", f"emitter[{i}]: the particle capacity of "
+                              f"{self.capacity:,} is reached at t = {t1:.4g} s; it emits "
+                              "again once sinks make room (raise simulation.capacity for more)")
+                    self._hold(i)
+                    break
+                if self._blocked(x, inlet, ahead):
+                    self._say(i, "blocked", f"emitter[{i}]: fluid blocks the inlet at t = "
+                              f"{t1:.4g} s (a full tank); it waits until there is room")
+                    self._hold(i)
+                    break
+                layer = inlet.center + inlet.offsets + ahead * inlet.direction
+                new_x.append(layer.astype(dtype))
+                new_v.append(np.broadcast_to((inlet.speed * inlet.direction).astype(dtype),
+                                             layer.shape))
+                count += inlet.per_layer
+                self.emitted[i] += inlet.per_layer
+                self.phase[i] -= s
+            if new_x:
+                x = np.concatenate([x, *new_x])
+                v = np.concatenate([v, *new_v])
+                changed = True
+        return (x, v) if changed else None
+
+    def _hold(self, i: int) -> None:
+        self.phase[i] = self.params.spacing  # due again at the next step
+        self.held_steps[i] += 1
+
+    @staticmethod
+    def _blocked(x: np.ndarray, inlet: InletLayer, ahead: float) -> bool:
+        """Whether fluid lies within half a spacing of where the next layer goes."""
+        if not len(x):
+            return False
+        margin = BLOCKED_SPACINGS * inlet.spacing
+        rel = x.astype(np.float64) - (inlet.center + ahead * inlet.direction)
+        along = rel @ inlet.direction
+        near = np.abs(along) < margin
+        if not near.any():
+            return False
+        rel = rel[near]
+        if inlet.half_extent is None:
+            lateral = rel - np.outer(along[near], inlet.direction)
+            return bool((np.einsum("ij,ij->i", lateral, lateral)
+                         < (inlet.radius + margin) ** 2).any())
+        return bool(((np.abs(rel @ inlet.u) < inlet.half_extent[0] + margin)
+                     & (np.abs(rel @ inlet.w) < inlet.half_extent[1] + margin)).any())
+
