@@ -100,7 +100,7 @@ def write_mesh(mesh, path, fmt: str | None = None, is_surface: bool | None = Non
             write_ply(tmp, mesh.points, mesh.regular_faces if is_surface and mesh.n_cells
                       else (np.zeros((0, 3), int) if is_surface else None), data)
         elif fmt == "vtu":
-            mesh.cast_to_unstructured_grid().save(str(tmp), binary=True)
+            _unstructured(pv, mesh).save(str(tmp), binary=True)
         elif fmt == "vtp":
             mesh.save(str(tmp), binary=True)
         else:  # obj: ASCII by definition
@@ -109,6 +109,18 @@ def write_mesh(mesh, path, fmt: str | None = None, is_surface: bool | None = Non
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _unstructured(pv, mesh):
+    """``mesh`` as an unstructured grid; an empty one (a frame a sink emptied) built directly,
+    with its point fields, as VTK 9.7 crashes casting it."""
+    if mesh.n_points:
+        return mesh.cast_to_unstructured_grid()
+    grid = pv.UnstructuredGrid()
+    grid.points = np.zeros((0, 3), dtype=np.float32)
+    for i in range(mesh.GetPointData().GetNumberOfArrays()):
+        grid.GetPointData().AddArray(mesh.GetPointData().GetArray(i))
+    return grid
 
 
 def _check_folder(folder: Path) -> None:

@@ -101,6 +101,14 @@ def _describe(path: str | Path, alive=None) -> dict:
             }
         source = str(attrs.get("scene_source", "") or "")
         name = Path(source).stem if source and not source.startswith("<") else "scene"
+        # emitters and sinks: the count of each verified frame (none: a fixed count)
+        counts = traj.counts[:verified] if traj.varying and verified else None
+        varying = None if not traj.varying else {
+            "capacity": traj.capacity,
+            "first": int(counts[0]) if counts is not None else None,
+            "last": int(counts[-1]) if counts is not None else None,
+            "min": int(counts.min()) if counts is not None else None,
+            "max": int(counts.max()) if counts is not None else None}
         return {
             "path": str(path),
             "scene": name,
@@ -112,6 +120,7 @@ def _describe(path: str | Path, alive=None) -> dict:
             "software_version": str(attrs.get("software_version", "?")),
             "created": str(attrs.get("created", "")),
             "n_particles": traj.n_particles,
+            "particle_counts": varying,
             "frames": frames,
             "frames_verified": verified,
             "damaged": check.damage,
@@ -128,6 +137,17 @@ def _describe(path: str | Path, alive=None) -> dict:
             "fields": list(traj.fields),
             "metrics": summary,
         }
+
+
+def _particles_text(info: dict) -> str:
+    """The particle count, or the counts of a run with emitters and sinks."""
+    counts = info.get("particle_counts")
+    if not counts:
+        return f"{info['n_particles']:,}"
+    if counts["first"] is None:
+        return f"{info['n_particles']:,} at the start, capacity {counts['capacity']:,}"
+    return (f"{counts['first']:,} first / {counts['last']:,} last / {counts['min']:,} min / "
+            f"{counts['max']:,} max (emitters and sinks; capacity {counts['capacity']:,})")
 
 
 def _verified_text(info: dict) -> str:
@@ -177,7 +197,7 @@ def format_info(info: dict) -> str:
         f"trajectory   {info['path']}",
         f"scene        {info['scene']} ({info['scene_source'] or 'no source'})"
         + (f", overrides {' '.join(info['scene_overrides'])}" if info["scene_overrides"] else ""),
-        f"particles    {info['n_particles']:,}",
+        f"particles    {_particles_text(info)}",
         f"backend      {info['backend']} on {info['device']}, {info['precision']}, "
         f"pbf {info['software_version']}",
         f"frames       {frames}" + (f", t = {t:g} s" if t is not None else ""),

@@ -711,6 +711,8 @@ class FrameRenderer:
         ``surface``: the frame's surface mesh (a renderer built with ``surface=True``), its
         colour field, if any, as point data of the colour field's name."""
         if self.show_particles:
+            if len(positions) != self.cloud.n_points:  # emitters and sinks change the count
+                self._resize_cloud(len(positions))
             self.cloud.points[:] = positions
             if values is not None and self.coloring.name != "none":
                 self.cloud.point_data[self.coloring.name][:] = values
@@ -729,6 +731,16 @@ class FrameRenderer:
             self.time_text.input = f"t = {time_s:.3f} s"
         self.plotter.render()  # screenshot() reads the window back, it does not render
         return np.asarray(self.plotter.screenshot(return_img=True))
+
+    def _resize_cloud(self, count: int) -> None:
+        """Give the particle cloud ``count`` points (its vertices and colour field with it)."""
+        pv = _pyvista()
+        cloud = pv.PolyData(np.zeros((count, 3), dtype=np.float32)) if count else pv.PolyData()
+        if self.coloring.name != "none":
+            cloud.point_data[self.coloring.name] = np.zeros(count, dtype=np.float32)
+        self.cloud.copy_from(cloud, deep=True)
+        if self.coloring.name != "none":
+            self.cloud.set_active_scalars(self.coloring.name)
 
     def close(self) -> None:
         try:
@@ -942,7 +954,8 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
 
         source = str(traj.attrs.get("scene_source", "") or "")
         name = Path(source).stem if source and not source.startswith("<") else path.stem
-        caption = f"{name} \u00b7 {traj.n_particles:,} particles"
+        caption = f"{name} \u00b7 {traj.n_particles:,} particles" if not traj.varying else \
+            f"{name} \u00b7 up to {int(traj.counts.max()) if traj.n_frames else 0:,} particles"
         renderer = FrameRenderer(scene, traj.n_particles, (w, h), camera, coloring, caption,
                                  surface=surface, particles_beneath=particles)
         writer = (_Mp4Writer(out, (w, h), fps) if kind == "mp4" else

@@ -34,8 +34,10 @@ class Simulation:
                 raise SceneError("simulation.capacity", self.capacity, "at least the initial "
                                  f"fluid's {self.n_particles:,} particles", scene.source)
             self.inflow = Inflow(params, self.capacity)
-        self.backend = create_backend(self.backend_name, params, self.n_particles,
-                                      **(backend_options or {}))
+        options = dict(backend_options or {})
+        if self.inflow is not None:  # a GPU allocates for the capacity once
+            options["capacity"] = self.capacity
+        self.backend = create_backend(self.backend_name, params, self.n_particles, **options)
         self.backend.set_state(positions, velocities)
         self.step_count = 0
         self.time = 0.0  # simulated seconds (kept apart from steps: dt may vary, see "auto")

@@ -52,6 +52,14 @@ NEIGHBOR_LIST_MEMORY_FRACTION = 0.5
 UPLOAD_ROWS = 1 << 22
 #: Shortest interval worth capturing in a CUDA graph (a capture costs about one eager run).
 GRAPH_MIN_STEPS = 2
+#: The arrays allocated for the capacity (see CupyBackend.resize) and what their rows count:
+#: particles, pair-list slots, frame-sum threads, or the residual's partial sums
+CAPACITY_ARRAYS = {name: "particle" for name in (
+    "x", "v", "spare_x", "spare_v", "p0", "p_a", "p_b", "omega", "lam", "rho", "id",
+    "spare_id", "key", "unsorted", "order", "neighbor_count", "lam_sum", "lam_warm",
+    "frame_rho")}
+CAPACITY_ARRAYS.update(neighbors="neighbors", _speed_sums="sums", parts_a="parts",
+                       parts_b="parts_of_parts")
 
 
 def grid_layout(params: SimParams, n_particles: int) -> Grid:
@@ -118,38 +126,41 @@ class CupyBackend(Backend):
 
     def __init__(self, params: SimParams, n_particles: int, block: int = DEFAULT_BLOCK,
                  lanes: int | None = None, device: Device | None = None,
-                 neighbor_list: bool | None = None):
+                 neighbor_list: bool | None = None, capacity: int | None = None):
         """``lanes``: threads per particle in the neighbour loops; None picks them from the
         particle count and the device (kernels.lanes_for). ``device``: where the kernels run
         (None: the one :func:`pbfcli.backends.kernel_device` gives, CuPy's by default).
         ``neighbor_list``: list each step's pairs once for the iterations (None: where it is
-        faster and the memory allows, :func:`use_neighbor_list`)."""
+        faster and the memory allows, :func:`use_neighbor_list`). ``capacity``: the most
+        particles :meth:`resize` may give it (emitters, sinks): every array is allocated for
+        that many once, and the stages run on the first ``n`` rows (None: ``n_particles``)."""
         super().__init__(params, n_particles)
+        self.capacity = self.n if capacity is None else max(self.n, int(capacity))
         if device is None:
             from . import kernel_device
             device = kernel_device()
         self.dev = dev = device
-        self.grid = grid_layout(params, self.n)
+        self.grid = grid_layout(params, self.capacity)
         self.dims, self.n_buckets = self.grid.dims, self.grid.n_buckets
         free, total = dev.memory()
         if neighbor_list is None:
-            neighbor_list = use_neighbor_list(params, self.n, free)
+            neighbor_list = use_neighbor_list(params, self.capacity, free)
         self.neighbor_list = bool(neighbor_list)
-        need = bytes_needed(params, self.n, neighbor_list=self.neighbor_list)
+        need = bytes_needed(params, self.capacity, neighbor_list=self.neighbor_list)
         if need > MEMORY_FRACTION * free:
             raise InputError(
-                f"{self.n:,} particles need about {need / 2**30:.2f} GiB on the GPU "
-                f"({need / max(1, self.n):.0f} B/particle), more than the "
+                f"{self.capacity:,} particles need about {need / 2**30:.2f} GiB on the GPU "
+                f"({need / max(1, self.capacity):.0f} B/particle), more than the "
                 f"{free / 2**30:.2f} GiB free of {total / 2**30:.1f} GiB on {self.device}; "
                 "use a larger fluid.spacing")
         if lanes is None:
-            lanes = lanes_for(self.n, dev.resident_threads)
+            lanes = lanes_for(self.capacity, dev.resident_threads)
         self.variant = KernelVariant.for_params(params, hashed_grid=self.grid.hashed,
                                                 block=block, lanes=lanes,
                                                 neighbor_list=self.neighbor_list)
         self._kernels = dev.load(self.variant)  # compiled and loaded before any capture
         self.block = block
-        dt, n = params.dtype, self.n
+        dt, n = params.dtype, self.capacity
         vec = lambda: dev.zeros((n, 4), dt)  # noqa: E731
         self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a = (
             vec(), vec(), vec(), vec(), vec(), vec())
@@ -193,14 +204,66 @@ class CupyBackend(Backend):
         self._delta_source = None  # positions the last apply_delta started from, while intact
         self._grid_valid = False
         self._graphs: dict[tuple, object] = {}
-        # argument checks and launch shapes, with the arguments every launch shares bound once
-        # (a launch names only those it adds)
+        # the capacity's arrays behind the views the stages use (see resize)
+        self._full: dict[int, tuple[object, str]] = {}
+        for name, kind in CAPACITY_ARRAYS.items():
+            if getattr(self, name) is not None:
+                setattr(self, name, self._owned(getattr(self, name), kind))
+        self.p = self.p_prev = self.p0
+        self._bind()
+        dev.synchronize()
+
+    def _bind(self) -> None:
+        """Argument checks and launch shapes, with the arguments every launch shares bound
+        once (a launch names only those it adds)."""
+        dev = self.dev
         self._bound = self.variant.bind(null=dev.null, common={
-            "n": n, "consts": self.consts, "obstacles": self.obstacles, "start": self.start,
+            "n": self.n, "consts": self.consts, "obstacles": self.obstacles, "start": self.start,
             "count": self.count, "m": self.n_buckets, "tiles": self.tiles,
             "tile_sums": self.tile_sums, "neighbors": self.neighbors,
             "neighbor_count": self.neighbor_count})
-        dev.synchronize()
+
+    # ------------------------------------------------------------------ capacity
+    def _rows(self, kind: str, n: int) -> int:
+        """Rows of an array of ``kind`` (CAPACITY_ARRAYS) that ``n`` particles use."""
+        if kind == "particle":
+            return n
+        if kind == "neighbors":
+            return NEIGHBOR_CAPACITY * n
+        if kind == "sums":
+            return frame_sum_threads(n)
+        parts = -(-n // RESIDUAL_CHUNK)  # the residual's partial sums
+        return parts if kind == "parts" else -(-parts // RESIDUAL_CHUNK)
+
+    def _owned(self, full, kind: str):
+        """The rows of capacity array ``full`` that the present count uses (``full`` itself
+        where that is all of it), remembered for :meth:`resize`."""
+        rows = self._rows(kind, self.n)
+        view = full if rows == full.shape[0] else full[:rows]
+        self._full[id(view)] = (full, kind)
+        return view
+
+    def resize(self, n_particles):
+        """Run on the first ``n_particles`` rows of the arrays allocated for the capacity:
+        every view is cut anew (nothing is allocated), launches are bound to the new count."""
+        n = int(n_particles)
+        if n > self.capacity:
+            raise ValueError(f"{n} particles: more than the capacity of {self.capacity}")
+        self.n = n
+        old, self._full, views = self._full, {}, {}
+        for key, (full, kind) in old.items():
+            views[key] = self._owned(full, kind)
+        for name in (*CAPACITY_ARRAYS, "p", "p_prev"):
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, views[id(value)])
+        if self._frame_out is not None:
+            for name in ("state", "world", "velocity", "density", "sums"):
+                setattr(self._frame_out, name, views[id(getattr(self._frame_out, name))])
+        self._delta_source = None
+        self._grid_valid = False
+        self._graphs.clear()  # captured with the old count
+        self._bind()
 
     # ------------------------------------------------------------------ description
     @property
@@ -313,7 +376,8 @@ class CupyBackend(Backend):
         """frame_rho = rho (E1) at x with a grid of its own, in that grid's order (spare_id:
         the original index of each of its slots); the state's order is left as it is."""
         if self.frame_rho is None:
-            self.frame_rho = self.dev.zeros(self.n, self.params.dtype)
+            self.frame_rho = self._owned(self.dev.zeros(self.capacity, self.params.dtype),
+                                         "particle")
         scratch = self.p_a if self.p is not self.p_a else self.spare_x
         self._launch("pbf_cell_keys", pos=self.x, key=self.key)
         self._sort_by_key(self.id)
@@ -342,12 +406,15 @@ class CupyBackend(Backend):
         stream. Returns at once; the mark says when ``into`` is filled."""
         out = self._frame_out
         if out is None:
-            n, real, zeros = self.n, self.params.dtype, self.dev.zeros
+            n, real, zeros, own = self.capacity, self.params.dtype, self.dev.zeros, self._owned
             try:
                 out = FrameBuffers(
-                    state=zeros((n, 3), real), world=zeros((n, 3), real),
-                    velocity=zeros((n, 3), real), density=zeros(n, real),
-                    sums=zeros((frame_sum_threads(n), len(FRAME_SUMS)), np.float64))
+                    state=own(zeros((n, 3), real), "particle"),
+                    world=own(zeros((n, 3), real), "particle"),
+                    velocity=own(zeros((n, 3), real), "particle"),
+                    density=own(zeros(n, real), "particle"),
+                    sums=own(zeros((frame_sum_threads(n), len(FRAME_SUMS)), np.float64),
+                             "sums"))
             except MemoryError:  # CuPy's OutOfMemoryError: the card is full with the state
                 return super().export_frame(into)  # the frame through the host, at once
             self._frame_out = out
@@ -367,8 +434,8 @@ class CupyBackend(Backend):
     def max_speed(self) -> float:
         """The fastest particle's speed, reduced on the device (one row per sum thread)."""
         if self._speed_sums is None:
-            self._speed_sums = self.dev.zeros((frame_sum_threads(self.n), len(FRAME_SUMS)),
-                                              np.float64)
+            self._speed_sums = self._owned(self.dev.zeros(
+                (frame_sum_threads(self.capacity), len(FRAME_SUMS)), np.float64), "sums")
         self._launch("pbf_frame_sums", threads=len(self._speed_sums), x=self.x, v=self.v,
                      rho=self.rho, sums_out=self._speed_sums)
         return float(np.sqrt(reduce_sums(self.dev.download(self._speed_sums))[SPEED2_MAX]))

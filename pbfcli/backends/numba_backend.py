@@ -664,11 +664,14 @@ class NumbaBackend(Backend):
 
     name = "cpu"
 
-    def __init__(self, params: SimParams, n_particles: int, threads: int | None = None):
+    def __init__(self, params: SimParams, n_particles: int, threads: int | None = None,
+                 capacity: int | None = None):
         """``threads``: Numba threads for the parallel loops (None: numba.get_num_threads(),
         NUMBA_NUM_THREADS or every core; at most NUMBA_NUM_THREADS); fewer where the scene has
-        less than PARTICLES_PER_THREAD particles a thread."""
+        less than PARTICLES_PER_THREAD particles a thread. ``capacity``: the most particles
+        :meth:`resize` gives it (host arrays follow the count, so it is only kept)."""
         super().__init__(params, n_particles)
+        self.capacity = capacity
         if threads is not None and not 1 <= int(threads) <= numba.config.NUMBA_NUM_THREADS:
             raise InputError(f"threads = {threads}: 1 to {numba.config.NUMBA_NUM_THREADS} "
                              "(NUMBA_NUM_THREADS, this machine's cores unless set)")

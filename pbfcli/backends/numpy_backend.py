@@ -83,8 +83,11 @@ class NumpyBackend(Backend):
 
     name = "cpu"
 
-    def __init__(self, params: SimParams, n_particles: int):
+    def __init__(self, params: SimParams, n_particles: int, capacity: int | None = None):
+        """``capacity``: the most particles :meth:`resize` gives it (host arrays follow the
+        count, so it is only kept)."""
         super().__init__(params, n_particles)
+        self.capacity = capacity
         dt = params.dtype
         self._allocate(self.n)
         self._gravity = np.asarray(params.gravity, dtype=dt)[:, None]

@@ -364,7 +364,14 @@ class Trajectory:
         k = self._check_frame(k)
         cloud = pv.PolyData(self.positions(k))
         for name in self.fields:
-            cloud.point_data[name] = self.field(name, k)
+            values = self.field(name, k)
+            if len(values):
+                cloud.point_data[name] = values
+            else:  # a frame that a sink emptied: PyVista refuses empty arrays, VTK takes them
+                from vtkmodules.util.numpy_support import numpy_to_vtk
+                array = numpy_to_vtk(values, deep=True)
+                array.SetName(name)
+                cloud.GetPointData().AddArray(array)
         cloud.field_data["time"] = np.array([self.times[k]])
         return cloud
 
