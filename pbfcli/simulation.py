@@ -34,6 +34,11 @@ class Simulation:
                 raise SceneError("simulation.capacity", self.capacity, "at least the initial "
                                  f"fluid's {self.n_particles:,} particles", scene.source)
             self.inflow = Inflow(params, self.capacity)
+            # fluid placed inside a sink is gone before the first frame (nothing is emitted yet)
+            kept = self.inflow.apply(positions, velocities, 0.0, 0.0)
+            if kept is not None:
+                positions, velocities = kept
+                self.n_particles = len(positions)
         options = dict(backend_options or {})
         if self.inflow is not None:  # a GPU allocates for the capacity once
             options["capacity"] = self.capacity

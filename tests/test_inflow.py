@@ -1,0 +1,388 @@
+"""Emitters and sinks (pbfcli.inflow): the flow rate asked, every particle in a sink removed,
+a full tank and a sink over the whole domain, frames of varying count read by every reader,
+--resume bit for bit, the backends held to NumPy."""
+
+from __future__ import annotations
+
+import math
+
+import h5py
+import numpy as np
+import pytest
+
+from pbfcli import Simulation, Trajectory, loads_scene, run_scene
+from pbfcli.inflow import Inflow, emitted_capacity, inlets
+from pbfcli.params import SimParams
+from pbfcli.scene import load_scene
+from tests.conftest import CONFIGS, assert_one_line_error, assert_same_datasets, kernel_device_param
+
+#: a tank with a pool, a nozzle shooting up, an overflow sink at the far wall
+NOZZLE = """
+[simulation]
+duration = {duration}
+dt = 0.005
+precision = "{precision}"
+backend = "cpu"
+
+[fluid]
+spacing = 0.05
+
+[[fluid.block]]
+min = [0.0, 0.0, 0.0]
+max = [0.6, 0.1, 0.3]
+
+[[emitter]]
+center = [0.2, 0.2, 0.15]
+direction = [0.3, 1.0, 0.0]
+radius = 0.06
+speed = 2.0
+
+[[sink]]
+min = [0.5, 0.0, 0.0]
+max = [0.6, 0.1, 0.3]
+
+[domain]
+max = [0.6, 0.8, 0.3]
+
+[output]
+fps = 50
+"""
+
+
+def nozzle(duration=0.2, precision="float64", overrides=()):
+    return loads_scene(NOZZLE.format(duration=duration, precision=precision),
+                       overrides=overrides)
+
+
+def quiet(line):  # the runs' warnings (rounded frame rates, held emitters) are not the point
+    pass
+
+
+# --------------------------------------------------------------------------- the flow rate
+
+@pytest.mark.parametrize("shape", ["disc", "rectangle"])
+def test_the_measured_flow_rate_is_the_rate_asked(shape):
+    """Particles emitted x the lattice volume s^3 per second of the window: within 2 % of the
+    rate asked (the emitter itself, stepped as a run steps it with the fluid carried on at its
+    speed: a 2 s window in 0.002 s steps)."""
+    face = 'radius = 0.07' if shape == "disc" else 'size = [0.2, 0.1]'
+    scene = loads_scene(f"""
+[simulation]
+duration = 3.0
+dt = 0.002
+[fluid]
+spacing = 0.02
+[[emitter]]
+shape = "{shape}"
+center = [0.5, 0.5, 0.5]
+direction = [1.0, 1.0, 0.0]
+{face}
+rate = 0.01
+start = 0.5
+stop = 2.5
+[domain]
+max = [1.0, 1.0, 1.0]
+""")
+    params = SimParams.from_scene(scene)
+    inflow = Inflow(params, capacity=10**9)
+    x = v = np.zeros((0, 3))
+    dt, t = params.dt, 0.0
+    for _ in range(round(3.0 / dt)):
+        x = x + dt * v  # the emitted fluid moves on at its speed (no forces)
+        changed = inflow.apply(x, v, t, t + dt)
+        if changed is not None:
+            x, v = changed
+        t += dt
+    measured = len(x) * params.spacing ** 3 / (2.5 - 0.5)
+    assert abs(measured / 0.01 - 1) < 0.02
+    assert inflow.emitted[0] == len(x)
+    # the layers are one spacing apart along the direction: nothing overlaps
+    from scipy.spatial import cKDTree
+    pairs = cKDTree(x).query_pairs(0.999 * params.spacing)
+    assert not pairs
+
+
+def test_a_run_emits_its_layers_and_says_so_in_explain(cli, tmp_path):
+    scene = nozzle(duration=0.2)
+    params = SimParams.from_scene(scene)
+    inlet = inlets(params)[0]
+    assert inlet.per_layer == 5  # the disc of radius 0.06 at spacing 0.05: centre and 4
+    out = tmp_path / "nozzle.h5"
+    run_scene(scene, out, on_warning=quiet)
+    with Trajectory(out) as traj:
+        _, emitted, held = traj.resume_inflow()[0]
+        steps = int(traj.metrics()["step"][-1])
+        # the first layer comes in the first step, then one every spacing / speed (the last
+        # one due exactly at the end may wait for the next step: the phase is summed per step)
+        layers = inlet.speed * steps * params.dt / params.spacing + 1
+        assert emitted / inlet.per_layer in (math.floor(layers), math.floor(layers) - 1)
+        assert held == 0
+    path = tmp_path / "nozzle.toml"
+    path.write_text(NOZZLE.format(duration=0.2, precision="float64"))
+    explained = cli("run", str(path), "--explain")
+    assert explained.exit_code == 0
+    assert "emitter[0]   5 particles a layer, 2 m/s" in explained.output
+    assert "capacity" in explained.output and "sinks        1" in explained.output
+
+
+# --------------------------------------------------------------------------- sinks
+
+def test_a_sink_removes_every_particle_that_enters_it(tmp_path):
+    out = tmp_path / "sink.h5"
+    summary = run_scene(nozzle(duration=0.3), out, on_warning=quiet)
+    with Trajectory(out) as traj:
+        counts = traj.counts
+        lo, hi = np.array([0.5, 0.0, 0.0]), np.array([0.6, 0.1, 0.3])
+        for k in range(traj.n_frames):
+            x = traj.positions(k)
+            inside = np.all((x >= lo) & (x <= hi), axis=1)
+            assert not inside.any(), k  # every frame is taken after a step's removal
+            assert len(x) == counts[k]
+        emitted = traj.resume_inflow()[0, 1]
+    assert counts[0] > counts[-1] - emitted  # the sink took some fluid
+    assert summary.n_particles == counts[-1]
+
+
+def test_a_sink_over_the_whole_domain_ends_empty_and_every_reader_copes(cli, tmp_path):
+    scene = tmp_path / "drain.toml"
+    scene.write_text("""
+[simulation]
+steps = 6
+dt = 0.005
+backend = "cpu"
+[fluid]
+spacing = 0.05
+[[fluid.block]]
+min = [0.0, 0.0, 0.0]
+max = [0.3, 0.3, 0.3]
+[[sink]]
+min = [0.0, 0.0, 0.0]
+max = [0.6, 0.6, 0.3]
+[domain]
+max = [0.6, 0.6, 0.3]
+[output]
+fps = 100
+""")
+    out = tmp_path / "drain.h5"
+    assert cli("run", scene, "-o", out, "-q").exit_code == 0
+    with Trajectory(out) as traj:
+        # the fluid inside the sink is gone before the first frame
+        assert traj.n_frames == 4 and (traj.counts == 0).all()
+        assert traj.positions(-1).shape == (0, 3)
+        assert traj.field("density", -1).shape == (0,)
+        assert traj.verify().damage is None
+        assert traj.frame(-1).n_points == 0
+    info = cli("info", out)
+    assert info.exit_code == 0 and "0 first / 0 last" in info.output
+    try:
+        import vtk
+    except ImportError:
+        vtk = None
+    if vtk is not None:  # VTK's reader returns the empty steps as empty
+        reader = vtk.vtkHDFReader()
+        reader.SetFileName(str(out))
+        reader.UpdateInformation()
+        for t in (0.0, 0.01, 0.03):
+            reader.UpdateTimeStep(t)
+            assert reader.GetOutput().GetNumberOfPoints() == 0
+    for fmt in ("ply", "vtp", "vtu"):
+        exported = cli("export", out, "-o", tmp_path / fmt, "--format", fmt, "-q")
+        assert exported.exit_code == 0, exported.output
+        assert len(list((tmp_path / fmt).iterdir())) == 4
+
+
+# --------------------------------------------------------------------------- a full tank
+
+def test_an_emitter_into_a_full_tank_waits_stably_and_says_so(tmp_path):
+    """The inlet inside a tank full of water: blocked, one warning, the run stable."""
+    scene = loads_scene("""
+[simulation]
+steps = 40
+dt = 0.005
+backend = "cpu"
+[fluid]
+spacing = 0.05
+[[fluid.block]]
+min = [0.0, 0.0, 0.0]
+max = [0.4, 0.4, 0.2]
+[[emitter]]
+center = [0.2, 0.2, 0.1]
+direction = [0.0, -1.0, 0.0]
+radius = 0.05
+speed = 1.0
+[domain]
+max = [0.4, 0.4, 0.2]
+[output]
+fps = 40
+""")
+    lines = []
+    run_scene(scene, tmp_path / "full.h5", on_warning=lines.append)
+    blocked = [line for line in lines if "blocks the inlet" in line]
+    assert len(blocked) == 1 and blocked[0].startswith("emitter[0]:")
+    with Trajectory(tmp_path / "full.h5") as traj:
+        m = traj.metrics()
+        assert np.isfinite(m["kinetic_energy"]).all() and (m["outside_domain"] == 0).all()
+        assert m["max_density_error"].max() < 0.05
+        assert traj.resume_inflow()[0, 2] > 0  # held steps
+
+
+def test_reaching_the_capacity_stops_the_emission_with_one_warning(tmp_path):
+    scene = nozzle(duration=0.3, overrides=["simulation.capacity=150"])
+    lines = []
+    run_scene(scene, tmp_path / "cap.h5", on_warning=lines.append)
+    full = [line for line in lines if "capacity" in line]
+    assert len(full) == 1 and "simulation.capacity" in full[0]
+    with Trajectory(tmp_path / "cap.h5") as traj:
+        assert traj.capacity == 150 and traj.counts.max() <= 150
+        assert np.isfinite(traj.metrics()["kinetic_energy"]).all()
+
+
+def test_the_capacity_is_derived_from_the_emitters_flow():
+    scene = nozzle(duration=0.2)
+    params = SimParams.from_scene(scene)
+    inlet = inlets(params)[0]
+    layers = math.floor(inlet.speed * params.n_frames * params.frame_dt / params.spacing) + 2
+    assert emitted_capacity(params, 72) == 72 + layers * inlet.per_layer
+
+
+# --------------------------------------------------------------------------- file and resume
+
+def test_a_scene_without_emitters_writes_todays_layout(tmp_path):
+    text = NOZZLE.format(duration=0.05, precision="float64")
+    scene = loads_scene(text[:text.index("[[emitter]]")] + text[text.index("[domain]"):])
+    sim = Simulation(scene)
+    assert sim.inflow is None and not sim.params.varying_count
+    out = tmp_path / "plain.h5"
+    run_scene(scene, out, on_warning=quiet)
+    with h5py.File(out) as f:
+        assert "capacity" not in f["pbf"].attrs
+        assert f["VTKHDF/NumberOfPoints"].shape == (1,)
+        assert (f["VTKHDF/Steps/PartOffsets"][()] == 0).all()
+        assert f["VTKHDF/Vertices/NumberOfCells"].shape == (1,)
+        assert "inflow_0" not in f["pbf/resume"]
+
+
+@pytest.mark.parametrize("backend", ["cpu", "numpy"])
+def test_a_stopped_run_with_emitters_resumed_gives_the_uninterrupted_file(backend, tmp_path):
+    from tests.test_numba_parity import _StopAfter
+
+    scene = nozzle(duration=0.2, precision="float32")
+    whole, part = tmp_path / "whole.h5", tmp_path / "part.h5"
+    run_scene(scene, whole, backend=backend, on_warning=quiet)
+    with pytest.raises(KeyboardInterrupt):
+        run_scene(scene, part, backend=backend, stop=_StopAfter(5), on_warning=quiet)
+    run_scene(scene, part, backend=backend, resume=True, on_warning=quiet)
+    assert_same_datasets(whole, part)
+    with Trajectory(whole) as traj:
+        assert len(set(traj.counts.tolist())) > 2  # the count did vary
+
+
+def test_frames_of_varying_count_read_back_in_vtk(tmp_path):
+    vtk = pytest.importorskip("vtk")
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    out = tmp_path / "nozzle.h5"
+    run_scene(nozzle(duration=0.2), out, on_warning=quiet)
+    reader = vtk.vtkHDFReader()
+    reader.SetFileName(str(out))
+    reader.UpdateInformation()
+    with Trajectory(out) as traj:
+        assert len(set(traj.counts.tolist())) > 2
+        for k in range(traj.n_frames):
+            reader.UpdateTimeStep(float(traj.times[k]))
+            data = reader.GetOutput()
+            assert data.GetNumberOfPoints() == traj.count(k) == data.GetNumberOfVerts()
+            np.testing.assert_array_equal(vtk_to_numpy(data.GetPoints().GetData()),
+                                          traj.positions(k))
+            np.testing.assert_array_equal(
+                vtk_to_numpy(data.GetPointData().GetArray("density")), traj.field("density", k))
+
+
+def test_a_flipped_bit_in_a_frame_of_varying_count_is_named(tmp_path):
+    out = tmp_path / "nozzle.h5"
+    run_scene(nozzle(duration=0.1), out, on_warning=quiet)
+    with h5py.File(out, "r") as f:
+        k = 3
+        start = int(f["VTKHDF/Steps/PointOffsets"][k])
+        info = f["VTKHDF/Points"].id.get_chunk_info_by_coord((start, 0))
+    with open(out, "r+b") as raw:
+        raw.seek(info.byte_offset + 17)
+        byte = raw.read(1)
+        raw.seek(info.byte_offset + 17)
+        raw.write(bytes([byte[0] ^ 0x10]))
+    with Trajectory(out) as traj:
+        check = traj.verify()
+    assert check.verified == 3 and "Points" in check.damage
+
+
+# --------------------------------------------------------------------------- parity
+
+def test_numba_follows_numpy_with_emission_and_removal():
+    scene = nozzle(duration=0.2)
+    sims = [Simulation(scene, backend=name) for name in ("numpy", "cpu")]
+    for _ in range(8):
+        for sim in sims:
+            sim.advance_frame()
+        assert sims[0].n_particles == sims[1].n_particles
+    (xa, va), (xb, vb) = (sim.state() for sim in sims)
+    assert np.linalg.norm(xa - xb) / np.linalg.norm(xa) < 1e-10
+    assert np.linalg.norm(va - vb) / np.linalg.norm(va) < 1e-8
+    np.testing.assert_array_equal(sims[0].inflow.state(), sims[1].inflow.state())
+
+
+@pytest.mark.parametrize("kernel_backend", [kernel_device_param(d) for d in ("host", "cupy")],
+                         indirect=True)
+def test_the_gpu_backend_follows_numpy_with_emission_and_removal(kernel_backend):
+    """The GPU backend allocates for the capacity once and runs on views of the live rows."""
+    scene = nozzle(duration=0.2)
+    gpu, ref = Simulation(scene, backend=kernel_backend), Simulation(scene, backend="numpy")
+    allocated = {id(full) for full, _ in gpu.backend._full.values()}
+    for _ in range(8):
+        gpu.advance_frame()
+        ref.advance_frame()
+        assert gpu.n_particles == ref.n_particles == gpu.backend.n
+    assert gpu.backend.capacity == gpu.capacity
+    # the count changed; the arrays are the ones allocated for the capacity at the start
+    assert {id(full) for full, _ in gpu.backend._full.values()} == allocated
+    assert gpu.inflow.emitted[0] > 0 and gpu.inflow.removed > 0
+    (xg, vg), (xr, vr) = gpu.state(), ref.state()
+    assert np.linalg.norm(xg - xr) / np.linalg.norm(xr) < 1e-10
+    assert np.linalg.norm(vg - vr) / np.linalg.norm(vr) < 1e-8
+    assert len(gpu.backend.frame_density()) == gpu.n_particles
+
+
+# --------------------------------------------------------------------------- bad input
+
+@pytest.mark.parametrize("override, needles", [
+    ("emitter.0.radius=0.01", ["emitter[0].radius", "half the fluid spacing"]),
+    ("emitter.0.rate=0.01", ["emitter[0].speed", "exactly one of speed"]),
+    ("emitter.0.direction=[0, 0, 0]", ["emitter[0].direction", "non-zero"]),
+    ("emitter.0.stop=0.0", ["emitter[0].stop", "> 0"]),
+    ("emitter.0.start=0.5", ["emitter[0].stop", "after emitter[0].start"]),
+    ("emitter.0.center=[0.59, 0.5, 0.15]", ["emitter[0].center", "inside the domain"]),
+    ("emitter.0.shape=square", ["emitter[0].shape", "'disc', 'rectangle'"]),
+    ("emitter.0.size=[0.1, 0.1]", ["emitter[0].size", "not a key of a disc emitter"]),
+    ("emitter.0.speed=-1", ["emitter[0].speed", "> 0"]),
+    ("emitter.0.speeed=1", ["emitter[0].speeed", "did you mean"]),
+    ("sink.0.max=[0.4, 0.1, 0.3]", ["sink[0].max", "must exceed sink[0].min"]),
+    ("simulation.capacity=100", ["simulation.capacity", "100", "initial fluid"]),
+    ("simulation.capacity=0", ["simulation.capacity", ">= 1"]),
+])
+def test_bad_emitters_and_sinks_are_refused(cli, tmp_path, override, needles):
+    scene = tmp_path / "nozzle.toml"
+    scene.write_text(NOZZLE.format(duration=0.1, precision="float64"))
+    if override == "emitter.0.start=0.5":
+        override_args = ["--set", override, "--set", "emitter.0.stop=0.2"]
+    else:
+        override_args = ["--set", override]
+    result = cli("run", scene, "-o", tmp_path / "out.h5", "-q", *override_args)
+    assert_one_line_error(result, *needles, code=2)
+    assert not (tmp_path / "out.h5").exists()
+
+
+def test_the_fountain_config_validates_and_its_nozzle_is_above_the_pool():
+    scene = load_scene(CONFIGS / "fountain.toml")
+    params = SimParams.from_scene(scene)
+    (inlet,) = inlets(params)
+    assert abs(inlet.speed * inlet.per_layer * params.spacing ** 2 - 0.02) < 1e-12
+    assert params.sinks and 2.0 < inlet.speed < 3.0
