@@ -615,8 +615,9 @@ def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
                        "cause: dt too large, or relaxation too small; "
                        f"the {writer.frames} complete frames are kept")
     try:
+        extra = {} if frame.inflow is None else {"inflow": frame.inflow}
         writer.write_frame(buffers.state, buffers.velocity, buffers.density, metrics,
-                           world=buffers.world, inflow=frame.inflow)
+                           world=buffers.world, **extra)
     except (OSError, RuntimeError, KeyError) as exc:  # h5py: KeyError for a damaged object
         errno_text = getattr(exc, "strerror", None) or str(exc).splitlines()[0] or \
             type(exc).__name__
