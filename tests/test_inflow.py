@@ -6,15 +6,20 @@ from __future__ import annotations
 
 import math
 
+import shutil
+
 import h5py
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from pbfcli import Simulation, Trajectory, loads_scene, run_scene
 from pbfcli.inflow import Inflow, emitted_capacity, inlets
 from pbfcli.params import SimParams
 from pbfcli.scene import load_scene
 from tests.conftest import CONFIGS, assert_one_line_error, assert_same_datasets, kernel_device_param
+from tests.test_fuzz import FAST, info_or_input_error
 
 #: a tank with a pool, a nozzle shooting up, an overflow sink at the far wall
 NOZZLE = """
@@ -386,3 +391,77 @@ def test_the_fountain_config_validates_and_its_nozzle_is_above_the_pool():
     (inlet,) = inlets(params)
     assert abs(inlet.speed * inlet.per_layer * params.spacing ** 2 - 0.02) < 1e-12
     assert params.sinks and 2.0 < inlet.speed < 3.0
+
+
+# --------------------------------------------------------------------------- damaged files
+
+@pytest.fixture(scope="module")
+def varying(tmp_path_factory):
+    out = tmp_path_factory.mktemp("varying") / "varying.h5"
+    run_scene(nozzle(duration=0.1), out, on_warning=quiet)
+    return out
+
+
+@settings(FAST, max_examples=25)
+@given(st.lists(st.tuples(st.floats(0, 1), st.binary(min_size=1, max_size=16)),
+                min_size=1, max_size=6))
+def test_corrupted_files_of_varying_count_are_one_line(varying, tmp_path, flips):
+    data = bytearray(varying.read_bytes())
+    for where, junk in flips:
+        i = int(where * (len(data) - len(junk)))
+        data[i:i + len(junk)] = junk
+    bad = tmp_path / "flipped.h5"
+    bad.write_bytes(bytes(data))
+    info_or_input_error(bad)
+    _resume_inflow_or_input_error(bad)
+
+
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.data())
+def test_missing_or_replaced_objects_of_varying_count_are_one_line(varying, tmp_path, data):
+    names = []
+    with h5py.File(varying, "r") as f:
+        f.visit(names.append)
+    bad = tmp_path / "missing.h5"
+    shutil.copy(varying, bad)
+    with h5py.File(bad, "r+") as f:
+        if data.draw(st.booleans()):
+            name = data.draw(st.sampled_from(names))
+            if name in f:
+                del f[name]
+            if data.draw(st.booleans()):
+                f[name] = data.draw(st.sampled_from([np.arange(3), np.float64(1.5),
+                                                     np.array([-7, 10**12])]))
+        else:
+            del f["pbf"].attrs["capacity"]
+            if data.draw(st.booleans()):
+                f["pbf"].attrs["capacity"] = data.draw(st.sampled_from(
+                    ["junk", -5, [1, 2], 1e300, 3]))
+    info_or_input_error(bad)
+    _resume_inflow_or_input_error(bad)
+
+
+def _resume_inflow_or_input_error(path):
+    from pbfcli.errors import InputError
+    try:
+        with Trajectory(path) as traj:
+            if traj.n_frames:
+                traj.resume_inflow()
+                traj.counts  # noqa: B018
+    except InputError as exc:
+        assert str(exc) and "\n" not in str(exc), str(exc)
+
+
+def test_inflow_adds_no_kernel_and_no_stage():
+    """Emitters and sinks are host work between steps: the GPU backend's kernel variant, the
+    stages and the pass-through of a scene without them are today's."""
+    from pbfcli.backends.kernels import KernelVariant
+
+    text = NOZZLE.format(duration=0.05, precision="float32")
+    plain = loads_scene(text[:text.index("[[emitter]]")] + text[text.index("[domain]"):])
+    with_inflow = nozzle(duration=0.05, precision="float32")
+    a, b = SimParams.from_scene(plain), SimParams.from_scene(with_inflow)
+    assert KernelVariant.for_params(a, False) == KernelVariant.for_params(b, False)
+    assert a.stages() == b.stages()
+    assert not a.varying_count and a.emitters == () and a.sinks == () and a.capacity is None

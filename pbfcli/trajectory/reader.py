@@ -94,7 +94,7 @@ class Trajectory:
             #: the most particles a frame holds where the count varies (emitters, sinks);
             #: None: every frame has n_particles
             self.capacity = layout.capacity_of(f)
-            if self.capacity is not None and self.capacity < 0:
+            if self.capacity is not None and not 0 <= self.capacity < 2**31:
                 raise ValueError(f"capacity = {self.capacity}")
             self.fields = tuple(k for k in f[layout.POINT_DATA].keys())
             self._scene = json.loads(layout.attr_value(pbf.attrs["scene_resolved"]))
