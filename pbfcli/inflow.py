@@ -18,7 +18,8 @@ Two things hold an emission back, each with one line of warning: the particle *c
 most particles a run holds at once, declared as ``simulation.capacity`` or derived from the
 emitters' flow over the run; memory is allocated for it once) and a *blocked* inlet (fluid
 within half a spacing of where the next layer would go: a full tank). Either way the emitter
-waits with its phase held at s and emits as soon as it can.
+waits with its phase held at s and emits as soon as it can. Fluid moving on with the inflow
+(the jet's own layers) never blocks an inlet.
 
 A sink is a box: every particle inside it (bounds included) at the end of a step is removed.
 
@@ -37,8 +38,10 @@ import numpy as np
 
 from .errors import InputError, SceneError
 
-#: fluid closer than this many spacings to the next layer's place blocks the inlet
+#: fluid closer than this many spacings to the next layer's place blocks the inlet ...
 BLOCKED_SPACINGS = 0.5
+#: ... where it moves along the inflow direction slower than this fraction of the inflow speed
+SLOWER_THAN = 0.5
 
 
 # --------------------------------------------------------------------------- geometry
@@ -261,7 +264,7 @@ class Inflow:
                               "again once sinks make room (raise simulation.capacity for more)")
                     self._hold(i)
                     break
-                if self._blocked(x, inlet, ahead):
+                if self._blocked(x, v, inlet, ahead):
                     self._say(i, "blocked", f"emitter[{i}]: fluid blocks the inlet at t = "
                               f"{t1:.4g} s (a full tank); it waits until there is room")
                     self._hold(i)
@@ -284,14 +287,20 @@ class Inflow:
         self.held_steps[i] += 1
 
     @staticmethod
-    def _blocked(x: np.ndarray, inlet: InletLayer, ahead: float) -> bool:
-        """Whether fluid lies within half a spacing of where the next layer goes."""
+    def _blocked(x: np.ndarray, v: np.ndarray, inlet: InletLayer, ahead: float) -> bool:
+        """Whether fluid that does not move on with the inflow (slower than half its speed
+        along the direction) lies within half a spacing of where the next layer goes.
+
+        The jet's own layers, moving on, never block it: where they closed up (the
+        tensile correction, E5, pulls neighbouring layers together) the density solve
+        spaces them again."""
         if not len(x):
             return False
         margin = BLOCKED_SPACINGS * inlet.spacing
         rel = x.astype(np.float64) - (inlet.center + ahead * inlet.direction)
         along = rel @ inlet.direction
-        near = np.abs(along) < margin
+        near = (np.abs(along) < margin) & (v.astype(np.float64) @ inlet.direction
+                                           < SLOWER_THAN * inlet.speed)
         if not near.any():
             return False
         rel = rel[near]

@@ -122,7 +122,7 @@ def _blocks_in_place(scene: Scene, params: SimParams):
     """Blocks alone, nothing removed or moved: each lattice site written straight into the
     result from its three axes (the same float64 subtraction of the origin, rounded once)."""
     s, origin = params.spacing, np.asarray(params.origin)
-    blocks = scene.get("fluid.block")
+    blocks = scene.get("fluid.block") or []  # none: a tank that emitters fill
     sizes = [[len(_block_axis(a, b, s)) for a, b in zip(block["min"], block["max"])]
              for block in blocks]
     total = sum(math.prod(size) for size in sizes)

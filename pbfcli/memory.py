@@ -59,3 +59,19 @@ def check_memory(scene: Scene, backend: str = "cpu") -> int:
                          f"on the {backend} backend, more than the {have / 2**30:.1f} GiB "
                          "available; use a larger spacing", scene.source)
     return count
+
+
+def check_capacity_memory(scene: Scene, capacity: int, backend: str = "cpu") -> None:
+    """Refuse a scene with emitters or sinks whose particle capacity needs more host memory
+    than the machine has (``backend`` as in :func:`check_memory`)."""
+    per_particle = HOST_BYTES_PER_PARTICLE.get(backend) or setup_bytes_per_particle(
+        scene.get("simulation.precision"))
+    need, have = capacity * per_particle, available_memory()
+    if need <= have:
+        return
+    declared = scene.get("simulation.capacity") is not None
+    raise SceneError("simulation.capacity", capacity if declared else f"{capacity} (derived)",
+                     f"{capacity:,} particles need about {need / 2**30:,.1f} GiB of host "
+                     f"memory on the {backend} backend, more than the {have / 2**30:.1f} GiB "
+                     "available; give a smaller simulation.capacity or shorter emitter "
+                     "windows", scene.source)

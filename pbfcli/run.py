@@ -168,6 +168,11 @@ def run_warnings(scene: Scene, backend: str | None = None) -> list[str]:
     fallback = gpu_fallback_warning(backend or scene.get("simulation.backend"))
     if fallback:
         lines.append(fallback)
+    if params.emitters and params.tensile is not None:
+        lines.append(
+            "physics.tensile with an [[emitter]]: the tensile correction (E5) pulls the layers "
+            "of a thin jet together, the emitter then waits for room and emits less than asked "
+            "(it warns when it does); a jet keeps its rate without it")
     if params.cfl is None:
         speed = expected_speed(scene, params)
         courant = speed * params.dt / params.h

@@ -9,6 +9,7 @@ from .lattice import initial_particles
 from .metrics import FrameMetrics, frame_metrics
 from .errors import SceneError
 from .inflow import Inflow, emitted_capacity
+from .memory import check_capacity_memory
 from .params import SimParams
 from .scene import Scene
 
@@ -33,6 +34,8 @@ class Simulation:
             if self.capacity < self.n_particles:
                 raise SceneError("simulation.capacity", self.capacity, "at least the initial "
                                  f"fluid's {self.n_particles:,} particles", scene.source)
+            if self.backend_name != "gpu":  # the GPU backend checks its own memory
+                check_capacity_memory(scene, self.capacity, self.backend_name)
             self.inflow = Inflow(params, self.capacity)
             # fluid placed inside a sink is gone before the first frame (nothing is emitted yet)
             kept = self.inflow.apply(positions, velocities, 0.0, 0.0)

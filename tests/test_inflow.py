@@ -465,3 +465,42 @@ def test_inflow_adds_no_kernel_and_no_stage():
     assert KernelVariant.for_params(a, False) == KernelVariant.for_params(b, False)
     assert a.stages() == b.stages()
     assert not a.varying_count and a.emitters == () and a.sinks == () and a.capacity is None
+
+
+def test_a_capacity_beyond_the_host_memory_is_refused_in_one_line(cli, tmp_path):
+    scene = tmp_path / "nozzle.toml"
+    scene.write_text(NOZZLE.format(duration=0.1, precision="float64"))
+    result = cli("run", scene, "-o", tmp_path / "out.h5", "-q",
+                 "--set", "simulation.capacity=2000000000")
+    assert_one_line_error(result, "simulation.capacity", "GiB of host memory", code=2)
+
+
+def test_a_run_delivers_the_rate_asked_within_two_percent(tmp_path):
+    """A nozzle pouring into an empty tank for 1 s, the solver running (Numba): the particles
+    it added x s^3 over the window, against the rate asked."""
+    scene = loads_scene("""
+[simulation]
+duration = 1.2
+dt = 0.005
+backend = "cpu"
+[fluid]
+spacing = 0.03
+[[emitter]]
+center = [0.3, 0.5, 0.15]
+direction = [0.0, -1.0, 0.0]
+radius = 0.045
+rate = 0.0162
+stop = 1.0
+[domain]
+max = [0.6, 0.6, 0.3]
+[output]
+fps = 20
+""")
+    out = tmp_path / "pour.h5"
+    run_scene(scene, out, on_warning=quiet)
+    with Trajectory(out) as traj:
+        _, emitted, held = traj.resume_inflow()[0]
+        assert held == 0 and traj.counts[0] == 0 and traj.counts[-1] == emitted
+        assert (traj.metrics()["outside_domain"] == 0).all()
+    measured = emitted * 0.03 ** 3 / 1.0
+    assert abs(measured / 0.0162 - 1) < 0.02
