@@ -19,6 +19,9 @@
 #             6 minutes: PBF_SOLVER_BUDGET = 300 s of runs, split over its three parts, each
 #             starting no run once its share is spent); the plots and tables come from
 #             `python scripts/solver_report.py $PBF_LOGS/solver` where matplotlib is installed
+#   fountain  configs/fountain.toml (emitter and sink) on the GPU: the run, `pbf info`, the same
+#             run killed at about half and resumed (every dataset compared with the whole run),
+#             the rate it delivered, and a finer run (spacing 0.0125, about 8x the particles)
 #   wheels    nothing but the wheel install below (a call that carries .whl-numba/ alone)
 #   cpu_scaling  the cpu backend (Numba) against SPlisHSPlasH's PBF at 1, 2, 4, 8, 16 threads
 #             (PBF_THREADS), 16,200 and ~250k particles (PBF_SCALING_SIZES 30,75 = a/30, a/75;
@@ -115,6 +118,27 @@ for step in $steps; do
             --iterations-at "120:2,4" --duration-at "120:0.2" --options "$options" \
             --budget-s "$((budget * 30 / 100))"
         nvidia-smi --query-gpu=name --format=csv,noheader > "$out/card.txt" ;;
+    fountain)
+        run=("$PY" -P -m pbfcli.cli run fountain --backend gpu --overwrite -q)
+        (cd "$out" && "${run[@]}" -o whole.h5 && "$PY" -P -m pbfcli.cli info whole.h5 \
+            && { timeout -s KILL 3 "${run[@]}" -o part.h5; "$PY" -P -m pbfcli.cli run --resume \
+                 fountain --backend gpu -o part.h5 -q; } \
+            && "$PY" -P -c "
+import h5py, numpy as np
+def sets(p):
+    out = {}
+    with h5py.File(p, 'r') as f:
+        f.visititems(lambda n, o: out.__setitem__(n, o[()]) if isinstance(o, h5py.Dataset) else None)
+    return out
+a, b = sets('whole.h5'), sets('part.h5')
+same = a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+print('resumed file equals the whole run:', same)
+with h5py.File('whole.h5', 'r') as f:
+    phase, emitted, held = f['pbf/resume/inflow_' + str((len(f['VTKHDF/Steps/Values']) - 1) % 2)][1]
+print('emitted', int(emitted), 'held steps', int(held), 'rate', emitted * 0.025 ** 3 / 1.5, 'm^3/s of 0.02')
+" && "$PY" -P -m pbfcli.cli run fountain --backend gpu --overwrite -o fine.h5 \
+                --set fluid.spacing=0.0125 && "$PY" -P -m pbfcli.cli info fine.h5 \
+            && rm -f whole.h5 part.h5 fine.h5) ;;
     wheels)
         python3 -c "import numba, llvmlite; print('numba', numba.__version__, 'llvmlite', llvmlite.__version__)" ;;
     cpu_scaling)
