@@ -38,6 +38,9 @@ import numpy as np
 
 from .errors import InputError, SceneError
 
+#: most particles an inlet face's layer may hold, and an emitter may add over a run
+MAX_FACE_POINTS = 10**7
+MAX_EMITTED = 2**31 - 1
 #: fluid closer than this many spacings to the next layer's place blocks the inlet ...
 BLOCKED_SPACINGS = 0.5
 #: ... where it moves along the inflow direction slower than this fraction of the inflow speed
@@ -115,6 +118,16 @@ def check_inflow(doc: dict, source: str) -> None:
         if "stop" in em and not em["stop"] > em["start"]:
             raise SceneError(f"{key}.stop", em["stop"], f"must be after {key}.start = "
                              f"{em['start']:g}", source)
+        if shape == "disc":
+            across = em["radius"] / s + 1  # (a product, not a power: it may reach inf)
+            face, value, name = math.pi * across * across, em["radius"], "radius"
+        else:
+            face, value, name = (em["size"][0] / s + 1) * (em["size"][1] / s + 1), em["size"], \
+                "size"
+        if not face <= MAX_FACE_POINTS:
+            raise SceneError(f"{key}.{name}", value, f"an inlet of about {face:.3g} particles "
+                             f"a layer at fluid.spacing = {s:g}; at most {MAX_FACE_POINTS:,}",
+                             source)
         d, u, w = inlet_axes(em["direction"])
         offsets = inlet_offsets(shape, s, em.get("radius"), em.get("size"), u, w)
         if shape == "disc" and em["radius"] < s / 2:
@@ -129,6 +142,19 @@ def check_inflow(doc: dict, source: str) -> None:
             raise SceneError(f"{key}.center", em["center"], f"the inlet face (its lattice "
                              f"of {len(sites)} points) must lie inside the domain {lo.tolist()} "
                              f".. {hi.tolist()}", source)
+        sim = doc["simulation"]
+        run = sim["duration"] if sim.get("steps") is None or sim["dt"] == "auto" \
+            else sim["steps"] * sim["dt"]
+        window = max(0.0, min(em.get("stop", math.inf), run) - em["start"])
+        speed = em["speed"] if "speed" in em else em["rate"] / (len(offsets) * s * s)
+        with np.errstate(over="ignore"):
+            emitted = (speed * window / s + 2) * len(offsets)
+        if not emitted <= MAX_EMITTED:
+            name = "speed" if "speed" in em else "rate"
+            raise SceneError(f"{key}.{name}", em[name], f"the emitter would add about "
+                             f"{emitted:.3g} particles over the run; at most {MAX_EMITTED:,} "
+                             "(a smaller rate, a shorter window or a larger fluid.spacing)",
+                             source)
     for i, sink in enumerate(doc.get("sink", [])):
         if not all(sink["max"][a] > sink["min"][a] for a in range(3)):
             raise SceneError(f"sink[{i}].max", sink["max"], f"must exceed sink[{i}].min = "

@@ -504,3 +504,13 @@ fps = 20
         assert (traj.metrics()["outside_domain"] == 0).all()
     measured = emitted * 0.03 ** 3 / 1.0
     assert abs(measured / 0.0162 - 1) < 0.02
+
+
+@pytest.mark.parametrize("override, needles", [
+    ("emitter.0.radius=1e300", ["emitter[0].radius", "particles a layer", "at most"]),
+    ("emitter.0.speed=1e300", ["emitter[0].speed", "over the run", "at most"]),
+])
+def test_emitters_beyond_what_a_run_holds_are_refused(cli, tmp_path, override, needles):
+    scene = tmp_path / "nozzle.toml"
+    scene.write_text(NOZZLE.format(duration=0.1, precision="float64"))
+    assert_one_line_error(cli("validate", scene, "--set", override), *needles, code=2)
