@@ -65,7 +65,8 @@ class Simulation:
         return self.backend.params
 
     def step(self) -> None:
-        """One PBF solver step (Macklin & Müller 2013, Algorithm 1)."""
+        """One PBF solver step (Macklin & Müller 2013, Algorithm 1). Emitters and sinks act
+        between steps, in :meth:`advance`."""
         b = self.backend
         b.predict()  # v += dt f_ext; p = x + dt v
         b.find_neighbors()  # neighbours of p, fixed for the step
