@@ -95,6 +95,10 @@ def check_inflow(doc: dict, source: str) -> None:
     """Refuse emitters and sinks that cannot work: missing or foreign keys, a zero direction,
     a face without a lattice point, a face or a box outside the domain, a window that ends
     before it starts. One line each, naming the key."""
+    if (doc["simulation"].get("solver") or {}).get("warm_start"):
+        raise SceneError("simulation.solver.warm_start", True, "cannot be combined with "
+                         "[[emitter]] or [[sink]] (the multipliers it carries from step to step "
+                         "belong to particles that come and go)", source)
     lo, hi = np.asarray(doc["domain"]["min"]), np.asarray(doc["domain"]["max"])
     s = doc["fluid"]["spacing"]
     needs = {"disc": ("radius",), "rectangle": ("size",)}

@@ -11,7 +11,7 @@ import tempfile
 import threading
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -345,8 +345,8 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
     frames_total = params.n_frames + 1  # frame 0 is the initial state
     if state is not None:
         _check_same_run(path, sim)
-        step, x, v, t, inflow = state
-        sim.set_state(x, v, step, time=t)
+        step, x, v, t, solver_state, inflow = state
+        sim.set_state(x, v, step, time=t, solver_state=solver_state)
         if sim.inflow is not None:
             sim.inflow.set_state(inflow)
     _check_stop(stop)  # asked to stop while setting up: nothing written yet
@@ -471,7 +471,7 @@ def _resume_point(path: Path, point: ResumePoint, on_warning):
         return 0, None
     with Trajectory(path) as traj:
         k = point.frames - 1
-        return point.frames, (*traj.resume_state(k), float(traj.times[k]),
+        return point.frames, (*traj.resume_state(k), float(traj.times[k]), traj.solver_state(k),
                               traj.resume_inflow(k))
 
 
@@ -587,6 +587,7 @@ class FrameRecord:
     iterations: float
     params: SimParams  # the step's parameters at this frame (dt varies under dt = "auto")
     solver_fallbacks: int = 0  # steps since the previous frame whose acceleration fell back
+    solver_state: dict = field(default_factory=dict)  # carried to the next step (warm start)
     inflow: np.ndarray | None = None  # the emitters' state at this frame (pbfcli.inflow)
 
 
@@ -600,6 +601,7 @@ def take_frame(sim: Simulation, buffers: FrameBuffers | None = None) -> FrameRec
     return FrameRecord(buffers=buffers, ready=ready, step=sim.step_count, time=sim.time,
                        iterations=iterations, params=sim.params,
                        solver_fallbacks=sim.backend.solver_fallbacks(),
+                       solver_state=sim.backend.carried_state(),
                        inflow=None if sim.inflow is None else sim.inflow.state())
 
 
@@ -622,7 +624,7 @@ def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
     try:
         extra = {} if frame.inflow is None else {"inflow": frame.inflow}
         writer.write_frame(buffers.state, buffers.velocity, buffers.density, metrics,
-                           world=buffers.world, **extra)
+                           world=buffers.world, solver_state=frame.solver_state, **extra)
     except (OSError, RuntimeError, KeyError) as exc:  # h5py: KeyError for a damaged object
         errno_text = getattr(exc, "strerror", None) or str(exc).splitlines()[0] or \
             type(exc).__name__

@@ -372,6 +372,7 @@ def test_the_gpu_backend_follows_numpy_with_emission_and_removal(kernel_backend)
     ("sink.0.max=[0.4, 0.1, 0.3]", ["sink[0].max", "must exceed sink[0].min"]),
     ("simulation.capacity=100", ["simulation.capacity", "100", "initial fluid"]),
     ("simulation.capacity=0", ["simulation.capacity", ">= 1"]),
+    ("simulation.solver.warm_start=true", ["simulation.solver.warm_start", "[[emitter]]"]),
 ])
 def test_bad_emitters_and_sinks_are_refused(cli, tmp_path, override, needles):
     scene = tmp_path / "nozzle.toml"

@@ -6,7 +6,8 @@ dataset, chunked by frame; one vertex per particle stored once and reused by eve
 (``Steps/PartOffsets``, ``CellOffsets`` and ``ConnectivityIdOffsets`` all 0, ``PointOffsets`` =
 frame x N). ``/pbf`` holds the scene as given and as resolved, the software version, backend,
 device and precision, per-frame metrics, and the exact solver state of the last complete frame
-(for ``--resume``).
+(for ``--resume``): only the part of it that the frame's own rows do not hold exactly (see
+:func:`saved_state_parts`), so a frame that holds its state costs no second copy of it.
 
 Live reading (HDF5 SWMR): the writer creates every dataset and attribute first, then switches the
 file to single-writer/multiple-reader mode; from then on it only grows datasets and rewrites
@@ -120,6 +121,52 @@ def resume_names(frame: int) -> tuple[str, str]:
     """
     slot = frame % 2
     return f"positions_{slot}", f"velocities_{slot}"
+
+
+STATE_PARTS = ("positions", "velocities")
+#: what a solver carries from step to step besides x and v, saved where the scene has it:
+#: the summed lambda of a warm-started solve (pbfcli.solver), one value per particle
+SOLVER_PARTS = ("lambda_sum",)
+
+
+def solver_names(frame: int) -> dict[str, str]:
+    """Names in ``/pbf/resume`` of frame ``frame``'s solver state (the slots of
+    :func:`resume_names`)."""
+    return {part: f"{part}_{frame % 2}" for part in SOLVER_PARTS}
+
+
+def solver_parts(params) -> tuple[str, ...]:
+    """The solver state a run of ``params`` carries between steps."""
+    solver = getattr(params, "solver", None)
+    return ("lambda_sum",) if solver is not None and solver.warm_start else ()
+
+
+def saved_state_parts(fields: tuple, origin: np.ndarray,
+                      solver: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The parts of the solver state a resume slot must hold: those the frame's rows do not.
+
+    Velocities are the frame's ``velocity`` field when it is written (same values, same
+    precision). Positions are the frame's points when the solver's origin is zero: the writer
+    adds the origin in float64 and rounds once, and adding zero is exact, so the points are the
+    solver positions bit for bit. A float32 dam break written with its velocity thus saves
+    nothing twice.
+    """
+    parts = []
+    if np.any(np.asarray(origin, dtype=np.float64) != 0.0):
+        parts.append("positions")
+    if "velocity" not in fields:
+        parts.append("velocities")
+    return tuple(parts) + tuple(solver)  # no frame holds those
+
+
+def state_parts_saved(file: h5py.File) -> tuple[str, ...]:
+    """The parts of the state this file's resume slots hold (files written before the slots
+    held only what the frame lacks hold both)."""
+    saved = file[RESUME].attrs.get("saved")
+    if saved is None:
+        return STATE_PARTS
+    saved = saved.decode() if isinstance(saved, (bytes, np.bytes_)) else str(saved)
+    return tuple(part for part in saved.split(",") if part)
 
 
 # --------------------------------------------------------------------------- varying counts
@@ -255,10 +302,17 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
                                                             "solver_fallbacks")
                    else np.float64, 1024)
     resume = pbf.create_group("resume")
+    saved = saved_state_parts(fields, origin, solver_parts(params))
+    resume.attrs["saved"] = ascii_text(",".join(saved))
     for frame in (0, 1):
-        for name in resume_names(frame):
-            checksummed(resume, name, shape=(n if capacity is None else capacity, 3),
-                        dtype=dtype)
+        rows = n if capacity is None else capacity  # a varying count: the capacity's rows
+        for part, name in zip(STATE_PARTS, resume_names(frame)):
+            if part in saved:
+                checksummed(resume, name, shape=(rows, 3), dtype=dtype)
+        for part, name in solver_names(frame).items():
+            if part in saved:  # its step says which frame's it is: no frame row to check it by
+                checksummed(resume, name, shape=(rows,), dtype=dtype).attrs["step"] = \
+                    np.int64(-1)
         if capacity is not None:  # the frame's count, then the emitters' state (pbfcli.inflow)
             checksummed(resume, inflow_name(frame), shape=(1 + len(params.emitters), 3),
                         dtype=np.float64)
@@ -348,18 +402,27 @@ def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
 
 
 def write_resume_state(file: h5py.File, frame: int, positions: np.ndarray,
-                       velocities: np.ndarray, inflow: np.ndarray | None = None) -> None:
-    """Store frame ``frame``'s exact solver state (solver coordinates) in its resume slot;
+                       velocities: np.ndarray, saved: tuple[str, ...] = STATE_PARTS,
+                       solver_state: dict | None = None, step: int = -1,
+                       inflow: np.ndarray | None = None) -> None:
+    """Store the ``saved`` parts of frame ``frame``'s exact solver state (solver coordinates)
+    in its resume slot (the other parts are the frame's rows); ``solver_state``: the
+    backend's :meth:`~pbfcli.backends.base.Backend.carried_state`, marked with ``step``;
     ``inflow``: the emitters' state (:meth:`pbfcli.inflow.Inflow.state`) of a file whose count
-    varies, saved with the frame's count."""
+    varies, saved with the frame's count (its slots hold the capacity's rows, zeros after
+    the count)."""
     count = len(positions)
-    for name, values in zip(resume_names(frame), (positions, velocities)):
-        dataset = file[RESUME][name]
-        if len(values) != dataset.shape[0]:  # a varying count: the rows after it are zeros
-            values = np.concatenate([values, np.zeros((dataset.shape[0] - count, 3),
-                                                      dtype=dataset.dtype)])
-        with writing(f"/{RESUME}/{name}"):
-            dataset[...] = values
+    values = {"positions": positions, "velocities": velocities, **(solver_state or {})}
+    names = dict(zip(STATE_PARTS, resume_names(frame)), **solver_names(frame))
+    for part in saved:
+        dataset, rows = file[RESUME][names[part]], values[part]
+        if len(rows) != dataset.shape[0]:
+            rows = np.concatenate([rows, np.zeros((dataset.shape[0] - len(rows),
+                                                   *dataset.shape[1:]), dtype=dataset.dtype)])
+        with writing(f"/{RESUME}/{names[part]}"):
+            dataset[...] = rows
+        if part in SOLVER_PARTS:
+            _modify(file, f"{RESUME}/{names[part]}", (("step", np.int64(step)),))
     if capacity_of(file) is not None:
         table = np.zeros(file[RESUME][inflow_name(frame)].shape, dtype=np.float64)
         table[0, 0] = count
@@ -367,6 +430,31 @@ def write_resume_state(file: h5py.File, frame: int, positions: np.ndarray,
             table[1:] = inflow
         with writing(f"/{RESUME}/{inflow_name(frame)}"):
             file[RESUME][inflow_name(frame)][...] = table
+
+
+def read_solver_state(file: h5py.File, frame: int) -> dict[str, np.ndarray]:
+    """Frame ``frame``'s saved solver state (empty for a run that carries none)."""
+    saved = state_parts_saved(file)
+    return {part: read_rows(file[RESUME][name])
+            for part, name in solver_names(frame).items() if part in saved}
+
+
+def read_state(file: h5py.File, frame: int, n_particles: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities (solver coordinates) of frame ``frame``'s state: from its
+    resume slot, or from the frame's rows for a part the slot does not hold (a file whose
+    count varies: the frame's count of either)."""
+    k = frame
+    start, count = frame_points(file, k, n_particles)
+    saved = state_parts_saved(file)
+    resume = file[RESUME]
+    x_name, v_name = resume_names(k)
+    x = read_rows(resume[x_name]) if "positions" in saved else \
+        read_rows(file[POINTS], start, start + count)
+    v = read_rows(resume[v_name]) if "velocities" in saved else \
+        read_rows(file[POINT_DATA]["velocity"], start, start + count)
+    if capacity_of(file) is not None:
+        x, v = x[:count], v[:count]
+    return x, v
 
 
 def count_frame(file: h5py.File, frame: int, step: int) -> None:
@@ -589,26 +677,31 @@ def state_problem(file: h5py.File, frame: int, n_particles: int,
     world coordinates as the writer converts them and velocities as written."""
     k, n = frame, n_particles
     resume = file[RESUME]
-    x_name, v_name = resume_names(k)
     try:
-        x, v = read_rows(resume[x_name]), read_rows(resume[v_name])
+        x, v = read_state(file, k, n)
+        solver = read_solver_state(file, k)  # checksums only: no frame holds it
     except READ_ERRORS as exc:
         return f"{read_problem(f'the saved state of frame {k}', exc)}"
+    if any(values.shape != (n,) for values in solver.values()):
+        return f"the saved solver state of frame {k} does not hold {n} values"
+    written = int(read_rows(file[METRICS]["step"], k, k + 1)[0])
+    for part, name in solver_names(k).items():
+        if part in solver and int(resume[name].attrs["step"]) != written:
+            return (f"the saved {part} of frame {k} is of step {int(resume[name].attrs['step'])}"
+                    f", the frame's is {written}")
     start, count = k * n, n
-    capacity = capacity_of(file)
-    if capacity is not None:
-        n = capacity
+    if capacity_of(file) is not None:
         try:
-            saved = read_rows(resume[inflow_name(k)])
+            saved_count = read_rows(resume[inflow_name(k)])
             start, count = frame_points(file, k, n)
         except READ_ERRORS as exc:
             return f"{read_problem(f'the saved emitter state of frame {k}', exc)}"
-        if saved.ndim != 2 or saved.shape[1:] != (3,) or not np.isfinite(saved).all() \
-                or saved[0, 0] != count:
+        if saved_count.ndim != 2 or saved_count.shape[1:] != (3,) \
+                or not np.isfinite(saved_count).all() or saved_count[0, 0] != count:
             return f"the saved count of frame {k} is not its point count {count}"
+        n = count
     if x.shape != (n, 3) or v.shape != (n, 3):
         return f"the saved state of frame {k} has shape {x.shape}, expected ({n}, 3)"
-    x, v = x[:count], v[:count]
     points = file[POINTS]
     world = (x.astype(np.float64) + origin).astype(points.dtype)
     if not np.array_equal(world, read_rows(points, start, start + count)):

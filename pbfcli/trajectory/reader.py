@@ -319,18 +319,20 @@ class Trajectory:
             raise self._damaged_at(why)
 
         def fetch():
-            resume = self.file[layout.RESUME]
-            x_name, v_name = layout.resume_names(k)
             step = int(layout.read_rows(self.file[layout.METRICS]["step"], k, k + 1)[0])
-            x, v = layout.read_rows(resume[x_name]), layout.read_rows(resume[v_name])
-            rows = self.n_particles if self.capacity is None else self.capacity
+            x, v = layout.read_state(self.file, k, self.n_particles)
+            rows = self.n_particles if self.capacity is None else \
+                layout.frame_points(self.file, k, 0)[1]  # the frame's own count
             if x.shape != (rows, 3) or v.shape != (rows, 3):
                 raise ValueError(f"resume state of shape {x.shape}, expected ({rows}, 3)")
-            if self.capacity is not None:  # the frame's own count (state_problem checked it)
-                count = layout.frame_points(self.file, k, 0)[1]
-                x, v = x[:count], v[:count]
             return step, x, v
         return self._read(fetch)
+
+    def solver_state(self, frame: int) -> dict[str, np.ndarray]:
+        """What the solver carried past complete frame ``frame`` besides x and v (the summed
+        lambda of a warm-started solve), for a resume; empty for a run that carries none. Call
+        after :meth:`resume_state` of the same frame, which verifies it."""
+        return self._read(lambda: layout.read_solver_state(self.file, frame))
 
     def resume_inflow(self, frame: int | None = None) -> np.ndarray | None:
         """The emitters' saved state [E, 3] of complete frame ``frame`` (the last by default;

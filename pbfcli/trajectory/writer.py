@@ -55,6 +55,8 @@ class TrajectoryWriter:
         self.fields = tuple(f for f in scene.get("output.fields") if f in layout.POINT_FIELDS)
         self.dtype = np.dtype(params.precision)
         self.origin = np.asarray(params.origin, dtype=np.float64)
+        self.saved_state = layout.saved_state_parts(self.fields, self.origin,
+                                                    layout.solver_parts(params))
         self.frames = 0
         self.overwrite = overwrite
         self.identity: tuple[int, int] | None = None  # (device, inode) once at its path
@@ -102,6 +104,7 @@ class TrajectoryWriter:
             # notebook's Trajectory) holds a shared one, which would refuse this open; SWMR
             # writing keeps the file readable to it, and writers were ruled out above
             self.file = open_file(self.path, "r+", swmr=True, locking=False)
+            self.saved_state = layout.state_parts_saved(self.file)  # as the file was made
             if layout.frames_counted(self.file) != frames:
                 layout.set_frame_count(self.file, frames)  # the frames after it: written again
             pbf = self.file[layout.PBF]
@@ -144,7 +147,9 @@ class TrajectoryWriter:
         """Bytes of one frame's points and fields (and of a saved state)."""
         values = 3 + sum(3 if f == "velocity" else 1 for f in self.fields)
         rows = self.n if self.capacity is None else self.capacity
-        return rows * self.dtype.itemsize * (values + (6 if saved_state else 0))
+        state = sum(3 if part in layout.STATE_PARTS else 1 for part in self.saved_state) \
+            if saved_state else 0
+        return rows * self.dtype.itemsize * (values + state)
 
     def _check_size_limit(self, need: int) -> None:
         """Refuse a frame the process's file-size limit (``ulimit -f``) has no room for.
@@ -213,13 +218,15 @@ class TrajectoryWriter:
 
     def write_frame(self, positions: np.ndarray, velocities: np.ndarray,
                     density: np.ndarray | None, metrics: FrameMetrics,
-                    world: np.ndarray | None = None, inflow: np.ndarray | None = None) -> None:
+                    world: np.ndarray | None = None,
+                    solver_state: dict | None = None, inflow: np.ndarray | None = None) -> None:
         """Append one complete frame (positions in solver coordinates) and flush.
 
         ``world``: the positions in world coordinates if the caller has them already (they must
         equal ``positions + origin`` added in float64 and rounded to the file's precision).
-        ``inflow``: the emitters' state at this frame (a file whose count varies), saved for
-        ``--resume`` beside the positions."""
+        ``solver_state``: what the solver carries to the next step (the backend's
+        ``carried_state()``), saved for a resume. ``inflow``: the emitters' state at this frame
+        (a file whose count varies), saved for ``--resume`` beside the positions."""
         self._check_output()
         self._check_space()
         k = self.frames
@@ -228,7 +235,8 @@ class TrajectoryWriter:
         try:
             layout.append_frame(self.file, k, self.n, self.fields, world,
                                 {"velocity": velocities, "density": density}, metrics)
-            layout.write_resume_state(self.file, k, positions, velocities, inflow)
+            layout.write_resume_state(self.file, k, positions, velocities, self.saved_state,
+                                      solver_state, metrics.step, inflow)
             self.file.flush()  # the frame's data is on disk before it is counted
             layout.count_frame(self.file, k, metrics.step)
             self.frames = k + 1
