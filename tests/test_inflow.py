@@ -267,11 +267,16 @@ def test_a_scene_without_emitters_writes_todays_layout(tmp_path):
         assert "inflow_0" not in f["pbf/resume"]
 
 
-@pytest.mark.parametrize("backend", ["cpu", "numpy"])
-def test_a_stopped_run_with_emitters_resumed_gives_the_uninterrupted_file(backend, tmp_path):
+@pytest.mark.parametrize("backend, fields", [("cpu", None), ("numpy", None),
+                                             ("cpu", '["position", "density"]')])
+def test_a_stopped_run_with_emitters_resumed_gives_the_uninterrupted_file(backend, fields,
+                                                                          tmp_path):
+    """Also without the velocity field, where the resume slots hold the velocities (the
+    capacity's rows, the frame's count of them used)."""
     from tests.test_numba_parity import _StopAfter
 
-    scene = nozzle(duration=0.2, precision="float32")
+    scene = nozzle(duration=0.2, precision="float32",
+                   overrides=[f"output.fields={fields}"] if fields else [])
     whole, part = tmp_path / "whole.h5", tmp_path / "part.h5"
     run_scene(scene, whole, backend=backend, on_warning=quiet)
     with pytest.raises(KeyboardInterrupt):
