@@ -5,7 +5,7 @@ holds a square lattice of the fluid spacing s (:func:`inlet_offsets`); one layer
 that lattice is emitted each time the inflow has advanced one spacing, so that successive layers
 are s apart along the direction, as the initial fluid's lattice is, and nothing overlaps. The
 emitter's *phase* is the distance the inflow has advanced since the last layer: every solver
-step adds ``speed x`` (the part of the step inside the emitter's time window), and while the
+step adds the speed times the part of the step inside the emitter's time window, and while the
 phase is at least s a layer is placed ``phase - s`` in front of the face, moving at ``speed``
 along the direction, and the phase drops by s. The phase starts at s, so the first layer
 appears in the first step of the window.
@@ -27,6 +27,11 @@ Order and determinism: removal keeps the survivors in their order; new layers ar
 in lattice order. Everything is computed on the host in float64 from the state and the
 emitter phases, so a run resumed from a frame (its state and its phases, saved with it)
 continues bit for bit.
+
+Cost: a scene with emitters or sinks hands its state to the host after every solver step (on a
+GPU a download per step, and an upload of the state when the count changes; the device
+arrays stay those allocated for the capacity) and runs its steps one at a time, never as a
+captured graph. A scene without them runs none of this.
 """
 
 from __future__ import annotations
