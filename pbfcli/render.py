@@ -515,7 +515,9 @@ class FrameRenderer:
         # The particles start at the domain centre, so that the clipping range PyVista derives
         # from the scene's bounds below is the domain's.
         centre = np.float32((self.lo + self.hi) / 2)
-        self.cloud = pv.PolyData(np.tile(centre, (n_particles, 1)))
+        # (one at least: PyVista draws no empty mesh, and frames of emitters and sinks resize
+        # the cloud to their own count, none included)
+        self.cloud = pv.PolyData(np.tile(centre, (max(1, n_particles), 1)))
         bar_args = None
         if colored:
             lo_c, hi_c = self.coloring.range

@@ -520,3 +520,26 @@ def test_emitters_beyond_what_a_run_holds_are_refused(cli, tmp_path, override, n
     scene = tmp_path / "nozzle.toml"
     scene.write_text(NOZZLE.format(duration=0.1, precision="float64"))
     assert_one_line_error(cli("validate", scene, "--set", override), *needles, code=2)
+
+
+@pytest.mark.skipif(__import__("os").environ.get("PBF_SKIP_RENDER") == "1",
+                    reason="PBF_SKIP_RENDER=1: no offscreen rendering here")
+def test_render_draws_frames_of_varying_count_and_empty_ones(cli, tmp_path):
+    pytest.importorskip("pyvista")
+    out = tmp_path / "nozzle.h5"
+    run_scene(nozzle(duration=0.1), out, on_warning=quiet)
+    frames = tmp_path / "frames"
+    result = cli("render", out, "-o", f"{frames}/", "--size", "160x120", "-q")
+    assert result.exit_code == 0, result.output
+    with Trajectory(out) as traj:
+        assert len(list(frames.iterdir())) == traj.n_frames
+        assert len(set(traj.counts.tolist())) > 1
+    drain = tmp_path / "drain.toml"
+    drain.write_text(NOZZLE.format(duration=0.04, precision="float64").replace(
+        "min = [0.5, 0.0, 0.0]\nmax = [0.6, 0.1, 0.3]", "min = [0.0, 0.0, 0.0]\nmax = [0.6, 0.8, 0.3]"))
+    empty = tmp_path / "drain.h5"
+    assert cli("run", drain, "-o", empty, "-q").exit_code == 0
+    with Trajectory(empty) as traj:
+        assert traj.counts[0] == 0  # the sink takes everything, the nozzle's layers too
+    result = cli("render", empty, "-o", tmp_path / "empty.gif", "--size", "160x120", "-q")
+    assert result.exit_code == 0, result.output
