@@ -268,6 +268,17 @@ class Inflow:
             self._said.add((i, kind))
             self.messages.append(text)
 
+    def needs_state(self, t0: float, t1: float) -> bool:
+        """Whether the step from t0 to t1 needs the particle state: a sink to apply, or a layer
+        due (else :meth:`apply` only advances the phases, and takes empty arrays)."""
+        if self.sinks:
+            return True
+        for i, inlet in enumerate(self.inlets):
+            active = min(t1, inlet.stop) - max(t0, inlet.start)
+            if active > 0 and self.phase[i] + inlet.speed * active >= self.params.spacing:
+                return True
+        return False
+
     def apply(self, x: np.ndarray, v: np.ndarray, t0: float, t1: float):
         """Remove what the sinks hold, emit what is due in the step from t0 to t1.
 

@@ -138,7 +138,12 @@ class Simulation:
         self.time += steps * self.params.dt
 
     def _exchange(self, t0: float, t1: float) -> None:
-        """Sinks remove, emitters add (pbfcli.inflow) after the step from t0 to t1."""
+        """Sinks remove, emitters add (pbfcli.inflow) after the step from t0 to t1; the state
+        comes to the host only for a step that needs it."""
+        if not self.inflow.needs_state(t0, t1):
+            nothing = np.zeros((0, 3), dtype=self.params.dtype)
+            self.inflow.apply(nothing, nothing, t0, t1)  # the phases advance, nothing is due
+            return
         x, v = self.backend.get_state()
         changed = self.inflow.apply(x, v, t0, t1)
         if changed is not None:
