@@ -543,3 +543,33 @@ def test_render_draws_frames_of_varying_count_and_empty_ones(cli, tmp_path):
         assert traj.counts[0] == 0  # the sink takes everything, the nozzle's layers too
     result = cli("render", empty, "-o", tmp_path / "empty.gif", "--size", "160x120", "-q")
     assert result.exit_code == 0, result.output
+
+
+def test_killed_runs_with_emitters_resume_to_the_uninterrupted_file(tmp_path):
+    """SIGKILL a real `pbf run` of a scene with an emitter and a sink at three random frames
+    (each frame's points on chunks of their own: the kill never spoils the frame before)."""
+    import random
+
+    from tests.conftest import pbf_process
+    from tests.test_resume import kill_at
+
+    scene = tmp_path / "nozzle.toml"
+    scene.write_text(NOZZLE.format(duration=0.6, precision="float32"))
+    reference = tmp_path / "reference.h5"
+    proc = pbf_process("run", scene, "-o", reference, "-q")
+    assert proc.communicate(timeout=120)[0] is not None and proc.returncode == 0
+    with Trajectory(reference) as traj:
+        frames = traj.n_frames
+    rng = random.Random(20261218)
+    for i in range(3):
+        out = tmp_path / f"killed{i}.h5"
+        left = kill_at(scene, out, rng.randrange(1, frames - 5), rng.uniform(0, 0.02))
+        if 0 < left < frames:
+            with Trajectory(out) as traj:  # every complete frame reads back
+                assert traj.verify().damage is None
+                for k in range(traj.n_frames):
+                    assert traj.positions(k).shape == (traj.count(k), 3)
+        proc = pbf_process("run", "--resume", scene, "-o", out, "-q")
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err
+        assert_same_datasets(reference, out)
