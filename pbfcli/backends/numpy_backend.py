@@ -114,10 +114,9 @@ class NumpyBackend(Backend):
         self.rho = np.zeros(self.n, dtype=dt)
         self.delta = np.zeros((3, self.n), dtype=dt)
         self.pairs: NeighborPairs | None = None
-        if getattr(self, "lam_sum", None) is not None:
-            self.lam_sum = np.zeros(self.n, dtype=dt)
 
     def resize(self, n_particles):
+        # (a warm start's summed lambda is per particle: scenes that resize have none)
         self._allocate(n_particles)
 
     @property
