@@ -7,6 +7,9 @@ import numpy as np
 from .backends import create_backend, resolve_backend_name
 from .lattice import initial_particles
 from .metrics import FrameMetrics, frame_metrics
+from .errors import SceneError
+from .inflow import Inflow, emitted_capacity
+from .memory import check_capacity_memory
 from .params import SimParams
 from .scene import Scene
 
@@ -23,8 +26,26 @@ class Simulation:
             backend or scene.get("simulation.backend"), params)
         positions, velocities = initial_particles(scene, params, self.backend_name)
         self.n_particles = len(positions)
-        self.backend = create_backend(self.backend_name, params, self.n_particles,
-                                      **(backend_options or {}))
+        # inflow and outflow: the count changes between steps, up to a capacity fixed here
+        self.inflow: Inflow | None = None
+        self.capacity = self.n_particles
+        if params.varying_count:
+            self.capacity = emitted_capacity(params, self.n_particles)
+            if self.capacity < self.n_particles:
+                raise SceneError("simulation.capacity", self.capacity, "at least the initial "
+                                 f"fluid's {self.n_particles:,} particles", scene.source)
+            if self.backend_name != "gpu":  # the GPU backend checks its own memory
+                check_capacity_memory(scene, self.capacity, self.backend_name)
+            self.inflow = Inflow(params, self.capacity)
+            # fluid placed inside a sink is gone before the first frame (nothing is emitted yet)
+            kept = self.inflow.apply(positions, velocities, 0.0, 0.0)
+            if kept is not None:
+                positions, velocities = kept
+                self.n_particles = len(positions)
+        options = dict(backend_options or {})
+        if self.inflow is not None:  # a GPU allocates for the capacity once
+            options["capacity"] = self.capacity
+        self.backend = create_backend(self.backend_name, params, self.n_particles, **options)
         self.backend.set_state(positions, velocities)
         self.step_count = 0
         self.time = 0.0  # simulated seconds (kept apart from steps: dt may vary, see "auto")
@@ -44,7 +65,8 @@ class Simulation:
         return self.backend.params
 
     def step(self) -> None:
-        """One PBF solver step (Macklin & Müller 2013, Algorithm 1)."""
+        """One PBF solver step (Macklin & Müller 2013, Algorithm 1). Emitters and sinks act
+        between steps, in :meth:`advance`."""
         b = self.backend
         b.predict()  # v += dt f_ext; p = x + dt v
         b.find_neighbors()  # neighbours of p, fixed for the step
@@ -102,13 +124,37 @@ class Simulation:
         """Run ``steps`` solver steps (a GPU backend may replay them as one graph)."""
         if steps <= 0:
             return
-        if self._adaptive:  # decisions on the host between iterations: nothing to capture
+        if self.inflow is not None:  # the count may change after any step: one at a time
+            for i in range(steps):
+                self.step()
+                self._exchange(self.time + i * self.params.dt,
+                               self.time + (i + 1) * self.params.dt)
+        elif self._adaptive:  # decisions on the host between iterations: nothing to capture
             for _ in range(steps):
                 self.step()
         else:
             self.backend.run_steps(steps, self.step)
         self.step_count += steps
         self.time += steps * self.params.dt
+
+    def _exchange(self, t0: float, t1: float) -> None:
+        """Sinks remove, emitters add (pbfcli.inflow) after the step from t0 to t1; the state
+        comes to the host only for a step that needs it."""
+        if not self.inflow.needs_state(t0, t1):
+            nothing = np.zeros((0, 3), dtype=self.params.dtype)
+            self.inflow.apply(nothing, nothing, t0, t1)  # the phases advance, nothing is due
+            return
+        x, v = self.backend.get_state()
+        changed = self.inflow.apply(x, v, t0, t1)
+        if changed is not None:
+            self._load(*changed)
+
+    def _load(self, positions: np.ndarray, velocities: np.ndarray) -> None:
+        """A state of any count up to the capacity into the backend."""
+        if len(positions) != self.backend.n:
+            self.backend.resize(len(positions))
+        self.backend.set_state(positions, velocities)
+        self.n_particles = len(positions)
 
     def mean_iterations(self) -> float:
         """Iterations per step since the last call (the fixed count unless adaptive)."""
@@ -124,9 +170,13 @@ class Simulation:
         ``time`` is the simulated time of that state; without it, ``step`` steps of the present
         dt (exact only for a fixed dt: under dt = "auto" pass the time, as a resume does).
         ``solver_state``: what the solver carried past that step (the backend's
-        ``carried_state()``; a warm start's summed lambda), zeros if not given.
+        ``carried_state()``; a warm start's summed lambda), zeros if not given. A scene with
+        emitters or sinks takes any count up to its capacity.
         """
-        self.backend.set_state(positions, velocities)
+        if len(positions) != self.backend.n and self.inflow is None:
+            raise ValueError(f"{len(positions)} particles given, the scene has "
+                             f"{self.backend.n}")
+        self._load(np.asarray(positions), np.asarray(velocities))
         if solver_state:
             self.backend.set_carried_state(solver_state)
         self.step_count = int(step)
