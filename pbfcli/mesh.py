@@ -5,7 +5,7 @@ Library: trimesh reads the three formats, tells whether a mesh is watertight (ev
 by exactly two faces, consistently wound) and computes exact signed distances
 (``trimesh.proximity.signed_distance``: closest point on the triangles, found through an
 rtree index, with the inside/outside sign from ray tests). Both are pure Python plus one small
-wheel (trimesh about 5 MB installed, rtree about 3 MB with its libspatialindex), against
+wheel (trimesh about 5 MB installed, rtree about 2 MB with its libspatialindex), against
 libigl's ~60 MB of compiled bindings; pysdf is faster but unmaintained since 2023. The exact
 distance costs seconds per mesh, so the field is sampled once and cached.
 

@@ -27,10 +27,6 @@ def pebble() -> trimesh.Trimesh:
     return mesh
 
 
-def sphere() -> trimesh.Trimesh:
-    return trimesh.creation.icosphere(subdivisions=4, radius=1.0)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "configs"
@@ -38,7 +34,7 @@ def main() -> None:
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for name, mesh in (("pebble.obj", pebble()), ("sphere.obj", sphere())):
+    for name, mesh in (("pebble.obj", pebble()),):
         assert mesh.is_watertight and mesh.volume > 0, name
         # six decimals: about a micrometre on a metre-sized mesh, and a small file
         text = trimesh.exchange.obj.export_obj(mesh, include_normals=False, digits=6)
