@@ -56,6 +56,7 @@ class Simulation:
         solver = self.params.solver
         self._chebyshev = solver is not None and solver.chebyshev
         self._warm_start = solver is not None and solver.warm_start
+        self._moving = self.params.moving
         self.iterations_used: list[int] = []  # per step, since the last frame (adaptive solve)
 
     @property
@@ -68,6 +69,8 @@ class Simulation:
         """One PBF solver step (Macklin & Müller 2013, Algorithm 1). Emitters and sinks act
         between steps, in :meth:`advance`."""
         b = self.backend
+        if self._moving:
+            b.move_boundaries()  # obstacle poses and velocities at the step's end (motion)
         b.predict()  # v += dt f_ext; p = x + dt v
         b.find_neighbors()  # neighbours of p, fixed for the step
         if self._warm_start:
@@ -124,6 +127,8 @@ class Simulation:
         """Run ``steps`` solver steps (a GPU backend may replay them as one graph)."""
         if steps <= 0:
             return
+        if self._moving:  # the steps' times, a pure function of the interval's start
+            self.backend.schedule_motion(self.time, self.params.dt, steps)
         if self.inflow is not None:  # the count may change after any step: one at a time
             for i in range(steps):
                 self.step()
@@ -181,6 +186,8 @@ class Simulation:
             self.backend.set_carried_state(solver_state)
         self.step_count = int(step)
         self.time = float(time) if time is not None else step * self.params.dt
+        if self._moving:
+            self.backend.place_boundaries(self.time)
 
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """(positions, velocities) on the host, solver coordinates (origin = domain.min)."""
