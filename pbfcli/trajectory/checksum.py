@@ -10,12 +10,9 @@ every reader checks, is unchanged. Without Numba the writer keeps HDF5's filter.
 
 from __future__ import annotations
 
-import numpy as np
+import importlib.util
 
-try:
-    import numba
-except ImportError:  # pragma: no cover (numba is a dependency; the filter path stays)
-    numba = None
+import numpy as np
 
 #: 16-bit words summed between two folds of the sums (as HDF5's H5_checksum_fletcher32)
 FOLD_WORDS = 360
@@ -49,22 +46,26 @@ def _fletcher32(data: np.ndarray) -> int:
 
 
 _compiled = None
+#: Numba is imported only by a writer that checksums a chunk (readers never need it)
+_HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
 
 def fletcher32(data) -> int:
     """HDF5's Fletcher-32 of a buffer (any contiguous array or bytes)."""
     global _compiled
     raw = np.frombuffer(memoryview(data).cast("B"), dtype=np.uint8)
-    if numba is None:
+    if not _HAVE_NUMBA:
         return int(_fletcher32(raw))
     if _compiled is None:
+        import numba
+
         _compiled = numba.njit(nogil=True, cache=True)(_fletcher32)
     return int(_compiled(raw))
 
 
 def available() -> bool:
     """Whether chunks can be checksummed here fast enough to bypass HDF5's filter."""
-    return numba is not None
+    return _HAVE_NUMBA
 
 
 def chunk_bytes(values: np.ndarray) -> np.ndarray:
