@@ -670,11 +670,9 @@ def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
                        "cause: dt too large, or relaxation too small; "
                        f"the {writer.frames} complete frames are kept")
     try:
-        extra = {} if frame.inflow is None else {"inflow": frame.inflow}
-        if frame.solver_state:  # what a warm start carries (none: the call is as before)
-            extra["solver_state"] = frame.solver_state
         writer.write_frame(buffers.state, buffers.velocity, buffers.density, metrics,
-                           world=buffers.world, **extra)
+                           world=buffers.world, solver_state=frame.solver_state,
+                           inflow=frame.inflow)
     except (OSError, RuntimeError, KeyError) as exc:  # h5py: KeyError for a damaged object
         errno_text = getattr(exc, "strerror", None) or str(exc).splitlines()[0] or \
             type(exc).__name__

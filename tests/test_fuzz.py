@@ -148,13 +148,19 @@ def test_truncated_trajectories(good, tmp_path, fraction):
 @given(st.lists(st.tuples(st.floats(0, 1), st.binary(min_size=1, max_size=16)),
                 min_size=1, max_size=6))
 def test_corrupted_trajectories(good, tmp_path, flips):
-    data = bytearray(good.read_bytes())
+    info_or_input_error(flipped_copy(good, tmp_path, flips))
+
+
+def flipped_copy(source, tmp_path, flips):
+    """A copy of ``source`` with each (where, junk) of ``flips`` written over its bytes at the
+    fraction ``where`` of the file."""
+    data = bytearray(source.read_bytes())
     for where, junk in flips:
         i = int(where * (len(data) - len(junk)))
         data[i:i + len(junk)] = junk
     bad = tmp_path / "flipped.h5"
     bad.write_bytes(bytes(data))
-    info_or_input_error(bad)
+    return bad
 
 
 @FAST

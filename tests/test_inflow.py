@@ -19,7 +19,7 @@ from pbfcli.inflow import Inflow, emitted_capacity, inlets
 from pbfcli.params import SimParams
 from pbfcli.scene import load_scene
 from tests.conftest import CONFIGS, assert_one_line_error, assert_same_datasets, kernel_device_param
-from tests.test_fuzz import FAST, info_or_input_error
+from tests.test_fuzz import FAST, flipped_copy, info_or_input_error
 
 #: a tank with a pool, a nozzle shooting up, an overflow sink at the far wall
 NOZZLE = """
@@ -412,12 +412,7 @@ def varying(tmp_path_factory):
 @given(st.lists(st.tuples(st.floats(0, 1), st.binary(min_size=1, max_size=16)),
                 min_size=1, max_size=6))
 def test_corrupted_files_of_varying_count_are_one_line(varying, tmp_path, flips):
-    data = bytearray(varying.read_bytes())
-    for where, junk in flips:
-        i = int(where * (len(data) - len(junk)))
-        data[i:i + len(junk)] = junk
-    bad = tmp_path / "flipped.h5"
-    bad.write_bytes(bytes(data))
+    bad = flipped_copy(varying, tmp_path, flips)
     info_or_input_error(bad)
     _resume_inflow_or_input_error(bad)
 

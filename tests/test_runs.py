@@ -129,7 +129,7 @@ def test_frame_pipeline_reuses_buffers_in_order_behind_a_slow_writer(any_backend
             self.written = []
 
         def write_frame(self, positions, velocities, density, metrics, world=None,
-                        solver_state=None):
+                        solver_state=None, inflow=None):
             time.sleep(0.05)
             self.written.append((metrics.step, positions.copy(), world.copy()))
             self.frames += 1

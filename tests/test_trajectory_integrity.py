@@ -271,7 +271,8 @@ def test_a_resume_leaves_alone_a_file_another_program_has_open_for_writing(copy)
         with pytest.raises(InputError, match="open for writing in another program"):
             TrajectoryWriter.reopen(copy, 6, scene=loads_scene(small_scene_text(steps=STEPS)),
                                     params=SimpleNamespace(precision="float64",
-                                                           origin=(0.0, 0.0, 0.0)),
+                                                           origin=(0.0, 0.0, 0.0),
+                                                           solver=None),
                                     n_particles=216, backend="cpu", device="cpu")
     finally:
         os.close(fd)

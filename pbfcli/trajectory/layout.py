@@ -161,8 +161,7 @@ def solver_names(frame: int) -> dict[str, str]:
 
 def solver_parts(params) -> tuple[str, ...]:
     """The solver state a run of ``params`` carries between steps."""
-    solver = getattr(params, "solver", None)
-    return ("lambda_sum",) if solver is not None and solver.warm_start else ()
+    return ("lambda_sum",) if params.solver is not None and params.solver.warm_start else ()
 
 
 def saved_state_parts(fields: tuple, origin: np.ndarray,
@@ -189,8 +188,7 @@ def state_parts_saved(file: h5py.File) -> tuple[str, ...]:
     saved = file[RESUME].attrs.get("saved")
     if saved is None:
         return STATE_PARTS
-    saved = saved.decode() if isinstance(saved, (bytes, np.bytes_)) else str(saved)
-    return tuple(part for part in saved.split(",") if part)
+    return tuple(part for part in attr_value(saved).split(",") if part)
 
 
 # --------------------------------------------------------------------------- varying counts
