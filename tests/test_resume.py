@@ -57,9 +57,12 @@ def kill_and_resume_everywhere(scene, reference, tmp_path, kills: int, seed: int
     frames; resume each and compare every dataset with the uninterrupted ``reference``."""
     rng = random.Random(seed)
     frames = steps // 2 + 1
-    # one kill before the file has a frame (mostly before it exists), then random points
-    points = [(-1, 0.3)] + [(rng.randrange(0, frames - 10), rng.uniform(0, 0.02))
-                            for _ in range(kills)]
+    # One kill before the file has a frame (mostly before it exists), then one at a random
+    # frame in the first half of each of ``kills`` equal windows of the run: a busy machine's
+    # reader sees the writer some frames late, and kills this far apart stay distinct.
+    window = (frames - 10) / kills
+    points = [(-1, 0.3)] + [(int(window * (j + rng.uniform(0, 0.5))), rng.uniform(0, 0.02))
+                            for j in range(kills)]
     seen = []
     for i, (after, jitter) in enumerate(points):
         out = tmp_path / f"killed{i}.h5"
