@@ -69,6 +69,9 @@ class WaveResult:
     spread: float  # the gauges' standard deviation (m)
     window: tuple[float, float]
     particles: int
+    iterations: int = 4
+    gauges: tuple[float, ...] = ()  # distances of the gauges from the piston's mean face (m)
+    gauge_heights: tuple[float, ...] = ()  # H fitted at each gauge (m)
 
     @property
     def error(self) -> float:
@@ -109,12 +112,12 @@ def flume_scene(kd: float, depth: float, spacing: float, length: float, width_la
 
 def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
                     length: float = 4.0, width_layers: int = 3, steepness: float = 0.01,
-                    backend: str = "cpu", progress=None) -> WaveResult:
+                    backend: str = "cpu", iterations: int = 4, progress=None) -> WaveResult:
     """Run the flume of one k d and measure the wave height (see the module docstring)."""
     from .simulation import Simulation
 
     scene, period, stroke = flume_scene(kd, depth, spacing, length, width_layers, steepness,
-                                        backend)
+                                        backend, iterations)
     sim = Simulation(scene)
     params = sim.params
     wavelength = 2 * math.pi * depth / kd
@@ -154,7 +157,9 @@ def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
         (a, b, _), *_ = np.linalg.lstsq(basis, eta[inside, k], rcond=None)
         fitted.append(2.0 * math.hypot(a, b) / transfer)
     return WaveResult(kd, period, stroke, biesel_ratio(kd) * stroke, float(np.mean(fitted)),
-                      float(np.std(fitted)), (float(start), float(end)), sim.n_particles)
+                      float(np.std(fitted)), (float(start), float(end)), sim.n_particles,
+                      iterations, tuple(float(g - piston_mean) for g in gauges),
+                      tuple(fitted))
 
 
 def _sinc(x: float) -> float:

@@ -27,20 +27,24 @@ def main(argv=None) -> int:
     parser.add_argument("--depth", type=float, default=0.15)
     parser.add_argument("--length", type=float, default=4.0)
     parser.add_argument("--kd", default="0.6,1.0,1.6")
+    parser.add_argument("--iterations", type=int, default=4, help="solver iterations per step")
     parser.add_argument("--out", help="also write the table to this file")
     args = parser.parse_args(argv)
     results = []
     for kd in (float(x) for x in args.kd.split(",")):
         t0 = time.perf_counter()
         result = simulate_piston(kd, depth=args.depth, spacing=args.spacing,
-                                 length=args.length, backend=args.backend)
+                                 length=args.length, backend=args.backend,
+                                 iterations=args.iterations)
         results.append(result)
+        along = ", ".join(f"{1e3 * h:.2f} mm at {x:.2f} m"
+                          for x, h in zip(result.gauges, result.gauge_heights))
         print(f"k d = {kd:g}: H = {1e3 * result.measured:.2f} mm against {1e3 * result.theory:.2f}"
-              f" mm ({100 * result.error:+.1f} %), {time.perf_counter() - t0:.0f} s",
+              f" mm ({100 * result.error:+.1f} %; {along}), {time.perf_counter() - t0:.0f} s",
               file=sys.stderr, flush=True)
     header = (f"Piston wave maker, backend {args.backend} ({platform.node()}), spacing "
               f"{args.spacing} m ({args.depth / args.spacing:.0f} particles over the depth "
-              f"{args.depth} m), flume {args.length} m\n")
+              f"{args.depth} m), flume {args.length} m, {args.iterations} iterations\n")
     text = table(results, header)
     print(text)
     if args.out:

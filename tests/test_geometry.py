@@ -444,6 +444,22 @@ def test_wave_maker_theory_limits():
     assert group_velocity(0.01, 0.15) == pytest.approx(shallow, rel=1e-3)
 
 
+def test_the_flume_is_the_case_asked_for():
+    """The flume's scene: the iterations asked for, a piston whose stroke makes waves of the
+    asked steepness by Biesel's ratio, and a time step within the shallow-water CFL."""
+    from pbfcli.wave_maker import biesel_ratio, flume_scene, period_for
+
+    scene, period, stroke = flume_scene(1.0, depth=0.15, spacing=0.0125, length=4.0,
+                                        width_layers=3, wave_steepness=0.01, backend="numpy",
+                                        iterations=9)
+    assert scene.get("simulation.iterations") == 9
+    assert period == pytest.approx(period_for(1.0, 0.15))
+    wavelength = 2 * math.pi * 0.15
+    assert biesel_ratio(1.0) * stroke == pytest.approx(0.01 * wavelength)
+    assert scene.get("domain.piston.motion.amplitude") == pytest.approx(stroke / 2)
+    assert scene.get("simulation.dt") <= 0.25 * 0.0125 / math.sqrt(9.81 * 0.15) + 1e-15
+
+
 def test_a_surface_faster_than_h_per_step_is_warned_about():
     from pbfcli.run import run_warnings
 
