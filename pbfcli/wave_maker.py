@@ -7,15 +7,21 @@ waves of height H far from it (beyond the evanescent modes, a few d), with
     omega^2 = g k tanh(kd)                              (linear dispersion)
 
 :func:`simulate_piston` runs a flume of that depth with ``[domain.piston]`` and measures H at
-four gauges over 0.4 wavelength from max(3 d, 0.3 L) from the piston. The water height over a gauge is
-the particles' volume (s^3 each, the lattice's) weighted by a triangle of half-width b = 4 s
-around the gauge, over the flume's width times b: by continuity that is the free surface
-averaged with the same weight, whose amplitude is the wave's times sinc^2(k b / 2) (divided
-out). A column of particles moving in and out then changes the height smoothly, where a count
-in a slab or the highest particle would jump by whole columns. H is twice the amplitude of the
-least-squares fit a cos(omega t) + b sin(omega t) + c of that height over a window after the
-wave front has passed and before the reflection from the far wall returns (both travel at the
-group velocity).
+eight gauges over one wavelength from 2 d from the piston (there the evanescent modes have
+decayed to under 1 % for 0.5 <= k d <= 2). The water height over a gauge is the particles' volume (s^3 each, the
+lattice's) weighted by a triangle of half-width b = 4 s around the gauge, over the flume's width
+times b: by continuity that is the free surface averaged with the same weight, whose amplitude is
+the wave's times sinc^2(k b / 2) (divided out). A column of particles moving in and out then
+changes the height smoothly, where a count in a slab or the highest particle would jump by whole
+columns. A gauge's H is twice the amplitude of the least-squares fit a cos(omega t) + b sin(omega
+t) + c of that height over a window after the wave front has passed and before the reflection
+from the far wall returns (both travel at the group velocity).
+
+A particle fluid damps a wave as it travels (numerical viscosity, which shrinks with the
+spacing), while Biesel's H is that of an inviscid fluid. So the gauges' heights are fitted with
+H(x) = H0 exp(-alpha x) in the distance x from the piston's mean face: H0, the height the piston
+made, is what the theory predicts; alpha is the fluid's damping, reported as the height lost
+per wavelength travelled.
 """
 
 from __future__ import annotations
@@ -66,16 +72,39 @@ class WaveResult:
     stroke: float
     theory: float  # H of Biesel's transfer function (m)
     measured: float  # H fitted at the gauges (m), their mean
-    spread: float  # the gauges' standard deviation (m)
-    window: tuple[float, float]
+    spread: float  # the gauges' standard deviation about the decay fit (m)
+    window: tuple[float, float]  # the farthest gauge's measuring window (s)
     particles: int
-    iterations: int = 4
-    gauges: tuple[float, ...] = ()  # distances of the gauges from the piston's mean face (m)
-    gauge_heights: tuple[float, ...] = ()  # H fitted at each gauge (m)
+    iterations: int
+    gauges: tuple[float, ...]  # distances of the gauges from the piston's mean face (m)
+    gauge_heights: tuple[float, ...]  # H fitted at each gauge (m)
+    generated: float  # H0 of the fit H(x) = H0 exp(-alpha x): the height the piston made (m)
+    damping: float  # alpha of that fit (1/m)
+    depth: float  # the water's (m)
 
     @property
     def error(self) -> float:
-        return self.measured / self.theory - 1.0
+        """The generated height's relative error against Biesel's."""
+        return self.generated / self.theory - 1.0
+
+    @property
+    def loss_per_wavelength(self) -> float:
+        """The fraction of its height a wave loses over one wavelength of travel."""
+        return 1.0 - math.exp(-self.damping * 2 * math.pi * self.depth / self.kd)
+
+
+GAUGES = 8  # over one wavelength from 2 d
+FIRST_GAUGE_DEPTHS = 2.0  # the first evanescent mode decays as exp(-k1 x), k1 d > 2.4 here
+WINDOW_PERIODS = 3.0  # the farthest gauge's measuring window, at least
+
+
+def flume_length(kd: float, depth: float, g: float = G) -> float:
+    """A flume long enough that the farthest gauge sees ``WINDOW_PERIODS`` periods between the
+    start-up transient (2 periods after the front) and the reflection (half a period early);
+    at least 4 m."""
+    period, cg = period_for(kd, depth, g), group_velocity(kd, depth, g)
+    farthest = FIRST_GAUGE_DEPTHS * depth + 2 * math.pi * depth / kd + 0.1  # + the piston's offset
+    return max(4.0, farthest + 0.5 * (WINDOW_PERIODS + 2.5) * period * cg)
 
 
 def flume_scene(kd: float, depth: float, spacing: float, length: float, width_layers: int,
@@ -90,7 +119,8 @@ def flume_scene(kd: float, depth: float, spacing: float, length: float, width_la
     stroke = wave_steepness * wavelength / biesel_ratio(kd)
     width = width_layers * spacing
     cg = group_velocity(kd, depth)
-    duration = (2 * length - 1.0 * wavelength) / cg  # the reflection is back at the gauges
+    # until the reflection from the far wall is back at the nearest gauge
+    duration = (2 * length - FIRST_GAUGE_DEPTHS * depth) / cg
     dt = min(0.004, 0.25 * spacing / math.sqrt(G * depth))  # CFL 0.25 on the shallow-water speed
     doc = {
         "simulation": {"duration": duration, "dt": dt, "iterations": iterations,
@@ -111,11 +141,14 @@ def flume_scene(kd: float, depth: float, spacing: float, length: float, width_la
 
 
 def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
-                    length: float = 4.0, width_layers: int = 3, steepness: float = 0.01,
+                    length: float | None = None, width_layers: int = 3, steepness: float = 0.01,
                     backend: str = "cpu", iterations: int = 4, progress=None) -> WaveResult:
-    """Run the flume of one k d and measure the wave height (see the module docstring)."""
+    """Run the flume of one k d and measure the wave height (see the module docstring);
+    ``length`` None: :func:`flume_length`."""
     from .simulation import Simulation
 
+    if length is None:
+        length = flume_length(kd, depth)
     scene, period, stroke = flume_scene(kd, depth, spacing, length, width_layers, steepness,
                                         backend, iterations)
     sim = Simulation(scene)
@@ -123,10 +156,12 @@ def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
     wavelength = 2 * math.pi * depth / kd
     cg = group_velocity(kd, depth)
     piston_mean = stroke / 2 + params.h  # the piston's mean position (scene.piston_position)
-    first = max(3 * depth, 0.3 * wavelength)  # beyond the evanescent modes (a few d)
-    gauges = piston_mean + np.linspace(first, first + 0.4 * wavelength, 4)
-    start = gauges[-1] / cg + 2 * period  # the front and the start-up transient have passed
-    end = (2 * length - gauges[-1]) / cg - 0.5 * period  # the reflection has not yet come back
+    first = FIRST_GAUGE_DEPTHS * depth
+    gauges = piston_mean + np.linspace(first, first + wavelength, GAUGES)
+    # each gauge's window: the front and the start-up transient have passed it, and the
+    # reflection from the far wall has not yet come back to it
+    starts = gauges / cg + 2 * period
+    ends = (2 * length - gauges) / cg - 0.5 * period
     width = width_layers * spacing
     reach = 4 * spacing  # the triangle window's half-width b
     transfer = _sinc(kd / depth * reach / 2) ** 2
@@ -137,7 +172,7 @@ def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
             sim.advance_frame()
         if progress:
             progress(frame, params.n_frames)
-        if sim.time < start - period:
+        if sim.time < starts[0] - period:
             continue
         x, _ = sim.state()
         xs = np.asarray(x[:, 0], dtype=np.float64) + origin_x
@@ -145,21 +180,33 @@ def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
         heights.append([w * spacing**3 / (reach * width) for w in weights])
         times.append(sim.time)
     t, eta = np.asarray(times), np.asarray(heights)
-    inside = (t >= start) & (t <= end)
-    if inside.sum() < 8:
-        raise ValueError(f"k d = {kd}: the measuring window {start:.2f}..{end:.2f} s holds "
-                         f"{int(inside.sum())} frames; lengthen the flume")
     omega = 2 * math.pi / period
-    basis = np.stack([np.cos(omega * t[inside]), np.sin(omega * t[inside]),
-                      np.ones(inside.sum())], axis=1)
     fitted = []
     for k in range(len(gauges)):
+        inside = (t >= starts[k]) & (t <= ends[k])
+        if ends[k] - starts[k] < period or inside.sum() < 8:
+            raise ValueError(f"k d = {kd}: the measuring window {starts[k]:.2f}..{ends[k]:.2f} s"
+                             f" at the gauge {k} holds {int(inside.sum())} frames; lengthen "
+                             "the flume")
+        basis = np.stack([np.cos(omega * t[inside]), np.sin(omega * t[inside]),
+                          np.ones(inside.sum())], axis=1)
         (a, b, _), *_ = np.linalg.lstsq(basis, eta[inside, k], rcond=None)
         fitted.append(2.0 * math.hypot(a, b) / transfer)
+    distance = gauges - piston_mean
+    generated, damping, spread = decay_fit(distance, np.asarray(fitted))
     return WaveResult(kd, period, stroke, biesel_ratio(kd) * stroke, float(np.mean(fitted)),
-                      float(np.std(fitted)), (float(start), float(end)), sim.n_particles,
-                      iterations, tuple(float(g - piston_mean) for g in gauges),
-                      tuple(fitted))
+                      spread, (float(starts[-1]), float(ends[-1])), sim.n_particles, iterations,
+                      tuple(float(x) for x in distance), tuple(float(h) for h in fitted),
+                      generated, damping, depth)
+
+
+def decay_fit(distance: np.ndarray, heights: np.ndarray) -> tuple[float, float, float]:
+    """(H0, alpha, rms misfit) of the least-squares fit log H = log H0 - alpha x."""
+    basis = np.stack([np.ones_like(distance), -distance], axis=1)
+    (log_h0, alpha), *_ = np.linalg.lstsq(basis, np.log(heights), rcond=None)
+    h0 = math.exp(log_h0)
+    misfit = heights - h0 * np.exp(-alpha * distance)
+    return h0, float(alpha), float(np.sqrt(np.mean(misfit**2)))
 
 
 def _sinc(x: float) -> float:
@@ -169,12 +216,14 @@ def _sinc(x: float) -> float:
 def table(results: list[WaveResult], header: str = "") -> str:
     """The Markdown table of a set of cases."""
     lines = [header] if header else []
-    lines += ["| k d | T (s) | stroke S (mm) | H theory (mm) | H measured (mm) | error | "
-              "gauge spread (mm) | window (s) | particles |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += ["| k d | T (s) | stroke S (mm) | H theory (mm) | H0 generated (mm) | error | "
+              "height lost per wavelength | gauges' mean H (mm) | misfit (mm) | window (s) | "
+              "particles |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         lines.append(f"| {r.kd:.2f} | {r.period:.3f} | {1e3 * r.stroke:.2f} | "
-                     f"{1e3 * r.theory:.2f} | {1e3 * r.measured:.2f} | {100 * r.error:+.1f} % | "
+                     f"{1e3 * r.theory:.2f} | {1e3 * r.generated:.2f} | {100 * r.error:+.1f} % | "
+                     f"{100 * r.loss_per_wavelength:.0f} % | {1e3 * r.measured:.2f} | "
                      f"{1e3 * r.spread:.2f} | {r.window[0]:.1f}-{r.window[1]:.1f} | "
                      f"{r.particles:,} |")
     return "\n".join(lines)

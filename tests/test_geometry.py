@@ -460,6 +460,30 @@ def test_the_flume_is_the_case_asked_for():
     assert scene.get("simulation.dt") <= 0.25 * 0.0125 / math.sqrt(9.81 * 0.15) + 1e-15
 
 
+def test_the_decay_fit_recovers_the_generated_height_and_the_damping():
+    from pbfcli.wave_maker import decay_fit
+
+    distance = np.linspace(0.3, 1.24, 8)
+    heights = 9.0e-3 * np.exp(-0.5 * distance)
+    h0, alpha, misfit = decay_fit(distance, heights)
+    assert h0 == pytest.approx(9.0e-3, rel=1e-12) and alpha == pytest.approx(0.5, rel=1e-12)
+    assert misfit < 1e-15
+    h0, alpha, _ = decay_fit(distance, np.full(8, 7.0e-3))  # no damping: H0 is the height
+    assert h0 == pytest.approx(7.0e-3, rel=1e-12) and abs(alpha) < 1e-12
+
+
+@pytest.mark.parametrize("kd", [0.5, 0.6, 1.0, 1.6, 2.0])
+def test_the_flume_gives_its_farthest_gauge_three_periods(kd):
+    from pbfcli.wave_maker import (FIRST_GAUGE_DEPTHS, WINDOW_PERIODS, flume_length,
+                                   group_velocity, period_for)
+
+    depth = 0.15
+    length, period, cg = flume_length(kd, depth), period_for(kd, depth), group_velocity(kd, depth)
+    farthest = FIRST_GAUGE_DEPTHS * depth + 2 * math.pi * depth / kd + 0.1
+    window = ((2 * length - farthest) / cg - 0.5 * period) - (farthest / cg + 2 * period)
+    assert length >= 4.0 and window >= WINDOW_PERIODS * period - 1e-9
+
+
 def test_a_surface_faster_than_h_per_step_is_warned_about():
     from pbfcli.run import run_warnings
 
