@@ -79,6 +79,7 @@ class WaveResult:
     gauges: tuple[float, ...]  # distances of the gauges from the piston's mean face (m)
     gauge_heights: tuple[float, ...]  # H fitted at each gauge (m)
     generated: float  # H0 of the fit H(x) = H0 exp(-alpha x): the height the piston made (m)
+    generated_error: float  # H0's standard error, relative
     damping: float  # alpha of that fit (1/m)
     depth: float  # the water's (m)
 
@@ -193,20 +194,27 @@ def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
         (a, b, _), *_ = np.linalg.lstsq(basis, eta[inside, k], rcond=None)
         fitted.append(2.0 * math.hypot(a, b) / transfer)
     distance = gauges - piston_mean
-    generated, damping, spread = decay_fit(distance, np.asarray(fitted))
+    generated, damping, spread, generated_error = decay_fit(distance, np.asarray(fitted))
     return WaveResult(kd, period, stroke, biesel_ratio(kd) * stroke, float(np.mean(fitted)),
                       spread, (float(starts[-1]), float(ends[-1])), sim.n_particles, iterations,
                       tuple(float(x) for x in distance), tuple(float(h) for h in fitted),
-                      generated, damping, depth)
+                      generated, generated_error, damping, depth)
 
 
-def decay_fit(distance: np.ndarray, heights: np.ndarray) -> tuple[float, float, float]:
-    """(H0, alpha, rms misfit) of the least-squares fit log H = log H0 - alpha x."""
+def decay_fit(distance: np.ndarray, heights: np.ndarray) -> tuple[float, float, float, float]:
+    """(H0, alpha, rms misfit, relative standard error of H0) of the least-squares fit
+    log H = log H0 - alpha x (the intercept's standard error of a straight-line regression)."""
     basis = np.stack([np.ones_like(distance), -distance], axis=1)
-    (log_h0, alpha), *_ = np.linalg.lstsq(basis, np.log(heights), rcond=None)
+    log_heights = np.log(heights)
+    (log_h0, alpha), *_ = np.linalg.lstsq(basis, log_heights, rcond=None)
     h0 = math.exp(log_h0)
     misfit = heights - h0 * np.exp(-alpha * distance)
-    return h0, float(alpha), float(np.sqrt(np.mean(misfit**2)))
+    residual = log_heights - (log_h0 - alpha * distance)
+    n = len(distance)
+    spread_x = float(np.sum((distance - distance.mean()) ** 2))
+    log_error = math.sqrt(float(residual @ residual) / max(n - 2, 1)
+                          * (1.0 / n + distance.mean() ** 2 / spread_x))
+    return h0, float(alpha), float(np.sqrt(np.mean(misfit**2))), log_error
 
 
 def _sinc(x: float) -> float:
@@ -216,13 +224,14 @@ def _sinc(x: float) -> float:
 def table(results: list[WaveResult], header: str = "") -> str:
     """The Markdown table of a set of cases."""
     lines = [header] if header else []
-    lines += ["| k d | T (s) | stroke S (mm) | H theory (mm) | H0 generated (mm) | error | "
+    lines += ["| k d | T (s) | stroke S (mm) | H theory (mm) | H0 generated (mm) | error (± 1 s.e.) | "
               "height lost per wavelength | gauges' mean H (mm) | misfit (mm) | window (s) | "
               "particles |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         lines.append(f"| {r.kd:.2f} | {r.period:.3f} | {1e3 * r.stroke:.2f} | "
-                     f"{1e3 * r.theory:.2f} | {1e3 * r.generated:.2f} | {100 * r.error:+.1f} % | "
+                     f"{1e3 * r.theory:.2f} | {1e3 * r.generated:.2f} | {100 * r.error:+.1f} ± "
+                     f"{100 * r.generated_error * r.generated / r.theory:.1f} % | "
                      f"{100 * r.loss_per_wavelength:.0f} % | {1e3 * r.measured:.2f} | "
                      f"{1e3 * r.spread:.2f} | {r.window[0]:.1f}-{r.window[1]:.1f} | "
                      f"{r.particles:,} |")

@@ -465,11 +465,17 @@ def test_the_decay_fit_recovers_the_generated_height_and_the_damping():
 
     distance = np.linspace(0.3, 1.24, 8)
     heights = 9.0e-3 * np.exp(-0.5 * distance)
-    h0, alpha, misfit = decay_fit(distance, heights)
+    h0, alpha, misfit, h0_error = decay_fit(distance, heights)
     assert h0 == pytest.approx(9.0e-3, rel=1e-12) and alpha == pytest.approx(0.5, rel=1e-12)
-    assert misfit < 1e-15
-    h0, alpha, _ = decay_fit(distance, np.full(8, 7.0e-3))  # no damping: H0 is the height
+    assert misfit < 1e-15 and h0_error < 1e-12
+    h0, alpha, _, _ = decay_fit(distance, np.full(8, 7.0e-3))  # no damping: H0 is the height
     assert h0 == pytest.approx(7.0e-3, rel=1e-12) and abs(alpha) < 1e-12
+    # with scatter: the intercept's standard error, as NumPy's polyfit covariance gives it
+    rng = np.random.default_rng(3)
+    noisy = heights * np.exp(rng.normal(0.0, 0.05, 8))
+    _, _, _, h0_error = decay_fit(distance, noisy)
+    fit = np.polyfit(distance, np.log(noisy), 1, cov=True)[1]
+    assert h0_error == pytest.approx(math.sqrt(fit[1, 1]), rel=1e-9)
 
 
 @pytest.mark.parametrize("kd", [0.5, 0.6, 1.0, 1.6, 2.0])
