@@ -109,7 +109,7 @@ def flume_length(kd: float, depth: float, g: float = G) -> float:
 
 
 def flume_scene(kd: float, depth: float, spacing: float, length: float, width_layers: int,
-                wave_steepness: float, backend: str, iterations: int = 4):
+                wave_steepness: float, backend: str, iterations: int = 4, cfl: float = 0.25):
     """The flume of one case as a validated Scene: water ``depth`` deep, a piston at -x whose
     stroke gives H = steepness x wavelength by Biesel's ratio, ``width_layers`` particles
     across (a slice with frictionless side walls: the waves are two-dimensional)."""
@@ -122,7 +122,7 @@ def flume_scene(kd: float, depth: float, spacing: float, length: float, width_la
     cg = group_velocity(kd, depth)
     # until the reflection from the far wall is back at the nearest gauge
     duration = (2 * length - FIRST_GAUGE_DEPTHS * depth) / cg
-    dt = min(0.004, 0.25 * spacing / math.sqrt(G * depth))  # CFL 0.25 on the shallow-water speed
+    dt = min(0.004, cfl * spacing / math.sqrt(G * depth))  # CFL on the shallow-water speed
     doc = {
         "simulation": {"duration": duration, "dt": dt, "iterations": iterations,
                        "precision": "float32", "backend": backend},
@@ -143,7 +143,8 @@ def flume_scene(kd: float, depth: float, spacing: float, length: float, width_la
 
 def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
                     length: float | None = None, width_layers: int = 3, steepness: float = 0.01,
-                    backend: str = "cpu", iterations: int = 4, progress=None) -> WaveResult:
+                    backend: str = "cpu", iterations: int = 4, cfl: float = 0.25,
+                    progress=None) -> WaveResult:
     """Run the flume of one k d and measure the wave height (see the module docstring);
     ``length`` None: :func:`flume_length`."""
     from .simulation import Simulation
@@ -151,7 +152,7 @@ def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
     if length is None:
         length = flume_length(kd, depth)
     scene, period, stroke = flume_scene(kd, depth, spacing, length, width_layers, steepness,
-                                        backend, iterations)
+                                        backend, iterations, cfl)
     sim = Simulation(scene)
     params = sim.params
     wavelength = 2 * math.pi * depth / kd

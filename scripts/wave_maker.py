@@ -31,6 +31,8 @@ def main(argv=None) -> int:
                              "needs it (pbfcli.wave_maker.flume_length)")
     parser.add_argument("--kd", default="0.6,1.0,1.6")
     parser.add_argument("--iterations", type=int, default=4, help="solver iterations per step")
+    parser.add_argument("--cfl", type=float, default=0.25,
+                        help="time step as a fraction of spacing / sqrt(g depth)")
     parser.add_argument("--out", help="also write the table to this file")
     args = parser.parse_args(argv)
     results = []
@@ -38,7 +40,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         result = simulate_piston(kd, depth=args.depth, spacing=args.spacing,
                                  length=args.length, backend=args.backend,
-                                 iterations=args.iterations)
+                                 iterations=args.iterations, cfl=args.cfl)
         results.append(result)
         along = ", ".join(f"{1e3 * h:.2f} mm at {x:.2f} m"
                           for x, h in zip(result.gauges, result.gauge_heights))
@@ -50,7 +52,7 @@ def main(argv=None) -> int:
     header = (f"Piston wave maker, backend {args.backend} ({platform.node()}), spacing "
               f"{args.spacing} m ({args.depth / args.spacing:.0f} particles over the depth "
               f"{args.depth} m), flume {f'{args.length} m' if args.length else 'of flume_length'}, "
-              f"{args.iterations} iterations\n")
+              f"{args.iterations} iterations, CFL {args.cfl}\n")
     text = table(results, header)
     print(text)
     if args.out:
