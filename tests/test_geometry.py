@@ -490,6 +490,21 @@ def test_the_flume_gives_its_farthest_gauge_three_periods(kd):
     assert length >= 4.0 and window >= WINDOW_PERIODS * period - 1e-9
 
 
+@pytest.mark.slow
+def test_a_coarse_flume_makes_a_wave_of_about_biesels_height():
+    """The whole measurement at 6 particles over the depth (docs/accuracy.md: H0 -15 +- 11 %,
+    44 % of the height lost per wavelength): the piston makes a wave of Biesel's height within
+    the coarse fit's error, and the fluid damps it."""
+    from pbfcli.wave_maker import simulate_piston, table
+
+    result = simulate_piston(1.0, spacing=0.025, backend="cpu")
+    assert len(result.gauges) == len(result.gauge_heights) == 8
+    assert result.gauges[0] == pytest.approx(0.30)
+    assert abs(result.error) < 0.35 and result.generated_error < 0.2
+    assert 0.1 < result.loss_per_wavelength < 0.8
+    assert "| 1.00 | 0.890 | 9.60 | 9.42 |" in table([result])
+
+
 def test_a_surface_faster_than_h_per_step_is_warned_about():
     from pbfcli.run import run_warnings
 
