@@ -53,6 +53,11 @@ def period_for(kd: float, depth: float, g: float = G) -> float:
     return 2.0 * math.pi / math.sqrt(g * k * math.tanh(kd))
 
 
+def wavelength_for(kd: float, depth: float) -> float:
+    """L = 2 pi / k of k d = ``kd`` in water ``depth`` deep."""
+    return 2 * math.pi * depth / kd
+
+
 def biesel_ratio(kd: float) -> float:
     """H / S of a piston wave maker (Biesel's transfer function)."""
     return 2.0 * (math.cosh(2 * kd) - 1.0) / (math.sinh(2 * kd) + 2 * kd)
@@ -72,10 +77,9 @@ class WaveResult:
     stroke: float
     theory: float  # H of Biesel's transfer function (m)
     measured: float  # H fitted at the gauges (m), their mean
-    spread: float  # the gauges' standard deviation about the decay fit (m)
+    spread: float  # the gauges' rms misfit about the decay fit (m)
     window: tuple[float, float]  # the farthest gauge's measuring window (s)
     particles: int
-    iterations: int
     gauges: tuple[float, ...]  # distances of the gauges from the piston's mean face (m)
     gauge_heights: tuple[float, ...]  # H fitted at each gauge (m)
     generated: float  # H0 of the fit H(x) = H0 exp(-alpha x): the height the piston made (m)
@@ -91,21 +95,30 @@ class WaveResult:
     @property
     def loss_per_wavelength(self) -> float:
         """The fraction of its height a wave loses over one wavelength of travel."""
-        return 1.0 - math.exp(-self.damping * 2 * math.pi * self.depth / self.kd)
+        return 1.0 - math.exp(-self.damping * wavelength_for(self.kd, self.depth))
 
 
 GAUGES = 8  # over one wavelength from 2 d
 FIRST_GAUGE_DEPTHS = 2.0  # the first evanescent mode decays as exp(-k1 x), k1 d > 2.4 here
 WINDOW_PERIODS = 3.0  # the farthest gauge's measuring window, at least
+STARTUP_PERIODS = 2.0  # a gauge's window opens this long after the wave front has passed it
+REFLECTION_PERIODS = 0.5  # and closes this long before the far wall's reflection is back
+
+
+def measuring_window(position, length: float, period: float, cg: float):
+    """(start, end) of the window of a gauge at ``position`` in a flume ``length`` long: after
+    the front and the start-up transient, before the reflection (both at the group velocity)."""
+    return (position / cg + STARTUP_PERIODS * period,
+            (2 * length - position) / cg - REFLECTION_PERIODS * period)
 
 
 def flume_length(kd: float, depth: float, g: float = G) -> float:
-    """A flume long enough that the farthest gauge sees ``WINDOW_PERIODS`` periods between the
-    start-up transient (2 periods after the front) and the reflection (half a period early);
-    at least 4 m."""
+    """A flume long enough that the farthest gauge's :func:`measuring_window` holds
+    ``WINDOW_PERIODS`` periods; at least 4 m."""
     period, cg = period_for(kd, depth, g), group_velocity(kd, depth, g)
-    farthest = FIRST_GAUGE_DEPTHS * depth + 2 * math.pi * depth / kd + 0.1  # + the piston's offset
-    return max(4.0, farthest + 0.5 * (WINDOW_PERIODS + 2.5) * period * cg)
+    farthest = FIRST_GAUGE_DEPTHS * depth + wavelength_for(kd, depth) + 0.1  # + piston offset
+    periods = WINDOW_PERIODS + STARTUP_PERIODS + REFLECTION_PERIODS
+    return max(4.0, farthest + 0.5 * periods * period * cg)
 
 
 def flume_scene(kd: float, depth: float, spacing: float, length: float, width_layers: int,
@@ -116,7 +129,7 @@ def flume_scene(kd: float, depth: float, spacing: float, length: float, width_la
     from .scene import scene_from_document
 
     period = period_for(kd, depth)
-    wavelength = 2 * math.pi * depth / kd
+    wavelength = wavelength_for(kd, depth)
     stroke = wave_steepness * wavelength / biesel_ratio(kd)
     width = width_layers * spacing
     cg = group_velocity(kd, depth)
@@ -155,15 +168,12 @@ def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
                                         backend, iterations, cfl)
     sim = Simulation(scene)
     params = sim.params
-    wavelength = 2 * math.pi * depth / kd
+    wavelength = wavelength_for(kd, depth)
     cg = group_velocity(kd, depth)
     piston_mean = stroke / 2 + params.h  # the piston's mean position (scene.piston_position)
     first = FIRST_GAUGE_DEPTHS * depth
     gauges = piston_mean + np.linspace(first, first + wavelength, GAUGES)
-    # each gauge's window: the front and the start-up transient have passed it, and the
-    # reflection from the far wall has not yet come back to it
-    starts = gauges / cg + 2 * period
-    ends = (2 * length - gauges) / cg - 0.5 * period
+    starts, ends = measuring_window(gauges, length, period, cg)
     width = width_layers * spacing
     reach = 4 * spacing  # the triangle window's half-width b
     transfer = _sinc(kd / depth * reach / 2) ** 2
@@ -197,7 +207,7 @@ def simulate_piston(kd: float, depth: float = 0.15, spacing: float = 0.0125,
     distance = gauges - piston_mean
     generated, damping, spread, generated_error = decay_fit(distance, np.asarray(fitted))
     return WaveResult(kd, period, stroke, biesel_ratio(kd) * stroke, float(np.mean(fitted)),
-                      spread, (float(starts[-1]), float(ends[-1])), sim.n_particles, iterations,
+                      spread, (float(starts[-1]), float(ends[-1])), sim.n_particles,
                       tuple(float(x) for x in distance), tuple(float(h) for h in fitted),
                       generated, generated_error, damping, depth)
 
