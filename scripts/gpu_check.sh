@@ -29,6 +29,9 @@
 #   wavemaker the piston wave maker against Biesel's transfer function at k d = 0.6, 1.0, 1.6
 #             (scripts/wave_maker.py --backend gpu, PBF_WAVEMAKER_SPACING default 0.004 m: 38
 #             particles over the 0.15 m depth, ~150k particles a case): wave_maker.md
+#   startup   the 16,200-particle dam break (a = 0.25 m, dt 1 ms, 0.41 s, 42 frames) through
+#             `pbf run` three times, the first with an empty CuPy kernel cache: each run's wall
+#             time from process start to exit beside the summary pbf prints
 # Each step's output goes to $PBF_LOGS/STEP.log (default ./gpu_check_logs) as it runs, its
 # other files (JSON, CSV, plots) beside it. Wheels in .whl/ and .whl-numba/
 # (scripts/fetch_device_wheels.sh) are installed first into /tmp/pbf-wheels, for a machine
@@ -142,6 +145,35 @@ print('emitted', int(emitted), 'held steps', int(held), 'rate', emitted * 0.025 
 " && "$PY" -P -m pbfcli.cli run fountain --backend gpu --overwrite -o fine.h5 \
                 --set fluid.spacing=0.0125 && "$PY" -P -m pbfcli.cli info fine.h5 \
             && rm -f whole.h5 part.h5 fine.h5) ;;
+    startup)
+        cat > "$out/dam16k.toml" <<'SCENE'
+[simulation]
+duration = 0.41
+dt = 0.001
+iterations = 4
+[fluid]
+spacing = 0.008333333333333333
+[[fluid.block]]
+min = [0.0, 0.0, 0.0]
+max = [0.25, 0.5, 0.075]
+[physics]
+relaxation = 0.01
+[domain]
+min = [0.0, 0.0, 0.0]
+max = [1.0, 0.75, 0.075]
+[output]
+path = "dam16k.h5"
+fps = 100
+SCENE
+        export CUPY_CACHE_DIR=$out/cupy_cache
+        rm -rf "$CUPY_CACHE_DIR"
+        for attempt in cold warm warm; do
+            start=$EPOCHREALTIME
+            (cd "$out" && "$VENV/bin/pbf" run dam16k.toml --backend gpu --overwrite)
+            echo "$attempt cache: $(python3 -c "print(f'{$EPOCHREALTIME - $start:.2f}')") s wall, process start to exit"
+        done
+        (cd "$out" && "$VENV/bin/pbf" info dam16k.h5 | head -5; rm -rf dam16k.h5 cupy_cache)
+        unset CUPY_CACHE_DIR ;;
     wheels)
         python3 -c "import numba, llvmlite; print('numba', numba.__version__, 'llvmlite', llvmlite.__version__)" ;;
     cpu_scaling)
