@@ -144,6 +144,8 @@ def test_every_cited_paper_equation_is_listed():
 def test_nothing_cites_a_file_outside_the_repository():
     found = [f"{f}:{line}: {m.group(0)!r}" for pattern in OUTSIDE
              for f, line, m in citations(pattern)]
+    found += [f"docs/design.md: {m.group(0)!r}" for pattern in OUTSIDE
+              for m in pattern.finditer(design_text())]
     assert not found, "citations outside the repository:\n" + "\n".join(found)
 
 
