@@ -1,4 +1,4 @@
-// grid.cu: the sorted uniform grid (DESIGN §2): a counting sort of particles by cell key.
+// grid.cu: the sorted uniform grid (docs/design.md §2): a counting sort of particles by cell key.
 //
 // Pass 1 (pbf_predict / pbf_cell_keys): key per particle and a histogram count[key].
 // Pass 2 (pbf_scan_*): start = exclusive prefix sum of count, start[n_buckets] = n.

@@ -1,4 +1,4 @@
-// predict.cu: lines 1-4 of Algorithm 1, fused with the first pass of the grid build (DESIGN §2).
+// predict.cu: lines 1-4 of Algorithm 1, fused with the first pass of the grid build (docs/design.md §2).
 #include "common.cuh"
 
 // pbf_predict: for every particle i (storage order)

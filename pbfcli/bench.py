@@ -1,4 +1,4 @@
-"""``pbf bench``: ms per step of the shipped bench scene (configs/bench.toml) scaled to each particle count (DESIGN §6, §8).
+"""``pbf bench``: ms per step of the shipped bench scene (configs/bench.toml) scaled to each particle count (docs/design.md §6, §8).
 
 The scene's geometry is kept and ``fluid.spacing`` chosen so that the fluid block holds about the
 asked count; where the spacing shrinks, ``dt`` shrinks with it so that the CFL number
@@ -23,7 +23,7 @@ from .errors import InputError
 from .metrics import density_error
 
 #: Per-frame times (one step, 4 iterations) that the 2021 CSC417 CUDA implementation by Qie & Su
-#: reported on an RTX 3070 Ti, in ms (DESIGN §8).
+#: reported on an RTX 3070 Ti, in ms (docs/design.md §8).
 REFERENCE_MS = {2_000: 6.0, 12_000: 10.0, 27_000: 21.0, 80_000: 64.0}
 REFERENCE_CARD = "RTX 3070 Ti (Qie & Su, CSC417 2021)"
 _COUNT = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([kKmM]?)\s*$")
@@ -130,7 +130,7 @@ def peak_resident_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-#: steps between two frames of the end-to-end run (DESIGN §8: what users run)
+#: steps between two frames of the end-to-end run (docs/design.md §8: what users run)
 END_TO_END_FRAME_STEPS = 10
 
 

@@ -4,7 +4,7 @@ Each unordered pair {i, j} with ``|p_i - p_j| <= h`` is stored once, as (i, j) w
 sorted by (i, j) so that the order (and with it every sum) is deterministic. Neighbour sums over
 both directions become two sparse matrix-vector products in compiled code: ``U @ x`` for the
 pairs where a particle is the first index, ``U.T @ x`` for those where it is the second
-(DESIGN §8's lead). There is no capacity and so nothing to overflow.
+(docs/design.md §8). There is no capacity and so nothing to overflow.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Stability at the extremes (DESIGN §7): no NaN or Inf, every particle inside the domain,
+"""Stability at the extremes (docs/design.md §7): no NaN or Inf, every particle inside the domain,
 velocities bounded — or a refusal before the run with a clear message."""
 
 import numpy as np

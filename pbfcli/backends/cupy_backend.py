@@ -508,7 +508,7 @@ class CupyBackend(Backend):
         self._launch("pbf_rank", key=self.key, id=ids, unsorted=self.unsorted, order=self.order)
 
     def find_neighbors(self):
-        # keys and the cell histogram were computed by pbf_predict at p (fused, DESIGN §2)
+        # keys and the cell histogram were computed by pbf_predict at p (fused, docs/design.md §2)
         self._sort_by_key(self.id)
         self._launch("pbf_gather", order=self.order, x=self.x, v=self.v, p=self.p, id=self.id,
                      x_out=self.spare_x, v_out=self.spare_v, p0_out=self.p0,
