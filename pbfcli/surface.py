@@ -13,9 +13,17 @@ about half a particle spacing beyond it, because the solver's wall layer of part
 the wall and their volume extends past it. That mesh encloses the particles' volume N m / rho0
 (within a few per cent on a resting tank) and is the default. For pictures, the vertices can be
 clamped into the domain box (``domain=``; ``clamp=True`` below), so that the surface lies flat
-on the floor and against the walls; clamping moves vertices only, so a closed mesh stays closed,
-and the mesh then encloses the fluid inside the tank, a few per cent less. Units are metres
+on the floor and against the walls; clamping moves vertices (and mends the faces it flattens,
+below), so a closed mesh stays closed, and the mesh then encloses the fluid inside the tank, a
+few per cent less. Units are metres
 throughout; the mesh is in world coordinates, as the trajectory's points are.
+
+The mesh handed out has no degenerate parts (:func:`without_degenerate_parts`): the smoothing
+shrinks a lone droplet towards a point, and such a piece smaller than a particle is dropped;
+clamping flattens the faces beyond an edge of the box onto a line, and those are repaired (a
+zero-length edge collapsed, a flat triangle's long edge flipped), so that the clamped mesh stays
+closed. Every face has an area, every vertex belongs to a face, and every normal is finite and
+of unit length (where splashsurf gives none, the area-weighted normal of the vertex's faces).
 """
 
 from __future__ import annotations
@@ -32,6 +40,11 @@ from .extras import require
 DEFAULT_ISO_VALUE = 0.6          # splashsurf's own default threshold of the colour field
 DEFAULT_CUBE_SIZE = 0.75         # marching-cubes cell edge in r: 2.7 cells per particle spacing
 DEFAULT_SMOOTHING_ITERATIONS = 25  # weighted Laplacian passes over the mesh (0: raw mesh)
+#: a connected piece of the surface whose bounding box has a diagonal under this (in particle
+#: radii) is dropped: what the smoothing leaves of a lone droplet (a whole one measures about 4)
+MIN_PIECE_SIZE = 1.0
+#: a face whose area is under this (in squared particle radii) is degenerate
+MIN_FACE_AREA = 1e-12
 
 
 @dataclass(frozen=True)
@@ -127,15 +140,212 @@ def reconstruct(positions, params: SurfaceParams, domain=None, point_data=None):
         compute_normals=True, normals_smoothing_iters=10 if iterations else None,
         subdomain_grid=True)
     vertices = np.asarray(mesh.mesh.vertices, dtype=np.float64)
-    triangles = np.asarray(mesh.mesh.triangles, dtype=np.int64)
+    triangles = np.asarray(mesh.mesh.triangles, dtype=np.int64).reshape(-1, 3)
     if domain is not None:
         lo, hi = (np.asarray(c, dtype=np.float64) for c in domain)
         vertices = np.clip(vertices, lo, hi)
-    surface = pv.PolyData.from_regular_faces(vertices.astype(np.float32), triangles)
-    for name, values in mesh.point_attributes.items():
-        values = np.asarray(values)
-        surface.point_data["Normals" if name == "normals" else name] = values.astype(np.float32)
+    data = {"Normals" if name == "normals" else name: np.asarray(values)
+            for name, values in mesh.point_attributes.items()}
+    vertices, triangles, data = without_degenerate_parts(
+        vertices.astype(np.float32), triangles, data, params.particle_radius)
+    surface = pv.PolyData.from_regular_faces(vertices, triangles)
+    for name, values in data.items():
+        surface.point_data[name] = values.astype(np.float32)
     return surface
+
+
+def face_areas(vertices, triangles) -> np.ndarray:
+    """Area (m^2) of each triangle [M, 3] of ``vertices`` [N, 3], computed in float64."""
+    p = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    return 0.5 * np.linalg.norm(np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]]),
+                                axis=1)
+
+
+def without_degenerate_parts(vertices, triangles, point_data: dict, particle_radius: float):
+    """A triangle mesh (``vertices`` [N, 3] float32, ``triangles`` [M, 3], ``point_data`` of
+    [N] or [N, 3] arrays, ``Normals`` among them) without degenerate parts:
+
+    1. connected pieces smaller than MIN_PIECE_SIZE particle radii are dropped;
+    2. edges of zero length are collapsed (their ends are one point), and the faces left
+       without three corners dropped;
+    3. flat faces (three corners on a line) are mended by edge flips and merges
+       (:func:`_mend_flat_faces`), which keep a closed mesh closed; one left flat is dropped;
+    4. vertices no face uses are dropped;
+    5. each normal is made finite and of unit length: splashsurf's, or where that is not
+       finite or zero, the area-weighted normal of the vertex's faces.
+    Returns (vertices, triangles, point_data) of the mesh that is left.
+    """
+    vertices = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
+    triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    data = dict(point_data)
+    min_area = MIN_FACE_AREA * particle_radius ** 2
+    triangles = _drop_small_pieces(vertices, triangles, MIN_PIECE_SIZE * particle_radius)
+    area = face_areas(vertices, triangles)
+    if (area <= min_area).any():
+        triangles = _collapse_zero_length_edges(vertices, triangles)
+        triangles = _mend_flat_faces(vertices, triangles.copy(), min_area)
+        triangles = triangles[face_areas(vertices, triangles) > min_area]
+    used = np.zeros(len(vertices), dtype=bool)
+    used[triangles.ravel()] = True
+    new_index = np.cumsum(used) - 1
+    triangles = new_index[triangles]
+    vertices = vertices[used]
+    data = {name: np.asarray(values)[used] for name, values in data.items()}
+    data["Normals"] = _unit_normals(vertices, triangles, data.get("Normals"))
+    return vertices, triangles, data
+
+
+def _drop_small_pieces(vertices, triangles, min_size: float) -> np.ndarray:
+    """``triangles`` without the connected pieces whose bounding box's diagonal is < min_size."""
+    if len(triangles) == 0:
+        return triangles
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(vertices)
+    edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]]])
+    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])),
+                       shape=(n, n))
+    count, piece = connected_components(graph, directed=False)
+    p = vertices.astype(np.float64)
+    lo = np.full((count, 3), np.inf)
+    hi = np.full((count, 3), -np.inf)
+    np.minimum.at(lo, piece, p)
+    np.maximum.at(hi, piece, p)
+    small = np.linalg.norm(hi - lo, axis=1) < min_size
+    return triangles[~small[piece[triangles[:, 0]]]]
+
+
+def _collapse_zero_length_edges(vertices, triangles) -> np.ndarray:
+    """The ends of each edge of zero length made one vertex (no vertex moves), and the faces
+    that then repeat a corner dropped."""
+    edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    same = (vertices[edges[:, 0]] == vertices[edges[:, 1]]).all(axis=1)
+    if not same.any():
+        return triangles
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(vertices)
+    pairs = edges[same]
+    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])),
+                       shape=(n, n))
+    _, group = connected_components(graph, directed=False)
+    first = np.full(group.max() + 1, n)
+    np.minimum.at(first, group, np.arange(n))
+    triangles = first[group][triangles]
+    keep = ((triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2])
+            & (triangles[:, 2] != triangles[:, 0]))
+    merged = np.zeros(n, dtype=bool)
+    merged[first[group[pairs.ravel()]]] = True
+    return _without_opposite_twins(triangles[keep], merged)
+
+
+def _without_opposite_twins(triangles, merged) -> np.ndarray:
+    """Drop each pair of faces on the same three vertices (a pocket of no volume); only faces
+    with a corner where ``merged`` [N] is True (vertices that absorbed others) can be such."""
+    near = np.flatnonzero(merged[triangles].any(axis=1))
+    if len(near) == 0:
+        return triangles
+    key = np.sort(triangles[near], axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    twin = np.zeros(len(triangles), dtype=bool)
+    twin[near[counts[inverse.ravel()] > 1]] = True
+    return triangles[~twin]
+
+
+def _mend_flat_faces(vertices, triangles, min_area: float, rounds: int = 12) -> np.ndarray:
+    """Faces of area <= min_area (corners on a line, none repeated) mended in rounds: the
+    longest edge of a flat face is flipped with the face on its other side, where both new faces
+    have an area and the new edge is not there already; where that face is flat too (all four
+    corners on one line), the flat face's free corner is moved onto the other's, which drops
+    both; where neither, the free corner is moved onto the nearer end of the long edge (a move
+    along the line the three lie on), which drops the face and its neighbour on that side.
+    Each keeps a closed mesh closed."""
+    p = vertices.astype(np.float64)
+    n = len(p)
+    for _ in range(rounds):
+        area = face_areas(p, triangles)
+        flat = np.flatnonzero(area <= min_area)
+        if len(flat) == 0:
+            break
+        t = triangles[flat]
+        lengths = np.stack([np.sum((p[t[:, i]] - p[t[:, (i + 1) % 3]]) ** 2, axis=1)
+                            for i in range(3)], axis=1)
+        i = np.argmax(lengths, axis=1)
+        a, b, o = (t[np.arange(len(t)), (i + k) % 3] for k in range(3))
+        directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]],
+                                   triangles[:, [2, 0]]])
+        keys = directed[:, 0] * n + directed[:, 1]
+        order = np.argsort(keys)
+        keys = keys[order]
+        owner = order % len(triangles)
+
+        def face_with(u, v):
+            at = np.minimum(np.searchsorted(keys, u * n + v), len(keys) - 1)
+            return np.where(keys[at] == u * n + v, owner[at], -1)
+
+        g = face_with(b, a)
+        moved = np.arange(n)
+        busy_faces, busy_vertices, changed = set(), set(), False
+        for f, pa, pb, po, pg in zip(flat.tolist(), a.tolist(), b.tolist(), o.tolist(),
+                                     g.tolist()):
+            if pg < 0 or f in busy_faces or pg in busy_faces:
+                continue
+            x = next(v for v in triangles[pg].tolist() if v not in (pa, pb))
+            corners = {pa, pb, po, x}
+            if x == po or corners & busy_vertices:
+                continue
+            first, second = (pa, x, po), (x, pb, po)
+            if area[pg] <= min_area:
+                moved[po] = x  # both faces on one line: po onto x drops them
+            elif (face_with(np.array([po, x]), np.array([x, po])) < 0).all() and \
+                    face_areas(p, [first, second]).min() > min_area:
+                triangles[f], triangles[pg] = first, second
+            else:  # no flip: po onto the nearer end of the long edge, along it
+                nearer = pa if np.sum((p[po] - p[pa]) ** 2) <= np.sum((p[po] - p[pb]) ** 2) \
+                    else pb
+                moved[po] = nearer
+            busy_faces |= {f, pg}
+            busy_vertices |= corners
+            changed = True
+        if not changed:
+            break
+        triangles = moved[triangles]
+        keep = ((triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2])
+                & (triangles[:, 2] != triangles[:, 0]))
+        merged = np.zeros(n, dtype=bool)
+        merged[moved[moved != np.arange(n)]] = True
+        triangles = _without_opposite_twins(triangles[keep], merged)
+    return triangles
+
+
+def _unit_normals(vertices, triangles, normals) -> np.ndarray:
+    """``normals`` [N, 3] each scaled to unit length; where one is missing, not finite or zero,
+    the area-weighted sum of the normals of the vertex's faces instead (every vertex is a
+    corner of a face of non-zero area)."""
+    p = vertices.astype(np.float64)
+    n = np.full((len(p), 3), np.nan) if normals is None else \
+        np.asarray(normals, dtype=np.float64).reshape(-1, 3).copy()
+    length = np.linalg.norm(n, axis=1)
+    bad = ~(np.isfinite(length) & (length > 0))
+    if bad.any():
+        t = triangles
+        face = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
+        summed = np.zeros_like(p)
+        for corner in range(3):
+            np.add.at(summed, t[:, corner], face)
+        n[bad] = summed[bad]
+        length = np.linalg.norm(n, axis=1)
+        still = ~(np.isfinite(length) & (length > 0))
+        if still.any():  # faces whose normals cancel: the normal of one of them
+            one = np.zeros_like(p)
+            for corner in range(3):
+                one[t[:, corner]] = face
+            n[still] = one[still]
+            length = np.linalg.norm(n, axis=1)
+    return (n / length[:, None]).astype(np.float32)
 
 
 def domain_of(scene: dict):

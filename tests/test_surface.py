@@ -63,7 +63,8 @@ def test_clamped_surface_lies_in_the_domain_and_stays_closed(resting_tank):
     points = np.asarray(clamped.points)
     assert (points >= lo - 1e-6).all() and (points <= hi + 1e-6).all()
     assert open_edges(clamped) == (0, 0)
-    assert clamped.n_cells == free.n_cells
+    # the faces clamping flattens onto the box's edges are mended away: a few, not more
+    assert 0.99 * free.n_cells < clamped.n_cells <= free.n_cells
     assert enclosed_volume(clamped) < enclosed_volume(free)
     floor = points[:, 1] < lo[1] + 1e-6  # the bottom is flat on the floor
     assert floor.sum() > 100
