@@ -70,3 +70,28 @@ def test_a_stale_lock_file_is_taken_over(tmp_path):
             OutputLock(out).acquire()  # this process holds it: another try is refused
         assert held.fd is not None
     assert not lock_path(out).exists()
+
+
+@pytest.mark.parametrize("plant", ["symlink-to-a-file", "dangling-symlink", "hard-link",
+                                   "fifo"])
+def test_a_lock_file_planted_as_a_link_is_refused_never_written_through(tmp_path, plant):
+    import os
+
+    out, away = tmp_path / "out.h5", tmp_path / "away"
+    away.mkdir()
+    target = away / "target"
+    target.write_bytes(b"keep me")
+    sidecar = lock_path(out)
+    if plant == "symlink-to-a-file":
+        sidecar.symlink_to(target)
+    elif plant == "dangling-symlink":
+        sidecar.symlink_to(away / "absent")
+    elif plant == "hard-link":
+        os.link(target, sidecar)
+    else:
+        os.mkfifo(sidecar)
+    with pytest.raises(InputError, match="lock file") as refused:
+        OutputLock(out).acquire()
+    assert len(str(refused.value).splitlines()) == 1
+    assert sorted(p.name for p in away.iterdir()) == ["target"]
+    assert target.read_bytes() == b"keep me"

@@ -6,6 +6,8 @@ locks (``lockf``) are dropped when any descriptor of the file closes, which HDF5
 do all the time. The kernel releases a ``flock`` when its holder dies, even by SIGKILL, so a
 stale sidecar (nobody holding it) is simply locked again. The holder writes its pid and host
 into the sidecar, so that a refused run can say who writes the file; a clean end removes it.
+The sidecar is opened with ``O_NOFOLLOW`` and must be a plain file of one link: a symbolic or
+hard link planted at its name is refused, never written through.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import fcntl
 import os
 import socket
+import stat
 from pathlib import Path
 
 from ..errors import InputError
@@ -36,10 +39,21 @@ class OutputLock:
     def acquire(self) -> "OutputLock":
         while True:
             try:
-                fd = os.open(self.sidecar, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+                fd = os.open(self.sidecar, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC
+                             | os.O_NONBLOCK, 0o644)
             except OSError as exc:
+                if self.sidecar.is_symlink():
+                    raise InputError(f"output {str(self.path)!r}: its lock file "
+                                     f"{str(self.sidecar)!r} is a symbolic link (to "
+                                     f"{os.readlink(self.sidecar)!r}); remove it") from None
                 raise InputError(f"output {str(self.path)!r}: cannot create its lock file "
                                  f"{str(self.sidecar)!r} ({exc.strerror or exc})") from None
+            opened = os.fstat(fd)
+            if not stat.S_ISREG(opened.st_mode) or opened.st_nlink != 1:
+                os.close(fd)
+                kind = "a hard link" if stat.S_ISREG(opened.st_mode) else "not a plain file"
+                raise InputError(f"output {str(self.path)!r}: its lock file "
+                                 f"{str(self.sidecar)!r} is {kind}; remove it")
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
@@ -50,7 +64,7 @@ class OutputLock:
                                  "it first") from None
             # a run ending cleanly removes the sidecar: the one locked must still be the path's
             try:
-                same = os.stat(self.sidecar).st_ino == os.fstat(fd).st_ino
+                same = os.lstat(self.sidecar).st_ino == os.fstat(fd).st_ino
             except FileNotFoundError:
                 same = False
             if same:
@@ -66,7 +80,7 @@ class OutputLock:
         if self.fd is None:
             return
         try:
-            if os.stat(self.sidecar).st_ino == os.fstat(self.fd).st_ino:
+            if os.lstat(self.sidecar).st_ino == os.fstat(self.fd).st_ino:
                 os.unlink(self.sidecar)
         except OSError:
             pass  # gone already, or the folder went read-only: the lock still drops below
