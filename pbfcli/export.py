@@ -10,7 +10,9 @@ surface's normals as ``nx ny nz``, which Blender and Houdini read), OBJ (surface
 normals, triangles), VTP and VTU (VTK's XML PolyData and UnstructuredGrid, every field). PLY is
 written here from its specification (VTK's PLY writer keeps no point fields but colours);
 OBJ, VTP and VTU by VTK through PyVista. Each file is written under a hidden temporary name
-and renamed when complete.
+that is created new (:func:`pbfcli.files.temporary_beside`) and renamed when complete, so a
+link planted at a name in the folder is replaced, never written through; a folder that is a
+symbolic link is refused.
 
 splashsurf works in parallel, so two reconstructions of one frame list the same vertices and
 triangles in different orders: the surface is the same, the files are not byte for byte.
@@ -27,6 +29,7 @@ import numpy as np
 
 from .errors import InputError
 from .extras import require
+from .files import refuse_link, temporary_beside
 from .trajectory import Trajectory
 
 #: the formats each kind of file can be written in
@@ -93,7 +96,7 @@ def write_mesh(mesh, path, fmt: str | None = None, is_surface: bool | None = Non
     fmt = (fmt or path.suffix.lstrip(".")).lower()
     if is_surface is None:
         is_surface = isinstance(mesh, pv.PolyData) and len(mesh.faces) > 0
-    tmp = path.with_name(f".{path.stem}.partial.{fmt}")
+    tmp = temporary_beside(path, f".{fmt}")
     try:
         if fmt == "ply":
             data = {name: np.asarray(mesh.point_data[name]) for name in mesh.point_data.keys()}
@@ -124,6 +127,7 @@ def _unstructured(pv, mesh):
 
 
 def _check_folder(folder: Path) -> None:
+    refuse_link(folder)
     if folder.exists() and not folder.is_dir():
         raise InputError(f"output {str(folder)!r} exists and is not a folder")
     parent = folder if folder.exists() else folder.parent

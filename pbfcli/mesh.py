@@ -13,7 +13,10 @@ Grid: spacing h / SDF_CELLS_PER_H, covering the mesh's box padded by h plus two 
 every point within the kernel support of the surface lies inside the grid. The field is cached
 (``.npz``) in a ``.pbf-sdf`` folder beside the mesh, or in the user's cache folder when that is
 not writable, under a hash of the mesh file's bytes, its transform and the grid spacing: a sweep
-over other keys loads it in milliseconds.
+over other keys loads it in milliseconds. A cache folder is used only if it is a folder of this
+user's, not a symbolic link (another user's folder at the shared temporary folder's name, or a
+link planted at ``.pbf-sdf``, is passed over): the field is neither read from nor written to a
+place someone else chose.
 
 Trilinear interpolation (the same arithmetic in NumPy here, in the Numba backend and in
 ``kernels/common.cuh``): u = (x - origin) / dx clamped to the grid; d is the trilinear blend of
@@ -26,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import stat
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -139,6 +143,15 @@ def _cache_folders(mesh_path: Path) -> list[Path]:
             Path(tempfile.gettempdir()) / f"pbfcli-sdf-{os.getuid()}"]
 
 
+def _own_folder(folder: Path) -> bool:
+    """Whether ``folder`` is a folder (not a symbolic link) that this user owns."""
+    try:
+        info = os.lstat(folder)
+    except OSError:
+        return False
+    return stat.S_ISDIR(info.st_mode) and info.st_uid == os.getuid()
+
+
 def mesh_sdf(path: Path, key: str, source: str, h: float, origin, scale: float = 1.0,
              rotate=(0.0, 0.0, 0.0), translate=(0.0, 0.0, 0.0),
              spacing: float | None = None) -> MeshSDF:
@@ -153,7 +166,7 @@ def mesh_sdf(path: Path, key: str, source: str, h: float, origin, scale: float =
     name = f"{path.stem}-{digest.hexdigest()[:24]}.npz"
     for folder in _cache_folders(path):
         cached = folder / name
-        if cached.is_file():
+        if _own_folder(folder) and not cached.is_symlink() and cached.is_file():
             try:
                 with np.load(cached) as z:
                     return MeshSDF(tuple(float(x) for x in z["origin"]), float(z["spacing"]),
@@ -164,7 +177,9 @@ def mesh_sdf(path: Path, key: str, source: str, h: float, origin, scale: float =
     sdf = sample_sdf(mesh, dx, h, np.asarray(origin, dtype=np.float64), key, source, str(path))
     for folder in _cache_folders(path):
         try:
-            folder.mkdir(parents=True, exist_ok=True)
+            folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+            if not _own_folder(folder):
+                continue
             with tempfile.NamedTemporaryFile(dir=folder, suffix=".npz", delete=False) as tmp:
                 np.savez(tmp, origin=np.asarray(sdf.origin), spacing=sdf.spacing,
                          values=sdf.values)

@@ -11,6 +11,8 @@ One frame at a time: a frame's positions and colour field are read from the traj
 into the plotter's point buffers, rendered and handed to the writer (imageio-ffmpeg's ffmpeg for
 MP4, Pillow for GIF and PNG), so memory does not grow with the trajectory's length (a GIF's
 palette frames excepted: Pillow assembles the file at the end, one byte per pixel per frame).
+Each file is written under a new temporary name (:func:`pbfcli.files.temporary_beside`) and
+renamed onto its own when complete: a link planted at a name is replaced, never written through.
 
 Offscreen needs OpenGL through EGL (VTK's PyPI wheel; Mesa's llvmpipe on a machine without a
 GPU). Whether it is there is tested once per process in a child process, because VTK crashes
@@ -34,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .files import refuse_link, temporary_beside
 from .trajectory import Trajectory
 
 # Image sides in pixels, for `pbf render` and the scene's render.size alike. VTK's EGL window on
@@ -211,6 +214,7 @@ def _check_writable(path: Path, kind: str, trajectory: Path) -> None:
     folder = path if kind == "frames" else (path.parent if str(path.parent) else Path("."))
     parent = folder.parent if kind == "frames" else folder
     if kind == "frames":
+        refuse_link(folder)  # the frames go into this folder, not into one a link names
         if folder.exists() and not folder.is_dir():
             raise InputError(f"output {str(path)!r} exists and is not a folder")
         if not folder.exists() and not parent.is_dir():
@@ -835,7 +839,7 @@ class _Mp4Writer:
     def __init__(self, path: Path, size, fps: float):
         imageio_ffmpeg = _require("imageio_ffmpeg")
         self.path, self.size = path, size
-        self.tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+        self.tmp = temporary_beside(path)  # ffmpeg (-y) writes over this new file of ours
         self._gen = imageio_ffmpeg.write_frames(
             str(self.tmp), size, fps=float(fps), codec="libx264", quality=None,
             pix_fmt_in="rgb24", pix_fmt_out="yuv420p", macro_block_size=1,
@@ -863,7 +867,7 @@ class _GifWriter:
     def __init__(self, path: Path, size, fps: float):
         self.path, self.frames = path, []
         self.duration = max(20, int(round(100.0 / fps)) * 10)  # GIF counts centiseconds
-        self.tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+        self.tmp: Path | None = None
 
     def write(self, img: np.ndarray) -> None:
         Image = _require("PIL.Image")
@@ -876,6 +880,7 @@ class _GifWriter:
         # Each frame its own median-cut palette (a palette shared by all frames bands the
         # colours visibly), and optimize: Pillow drops the unused palette entries and stores
         # only the rectangle that changed from the frame before; a third of the size here.
+        self.tmp = temporary_beside(self.path)
         first.save(self.tmp, format="GIF", save_all=True, append_images=rest,
                    duration=self.duration, loop=0, optimize=True, disposal=1)
         os.replace(self.tmp, self.path)
@@ -883,7 +888,8 @@ class _GifWriter:
 
     def abort(self) -> None:
         self.frames = []
-        self.tmp.unlink(missing_ok=True)
+        if self.tmp is not None:
+            self.tmp.unlink(missing_ok=True)
 
 
 class _PngWriter:
@@ -899,9 +905,13 @@ class _PngWriter:
     def write(self, img: np.ndarray) -> None:
         Image = _require("PIL.Image")
         target = self.path if self.single else self.path / PNG_PATTERN.format(len(self.files))
-        tmp = target.with_name(f".{target.name}.partial.png")
-        Image.fromarray(img).save(tmp, format="PNG", compress_level=3)
-        os.replace(tmp, target)  # a frame on disk is always complete
+        tmp = temporary_beside(target)
+        try:
+            Image.fromarray(img).save(tmp, format="PNG", compress_level=3)
+            os.replace(tmp, target)  # a frame on disk is always complete
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
         self.files.append(target)
 
     def close(self) -> list[Path]:

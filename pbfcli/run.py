@@ -24,6 +24,7 @@ from .metrics import FRAME_SUMS, FrameMetrics, metrics_from_sums, reduce_sums
 from .params import SimParams
 from .scene import Scene
 from .simulation import Simulation
+from .files import refuse_link
 from .trajectory import (IsolationFailed, OutputLock, ResumePoint, Trajectory, TrajectoryWriter,
                          isolated, writer_alive)
 from .trajectory.writer import failure_cause
@@ -99,9 +100,7 @@ def check_output_path(path: Path, overwrite: bool) -> Path:
         raise InputError(f"output {str(path)!r} is a folder; give a file name such as out.h5")
     if path.exists() and not overwrite:
         raise InputError(f"output {str(path)!r} exists; pass --overwrite to replace it")
-    if path.is_symlink():  # --overwrite replaces this file, never the one a link points to
-        raise InputError(f"output {str(path)!r} is a symbolic link (to "
-                         f"{str(path.resolve())!r}); name the file itself")
+    refuse_link(path)  # --overwrite replaces this file, never the one a link points to
     if path.exists() and not os.access(path, os.W_OK):
         raise InputError(f"output {str(path)!r} exists and is not writable")
     return path
@@ -372,6 +371,7 @@ def run_scene(scene: Scene, output: str | Path | None = None, **options) -> RunS
     """
     path = output_path(scene, output)
     check_output_folder(path)
+    refuse_link(path)  # --resume writes into the file itself, never into one a link points to
     with OutputLock(path):
         return _run_locked(scene, path, **options)
 

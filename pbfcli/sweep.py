@@ -36,6 +36,7 @@ import numpy as np
 
 from .errors import InputError
 from .extras import require
+from .files import write_beside
 
 RESULT_COLUMNS = ("variant", "status", "backend", "device", "precision", "particles", "steps",
                   "ms_per_step", "s_per_simulated_s", "position_error", "density_error", "density_error_ref",
@@ -276,30 +277,33 @@ class SweepResult:
 
 def _write_results(folder: Path, rows: list[dict]) -> None:
     """Rewrite results.json and results.csv atomically (a reader never sees half a file)."""
-    tmp = folder / "results.json.tmp"
-    tmp.write_text(json.dumps(rows, indent=1))
-    tmp.replace(folder / "results.json")
-    tmp = folder / "results.csv.tmp"
-    with tmp.open("w", newline="") as fh:
+    write_beside(folder / "results.json", lambda fh: fh.write(json.dumps(rows, indent=1)), "w")
+
+    def table(fh):
         writer = csv.DictWriter(fh, fieldnames=RESULT_COLUMNS, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
-    tmp.replace(folder / "results.csv")
+
+    write_beside(folder / "results.csv", table, "w", newline="")
 
 
 def _reference(client, spec: SweepSpec) -> dict:
     """The converged reference run, cached in the results folder (keyed by its overrides)."""
     cache = spec.folder / "reference.npz"
     key = json.dumps({"scene": str(spec.scene), "set": list(spec.base + spec.reference)})
-    if cache.exists():
-        with np.load(cache, allow_pickle=False) as data:
-            if str(data["key"]) == key:
-                return {"times": data["times"], "positions": list(data["positions"]),
-                        "metrics": json.loads(str(data["metrics"]))}
+    if cache.is_file() and not cache.is_symlink():
+        try:
+            with np.load(cache, allow_pickle=False) as data:
+                if str(data["key"]) == key:
+                    return {"times": data["times"], "positions": list(data["positions"]),
+                            "metrics": json.loads(str(data["metrics"]))}
+        except (OSError, ValueError, KeyError):
+            pass  # not a cache of ours: the reference is run again, and the cache replaced
     ref = client.submit(simulate, str(spec.scene), spec.base + spec.reference,
                         pure=False).result()
-    np.savez(cache, key=key, times=ref["times"], positions=np.stack(ref["positions"]),
-             metrics=json.dumps(ref["metrics"]))
+    write_beside(cache, lambda fh: np.savez(fh, key=key, times=ref["times"],
+                                            positions=np.stack(ref["positions"]),
+                                            metrics=json.dumps(ref["metrics"])))
     return {k: ref[k] for k in ("times", "positions", "metrics")}
 
 
@@ -409,6 +413,6 @@ def pareto_plot(rows: list[dict], path: Path, error: str = "position_error") -> 
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
+    write_beside(path, lambda fh: fig.savefig(fh, format=Path(path).suffix.lstrip(".") or "png"))
     plt.close(fig)
     return path
