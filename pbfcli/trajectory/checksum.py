@@ -3,14 +3,18 @@ written whole (``H5Dwrite_chunk``) instead of through HDF5's filter pipeline.
 
 HDF5 computes Fletcher-32 in its filter one 16-bit word at a time under the library's lock: for
 a frame of a million particles it costs more than writing the frame. The same checksum computed
-here, compiled and outside the GIL, gives the same stored bytes: the chunk's data followed by the
-checksum as HDF5's ``H5Z_filter_fletcher32`` appends it (little-endian), so the file, and what
-every reader checks, is unchanged. Without Numba the writer keeps HDF5's filter.
+here, in NumPy's compiled loops and outside the GIL, gives the same stored bytes: the chunk's data
+followed by the checksum as HDF5's ``H5Z_filter_fletcher32`` appends it (little-endian), so the
+file, and what every reader checks, is unchanged.
+
+HDF5's two sums are folded with an end-around carry, which keeps each one's value modulo 65535:
+of the words w_0 .. w_{n-1}, sum1 = Σ w_k and sum2 = Σ (n - k) w_k, each stored as the number in
+1 .. 65535 equal to the sum modulo 65535, or 0 when every word is 0 (:func:`_fletcher32` is the
+loop itself, as HDF5 writes it). Since only k modulo 65535 matters in sum2, the words are first
+added up column by column in rows of 65535, and the sums taken over those columns.
 """
 
 from __future__ import annotations
-
-import importlib.util
 
 import numpy as np
 
@@ -45,27 +49,40 @@ def _fletcher32(data: np.ndarray) -> int:
     return (sum2 << np.uint32(16)) | sum1
 
 
-_compiled = None
-#: Numba is imported only by a writer that checksums a chunk (readers never need it)
-_HAVE_NUMBA = importlib.util.find_spec("numba") is not None
+#: the modulus of HDF5's folded sums, and the width of the rows the words are added up in
+MODULUS = 0xFFFF
+_COLUMN = np.arange(MODULUS, dtype=np.uint64)
 
 
 def fletcher32(data) -> int:
     """HDF5's Fletcher-32 of a buffer (any contiguous array or bytes)."""
-    global _compiled
     raw = np.frombuffer(memoryview(data).cast("B"), dtype=np.uint8)
-    if not _HAVE_NUMBA:
-        return int(_fletcher32(raw))
-    if _compiled is None:
-        import numba
+    if raw.size % 2:  # the odd last byte is the high half of one more word
+        raw = np.concatenate([raw, np.zeros(1, dtype=np.uint8)])
+    words = raw.view(">u2")
+    n = words.size
+    whole = n // MODULUS * MODULUS
+    if whole:  # column j: the words k = j (mod 65535); a chunk (< 4 GiB) keeps it under 2^31
+        columns = words[:whole].reshape(-1, MODULUS).sum(axis=0, dtype=np.uint64)
+        columns[:n - whole] += words[whole:]
+    else:
+        columns = words.astype(np.uint64)
+    sum1 = int(columns.sum())
+    if sum1 == 0:
+        return 0
+    sum2 = n * sum1 - int(np.dot(columns, _COLUMN[:columns.size]))  # Σ (n - k) w_k, mod 65535
+    return (_folded(sum2) << 16) | _folded(sum1)
 
-        _compiled = numba.njit(nogil=True, cache=True)(_fletcher32)
-    return int(_compiled(raw))
+
+def _folded(total: int) -> int:
+    """What HDF5's folding leaves of a positive sum: the number in 1 .. 65535 equal to it
+    modulo 65535."""
+    return 1 + (total - 1) % MODULUS
 
 
 def available() -> bool:
     """Whether chunks can be checksummed here fast enough to bypass HDF5's filter."""
-    return _HAVE_NUMBA
+    return True
 
 
 def chunk_bytes(values: np.ndarray) -> np.ndarray:
