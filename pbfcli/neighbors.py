@@ -10,14 +10,17 @@ pairs where a particle is the first index, ``U.T @ x`` for those where it is the
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.spatial import cKDTree
 
 
 class NeighborPairs:
     """The unordered neighbour pairs of one step, with fast symmetric sums over them."""
 
     def __init__(self, positions: np.ndarray, radius: float):
+        # SciPy loads with the first search: the GPU path imports the NumPy backend's geometry
+        # (lattice.obstacle_sdf) but never searches on the CPU
+        from scipy.sparse import csr_matrix
+        from scipy.spatial import cKDTree
+
         self.n = len(positions)
         tree = cKDTree(np.asarray(positions, dtype=np.float64), balanced_tree=False,
                        compact_nodes=False)

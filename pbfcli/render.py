@@ -30,11 +30,14 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import InputError
-from .trajectory import Trajectory
+
+if TYPE_CHECKING:  # h5py loads when a trajectory is opened, not with the scene's size checks
+    from .trajectory import Trajectory
 
 # Image sides in pixels, for `pbf render` and the scene's render.size alike. VTK's EGL window on
 # Mesa's llvmpipe renders up to 16384 a side (16385 comes back as garbage, with no error); 8192
@@ -914,6 +917,8 @@ class _PngWriter:
 # --------------------------------------------------------------------------- the API
 def _open(path: Path) -> Trajectory:
     """Open for reading; a file that a live run holds locked is opened without HDF5's lock."""
+    from .trajectory import Trajectory
+
     try:
         return Trajectory(path)
     except InputError as exc:

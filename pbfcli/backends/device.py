@@ -184,12 +184,13 @@ class CupyDevice(Device):
         return self._cp.get_default_memory_pool().total_bytes()
 
     def host_array(self, shape, dtype):
-        import cupyx
-
+        # cupyx.empty_pinned's own two lines: importing cupyx would load cupyx.scipy and SciPy
+        nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
         try:
-            return cupyx.empty_pinned(shape, dtype=dtype)
+            memory = self._cp.cuda.alloc_pinned_memory(nbytes)
         except self._cp.cuda.runtime.CUDARuntimeError:  # no page-locked memory left
             return np.empty(shape, dtype=dtype)
+        return np.ndarray(shape, dtype=dtype, buffer=memory)
 
     def download_async(self, copies):
         if not self._async_copies:
