@@ -153,18 +153,18 @@ _set_opt = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE"
 @handled
 def run(scene, output, overrides, backend, overwrite, resume, explain, quiet):
     """Simulate SCENE (.toml or .yaml) and stream an HDF5 trajectory."""
-    from .run import explain as explain_scene, format_summary, run_scene
+    from .run import explain as explain_scene, format_summary, process_started, run_scene
     from .scene import load_scene
 
     loaded = load_scene(scene, overrides)
     if explain:
-        click.echo(explain_scene(loaded, backend))
+        click.echo(explain_scene(loaded, backend, started=process_started()))
         return
     if resume and overwrite:
         from .errors import InputError
         raise InputError("--resume and --overwrite exclude each other")
     summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
-                        progress=not quiet, resume=resume,
+                        progress=not quiet, resume=resume, started=process_started(),
                         stop=click.get_current_context().meta["pbf.stop"],
                         on_warning=lambda line: click.echo(f"pbf: warning: {line}", err=True))
     click.echo(summary.backend_reason, err=True)

@@ -35,13 +35,14 @@ class RunWarning(UserWarning):
 
 @dataclass(frozen=True)
 class RunSummary:
-    """What a finished run did."""
+    """What a finished run did. ``frames`` and ``steps`` are the file's (a resumed run's
+    included); ``frames_written`` and ``steps_run`` this call's, over ``stepping_time``."""
 
     path: Path
     frames: int
     steps: int
     n_particles: int
-    wall_time: float
+    wall_time: float  # this call, from its start (or ``started``) to its end
     backend: str
     device: str
     backend_reason: str
@@ -49,10 +50,36 @@ class RunSummary:
     mean_density_error: float = 0.0  # the frames' average density error, averaged over the run
     accuracy_warning: str | None = None  # set when mean_density_error is above the scene's limit
     already_complete: bool = False  # a --resume of a file that held every frame: nothing run
+    frames_written: int = 0  # frames this call wrote
+    steps_run: int = 0  # steps this call ran
+    stepping_time: float = 0.0  # s from this call's first step to its last frame in the file
+    startup_time: float | None = None  # s from the start (``started``) to the first step
+    first_frame_time: float | None = None  # s from the start to the first frame a step made
 
     @property
     def ms_per_step(self) -> float:
-        return 1e3 * self.wall_time / max(1, self.steps)
+        """The stepping rate of this call: its steps (frames included) over ``stepping_time``,
+        start-up left out."""
+        return 1e3 * self.stepping_time / max(1, self.steps_run)
+
+    @property
+    def resumed(self) -> bool:
+        return self.frames_written < self.frames
+
+
+def process_started() -> float:
+    """When this process started, on the :func:`time.perf_counter` clock (Linux: its start
+    time in ``/proc/self/stat``, to the kernel's clock tick; elsewhere: now)."""
+    now = time.perf_counter()
+    try:
+        with open("/proc/self/stat", "rb") as fh:  # the name (field 2) may hold spaces: after ')'
+            start_ticks = int(fh.read().rsplit(b")", 1)[1].split()[19])
+        with open("/proc/uptime", "rb") as fh:
+            uptime = float(fh.read().split()[0])
+        age = uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return now
+    return now - max(0.0, age)
 
 
 def output_path(scene: Scene, output: str | Path | None = None) -> Path:
@@ -241,8 +268,10 @@ def accuracy_warning(scene: Scene, mean_density_error: float) -> str | None:
             "dt = \"auto\" lower it")
 
 
-def explain(scene: Scene, backend: str | None = None) -> str:
-    """The resolved scene in words: particle count, h, mass, dt, memory, stages."""
+def explain(scene: Scene, backend: str | None = None, started: float | None = None) -> str:
+    """The resolved scene in words: particle count, h, mass, dt, memory, stages; with
+    ``started`` (a :func:`time.perf_counter` time, :func:`process_started` for ``pbf run``),
+    the seconds from it to this report."""
     from .backends import resolve_backend_name
     from .lattice import initial_particles
 
@@ -278,6 +307,10 @@ def explain(scene: Scene, backend: str | None = None) -> str:
         *_inflow_text(params, count),
         "stages       " + "\n             ".join(params.stages()),
     ]
+    if started is not None:
+        lines.append(f"start-up     {time.perf_counter() - started:.2f} s to this report (imports, "
+                     "scene, initial lattice); a run adds its backend's set-up before the "
+                     "first step, and its summary says both")
     return "\n".join(lines)
 
 
@@ -366,10 +399,13 @@ def run_scene(scene: Scene, output: str | Path | None = None, **options) -> RunS
     KeyboardInterrupt, the file marked interrupted and resumable. Installs no signal handler:
     a program that owns its process (``pbf run`` does, for SIGTERM) sets ``stop`` from its own.
 
-    Options: ``overwrite``, ``backend``, ``progress``, ``resume``, ``stop``, ``on_warning``. The
-    run holds its output's :class:`~.trajectory.OutputLock` from start to end: a second run
-    against the same file, with ``--overwrite`` or ``--resume`` or neither, is refused.
+    Options: ``overwrite``, ``backend``, ``progress``, ``resume``, ``stop``, ``on_warning``,
+    ``started`` (a :func:`time.perf_counter` time the summary's start-up and first frame count
+    from: ``pbf run`` gives :func:`process_started`; by default, this call). The run holds its
+    output's :class:`~.trajectory.OutputLock` from start to end: a second run against the same
+    file, with ``--overwrite`` or ``--resume`` or neither, is refused.
     """
+    options.setdefault("started", time.perf_counter())
     path = output_path(scene, output)
     check_output_folder(path)
     with OutputLock(path):
@@ -378,7 +414,9 @@ def run_scene(scene: Scene, output: str | Path | None = None, **options) -> RunS
 
 def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
                 backend: str | None = None, progress: bool = False, resume: bool = False,
-                stop: threading.Event | None = None, on_warning=None) -> RunSummary:
+                stop: threading.Event | None = None, on_warning=None,
+                started: float | None = None) -> RunSummary:
+    started = time.perf_counter() if started is None else started
     start_frame, state = 0, None
     if resume and path.exists():
         start_frame, state = _resume_point(path, _recover(scene, path), on_warning)
@@ -404,7 +442,6 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
         bar = tqdm(total=params.steps_per_frame * params.n_frames, unit="step",
                    dynamic_ncols=True, initial=sim.step_count,
                    desc=f"{sim.n_particles:,} particles ({sim.backend_name})")
-    start = time.perf_counter()
     common = dict(scene=scene, params=params, n_particles=sim.n_particles,
                   backend=sim.backend_name, device=sim.backend.device,
                   capacity=sim.capacity if sim.inflow is not None else None)
@@ -417,14 +454,19 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
         writer = TrajectoryWriter(path, overwrite=overwrite, frames_expected=frames_total,
                                   **common)
     final: FrameMetrics | None = None
+    frames_before, steps_before = writer.frames, sim.step_count
+    first_step = None  # when this call's first step began (perf_counter)
     with writer, FramePipeline(writer) as frames:
         try:
             submitted = writer.frames
             if submitted == 0:
                 _take(frames, sim)
                 submitted = 1
+            first_stepped_frame = submitted - frames_before  # its index in frames.written_at
             while submitted < frames_total:
                 _check_stop(stop)
+                if first_step is None:
+                    first_step = time.perf_counter()
                 try:
                     _advance(sim)
                 except Exception:  # a frame already queued may have failed first (NaN)
@@ -445,6 +487,8 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
             if bar is not None:
                 bar.close()
         final = frames.last
+    stepped = first_step is not None
+    stepping_end = frames.written_at[-1] if stepped else time.perf_counter()
     already_complete = final is None  # resumed a file that held every frame
     if already_complete:
         final = sim.metrics()
@@ -452,12 +496,18 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
         errors = traj.metrics()["avg_density_error"]
     mean_error = float(np.mean(errors)) if len(errors) else 0.0
     return RunSummary(path=path, frames=writer.frames, steps=sim.step_count,
-                      n_particles=sim.n_particles, wall_time=time.perf_counter() - start,
+                      n_particles=sim.n_particles, wall_time=time.perf_counter() - started,
                       backend=sim.backend_name, device=sim.backend.device,
                       backend_reason=sim.backend_reason, final=final,
                       mean_density_error=mean_error,
                       accuracy_warning=accuracy_warning(scene, mean_error),
-                      already_complete=already_complete)
+                      already_complete=already_complete,
+                      frames_written=writer.frames - frames_before,
+                      steps_run=sim.step_count - steps_before,
+                      stepping_time=stepping_end - first_step if stepped else 0.0,
+                      startup_time=first_step - started if stepped else None,
+                      first_frame_time=(frames.written_at[first_stepped_frame] - started
+                                        if stepped else None))
 
 
 def _warn(on_warning, line: str) -> None:
@@ -699,6 +749,7 @@ class FramePipeline:
         self.writer = writer
         self.depth = depth
         self.last: FrameMetrics | None = None  # the metrics of the newest frame written
+        self.written_at: list[float] = []  # when each frame was in the file (perf_counter)
         self._queue: queue.Queue = queue.Queue()  # frames taken, not yet written
         self._free: queue.Queue = queue.Queue()  # buffer sets written and free again
         self._buffer_sets = 0
@@ -719,6 +770,7 @@ class FramePipeline:
                     return
                 if not self._failed:
                     self.last = write_frame(frame, self.writer)
+                    self.written_at.append(time.perf_counter())
             except BaseException as exc:  # handed to the solver's thread
                 self._failed, self._error = True, exc
             finally:
@@ -781,15 +833,25 @@ def _check_stop(stop) -> None:
 
 
 def format_summary(summary: RunSummary) -> str:
+    """The run's summary line: what this run wrote and its stepping rate, the file's total
+    where it resumed one, its start-up and first frame, the density error."""
     f = summary.final
     if summary.already_complete:
         return (f"{summary.path} is already complete ({summary.frames} frames of "
                 f"{summary.n_particles:,} particles); nothing to resume")
-    text = (f"wrote {summary.frames} frames of {summary.n_particles:,} particles to "
-            f"{summary.path} in {summary.wall_time:.1f} s ({summary.ms_per_step:.2f} ms/step, "
-            f"{summary.backend} on {summary.device}); density error avg "
-            f"{100 * f.avg_density_error:.2f} % max {100 * f.max_density_error:.2f} % at the end, "
-            f"avg {100 * summary.mean_density_error:.2f} % over the run")
+    first = summary.frames - summary.frames_written  # the first frame this run wrote
+    which = f" ({first} to {summary.frames - 1})" if summary.resumed else ""
+    text = (f"wrote {summary.frames_written} frames{which} of {summary.n_particles:,} particles "
+            f"to {summary.path}: {summary.steps_run} steps in {summary.stepping_time:.2f} s "
+            f"({summary.ms_per_step:.2f} ms/step, {summary.backend} on {summary.device})")
+    if summary.resumed:
+        text += f"; the file holds {summary.frames} frames, {summary.steps} steps"
+    if summary.startup_time is not None:
+        text += (f"; start-up {summary.startup_time:.2f} s, first frame at "
+                 f"{summary.first_frame_time:.2f} s, {summary.wall_time:.2f} s in all")
+    text += (f"; density error avg {100 * f.avg_density_error:.2f} % max "
+             f"{100 * f.max_density_error:.2f} % at the end, avg "
+             f"{100 * summary.mean_density_error:.2f} % over the run")
     if summary.accuracy_warning:
         text += f"\nwarning: {summary.accuracy_warning}"
     return text
