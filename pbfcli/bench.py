@@ -7,6 +7,8 @@ not timed, then ``steps`` timed steps in intervals of ``interval`` steps (one CU
 each on the GPU, timed with CUDA events; a host clock around synchronous steps on the CPU). The
 reported ms/step is the median over intervals of interval time / interval steps; the density
 error is the average of rho/rho0 - 1 over compressed particles after the timed steps (metrics.py).
+With ``repeat`` N, each count is timed N times over (a new simulation each time, and N runs
+end to end): the table and the JSON give the median of the N figures, with their min and max.
 """
 
 from __future__ import annotations
@@ -26,7 +28,9 @@ from .metrics import density_error
 #: reported on an RTX 3070 Ti, in ms (DESIGN §8).
 REFERENCE_MS = {2_000: 6.0, 12_000: 10.0, 27_000: 21.0, 80_000: 64.0}
 REFERENCE_CARD = "RTX 3070 Ti (Qie & Su, CSC417 2021)"
-_COUNT = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([kKmM]?)\s*$")
+_COUNT = re.compile(r"^\s*(\d[\d_]*(?:\.\d+)?)\s*([kmbg]?)\s*$", re.IGNORECASE)
+#: a count's suffixes: thousand, million, billion (B or G)
+COUNT_SUFFIXES = {"": 1, "k": 1e3, "m": 1e6, "b": 1e9, "g": 1e9}
 
 
 @dataclass(frozen=True)
@@ -47,19 +51,26 @@ class BenchRow:
     host_bytes_per_particle: float | None = None  # this process's peak resident memory so far
     jit_seconds: float | None = None  # cpu backend: compiling (or loading from the cache) its loops
     jit_compiled: bool | None = None  # whether they were compiled rather than loaded
+    repeats: int = 1  # times the count was timed: ms_per_step and end_to_end_ms are the medians
+    ms_per_step_min: float | None = None
+    ms_per_step_max: float | None = None
+    end_to_end_ms_min: float | None = None
+    end_to_end_ms_max: float | None = None
 
     def as_dict(self) -> dict:
         return asdict(self)
 
 
 def parse_counts(text: str) -> list[int]:
-    """'2k,12k,1M' -> [2000, 12000, 1000000]; k and M suffixes, positive counts only."""
+    """'2k,12k,1M,1B' -> [2000, 12000, 1000000, 1000000000]; k, M, B (or G) suffixes, digits
+    grouped by underscores allowed, positive counts only."""
     counts = []
     for part in str(text).split(","):
         m = _COUNT.match(part)
-        if not m:
-            raise InputError(f"--counts {text!r}: {part.strip()!r} is not a count such as 80k or 1M")
-        value = float(m.group(1)) * {"": 1, "k": 1e3, "m": 1e6}[m.group(2).lower()]
+        if not m or "_." in m.group(1) or m.group(1).endswith("_"):
+            raise InputError(f"--counts {text!r}: {part.strip()!r} is not a count such as 80k, "
+                             "1M or 1B (suffixes k, M, B or G)")
+        value = float(m.group(1).replace("_", "")) * COUNT_SUFFIXES[m.group(2).lower()]
         if value < 1:
             raise InputError(f"--counts {text!r}: counts must be at least 1")
         counts.append(int(round(value)))
@@ -100,27 +111,46 @@ def scene_with(scene, overrides: list[str]):
 
 
 def bench_one(scene, backend: str, steps: int, interval: int,
-              end_to_end: bool = False) -> BenchRow:
-    """Time one scene on one backend ("cpu", "numpy" or "gpu"); with ``end_to_end``, also
-    :func:`end_to_end_ms`."""
+              end_to_end: bool = False, repeat: int = 1) -> BenchRow:
+    """Time one scene on one backend ("cpu", "numpy" or "gpu"), ``repeat`` times, each on a
+    new simulation; with ``end_to_end``, also :func:`end_to_end_ms` as often. The row holds
+    the medians, their min and max; the first timing's compile time."""
+    timings = [_time_one(scene, backend, steps, interval) for _ in range(repeat)]
+    first = timings[0]
+    ms = [t["ms_per_step"] for t in timings]
+    run = [end_to_end_ms(scene, backend, steps) for _ in range(repeat)] if end_to_end else None
+    n = first["particles"]
+    return BenchRow(particles=n, ms_per_step=statistics.median(ms),
+                    steps_per_s=1e3 / statistics.median(ms),
+                    avg_density_error=timings[-1]["avg_density_error"],
+                    backend=first["backend"], precision=first["precision"], card=first["card"],
+                    iterations=first["iterations"], timed_steps=first["timed_steps"],
+                    bytes_per_particle=max(t["peak"] for t in timings) / max(1, n),
+                    host_bytes_per_particle=peak_resident_bytes() / max(1, n),
+                    end_to_end_ms=statistics.median(run) if run else None,
+                    jit_seconds=first["jit_seconds"], jit_compiled=first["jit_compiled"],
+                    repeats=repeat, ms_per_step_min=min(ms), ms_per_step_max=max(ms),
+                    end_to_end_ms_min=min(run) if run else None,
+                    end_to_end_ms_max=max(run) if run else None)
+
+
+def _time_one(scene, backend: str, steps: int, interval: int) -> dict:
+    """One timing of :func:`bench_one`: a new simulation, warmed up and timed."""
     from .simulation import Simulation
 
     sim = Simulation(scene, backend=backend)
     params = sim.params
     ms, peak, timed = time_steps(sim, steps, interval)
     avg_error, _ = density_error(sim.backend.frame_density(), params.rest_density)
-    n, name, card = sim.n_particles, sim.backend_name, sim.backend.device
-    jit = getattr(sim.backend, "jit_seconds", None), getattr(sim.backend, "jit_compiled", None)
-    host_peak = peak_resident_bytes()
-    del sim  # its memory back to the pool before the end-to-end run
-    return BenchRow(particles=n, ms_per_step=ms, steps_per_s=1e3 / ms,
-                    avg_density_error=avg_error, backend=name,
-                    precision=params.precision, card=card,
-                    iterations=params.iterations, timed_steps=timed,
-                    bytes_per_particle=peak / max(1, n),
-                    host_bytes_per_particle=host_peak / max(1, n),
-                    end_to_end_ms=end_to_end_ms(scene, backend, steps) if end_to_end else None,
-                    jit_seconds=jit[0], jit_compiled=jit[1])
+    timing = dict(ms_per_step=ms, peak=peak, timed_steps=timed, avg_density_error=avg_error,
+                  particles=sim.n_particles, backend=sim.backend_name, card=sim.backend.device,
+                  precision=params.precision, iterations=params.iterations,
+                  jit_seconds=getattr(sim.backend, "jit_seconds", None),
+                  jit_compiled=getattr(sim.backend, "jit_compiled", None))
+    name = sim.backend_name
+    del sim  # its memory back to the pool before the next timing or the end-to-end run
+    _release_gpu_memory(name)
+    return timing
 
 
 def peak_resident_bytes() -> int:
@@ -185,14 +215,16 @@ def time_steps(sim, steps: int, interval: int) -> tuple[float, int, int]:
 def run_bench(counts: list[int], backend: str = "auto", precision: str = "float32",
               iterations: int = 4, steps: int = 100, interval: int = 10,
               scene_path: str | Path | None = None, progress=None,
-              end_to_end: bool = False) -> list[BenchRow]:
+              end_to_end: bool = False, repeat: int = 1) -> list[BenchRow]:
     """The bench table: every count on every asked backend ("cpu", "numpy", "gpu", "both",
-    "auto")."""
+    "auto"), each timed ``repeat`` times (:func:`bench_one`)."""
     from .backends import resolve_backend_name
     from .scene import load_scene
 
     if steps < 1:
         raise InputError(f"--steps {steps}: at least 1")
+    if repeat < 1:
+        raise InputError(f"--repeat {repeat}: at least 1")
     base = load_scene(scene_path or "bench", [f"simulation.precision={precision}",
                              f"simulation.iterations={iterations}"])
     names = ["cpu", "gpu"] if backend == "both" else [resolve_backend_name(backend)[0]]
@@ -202,7 +234,7 @@ def run_bench(counts: list[int], backend: str = "auto", precision: str = "float3
     for count in counts:
         scene = scene_with(base, scaled_overrides(base, count))
         for name in names:
-            row = bench_one(scene, name, steps, interval, end_to_end)
+            row = bench_one(scene, name, steps, interval, end_to_end, repeat)
             rows.append(row)
             if progress:
                 progress(row)
@@ -227,12 +259,34 @@ HEADER_END_TO_END = (f"{'particles':>10} {'ms/step':>9} {'run ms/step':>11} {'ru
                      f"{'precision':>9}  card")
 
 
+#: the column of a repeated figure's min and max (`pbf bench --repeat N`)
+SPREAD = f" {'min-max':>17}"
+
+
+def table_header(end_to_end: bool = False, repeat: int = 1) -> str:
+    """The table's header: HEADER or HEADER_END_TO_END, with the min-max columns of a figure
+    timed ``repeat`` > 1 times."""
+    header = HEADER_END_TO_END if end_to_end else HEADER
+    if repeat > 1:
+        header = header.replace("ms/step ", "ms/step" + SPREAD + " ", 1)
+        if end_to_end:
+            header = header.replace(" run ms/step", " run ms/step" + SPREAD, 1)
+    return header
+
+
+def _spread(low: float | None, high: float | None, repeats: int) -> str:
+    return f" {f'{low:.3f}-{high:.3f}':>17}" if repeats > 1 else ""
+
+
 def format_row(row: BenchRow) -> str:
     mem = f"{row.bytes_per_particle:10.0f}" if row.bytes_per_particle else f"{'-':>10}"
     run = ""
     if row.end_to_end_ms is not None:
-        run = f" {row.end_to_end_ms:11.3f} {row.end_to_end_ms / row.ms_per_step:8.2f}x"
-    return (f"{row.particles:>10,} {row.ms_per_step:9.3f}{run} {row.steps_per_s:9.1f} "
+        run = (f" {row.end_to_end_ms:11.3f}"
+               f"{_spread(row.end_to_end_ms_min, row.end_to_end_ms_max, row.repeats)}"
+               f" {row.end_to_end_ms / row.ms_per_step:8.2f}x")
+    spread = _spread(row.ms_per_step_min, row.ms_per_step_max, row.repeats)
+    return (f"{row.particles:>10,} {row.ms_per_step:9.3f}{spread}{run} {row.steps_per_s:9.1f} "
             f"{100 * row.avg_density_error:10.3f}% {mem} {row.backend:>7} {row.precision:>9}  "
             f"{row.card}")
 
@@ -259,7 +313,8 @@ def format_reference() -> str:
 
 
 def format_table(rows: list[BenchRow]) -> str:
-    header = HEADER_END_TO_END if rows and rows[0].end_to_end_ms is not None else HEADER
+    header = table_header(bool(rows) and rows[0].end_to_end_ms is not None,
+                          rows[0].repeats if rows else 1)
     jit = format_jit(rows)
     return "\n".join([header, *(format_row(r) for r in rows), *([jit] if jit else []), "",
                       format_reference()])

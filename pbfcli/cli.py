@@ -279,7 +279,7 @@ def export(trajectory, output, frames, fmt, surface, particles, clamp, quiet,
 
 @main.command()
 @click.option("--counts", default="2k,12k,27k,80k", show_default=True,
-              help="Particle counts, comma-separated; k and M suffixes (80k, 1M).")
+              help="Particle counts, comma-separated; k, M and B (or G) suffixes (80k, 1M, 1B).")
 @click.option("--backend", type=click.Choice(["auto", "gpu", "cpu", "numpy", "both"]),
               default="auto", show_default=True, help="Where to run; both = cpu and gpu; numpy = "
               "the NumPy/SciPy reference.")
@@ -295,25 +295,28 @@ def export(trajectory, output, frames, fmt, surface, particles, clamp, quiet,
               default=None, help="Also write the rows as JSON to this file.")
 @click.option("--end-to-end", is_flag=True, help="Also time `pbf run`'s path: the scene "
               "written with a frame every 10 steps (position, velocity, density).")
+@click.option("--repeat", type=click.IntRange(1, 1000), default=1, show_default=True,
+              help="Time each count N times: the median, with the min and max.")
 @handled
-def bench(counts, backend, iterations, steps, precision, scene_path, json_path, end_to_end):
+def bench(counts, backend, iterations, steps, precision, scene_path, json_path, end_to_end,
+          repeat):
     """Time steps of the bench scene scaled to each particle count."""
     import json
 
-    from .bench import HEADER, HEADER_END_TO_END, format_jit, format_reference, format_row, \
-        parse_counts, run_bench
+    from .bench import format_jit, format_reference, format_row, parse_counts, run_bench, \
+        table_header
 
     printed = []
 
     def show(row):
         if not printed:
-            click.echo(HEADER_END_TO_END if end_to_end else HEADER)
+            click.echo(table_header(end_to_end, repeat))
         printed.append(row)
         click.echo(format_row(row))
 
     rows = run_bench(parse_counts(counts), backend=backend, precision=precision,
                      iterations=iterations, steps=steps, scene_path=scene_path, progress=show,
-                     end_to_end=end_to_end)
+                     end_to_end=end_to_end, repeat=repeat)
     if format_jit(rows):
         click.echo(format_jit(rows))
     click.echo("\n" + format_reference())
