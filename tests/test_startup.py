@@ -5,6 +5,7 @@ writer's checksum needs no compiler, and the kernels' source is the same text in
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -119,3 +120,18 @@ def test_pbf_run_on_the_gpu_backend_loads_neither_numba_nor_scipy(tmp_path):
     assert {"numpy", "h5py"} <= loaded
     assert loaded.isdisjoint({"numba", "llvmlite", "scipy", "cupyx", "pyvista", "vtkmodules",
                               "trimesh", "dask", "matplotlib"})
+
+
+def test_a_variant_s_source_is_the_same_text_in_every_process():
+    """CuPy's RawModule takes the compiled module from its disk cache (CUPY_CACHE_DIR) where
+    the source, options and compiler are those of an earlier compile: the text must not vary
+    between processes (string hashing, set order)."""
+    code = ("import hashlib; from pbfcli.backends.kernels import KernelVariant, all_variants, "
+            "variant_source, NVRTC_OPTIONS; h = hashlib.sha256(repr(NVRTC_OPTIONS).encode()); "
+            "[h.update(variant_source(v).encode()) for v in all_variants()[::7] + "
+            "[KernelVariant(mesh=True, motion=True, chebyshev=True, warm_start=True, lanes=8)]]; "
+            "print(h.hexdigest())")
+    digests = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              env={**os.environ, "PYTHONHASHSEED": seed}, check=True).stdout
+               for seed in ("1", "2")}
+    assert len(digests) == 1

@@ -7,6 +7,10 @@ generated from :mod:`pbfcli.backends.abi`, ``common.cuh`` once, then every stage
 :func:`load_module` compiles
 it through NVRTC (``cupy.RawModule``) and caches one module per variant and device. A stage whose
 term is off is preprocessed away, so a scene without vorticity has no vorticity code at all.
+Across processes CuPy keeps the compiled module in its disk cache (``CUPY_CACHE_DIR``, by default
+``~/.cupy/kernel_cache``), keyed by the source text, the options and the compiler: a later run of
+the same variant loads it instead of compiling, so the source holds nothing that varies between
+processes (no paths, times or set order).
 
 Nothing here imports CuPy at import time: the CI machine (no GPU) uses :func:`variant_source`
 to compile every variant with nvcc (tests/test_kernel_compile.py).
