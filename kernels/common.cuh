@@ -50,14 +50,18 @@ __device__ __forceinline__ real3 cross(real3 a, real3 b) {
 __device__ __forceinline__ real comp(real3 a, int k) { return k == 0 ? a.x : (k == 1 ? a.y : a.z); }
 
 // Velocities faster than speed_limit are scaled down to it, direction kept (as NumPy's
-// _limit_speed): beyond one h per step the step's fixed pair set no longer describes a particle.
+// _limit_speed and Numba's _limit_speed): beyond one h per step the step's fixed pair set no
+// longer describes a particle. The direction is taken from v over its largest component, so that
+// finite components whose |v|^2 overflows still keep |v| = limit (not v * limit / inf = 0); an
+// infinite component gives NaN, which the run reports. NaN fails the test and passes unchanged.
 __device__ __forceinline__ real3 limit_speed(real limit, real3 v) {
-    const real speed = sqrt(v.x * v.x + v.y * v.y + v.z * v.z);
-    if (speed > limit) {
-        const real scale = limit / speed;
-        v = make3(v.x * scale, v.y * scale, v.z * scale);
-    }
-    return v;
+    if (!(v.x * v.x + v.y * v.y + v.z * v.z > limit * limit)) return v;
+    const real ax = fabs(v.x), ay = fabs(v.y), az = fabs(v.z);
+    const real axy = ax > ay ? ax : ay;
+    const real largest = axy > az ? axy : az;
+    const real3 u = make3(v.x / largest, v.y / largest, v.z / largest);  // |u| in [1, sqrt 3]
+    const real scale = limit / sqrt(u.x * u.x + u.y * u.y + u.z * u.z);
+    return make3(u.x * scale, u.y * scale, u.z * scale);
 }
 
 __device__ __forceinline__ int thread_index() { return blockIdx.x * blockDim.x + threadIdx.x; }

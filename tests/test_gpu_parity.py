@@ -184,6 +184,40 @@ def test_each_stage_matches_numpy(kernel_backend, precision, size, lanes, neighb
         assert (counts <= NEIGHBOR_CAPACITY).any() and (counts > NEIGHBOR_CAPACITY).any()
 
 
+#: vorticity confinement (E7) far past sense: its velocity change overflows |v|^2 in the working
+#: precision for every particle, so the speed limiter alone decides the velocities
+BLOWN_UP_EPSILON = {"float32": 1e30, "float64": 1e200}
+
+
+def blown_up_scene(precision: str):
+    return loads_scene(ALL_TERMS.format(precision=precision, size=1.0, relaxation=1e-6)
+                       .replace("epsilon = 0.01", f"epsilon = {BLOWN_UP_EPSILON[precision]}"))
+
+
+def assert_held_at_the_limit(backend) -> None:
+    """Velocities finite, none faster than h / dt, every one near it (XSPH, E8, averages the
+    limited velocities a little below it), none at rest."""
+    speed = np.linalg.norm(backend.read("velocity").astype(np.float64), axis=1)
+    limit = backend.params.speed_limit
+    assert np.isfinite(speed).all() and speed.max() <= limit * (1 + 1e-5)
+    assert speed.min() > 0.8 * limit
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_the_speed_limit_holds_a_blow_up_as_numpy_does(kernel_backend, precision):
+    """The limiter of every stage that ends in it (velocity update, E7, E8) against NumPy's,
+    on velocities whose |v|^2 overflows: the same velocities, at the limit."""
+    scene = blown_up_scene(precision)
+    params, gpu, sim = pair(scene, kernel_backend)
+    x, v = random_cloud(params, gpu.n_particles, seed=7)
+    for s in (gpu, sim):
+        s.set_state(x.astype(params.dtype), v.astype(params.dtype))
+    sim.backend = Lockstep(gpu.backend, sim.backend, STAGE_TOL[precision])
+    sim.step()
+    for backend in (sim.backend.subject, sim.backend.reference):
+        assert_held_at_the_limit(backend)
+
+
 @pytest.mark.parametrize("kernel_backend", [kernel_device_param(d) for d in ("host", "cupy")],
                          indirect=True)
 def test_the_pair_list_gives_the_cell_walks_bits(kernel_backend):
@@ -449,3 +483,4 @@ def test_frame_export_matches_the_host_path(kernel_backend, precision):
         assert got["kinetic_energy"] > 0
         compressed += got["avg_density_error"] > 0
     assert compressed  # the density-error sums were exercised
+

@@ -20,7 +20,8 @@ from pbfcli.run import run_scene  # noqa: E402
 from pbfcli.simulation import Simulation  # noqa: E402
 from tests.conftest import CONFIGS, assert_same_datasets, small_scene_text  # noqa: E402
 from tests.test_gpu_parity import (ALL_TERMS, STAGE_TOL, Lockstep, _cluster_scene,  # noqa: E402
-                                   all_terms_scene, random_cloud, rel_err)
+                                   all_terms_scene, assert_held_at_the_limit, blown_up_scene,
+                                   random_cloud, rel_err)
 
 TWO_THREADS = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2,
                                  reason="Numba has one thread here (NUMBA_NUM_THREADS)")
@@ -56,6 +57,18 @@ def test_each_stage_matches_numpy(precision, size):
                                "update_velocity", "apply_vorticity", "apply_viscosity",
                                "commit_positions"]
     assert rel_err(fast.frame_density(), reference.frame_density()) < STAGE_TOL[precision]
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_the_speed_limit_holds_a_blow_up_as_numpy_does(precision):
+    """The limiter of every stage that ends in it (velocity update, E7, E8) against NumPy's,
+    on velocities whose |v|^2 overflows: the same velocities, at the limit."""
+    params, fast, sim = numba_and_numpy(blown_up_scene(precision))
+    reference = sim.backend
+    sim.backend = Lockstep(fast, reference, STAGE_TOL[precision])
+    sim.step()
+    for backend in (fast, reference):
+        assert_held_at_the_limit(backend)
 
 
 def test_a_term_that_is_off_is_not_compiled_for_the_scene():

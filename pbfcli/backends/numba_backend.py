@@ -122,12 +122,18 @@ def _spiky_scale(c, r2):
 
 @_jit
 def _limit_speed(c, vx, vy, vz):
-    """Velocities faster than speed_limit scaled down to it, direction kept."""
-    speed = np.sqrt(vx * vx + vy * vy + vz * vz)
-    if speed > c.speed_limit:
-        scale = c.speed_limit / speed
-        return vx * scale, vy * scale, vz * scale
-    return vx, vy, vz
+    """Velocities faster than speed_limit scaled down to it, direction kept (as the kernels'
+    limit_speed): the direction comes from v over its largest component, so that finite
+    components whose |v|^2 overflows keep |v| = limit; an infinite one gives NaN."""
+    limit = c.speed_limit
+    if not vx * vx + vy * vy + vz * vz > limit * limit:  # NaN passes unchanged
+        return vx, vy, vz
+    ax, ay, az = abs(vx), abs(vy), abs(vz)
+    axy = ax if ax > ay else ay
+    largest = axy if axy > az else az
+    ux, uy, uz = vx / largest, vy / largest, vz / largest  # |u| in [1, sqrt 3]
+    scale = limit / np.sqrt(ux * ux + uy * uy + uz * uz)
+    return ux * scale, uy * scale, uz * scale
 
 
 @_jit

@@ -350,12 +350,15 @@ class NumpyBackend(Backend):
         self.v = self._limit_speed(v)
 
     def _limit_speed(self, v: np.ndarray) -> np.ndarray:
-        """Scale down velocities faster than params.speed_limit (keeps their direction)."""
+        """Scale down velocities faster than params.speed_limit, direction kept (as the
+        kernels' limit_speed): the direction comes from v over its largest component, so that
+        finite components whose |v|^2 overflows keep |v| = limit; an infinite one gives NaN."""
         limit = self._f(self.params.speed_limit)
-        speed = _norm(v)
-        fast = speed > limit
-        if fast.any():
-            v[:, fast] *= limit / speed[fast]
+        with np.errstate(over="ignore", invalid="ignore"):  # the overflow this handles
+            fast = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > limit * limit
+            if fast.any():
+                u = v[:, fast] / np.abs(v[:, fast]).max(axis=0)  # |u| in [1, sqrt 3]
+                v[:, fast] = u * (limit / np.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]))
         return v
 
     def apply_vorticity(self):
