@@ -36,7 +36,7 @@ PBF_KERNEL(pbf_frame_sums) {
     const PbfConsts& c = *consts;
     double excess_sum = 0.0, excess_count = 0.0, excess_max = 0.0;
     double speed2_sum = 0.0, speed2_max = 0.0, sx = 0.0, sy = 0.0, sz = 0.0;
-    double outside = 0.0, nonfinite = 0.0;
+    double outside = 0.0, nonfinite = 0.0, at_speed_limit = 0.0;
     for (int i = t; i < n; i += threads) {
         const double excess = (double)rho[i] / c.rest_density_exact - 1.0;
         if (excess > 0.0) {
@@ -50,6 +50,7 @@ PBF_KERNEL(pbf_frame_sums) {
         const double speed2 = ux * ux + uy * uy + uz * uz;
         speed2_sum += speed2;
         speed2_max = speed2 > speed2_max ? speed2 : speed2_max;
+        if (speed2 >= c.limited_speed2) at_speed_limit += 1.0;
         sx += (double)p.x;
         sy += (double)p.y;
         sz += (double)p.z;
@@ -71,4 +72,5 @@ PBF_KERNEL(pbf_frame_sums) {
     row[PBF_SUM_Z_SUM] = sz;
     row[PBF_SUM_OUTSIDE] = outside;
     row[PBF_SUM_NONFINITE] = nonfinite;
+    row[PBF_SUM_AT_SPEED_LIMIT] = at_speed_limit;
 }

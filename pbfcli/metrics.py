@@ -9,9 +9,9 @@ import numpy as np
 #: Per-frame metric names, in the order the trajectory stores them.
 FRAME_METRICS = ("time", "step", "avg_density_error", "max_density_error", "kinetic_energy",
                  "potential_energy", "outside_domain", "max_speed", "iterations",
-                 "solver_fallbacks")
+                 "solver_fallbacks", "at_speed_limit")
 #: Metrics a file written before they existed may lack (readers give zeros for them).
-OPTIONAL_FRAME_METRICS = ("solver_fallbacks",)
+OPTIONAL_FRAME_METRICS = ("solver_fallbacks", "at_speed_limit")
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,9 @@ class FrameMetrics:
     max_speed: float  # m/s
     iterations: float  # constraint iterations per step since the previous frame (mean)
     solver_fallbacks: int = 0  # steps since the previous frame whose acceleration fell back
+    # particles held at the speed limit h / dt (SimParams.limited_speed2): the limiter clamps
+    # them, so their speed says nothing about the flow (a blow-up, or dt too large)
+    at_speed_limit: int = 0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -47,6 +50,7 @@ FRAME_SUMS = (
     "x_sum", "y_sum", "z_sum",  # sum of the positions (solver coordinates)
     "outside",  # particles outside [0, domain size] or not finite
     "nonfinite",  # particles with a NaN or Inf in x or v
+    "at_speed_limit",  # particles with |v|^2 >= params.limited_speed2
 )
 #: Columns combined by max, not by sum.
 MAX_SUMS = frozenset({"excess_max", "speed2_max"})
@@ -67,7 +71,8 @@ def frame_sums(positions, velocities, density, params) -> np.ndarray:
         excess_max=excess.max() if len(excess) else 0.0,
         speed2_sum=speed2.sum(), speed2_max=speed2.max() if len(speed2) else 0.0,
         x_sum=0.0, y_sum=0.0, z_sum=0.0,
-        outside=np.count_nonzero(outside), nonfinite=np.count_nonzero(~finite))
+        outside=np.count_nonzero(outside), nonfinite=np.count_nonzero(~finite),
+        at_speed_limit=np.count_nonzero(speed2 >= params.limited_speed2))
     row["x_sum"], row["y_sum"], row["z_sum"] = np.asarray(x, dtype=np.float64).sum(axis=0) \
         if len(x) else (0.0, 0.0, 0.0)
     return np.array([row[name] for name in FRAME_SUMS], dtype=np.float64)
@@ -102,6 +107,7 @@ def metrics_from_sums(params, sums: np.ndarray, step: int, time: float,
         max_speed=float(np.sqrt(max(s["speed2_max"], 0.0))),
         iterations=float(iterations),
         solver_fallbacks=int(solver_fallbacks),
+        at_speed_limit=int(s["at_speed_limit"]),
     )
 
 

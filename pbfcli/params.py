@@ -24,6 +24,9 @@ POLY6 = 315.0 / (64.0 * math.pi)  # K1: W = POLY6 / h^9 * (h^2 - r^2)^3
 SPIKY = -45.0 / math.pi  # K2: grad W = SPIKY / h^6 * (h - r)^2 * r/|r|
 JITTER_FRACTION = 0.01  # initial lattice jitter, as a fraction of spacing, when seed != 0
 VORTICITY_ETA_FLOOR = 1e-12  # E7: |eta| / max(1, |omega|) below this is no direction
+#: a particle with |v|^2 >= (1 - this) x speed_limit^2 counts as held at the speed limit: the
+#: limiter leaves |v| within a few roundings of float32 (about 1e-7) of the limit
+SPEED_LIMIT_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -184,6 +187,12 @@ class SimParams:
         usual CFL limit (0.4 h / dt) never reach it. Clamping keeps the extremes finite.
         """
         return self.h / self.dt
+
+    @property
+    def limited_speed2(self) -> float:
+        """|v|^2 from which a frame counts a particle as held at the speed limit (the metric
+        at_speed_limit): (1 - SPEED_LIMIT_TOLERANCE) x speed_limit^2, in double."""
+        return (1.0 - SPEED_LIMIT_TOLERANCE) * self.speed_limit * self.speed_limit
 
     @property
     def grid_dims(self) -> tuple[int, int, int]:

@@ -449,8 +449,19 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
     if already_complete:
         final = sim.metrics()
     with Trajectory(path) as traj:
-        errors = traj.metrics()["avg_density_error"]
+        metrics, counts = traj.metrics(), traj.counts
+    errors = metrics["avg_density_error"]
     mean_error = float(np.mean(errors)) if len(errors) else 0.0
+    held = metrics["at_speed_limit"] / np.maximum(1, counts)
+    if len(held) and held.max() > SPEED_LIMIT_WARN_FRACTION:
+        worst = int(np.argmax(held))
+        _warn(on_warning, f"the speed limiter held {100 * held[worst]:.2g} % of the particles at "
+                          f"one smoothing radius per step (frame {worst}; "
+                          f"{int(np.count_nonzero(held > SPEED_LIMIT_WARN_FRACTION))} frame(s) "
+                          f"above {100 * SPEED_LIMIT_WARN_FRACTION:g} %): their speeds are the "
+                          "limit's, not the flow's; dt is too large for the flow (a smaller "
+                          "simulation.dt, more simulation.substeps or dt = \"auto\"), or a term "
+                          "blows up (physics.vorticity.epsilon, physics.viscosity.xsph)")
     return RunSummary(path=path, frames=writer.frames, steps=sim.step_count,
                       n_particles=sim.n_particles, wall_time=time.perf_counter() - start,
                       backend=sim.backend_name, device=sim.backend.device,
@@ -621,6 +632,13 @@ NONFINITE = FRAME_SUMS.index("nonfinite")
 #: a solver step moving a particle farther than this many smoothing lengths is a blow-up
 #: (checked at every frame: the fastest particle's speed times the dt of the steps taken)
 RUNAWAY_H_PER_STEP = 10.0
+#: a frame with more than this fraction of its particles held at the speed limit (h / dt, the
+#: metric at_speed_limit) stops the run: the motion is the limiter's. Seen on the numpy backend:
+#: none in any shipped scene at coarse spacing; 1-26 % in the dam break at 1-2x its CFL limit
+#: (dt = 0.025-0.04 s at spacing 0.04); 65-95 % once vorticity (E7) blows up (epsilon >= 100)
+SPEED_LIMIT_FAIL_FRACTION = 0.5
+#: more than this fraction held at the speed limit in some frame is said after the run
+SPEED_LIMIT_WARN_FRACTION = 0.01
 
 
 @dataclass(frozen=True)
@@ -664,11 +682,23 @@ def write_frame(frame: FrameRecord, writer: TrajectoryWriter) -> FrameMetrics:
                        f"the {writer.frames} complete frames are kept")
     metrics = metrics_from_sums(params, sums, frame.step, frame.time, frame.iterations,
                                 frame.solver_fallbacks)
+    if not (math.isfinite(metrics.kinetic_energy) and math.isfinite(metrics.potential_energy)):
+        raise RunError(f"step {frame.step}: the energy is not finite (kinetic "
+                       f"{metrics.kinetic_energy:.3g} J, potential {metrics.potential_energy:.3g} "
+                       "J); likely cause: dt too large, or relaxation too small; "
+                       f"the {writer.frames} complete frames are kept")
     if metrics.max_speed * params.dt > RUNAWAY_H_PER_STEP * params.h:
         raise RunError(f"step {frame.step}: runaway velocity ({metrics.max_speed:.3g} m/s, "
                        f"{metrics.max_speed * params.dt / params.h:.0f} h per step); likely "
                        "cause: dt too large, or relaxation too small; "
                        f"the {writer.frames} complete frames are kept")
+    held = metrics.at_speed_limit / max(1, len(buffers.density))
+    if held > SPEED_LIMIT_FAIL_FRACTION:
+        raise RunError(f"step {frame.step}: {100 * held:.0f} % of the particles are held at the "
+                       f"speed limit (one smoothing radius per step, {params.speed_limit:.3g} "
+                       "m/s), a blow-up; likely cause: physics.vorticity.epsilon or "
+                       "physics.viscosity.xsph too large, dt too large, or relaxation too "
+                       f"small; the {writer.frames} complete frames are kept")
     try:
         writer.write_frame(buffers.state, buffers.velocity, buffers.density, metrics,
                            world=buffers.world, solver_state=frame.solver_state,

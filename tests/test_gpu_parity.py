@@ -484,3 +484,26 @@ def test_frame_export_matches_the_host_path(kernel_backend, precision):
         compressed += got["avg_density_error"] > 0
     assert compressed  # the density-error sums were exercised
 
+
+def test_the_frame_counts_the_particles_at_the_speed_limit_as_the_host(kernel_backend):
+    """The device's at_speed_limit column: particles at, just under (within the tolerance) and
+    above h / dt count; slower ones and non-finite ones do not."""
+    from pbfcli.backends.base import Backend
+    from pbfcli.metrics import frame_metrics, metrics_from_sums, reduce_sums
+
+    scene = loads_scene(ALL_TERMS.format(precision="float32", relaxation=1e-6, size=1.0))
+    sim = Simulation(scene, backend=kernel_backend)
+    x, v = sim.state()
+    limit = sim.params.speed_limit
+    direction = np.array([0.6, -0.8, 0.0])
+    for i, speed in enumerate([limit, limit * (1 - 3e-5), 2 * limit, 1e30, limit * 0.999]):
+        v[i] = speed * direction
+    v[5] = np.nan
+    sim.backend.set_state(x, v)
+    buffers = sim.backend.frame_buffers()
+    sim.backend.export_frame(buffers).synchronize()
+    got = metrics_from_sums(sim.params, reduce_sums(buffers.sums), 0, 0.0, 3)
+    reference = Backend.frame_buffers(sim.backend)
+    Backend.export_frame(sim.backend, reference)
+    want = frame_metrics(sim.params, 0, reference.state, reference.velocity, reference.density)
+    assert got.at_speed_limit == want.at_speed_limit == 4

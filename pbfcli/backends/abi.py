@@ -73,6 +73,8 @@ CONSTS = (
     Const("origin_z", "double", lambda p, g: p.origin[2], "domain.min"),
     Const("rest_density_exact", "double", lambda p, g: p.rest_density,
           "rho0 in double, for the frame's density error (metrics.FRAME_SUMS)"),
+    Const("limited_speed2", "double", lambda p, g: p.limited_speed2,
+          "|v|^2 from which a frame counts a particle at the speed limit (FRAME_SUMS)"),
     Const("cheb_rho", "double", _chebyshev_rho,
           "Chebyshev rho (pbfcli.solver); -1: auto, measured per step"),
     Const("cheb_rho_max", "double", lambda p, g: RHO_AUTO_MAX, "the most rho = auto takes"),
