@@ -188,6 +188,13 @@ class SimParams:
         """
         return self.h / self.dt
 
+    def auto_steps(self, max_speed: float) -> int:
+        """dt = "auto": the solver steps of one frame interval starting from a state whose
+        fastest particle moves at ``max_speed``: the CFL rule dt <= cfl h / v_max, with v_max
+        that speed plus what gravity adds over the interval, and at least ``substeps``."""
+        v_max = max_speed + float(np.linalg.norm(self.gravity)) * self.frame_dt
+        return max(self.substeps, int(np.ceil(self.frame_dt * v_max / (self.cfl * self.h))))
+
     @property
     def limited_speed2(self) -> float:
         """|v|^2 from which a frame counts a particle as held at the speed limit (the metric
@@ -255,7 +262,7 @@ class SimParams:
         cfl = None
         if dt == "auto":  # the frame interval is fixed; its steps are chosen per frame (CFL)
             cfl = g("simulation.cfl")
-            dt = 1.0 / g("output.fps")  # until the first frame chooses its steps
+            dt = 1.0 / g("output.fps")  # until Simulation fits the steps to the initial state
             dt_per_frame = 1
             n_frames = math.ceil(g("simulation.duration") * g("output.fps") - 1e-9)
         else:

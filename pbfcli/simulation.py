@@ -58,6 +58,7 @@ class Simulation:
         self._warm_start = solver is not None and solver.warm_start
         self._moving = self.params.moving
         self.iterations_used: list[int] = []  # per step, since the last frame (adaptive solve)
+        self._fit_time_step()  # dt = "auto": frame 0 and the first step see the initial speeds
 
     @property
     def params(self) -> SimParams:
@@ -114,14 +115,16 @@ class Simulation:
         if self.params.cfl is None:
             self.advance(self.params.steps_per_frame)
             return
-        interval = self.params.frame_dt
-        gravity = float(np.linalg.norm(self.params.gravity))
-        # the fastest particle now, plus what gravity can add before the next frame
-        v_max = self.backend.max_speed() + gravity * interval
-        steps = max(self.params.substeps,
-                    int(np.ceil(interval * v_max / (self.params.cfl * self.params.h))))
-        self.backend.set_time_step(interval / steps)
-        self.advance(steps)
+        self.advance(self._fit_time_step())
+
+    def _fit_time_step(self) -> int | None:
+        """dt = "auto": set the step for the next frame interval from the fastest particle now
+        (SimParams.auto_steps) and return the interval's step count; None for a fixed dt."""
+        if self.params.cfl is None:
+            return None
+        steps = self.params.auto_steps(self.backend.max_speed())
+        self.backend.set_time_step(self.params.frame_dt / steps)
+        return steps
 
     def advance(self, steps: int) -> None:
         """Run ``steps`` solver steps (a GPU backend may replay them as one graph)."""
@@ -188,6 +191,7 @@ class Simulation:
         self.time = float(time) if time is not None else step * self.params.dt
         if self._moving:
             self.backend.place_boundaries(self.time)
+        self._fit_time_step()
 
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """(positions, velocities) on the host, solver coordinates (origin = domain.min)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import random
 
+import numpy as np
 import pytest
 
 from pbfcli import Simulation, Trajectory, load_scene, loads_scene, run_scene
@@ -79,6 +80,50 @@ def test_auto_dt_kill_and_resume_gives_the_uninterrupted_file(tmp_path):
         _, err = resumed.communicate(timeout=120)
         assert resumed.returncode == 0, err
         assert_same_datasets(reference, out)
+
+
+#: conftest's small block thrown at 10 m/s along a long tank, one frame every 0.2 s: the frame
+#: interval would carry it 20 h, far past the runaway bound, if it were the first step's dt
+THROWN_AUTO = (small_scene_text(precision="float32")
+               .replace("steps = 10\ndt = 0.004", 'duration = 0.2\ndt = "auto"')
+               .replace('backend = "cpu"', 'backend = "numpy"')
+               .replace("max = [0.3, 0.3, 0.3]", "max = [0.3, 0.3, 0.3]\nvelocity = [{vx}, {vy}, 0.0]")
+               .replace("max = [0.6, 0.6, 0.3]", "max = [3.0, 0.6, 0.3]")
+               .replace("fps = 125", "fps = 5"))
+
+
+def cfl_bound(sim: Simulation) -> float:
+    """The longest first step the CFL rule allows: cfl h over the initial state's fastest speed
+    plus what gravity adds in the first frame interval."""
+    _, v = sim.state()
+    v0 = float(np.linalg.norm(v.astype(np.float64), axis=1).max())
+    p = sim.params
+    return p.cfl * p.h / (v0 + float(np.linalg.norm(p.gravity)) * p.frame_dt)
+
+
+def test_a_fast_initial_flow_at_a_low_frame_rate_runs_under_auto_dt(tmp_path):
+    summary = run_scene(loads_scene(THROWN_AUTO.format(vx=10.0, vy=0.0)), tmp_path / "fast.h5")
+    assert summary.frames == 2
+    with Trajectory(tmp_path / "fast.h5") as traj:
+        m = traj.metrics()
+    assert m["max_speed"][0] == pytest.approx(10.0)
+    assert m["max_speed"][0] * 0.2 / (2 * 0.05) > RUNAWAY_H_PER_STEP  # a frame-interval dt
+    # the first interval's steps: the CFL rule on 10 m/s plus gravity over 0.2 s
+    assert m["step"][1] == np.ceil(0.2 * (10.0 + 9.81 * 0.2) / (0.4 * 0.1))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_first_step_keeps_the_cfl_bound_of_the_initial_state(seed):
+    """Whatever the initial speed and direction, the step of frame 0 and of the first interval
+    is within the CFL bound of the initial state, and not needlessly short (the interval is
+    split into the fewest steps that keep it)."""
+    rng = np.random.default_rng(seed)
+    vx, vy = rng.uniform(-30, 30, size=2)
+    sim = Simulation(loads_scene(THROWN_AUTO.format(vx=vx, vy=vy)))
+    bound = cfl_bound(sim)
+    steps = round(sim.params.frame_dt / sim.params.dt)
+    assert sim.params.dt <= bound * (1 + 1e-12)
+    assert sim.params.frame_dt / (steps - 1) > bound  # one step fewer would break it
 
 
 def test_warnings_before_a_run_whose_settings_cannot_be_accurate():
