@@ -48,9 +48,9 @@ def numpy_backend(precision: str):
 
 @pytest.mark.parametrize("precision", ["float32", "float64"])
 def test_the_limiter_keeps_the_direction_and_the_limit_of_any_finite_velocity(precision):
-    """Components whose |v|^2 overflows, tiny and huge ones, all come back at |v| = limit in
-    their own direction; slower ones are untouched; NaN and Inf stay non-finite (the run's
-    NaN check stops them), never a velocity of zero."""
+    """Velocities from a few to 1e30 times the limit, and components near the precision's largest
+    (|v|^2 overflows), all come back at |v| = limit in their own direction; slower ones are
+    untouched; NaN and Inf stay non-finite (the run's NaN check stops them), never zero."""
     backend, limit = numpy_backend(precision)
     real = np.dtype(precision).type
     big = np.finfo(precision).max / 4
@@ -63,9 +63,8 @@ def test_the_limiter_keeps_the_direction_and_the_limit_of_any_finite_velocity(pr
                    dtype=precision).T
     v = np.concatenate([fast, slow, odd], axis=1)
     out = backend._limit_speed(v.copy())
-    wide = fast.astype(np.float64)
-    direction = wide / np.linalg.norm(wide / np.abs(wide).max(axis=0), axis=0) \
-        / np.abs(wide).max(axis=0)
+    scaled = fast.astype(np.float64) / np.abs(fast).max(axis=0)
+    direction = scaled / np.linalg.norm(scaled, axis=0)
     kept = out[:, :fast.shape[1]].astype(np.float64)
     tol = 10 * np.finfo(precision).eps
     np.testing.assert_allclose(np.linalg.norm(kept, axis=0), float(limit), rtol=tol)
