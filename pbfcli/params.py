@@ -24,6 +24,9 @@ POLY6 = 315.0 / (64.0 * math.pi)  # K1: W = POLY6 / h^9 * (h^2 - r^2)^3
 SPIKY = -45.0 / math.pi  # K2: grad W = SPIKY / h^6 * (h - r)^2 * r/|r|
 JITTER_FRACTION = 0.01  # initial lattice jitter, as a fraction of spacing, when seed != 0
 VORTICITY_ETA_FLOOR = 1e-12  # E7: |eta| / max(1, |omega|) below this is no direction
+#: a particle with |v|^2 >= (1 - this) x speed_limit^2 counts as held at the speed limit: the
+#: limiter leaves |v| within a few roundings of float32 (about 1e-7) of the limit
+SPEED_LIMIT_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -185,6 +188,19 @@ class SimParams:
         """
         return self.h / self.dt
 
+    def auto_steps(self, max_speed: float) -> int:
+        """dt = "auto": the solver steps of one frame interval starting from a state whose
+        fastest particle moves at ``max_speed``: the CFL rule dt <= cfl h / v_max, with v_max
+        that speed plus what gravity adds over the interval, and at least ``substeps``."""
+        v_max = max_speed + float(np.linalg.norm(self.gravity)) * self.frame_dt
+        return max(self.substeps, int(np.ceil(self.frame_dt * v_max / (self.cfl * self.h))))
+
+    @property
+    def limited_speed2(self) -> float:
+        """|v|^2 from which a frame counts a particle as held at the speed limit (the metric
+        at_speed_limit): (1 - SPEED_LIMIT_TOLERANCE) x speed_limit^2, in double."""
+        return (1.0 - SPEED_LIMIT_TOLERANCE) * self.speed_limit * self.speed_limit
+
     @property
     def grid_dims(self) -> tuple[int, int, int]:
         """Cells of size h covering the domain (at least one per axis)."""
@@ -246,7 +262,7 @@ class SimParams:
         cfl = None
         if dt == "auto":  # the frame interval is fixed; its steps are chosen per frame (CFL)
             cfl = g("simulation.cfl")
-            dt = 1.0 / g("output.fps")  # until the first frame chooses its steps
+            dt = 1.0 / g("output.fps")  # until Simulation fits the steps to the initial state
             dt_per_frame = 1
             n_frames = math.ceil(g("simulation.duration") * g("output.fps") - 1e-9)
         else:
