@@ -24,14 +24,22 @@ waits with its phase held at s and emits as soon as it can. Fluid moving on with
 A sink is a box: every particle inside it (bounds included) at the end of a step is removed.
 
 Order and determinism: removal keeps the survivors in their order; new layers are appended
-in lattice order. Everything is computed on the host in float64 from the state and the
-emitter phases, so a run resumed from a frame (its state and its phases, saved with it)
-continues bit for bit.
+in lattice order. The rule (what a sink removes, when a layer is due, held or emitted, and
+where it goes) is computed on the host in float64 from the emitter phases, so a run resumed
+from a frame (its state and its phases, saved with it) continues bit for bit.
 
-Cost: a scene with emitters or sinks hands its state to the host after every solver step (on a
-GPU a download per step, and an upload of the state when the count changes; the device
-arrays stay those allocated for the capacity) and runs its steps one at a time, never as a
-captured graph. A scene without them runs none of this.
+Where the state lives: :meth:`Inflow.exchange` works on a :class:`Particles` (the state as the
+rule sees it). On the host (:class:`HostParticles`: the NumPy and Numba backends) that is the
+state itself. The GPU backend keeps the state on the device: a sink's removal is a stream
+compaction there (a keep flag per particle, an exclusive scan, a scatter of the survivors in
+their order), a blocked inlet is judged from the few particles within reach of the inlet
+(:attr:`InletLayer.reach`), and an emitted layer's rows are all that go up. What comes to the
+host in a step: the live count (one integer) after a sink's flags, and for a layer due the
+particles near its inlet; the state itself comes only with a frame.
+
+Cost: a scene with emitters or sinks runs its steps one at a time, never as a captured graph
+(the count may change after any of them), and on a GPU waits once a step for the count where
+it has a sink. A scene without them runs none of this, and its kernels have none of it.
 """
 
 from __future__ import annotations
@@ -192,6 +200,20 @@ class InletLayer:
     def per_layer(self) -> int:
         return len(self.offsets)
 
+    @property
+    def reach(self) -> float:
+        """The radius of a ball about a layer's place that holds every particle which may
+        block it (:meth:`Inflow._blocked`: within the margin along the direction, within the
+        face plus the margin across it), with a relative allowance of 1e-6 for rounding: a
+        device hands the rule the particles in that ball, and the rule decides as it would on
+        all of them."""
+        margin = BLOCKED_SPACINGS * self.spacing
+        if self.half_extent is None:
+            across = (self.radius + margin) ** 2
+        else:
+            across = (self.half_extent[0] + margin) ** 2 + (self.half_extent[1] + margin) ** 2
+        return math.sqrt(margin * margin + across) * (1 + 1e-6)
+
 
 def inlets(params) -> list[InletLayer]:
     """Every emitter of the scene, resolved (the speed from a rate included)."""
@@ -224,8 +246,73 @@ def emitted_capacity(params, initial: int) -> int:
     return total
 
 
+def inside_sinks(x: np.ndarray, sinks) -> np.ndarray:
+    """[N] bool: the rows of x ([N, 3], any precision) inside some sink box, bounds included
+    (each coordinate compared in float64 with the box's float64 bounds)."""
+    inside = np.zeros(len(x), dtype=bool)
+    for lo, hi in sinks:
+        inside |= np.all((x >= lo) & (x <= hi), axis=1)
+    return inside
+
+
+class Particles:
+    """The particle state as :meth:`Inflow.exchange` sees it: a count, a sink's removal, the
+    particles near a place, and new rows appended. Rows keep their order; removal keeps the
+    survivors' order, and appended rows come after them."""
+
+    #: the working precision of the state
+    dtype: np.dtype
+
+    @property
+    def count(self) -> int:
+        """Particles held now."""
+        raise NotImplementedError
+
+    def remove_inside(self, sinks) -> int:
+        """Remove every particle inside a sink box (:func:`inside_sinks`); how many went."""
+        raise NotImplementedError
+
+    def near(self, point: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x, v) on the host, [K, 3] in the working precision: at least every particle within
+        ``reach`` of ``point`` (float64, solver coordinates), in any order."""
+        raise NotImplementedError
+
+    def append(self, x: np.ndarray, v: np.ndarray) -> None:
+        """New particles ([K, 3] each, the working precision) after the present ones."""
+        raise NotImplementedError
+
+
+class HostParticles(Particles):
+    """The state as host arrays: ``x``, ``v`` ([N, 3]) replaced by each change; ``changed``
+    says whether there was one."""
+
+    def __init__(self, x: np.ndarray, v: np.ndarray):
+        self.x, self.v, self.dtype = x, v, x.dtype
+        self.changed = False
+
+    @property
+    def count(self) -> int:
+        return len(self.x)
+
+    def remove_inside(self, sinks) -> int:
+        inside = inside_sinks(self.x, sinks)
+        removed = int(inside.sum())
+        if removed:
+            keep = ~inside
+            self.x, self.v, self.changed = self.x[keep], self.v[keep], True
+        return removed
+
+    def near(self, point, reach):
+        return self.x, self.v  # every particle: the rule picks the near ones itself
+
+    def append(self, x, v):
+        self.x = np.concatenate([self.x, x])
+        self.v = np.concatenate([self.v, v])
+        self.changed = True
+
+
 class Inflow:
-    """The emitters' phases and the sinks of one run; :meth:`apply` after every step."""
+    """The emitters' phases and the sinks of one run; :meth:`exchange` after every step."""
 
     #: columns of :meth:`state`: per emitter
     STATE = ("phase", "emitted", "held_steps")
@@ -280,28 +367,24 @@ class Inflow:
         return False
 
     def apply(self, x: np.ndarray, v: np.ndarray, t0: float, t1: float):
-        """Remove what the sinks hold, emit what is due in the step from t0 to t1.
+        """:meth:`exchange` on host arrays: ``x``, ``v`` [N, 3] solver coordinates in the
+        working precision. Returns the new (x, v), or None when nothing changed."""
+        particles = HostParticles(x, v)
+        self.exchange(particles, t0, t1)
+        return (particles.x, particles.v) if particles.changed else None
 
-        ``x``, ``v``: [N, 3] solver coordinates in the working precision. Returns the new
-        (x, v), or None when nothing changed.
-        """
-        changed = False
-        if self.sinks and len(x):
-            inside = np.zeros(len(x), dtype=bool)
-            for lo, hi in self.sinks:
-                inside |= np.all((x >= lo) & (x <= hi), axis=1)
-            if inside.any():
-                keep = ~inside
-                self.removed += int(inside.sum())
-                x, v, changed = x[keep], v[keep], True
-        s, dtype = self.params.spacing, x.dtype
+    def exchange(self, particles: Particles, t0: float, t1: float) -> None:
+        """Remove what the sinks hold, emit what is due in the step from t0 to t1."""
+        if self.sinks and particles.count:
+            self.removed += particles.remove_inside(self.sinks)
+        s, dtype = self.params.spacing, particles.dtype
         for i, inlet in enumerate(self.inlets):
             active = min(t1, inlet.stop) - max(t0, inlet.start)
             if active <= 0:
                 continue
             self.phase[i] += inlet.speed * active
             new_x, new_v = [], []
-            count = len(x)
+            count = particles.count
             while self.phase[i] >= s:
                 ahead = self.phase[i] - s
                 if count + inlet.per_layer > self.capacity:
@@ -310,7 +393,8 @@ class Inflow:
                               "again once sinks make room (raise simulation.capacity for more)")
                     self._hold(i)
                     break
-                if self._blocked(x, v, inlet, ahead):
+                place = inlet.center + ahead * inlet.direction
+                if self._blocked(*particles.near(place, inlet.reach), inlet, ahead):
                     self._say(i, "blocked", f"emitter[{i}]: fluid blocks the inlet at t = "
                               f"{t1:.4g} s (a full tank); it waits until there is room")
                     self._hold(i)
@@ -323,10 +407,7 @@ class Inflow:
                 self.emitted[i] += inlet.per_layer
                 self.phase[i] -= s
             if new_x:
-                x = np.concatenate([x, *new_x])
-                v = np.concatenate([v, *new_v])
-                changed = True
-        return (x, v) if changed else None
+                particles.append(np.concatenate(new_x), np.concatenate(new_v))
 
     def _hold(self, i: int) -> None:
         self.phase[i] = self.params.spacing  # due again at the next step
@@ -342,18 +423,26 @@ class Inflow:
         spaces them again."""
         if not len(x):
             return False
+        # every value of a row from that row alone, each operation rounded once (no BLAS):
+        # the answer for a subset holding every near particle is the answer for all of them
         margin = BLOCKED_SPACINGS * inlet.spacing
         rel = x.astype(np.float64) - (inlet.center + ahead * inlet.direction)
-        along = rel @ inlet.direction
-        near = (np.abs(along) < margin) & (v.astype(np.float64) @ inlet.direction
+        vel = v.astype(np.float64)
+        along = _dot(rel, inlet.direction)
+        near = (np.abs(along) < margin) & (_dot(vel, inlet.direction)
                                            < SLOWER_THAN * inlet.speed)
         if not near.any():
             return False
         rel = rel[near]
         if inlet.half_extent is None:
-            lateral = rel - np.outer(along[near], inlet.direction)
-            return bool((np.einsum("ij,ij->i", lateral, lateral)
-                         < (inlet.radius + margin) ** 2).any())
-        return bool(((np.abs(rel @ inlet.u) < inlet.half_extent[0] + margin)
-                     & (np.abs(rel @ inlet.w) < inlet.half_extent[1] + margin)).any())
+            lateral = rel - along[near][:, None] * inlet.direction[None]
+            return bool((_dot(lateral, lateral) < (inlet.radius + margin) ** 2).any())
+        return bool(((np.abs(_dot(rel, inlet.u)) < inlet.half_extent[0] + margin)
+                     & (np.abs(_dot(rel, inlet.w)) < inlet.half_extent[1] + margin)).any())
 
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a . b of [N, 3] rows with one vector [3] or with [N, 3] rows, as
+    (a0 b0 + a1 b1) + a2 b2 in float64."""
+    b = np.broadcast_to(b, a.shape)
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]

@@ -143,8 +143,14 @@ class Simulation:
         self.time += steps * self.params.dt
 
     def _exchange(self, t0: float, t1: float) -> None:
-        """Sinks remove, emitters add (pbfcli.inflow) after the step from t0 to t1; the state
-        comes to the host only for a step that needs it."""
+        """Sinks remove, emitters add (pbfcli.inflow) after the step from t0 to t1: on a
+        backend that does it on its device there; elsewhere the state comes to the host only
+        for a step that needs it."""
+        particles = self.backend.inflow_particles()
+        if particles is not None:
+            self.inflow.exchange(particles, t0, t1)
+            self.n_particles = self.backend.n
+            return
         if not self.inflow.needs_state(t0, t1):
             nothing = np.zeros((0, 3), dtype=self.params.dtype)
             self.inflow.apply(nothing, nothing, t0, t1)  # the phases advance, nothing is due

@@ -80,6 +80,12 @@ class Backend(ABC):
         steps); the state is undefined until the next :meth:`set_state`."""
         raise NotImplementedError(f"{type(self).__name__} has a fixed particle count")
 
+    def inflow_particles(self):
+        """The state as :meth:`pbfcli.inflow.Inflow.exchange` changes it in place on the
+        device (:class:`pbfcli.inflow.Particles`), or None: the state goes through the host
+        (:meth:`get_state`, :meth:`set_state`)."""
+        return None
+
     @abstractmethod
     def get_state(self) -> tuple[np.ndarray, np.ndarray]:
         """x and v on the host ([N, 3] each, ``params.dtype``, original particle order)."""
