@@ -454,16 +454,23 @@ def _resume_inflow_or_input_error(path):
         assert str(exc) and "\n" not in str(exc), str(exc)
 
 
-def test_inflow_adds_no_kernel_and_no_stage():
-    """Emitters and sinks are host work between steps: the GPU backend's kernel variant, the
-    stages and the pass-through of a scene without them are today's."""
+def test_inflow_adds_only_the_compaction_kernels_and_no_stage():
+    """A scene with emitters or sinks differs from the same scene without them by the inflow
+    switch alone: the compaction's kernels (kernels/inflow.cu), which a scene without them
+    neither compiles nor launches; the stages and the pass-through are the same."""
+    import dataclasses
+
     from pbfcli.backends.kernels import KernelVariant
 
     text = NOZZLE.format(duration=0.05, precision="float32")
     plain = loads_scene(text[:text.index("[[emitter]]")] + text[text.index("[domain]"):])
     with_inflow = nozzle(duration=0.05, precision="float32")
     a, b = SimParams.from_scene(plain), SimParams.from_scene(with_inflow)
-    assert KernelVariant.for_params(a, False) == KernelVariant.for_params(b, False)
+    va, vb = KernelVariant.for_params(a, False), KernelVariant.for_params(b, False)
+    assert not va.inflow and vb == dataclasses.replace(va, inflow=True)
+    compaction = {"pbf_sink_keep", "pbf_compact", "pbf_inlet_near"}
+    assert not compaction & set(va.kernel_names())
+    assert set(vb.kernel_names()) == set(va.kernel_names()) | compaction
     assert a.stages() == b.stages()
     assert not a.varying_count and a.emitters == () and a.sinks == () and a.capacity is None
 

@@ -50,7 +50,9 @@ VARIANTS = all_variants() + [
     KernelVariant(lanes=lanes, neighbor_list=True, **dict.fromkeys(switches, True))
     for lanes in (1, 4)
     for switches in ((), ("hashed_grid",), ("double", "tensile", "vorticity", "viscosity",
-                                            "obstacles", "chebyshev", "warm_start"))]
+                                            "obstacles", "chebyshev", "warm_start"))] + [
+    KernelVariant(inflow=True, **dict.fromkeys(switches, True))  # emitters and sinks
+    for switches in ((), ("double", "hashed_grid", "tensile", "viscosity"))]
 
 
 def test_lanes_follow_the_measured_steps():

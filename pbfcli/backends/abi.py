@@ -376,6 +376,17 @@ KERNELS: dict[str, Kernel] = {k.name: k for k in (
     Kernel("pbf_move_boundaries", Shape("width"), (
         Arg("width", "int"), Arg("first", "int"), Arg("row", "int"),
         _in("table", "real", False), _out("obstacles_out", "real", False)), term="motion"),
+    # ---- emitters and sinks (pbfcli.inflow): the state compacted and extended on the device
+    Kernel("pbf_sink_keep", PER_PARTICLE, (
+        N, _in("x", "real4"), _in("id", "int"), Arg("n_sinks", "int"),
+        _in("sinks", "double", False), _out("keep_out", "int", False)), term="inflow"),
+    Kernel("pbf_compact", PER_PARTICLE, (
+        N, _in("rank", "int", False), _in("id", "int"), _in("x", "real4"), _in("v", "real4"),
+        _out("x_out", "real4"), _out("v_out", "real4"), _out("id_out", "int")), term="inflow"),
+    Kernel("pbf_inlet_near", PER_PARTICLE, (
+        N, _in("x", "real4"), _in("v", "real4"), _in("place", "double", False),
+        Arg("room", "int"), _inout("found", "int", False), _out("x_out", "real4", False),
+        _out("v_out", "real4", False)), term="inflow"),
     Kernel("pbf_density", PER_PARTICLE_GROUP, (
         N, CONSTS_ARG, OBSTACLES_ARG, _in("pos", "real4"), START, _out("rho_out", "real"))),
     Kernel("pbf_frame_export", PER_PARTICLE, (

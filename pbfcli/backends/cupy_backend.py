@@ -18,6 +18,10 @@ neighbour list and its capacity. Sums are per-particle loops in registers: no fl
 
 ``run_steps`` captures the stage launches of a whole interval in a graph and replays it: no host
 round trip inside the interval, no per-kernel launch cost.
+
+Emitters and sinks change the state on the device (:class:`DeviceParticles`, kernels/inflow.cu):
+a removal or an emission leaves the state in original order with ids 0..n-1, as
+:meth:`CupyBackend.set_state` of the host's result would, so both give the same bits.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import math
 import numpy as np
 
 from ..errors import InputError
+from ..inflow import Particles
 from ..metrics import FRAME_SUMS, reduce_sums
 from ..params import SimParams
 from .base import READABLE, Backend, FrameBuffers
@@ -53,6 +58,8 @@ NEIGHBOR_LIST_MEMORY_FRACTION = 0.5
 UPLOAD_ROWS = 1 << 22
 #: Shortest interval worth capturing in a CUDA graph (a capture costs about one eager run).
 GRAPH_MIN_STEPS = 2
+#: Rows first allocated for the particles near an inlet (pbf_inlet_near; grown when more come).
+NEAR_ROWS = 256
 #: The arrays allocated for the capacity (see CupyBackend.resize) and what their rows count:
 #: particles, pair-list slots, frame-sum threads, or the residual's partial sums
 CAPACITY_ARRAYS = {name: "particle" for name in (
@@ -86,6 +93,8 @@ def bytes_needed(params: SimParams, n_particles: int, frames: bool = False,
     warm = params.solver is not None and params.solver.warm_start
     scalars_real = 2 + (2 if warm else 0)  # lambda, rho (+ warm start's two)
     scalars_int = 5  # id, spare id, key, unsorted, order
+    if params.varying_count:
+        scalars_int += 2  # emitters and sinks: the compaction's keep flags and ranks
     if frames:
         scalars_real += 1 + 3 * 3 + 1  # frame density; exported state, world, velocity, density
     if neighbor_list:
@@ -209,6 +218,18 @@ class CupyBackend(Backend):
         self.lam_sum = self.lam_warm = None
         if self.variant.warm_start:
             self.lam_sum, self.lam_warm = dev.zeros(n, dt), dev.zeros(n, dt)
+        # emitters and sinks (DeviceParticles): keep flags and their ranks, indexed by original
+        # id (the capacity's rows, not cut by resize), the scan's tile sums, the sink boxes,
+        # and the particles near an inlet (allocated on use)
+        self.keep = self.rank = self.rank_tiles = self.sinks = None
+        self.near_place = self.near_found = self.near_x = self.near_v = None
+        if self.variant.inflow:
+            self.keep, self.rank = dev.zeros(n, np.int32), dev.zeros(n + 1, np.int32)
+            self.rank_tiles = dev.zeros(max(1, -(-n // SCAN_TILE)), np.int32)
+            boxes = np.array([[*lo, *hi] for lo, hi in params.sinks], np.float64).reshape(-1)
+            self.sinks = dev.zeros(max(1, boxes.size), np.float64)
+            dev.upload(self.sinks[:boxes.size], boxes)
+            self.near_place, self.near_found = dev.zeros(4, np.float64), dev.zeros(1, np.int32)
         self._delta_source = None  # positions the last apply_delta started from, while intact
         self._grid_valid = False
         self._graphs: dict[tuple, object] = {}
@@ -292,7 +313,9 @@ class CupyBackend(Backend):
                   self.lam_warm,
                   self.lam, self.rho, self.id, self.spare_id, self.key, self.unsorted, self.order,
                   self.count, self.start, self.tile_sums, self.consts, self.obstacles,
-                  self.frame_rho, self._speed_sums, self.neighbors, self.neighbor_count]
+                  self.frame_rho, self._speed_sums, self.neighbors, self.neighbor_count,
+                  self.keep, self.rank, self.rank_tiles, self.sinks, self.near_place,
+                  self.near_found, self.near_x, self.near_v]
         if self._frame_out is not None:
             arrays += vars(self._frame_out).values()
         return sum(a.nbytes for a in arrays if a is not None)
@@ -319,14 +342,14 @@ class CupyBackend(Backend):
             stop = min(self.n, start + UPLOAD_ROWS)
             self.dev.upload(dest[start:stop], np.arange(start, stop, dtype=np.int32))
 
-    def _upload(self, dest, values: np.ndarray) -> None:
-        """[N, 3] host rows into a [N, 4] device array, a chunk at a time (the host never holds
-        a padded copy of the whole state)."""
-        for start in range(0, self.n, UPLOAD_ROWS):
+    def _upload(self, dest, values: np.ndarray, first: int = 0) -> None:
+        """[N, 3] host rows into rows ``first``.. of a [.., 4] device array, a chunk at a time
+        (the host never holds a padded copy of the whole state)."""
+        for start in range(0, len(values), UPLOAD_ROWS):
             rows = values[start:start + UPLOAD_ROWS]
             host = np.zeros((len(rows), 4), dtype=self.params.dtype)
             host[:, :3] = rows
-            self.dev.upload(dest[start:start + len(rows)], host)
+            self.dev.upload(dest[first + start:first + start + len(rows)], host)
 
     def _download(self, array, width: int | None = 3, ids=None,
                   host_ids: np.ndarray | None = None) -> np.ndarray:
@@ -347,11 +370,18 @@ class CupyBackend(Backend):
         self._upload(self.x, positions)
         self._upload(self.v, velocities)
         self._upload_identity(self.id)
+        self._state_replaced()
+        self.dev.synchronize()
+
+    def _state_replaced(self) -> None:
+        """After x, v and id were replaced (in original order): p = p0 = x, no grid."""
         self.dev.copy(self.p0, self.x)
         self.p = self.p_prev = self.p0
         self._grid_valid = False
         self._delta_source = None
-        self.dev.synchronize()
+
+    def inflow_particles(self):
+        return DeviceParticles(self) if self.variant.inflow else None
 
     def get_state(self):
         ids = self.dev.download(self.id)  # once for both arrays
@@ -640,3 +670,94 @@ class CupyBackend(Backend):
 
     def synchronize(self):
         self.dev.synchronize()
+
+
+class DeviceParticles(Particles):
+    """A :class:`CupyBackend`'s state as :meth:`pbfcli.inflow.Inflow.exchange` changes it, on
+    the device: a sink's removal is a stream compaction (pbf_sink_keep, the scan, pbf_compact),
+    the particles near an inlet come to the host (pbf_inlet_near), emitted rows go up after
+    the state. One per exchange (it knows what that exchange did to the storage order).
+
+    Host round trips: the survivors' count after a removal (one integer), and per layer due
+    the count and the rows of the particles near the inlet; the state itself stays."""
+
+    def __init__(self, backend: CupyBackend):
+        self.b, self.dtype = backend, backend.params.dtype
+        self._ordered = False  # the state in original order with ids 0..n-1 (compacted)
+        self._ranked = False  # rank holds every particle's flags' scan, all kept
+
+    @property
+    def count(self) -> int:
+        return self.b.n
+
+    def remove_inside(self, sinks) -> int:
+        b = self.b
+        n = b.n
+        kept = self._rank(len(b.params.sinks))
+        if kept < n:
+            self._compact(kept)
+        else:
+            self._ranked = True
+        return n - kept
+
+    def _rank(self, n_sinks: int) -> int:
+        """keep (by original id) and its exclusive scan rank, of the present count: the
+        survivors' count, read back."""
+        b = self.b
+        n = b.n
+        b._launch("pbf_sink_keep", x=b.x, id=b.id, n_sinks=n_sinks, sinks=b.sinks,
+                  keep_out=b.keep)
+        b._launch("pbf_scan_tiles", m=n, count=b.keep, start=b.rank, tile_sums=b.rank_tiles)
+        b._launch("pbf_scan_totals", tiles=-(-n // SCAN_TILE), m=n, tile_sums=b.rank_tiles,
+                  start=b.rank)
+        b._launch("pbf_scan_add", m=n, start=b.rank, tile_sums=b.rank_tiles)
+        return int(b.dev.download(b.rank[n:n + 1])[0])
+
+    def _compact(self, kept: int) -> None:
+        """The particles rank keeps, in original order (ids 0..kept-1), ``kept`` of them."""
+        b = self.b
+        b._launch("pbf_compact", rank=b.rank, id=b.id, x=b.x, v=b.v, x_out=b.spare_x,
+                  v_out=b.spare_v, id_out=b.spare_id)
+        b.x, b.spare_x = b.spare_x, b.x
+        b.v, b.spare_v = b.spare_v, b.v
+        b.id, b.spare_id = b.spare_id, b.id
+        if kept != b.n:
+            b.resize(kept)
+        b._state_replaced()
+        self._ordered = True
+
+    def near(self, point, reach):
+        b, dev = self.b, self.b.dev
+        if b.n == 0:
+            empty = np.zeros((0, 3), self.dtype)
+            return empty, empty
+        dev.upload(b.near_place, np.array([*point, reach * reach], np.float64))
+        while True:
+            if b.near_x is None:
+                b.near_x, b.near_v = dev.zeros((NEAR_ROWS, 4), self.dtype), \
+                    dev.zeros((NEAR_ROWS, 4), self.dtype)
+            room = b.near_x.shape[0]
+            dev.upload(b.near_found, np.zeros(1, np.int32))
+            b._launch("pbf_inlet_near", x=b.x, v=b.v, place=b.near_place, room=room,
+                      found=b.near_found, x_out=b.near_x, v_out=b.near_v)
+            found = int(dev.download(b.near_found)[0])
+            if found <= room:
+                break
+            rows = 1 << (found - 1).bit_length()  # more than room: all of them, again
+            b.near_x, b.near_v = dev.zeros((rows, 4), self.dtype), dev.zeros((rows, 4),
+                                                                              self.dtype)
+        return dev.download(b.near_x[:found])[:, :3], dev.download(b.near_v[:found])[:, :3]
+
+    def append(self, x, v):
+        b = self.b
+        if not self._ordered and b.n:  # the storage order of the last step: back to original
+            if not self._ranked:
+                self._rank(0)
+            self._compact(b.n)
+        first = b.n
+        b.resize(first + len(x))
+        b._upload(b.x, x, first)
+        b._upload(b.v, v, first)
+        b.dev.upload(b.id[first:], np.arange(first, b.n, dtype=np.int32))
+        b._state_replaced()
+        self._ordered = True

@@ -26,7 +26,8 @@ from . import abi
 
 #: Stage sources, in the order they are concatenated; each exports ``pbf_<stage>...`` kernels.
 STAGE_SOURCES = ("predict.cu", "grid.cu", "lambda.cu", "delta.cu", "velocity.cu", "commit.cu",
-                 "vorticity.cu", "viscosity.cu", "density.cu", "frame.cu", "motion.cu")
+                 "vorticity.cu", "viscosity.cu", "density.cu", "frame.cu", "motion.cu",
+                 "inflow.cu")
 HEADER = "common.cuh"
 DEFAULT_BLOCK = 128
 #: NVRTC options of every module (CuPy adds the device's ``-arch`` and ``-ftz=true``); CI compiles
@@ -53,6 +54,7 @@ class KernelVariant:
     warm_start: bool = False  # lambda summed per step and carried to the next (pbf_gather_lambda)
     motion: bool = False  # moving obstacles: frame blocks, surface velocity, pbf_move_boundaries
     mesh: bool = False  # mesh obstacles: trilinear signed distance fields
+    inflow: bool = False  # emitters or sinks: the compaction's kernels exist (inflow.cu)
     block: int = DEFAULT_BLOCK
     lanes: int = 1  # threads per particle in the neighbour loops (common.cuh, lane groups)
 
@@ -70,7 +72,7 @@ class KernelVariant:
                    solver_average=params.solver is not None and params.solver.average,
                    chebyshev=params.solver is not None and params.solver.chebyshev,
                    warm_start=params.solver is not None and params.solver.warm_start,
-                   motion=params.moving, mesh=params.has_mesh,
+                   motion=params.moving, mesh=params.has_mesh, inflow=params.varying_count,
                    block=block, lanes=lanes)
 
     def __post_init__(self):
