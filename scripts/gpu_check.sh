@@ -21,7 +21,9 @@
 #             `python scripts/solver_report.py $PBF_LOGS/solver` where matplotlib is installed
 #   fountain  configs/fountain.toml (emitter and sink) on the GPU: the run, `pbf info`, the same
 #             run killed at about half and resumed (every dataset compared with the whole run),
-#             the rate it delivered, and a finer run (spacing 0.0125, about 8x the particles)
+#             the rate it delivered, and a finer run (spacing 0.0125, about 8x the particles);
+#             then its ms/step with the exchange on the device, through the host, and without
+#             the emitter and sink (scripts/inflow_cost.py, at spacing 0.025 and 0.0125)
 #   wheels    nothing but the wheel install below (a call that carries .whl-numba/ alone)
 #   cpu_scaling  the cpu backend (Numba) against SPlisHSPlasH's PBF at 1, 2, 4, 8, 16 threads
 #             (PBF_THREADS), 16,200 and ~250k particles (PBF_SCALING_SIZES 30,75 = a/30, a/75;
@@ -141,7 +143,9 @@ with h5py.File('whole.h5', 'r') as f:
 print('emitted', int(emitted), 'held steps', int(held), 'rate', emitted * 0.025 ** 3 / 1.5, 'm^3/s of 0.02')
 " && "$PY" -P -m pbfcli.cli run fountain --backend gpu --overwrite -o fine.h5 \
                 --set fluid.spacing=0.0125 && "$PY" -P -m pbfcli.cli info fine.h5 \
-            && rm -f whole.h5 part.h5 fine.h5) ;;
+            && rm -f whole.h5 part.h5 fine.h5)
+        "$PY" -P "$REPO/scripts/inflow_cost.py" \
+            && "$PY" -P "$REPO/scripts/inflow_cost.py" --spacing 0.0125 --duration 0.5 ;;
     wheels)
         python3 -c "import numba, llvmlite; print('numba', numba.__version__, 'llvmlite', llvmlite.__version__)" ;;
     cpu_scaling)

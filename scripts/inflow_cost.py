@@ -1,0 +1,80 @@
+"""What emitters and sinks cost a GPU run: configs/fountain.toml's ms/step three ways.
+
+* ``device``: the run as it is (sinks and emitters on the device, the state leaving it only for
+  frames);
+* ``host``: the same run with every exchange taken through the host (the state downloaded
+  after every step with a sink, uploaded after each change), as the rule runs on NumPy;
+* ``plain``: the same scene with its [[emitter]] and [[sink]] taken out (the pool alone: a
+  fixed count, its frame intervals replayed as CUDA graphs).
+
+Each is a whole `pbf run` (run_scene: frames written to a scratch file); ms/step is its wall
+time over its steps, after one warm-up run of each (kernels compiled). Usage:
+
+    python3 scripts/inflow_cost.py [--spacing 0.025] [--duration 1.0] [--host-device]
+
+``--host-device`` runs the GPU backend on the host-built kernels (tests/host_device.py), to
+try the script where there is no GPU; its times say nothing about a card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+from pbfcli import run_scene
+from pbfcli.backends.cupy_backend import CupyBackend
+from pbfcli.examples import scene_file
+from pbfcli.scene import load_scene, read_document, scene_from_document
+
+
+def without_inflow(name: str, overrides: list[str]):
+    """The shipped scene ``name`` with its emitters and sinks taken out (all else as given)."""
+    doc, text, fmt = read_document(scene_file(name))
+    doc = {key: value for key, value in doc.items() if key not in ("emitter", "sink")}
+    return scene_from_document(doc, fmt=fmt, source=f"{name} without emitters and sinks",
+                               overrides=overrides)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--spacing", type=float, default=None,
+                        help="fluid.spacing (default: the config's, 0.025)")
+    parser.add_argument("--duration", type=float, default=1.0, help="simulated seconds")
+    parser.add_argument("--host-device", action="store_true",
+                        help="the host-built kernels instead of a GPU (to try the script)")
+    args = parser.parse_args()
+    if args.host_device:
+        sys.path.append(str(Path(__file__).resolve().parents[1]))
+        from pbfcli.backends import set_kernel_device
+        from tests.host_device import HostDevice
+        set_kernel_device(HostDevice)
+    overrides = [f"simulation.duration={args.duration}"]
+    if args.spacing is not None:
+        overrides.append(f"fluid.spacing={args.spacing}")
+    fountain = load_scene("fountain", overrides)
+    cases = {"device": fountain, "host": fountain,
+             "plain": without_inflow("fountain", overrides)}
+    through_device = CupyBackend.inflow_particles
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for name, scene in cases.items():
+            CupyBackend.inflow_particles = through_device if name != "host" else \
+                (lambda self: None)
+            out = Path(folder) / f"{name}.h5"
+            for _ in range(2):  # the first compiles the kernels
+                summary = run_scene(scene, out, backend="gpu", overwrite=True,
+                                    on_warning=lambda line: None)
+            rows.append((name, summary))
+        CupyBackend.inflow_particles = through_device
+    print(f"fountain.toml, spacing {fountain.get('fluid.spacing')}, {args.duration:g} s, "
+          f"{rows[0][1].device}")
+    print(f"{'case':8} {'steps':>6} {'particles at the end':>21} {'ms/step':>8}")
+    for name, summary in rows:
+        print(f"{name:8} {summary.steps:6d} {summary.n_particles:21,d} "
+              f"{1e3 * summary.wall_time / summary.steps:8.3f}")
+
+
+if __name__ == "__main__":
+    main()
