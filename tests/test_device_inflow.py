@@ -74,12 +74,19 @@ def through_host(monkeypatch) -> None:
     monkeypatch.setattr(CupyBackend, "inflow_particles", lambda self: None)
 
 
+#: the sink over the whole domain: every layer is gone the step after it came, the state
+#: empties and fills again
+DRAIN = ["sink.0.min=[0.0, 0.0, 0.0]", "sink.0.max=[0.6, 0.8, 0.3]"]
+
+
 @ON_EACH_DEVICE
+@pytest.mark.parametrize("overrides", [[], DRAIN], ids=["fountain", "drain"])
 def test_the_compaction_on_the_device_gives_the_frames_of_the_state_through_the_host(
-        kernel_backend, monkeypatch, tmp_path):
+        kernel_backend, overrides, monkeypatch, tmp_path):
     """Every dataset of the file the same, bit for bit; the near particles' buffer starts at
     one row, so that it grows (a launch again with room for all) at every layer due."""
-    scene = fountain()
+    scene = loads_scene(FOUNTAIN.format(duration=0.3, precision="float32"),
+                        overrides=overrides)
     monkeypatch.setattr(cupy_backend, "NEAR_ROWS", 1)
     on_device, via_host = tmp_path / "device.h5", tmp_path / "host.h5"
     run_scene(scene, on_device, backend=kernel_backend, on_warning=quiet)
@@ -88,6 +95,9 @@ def test_the_compaction_on_the_device_gives_the_frames_of_the_state_through_the_
     assert_same_datasets(on_device, via_host)
     with Trajectory(on_device) as traj:
         counts, (nozzle, inlet) = traj.counts, traj.resume_inflow()
+    if overrides:
+        assert counts[0] == 0 and counts.max() > 0 and nozzle[1] > counts.max()
+        return
     assert (np.diff(counts) > 0).any() and (np.diff(counts) < 0).any()  # emitted and removed
     assert nozzle[1] > 0 and inlet[1] > 0 and inlet[2] > 0  # both emitted, one also held
 

@@ -678,19 +678,21 @@ class DeviceParticles(Particles):
     the particles near an inlet come to the host (pbf_inlet_near), emitted rows go up after
     the state. One per exchange (it knows what that exchange did to the storage order).
 
-    Host round trips: the survivors' count after a removal (one integer), and per layer due
-    the count and the rows of the particles near the inlet; the state itself stays."""
+    Host round trips (each a wait for the stream): per step with a sink, the survivors' count
+    (one integer); per layer due, the count and the rows of the particles near the inlet. The
+    state itself stays on the device."""
 
     def __init__(self, backend: CupyBackend):
         self.b, self.dtype = backend, backend.params.dtype
         self._ordered = False  # the state in original order with ids 0..n-1 (compacted)
-        self._ranked = False  # rank holds every particle's flags' scan, all kept
+        self._ranked = False  # rank is the identity (a removal ran and kept every particle)
 
     @property
     def count(self) -> int:
         return self.b.n
 
     def remove_inside(self, sinks) -> int:
+        """(``sinks``: the scene's boxes, which the backend uploaded when it was built.)"""
         b = self.b
         n = b.n
         kept = self._rank(len(b.params.sinks))
