@@ -8,7 +8,9 @@
   fixed count, its frame intervals replayed as CUDA graphs).
 
 Each is a whole `pbf run` (run_scene: frames written to a scratch file); ms/step is its wall
-time over its steps, after one warm-up run of each (kernels compiled). Usage:
+time over its steps, after one warm-up run of each (kernels compiled). Then, for the first two,
+the bytes the device hands the host per step between frames (downloads, over 50 steps from
+the first frame), against the state's own bytes (x, v and ids). Usage:
 
     python3 scripts/inflow_cost.py [--spacing 0.025] [--duration 1.0] [--host-device]
 
@@ -23,7 +25,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from pbfcli import run_scene
+from pbfcli import Simulation, run_scene
 from pbfcli.backends.cupy_backend import CupyBackend
 from pbfcli.examples import scene_file
 from pbfcli.scene import load_scene, read_document, scene_from_document
@@ -35,6 +37,27 @@ def without_inflow(name: str, overrides: list[str]):
     doc = {key: value for key, value in doc.items() if key not in ("emitter", "sink")}
     return scene_from_document(doc, fmt=fmt, source=f"{name} without emitters and sinks",
                                overrides=overrides)
+
+
+def bytes_to_host_per_step(scene, steps: int = 50) -> tuple[float, int]:
+    """(mean bytes downloaded per step, the state's bytes at the end) over ``steps`` steps from
+    the scene's first frame, frames aside."""
+    sim = Simulation(scene, backend="gpu")
+    sim.advance(sim.params.steps_per_frame)
+    dev, read = sim.backend.dev, []
+    download = dev.download
+
+    def counted(array):
+        read.append(array.nbytes)
+        return download(array)
+
+    dev.download = counted
+    try:
+        sim.advance(steps)
+    finally:
+        del dev.download
+    state = sim.n_particles * (2 * 4 * sim.params.dtype.itemsize + 4)
+    return sum(read) / steps, state
 
 
 def main() -> None:
@@ -66,14 +89,18 @@ def main() -> None:
             for _ in range(2):  # the first compiles the kernels
                 summary = run_scene(scene, out, backend="gpu", overwrite=True,
                                     on_warning=lambda line: None)
-            rows.append((name, summary))
+            moved = bytes_to_host_per_step(scene) if name != "plain" else None
+            rows.append((name, summary, moved))
         CupyBackend.inflow_particles = through_device
     print(f"fountain.toml, spacing {fountain.get('fluid.spacing')}, {args.duration:g} s, "
           f"{rows[0][1].device}")
-    print(f"{'case':8} {'steps':>6} {'particles at the end':>21} {'ms/step':>8}")
-    for name, summary in rows:
+    print(f"{'case':8} {'steps':>6} {'particles at the end':>21} {'ms/step':>8} "
+          f"{'B to host/step':>15} {'state B':>9}")
+    for name, summary, moved in rows:
+        per_step, state = moved if moved is not None else ("", "")
         print(f"{name:8} {summary.steps:6d} {summary.n_particles:21,d} "
-              f"{1e3 * summary.wall_time / summary.steps:8.3f}")
+              f"{1e3 * summary.wall_time / summary.steps:8.3f} "
+              f"{per_step if per_step == '' else f'{per_step:.0f}':>15} {state:>9}")
 
 
 if __name__ == "__main__":
