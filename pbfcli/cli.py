@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import os
 import signal
@@ -121,7 +122,31 @@ class _StopSignals:
         return False
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def _warn(line: str) -> None:
+    """A warning: one line on stderr, as every warning of pbf is."""
+    click.echo(f"pbf: warning: {one_line(line)}", err=True)
+
+
+class _Commands(click.Group):
+    """pbf's command group: click's own refusals (an unknown option, a missing argument, a
+    value out of range) are one line and exit 2 like every other error of pbf."""
+
+    def main(self, args=None, prog_name=None, **extra):
+        extra.pop("standalone_mode", None)
+        try:
+            code = super().main(args, prog_name, standalone_mode=False, **extra)
+        except click.ClickException as exc:
+            command = exc.ctx.command_path if getattr(exc, "ctx", None) else "pbf"
+            help_hint = f" ('{command} --help' lists them)" if isinstance(
+                exc, click.NoSuchOption) and not exc.possibilities else ""
+            _fail(f"{command}: {exc.format_message()}{help_hint}",
+                  2 if isinstance(exc, click.UsageError) else exc.exit_code)
+        except click.Abort:  # Ctrl-C while click parsed the command line
+            _fail("interrupted (SIGINT)", 130)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+@click.group(cls=_Commands, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="pbf")
 @click.option("--debug", is_flag=True, help="Show tracebacks of errors.")
 @click.pass_context
@@ -137,19 +162,28 @@ _set_opt = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE"
                         help="Override a scene key, e.g. --set fluid.spacing=0.05 (repeatable).")
 
 
+_output_opt = click.option("-o", "--output", type=click.Path(path_type=str),
+                           help="Trajectory file (.h5, .hdf5, .hdf or .vtkhdf).")
+_backend_opt = click.option(
+    "--backend", type=click.Choice(["auto", "gpu", "cpu", "numpy"]), default=None,
+    help="Override simulation.backend (numpy: the NumPy/SciPy reference; cpu: Numba on every "
+         "core, NUMBA_NUM_THREADS threads if set).")
+_overwrite_opt = click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
+_resume_opt = click.option("--resume", is_flag=True,
+                           help="Continue the output file of an interrupted run of the same "
+                                "scene from its last complete frame.")
+
+
 @main.command()
 @_scene_arg
-@click.option("-o", "--output", type=click.Path(path_type=str), help="Trajectory file (.h5).")
+@_output_opt
 @_set_opt
-@click.option("--backend", type=click.Choice(["auto", "gpu", "cpu", "numpy"]), default=None,
-              help="Override simulation.backend (numpy: the NumPy/SciPy reference; cpu: Numba "
-                   "on every core, NUMBA_NUM_THREADS threads if set).")
-@click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
-@click.option("--resume", is_flag=True,
-              help="Continue the output file of an interrupted run of the same scene from its "
-                   "last complete frame.")
+@_backend_opt
+@_overwrite_opt
+@_resume_opt
 @click.option("--explain", is_flag=True, help="Print the resolved scene and stages, then exit.")
-@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@click.option("--quiet", "-q", is_flag=True,
+              help="Print nothing but errors, warnings and the summary (no progress bar).")
 @handled
 def run(scene, output, overrides, backend, overwrite, resume, explain, quiet):
     """Simulate SCENE (.toml or .yaml) and stream an HDF5 trajectory."""
@@ -160,37 +194,46 @@ def run(scene, output, overrides, backend, overwrite, resume, explain, quiet):
     if explain:
         click.echo(explain_scene(loaded, backend))
         return
-    if resume and overwrite:
-        from .errors import InputError
-        raise InputError("--resume and --overwrite exclude each other")
     summary = run_scene(loaded, output, overwrite=overwrite, backend=backend,
                         progress=not quiet, resume=resume,
-                        stop=click.get_current_context().meta["pbf.stop"],
-                        on_warning=lambda line: click.echo(f"pbf: warning: {line}", err=True))
-    click.echo(summary.backend_reason, err=True)
-    click.echo(format_summary(summary))
+                        stop=click.get_current_context().meta["pbf.stop"], on_warning=_warn)
+    if not quiet:
+        click.echo(summary.backend_reason, err=True)
+    click.echo(format_summary(dataclasses.replace(summary, accuracy_warning=None)))
+    if summary.accuracy_warning:
+        _warn(summary.accuracy_warning)
 
 
 @main.command()
 @_scene_arg
+@_output_opt
 @_set_opt
+@_backend_opt
+@_overwrite_opt
+@_resume_opt
 @handled
-def validate(scene, overrides):
-    """Check SCENE (or a sweep file) as `pbf run` (or `pbf sweep`) would, without simulating."""
-    from .run import particle_count
+def validate(scene, output, overrides, backend, overwrite, resume):
+    """Check SCENE (or a sweep file) as `pbf run` (or `pbf sweep`) would, without simulating:
+    every check `pbf run` makes with the same options before its first step."""
+    from .errors import plural
+    from .run import check_run
     from .scene import load_scene
     from .sweep import check_sweep, is_sweep_file
 
     if is_sweep_file(scene):
-        if overrides:
+        if overrides or output or backend or overwrite or resume:
             from .errors import InputError
-            raise InputError(f"--set: {scene!r} is a sweep file; put overrides in its set list")
+            raise InputError(f"{scene!r} is a sweep file; put overrides in its set list "
+                             "(validate takes no run options for it)")
         spec = check_sweep(scene)
-        click.echo(f"{scene}: valid sweep ({len(spec.variants())} variants and a reference of "
-                   f"{spec.scene.name})")
+        click.echo(f"{scene}: valid sweep ({plural(len(spec.variants()), 'variant')} and a "
+                   f"reference of {spec.scene.name})")
         return
-    count = particle_count(load_scene(scene, overrides))
-    click.echo(f"{scene}: valid ({count:,} particles)")
+    plan = check_run(load_scene(scene, overrides), output, overwrite=overwrite,
+                     backend=backend, resume=resume)
+    for line in plan.warnings:
+        _warn(line)
+    click.echo(f"{scene}: valid ({plural(plan.n_particles, 'particle')})")
 
 
 def _surface_options(func):

@@ -23,7 +23,8 @@ from .backends.base import FrameBuffers
 from .metrics import FRAME_SUMS, FrameMetrics, metrics_from_sums, reduce_sums
 from .params import SimParams
 from .scene import Scene
-from .simulation import Simulation
+from .simulation import Setup, Simulation, prepare
+from .backends import check_backend
 from .trajectory import (IsolationFailed, OutputLock, ResumePoint, Trajectory, TrajectoryWriter,
                          isolated, writer_alive)
 from .trajectory.writer import failure_cause
@@ -64,16 +65,28 @@ def output_path(scene: Scene, output: str | Path | None = None) -> Path:
     scene's folder, so a scene cannot make pbf write outside where it is run.
     """
     if output:
-        return _no_nul(Path(output), "-o")
+        return _trajectory_suffix(_no_nul(Path(output), "-o"), "-o")
     chosen = scene.get("output.path")
     if chosen:
         from_user = any(o.split("=", 1)[0].strip() == "output.path" for o in scene.overrides)
-        path = _no_nul(Path(chosen), "output.path")
+        path = _trajectory_suffix(_no_nul(Path(chosen), "output.path"), "output.path")
         if not from_user:
             inside_current_folder(path, f"output.path = {chosen!r}", "pass -o to write "
                                   "elsewhere")
         return path
     return Path(f"{scene.name}.h5")
+
+
+#: the suffixes of a trajectory file (HDF5; .vtkhdf is the one ParaView gives VTKHDF)
+TRAJECTORY_SUFFIXES = (".h5", ".hdf5", ".hdf", ".vtkhdf")
+
+
+def _trajectory_suffix(path: Path, what: str) -> Path:
+    if path.suffix.lower() not in TRAJECTORY_SUFFIXES:
+        shown = repr(path.suffix) if path.suffix else "no suffix"
+        raise InputError(f"{what} {str(path)!r}: {shown} is not an HDF5 trajectory's suffix; "
+                         f"use {', '.join(TRAJECTORY_SUFFIXES)}")
+    return path
 
 
 def _no_nul(path: Path, what: str) -> Path:
@@ -121,12 +134,47 @@ def check_output_folder(path: Path) -> None:
 
 
 def particle_count(scene: Scene, backend: str | None = None) -> int:
-    """The particles the scene starts with on the backend that would run it."""
-    from .backends import resolve_backend_name
-    from .lattice import initial_particles
+    """The particles of the run's first frame on the backend that would run it (obstacles
+    and sinks have taken theirs), as :func:`check_run` counts them."""
+    return prepare(scene, backend).n_particles
 
-    name, _ = resolve_backend_name(backend or scene.get("simulation.backend"))
-    return len(initial_particles(scene, SimParams.from_scene(scene), name)[0])
+
+@dataclass(frozen=True)
+class RunPlan:
+    """What the checks before a run's first step settled (:func:`check_run`)."""
+
+    path: Path  # the trajectory file
+    overwrite: bool  # whether the file is written afresh over one that exists
+    resume_point: ResumePoint | None  # where a --resume continues an existing file
+    setup: Setup  # the backend and the initial particles
+    warnings: tuple[str, ...]  # what makes the run's numbers worth less (run_warnings)
+
+    @property
+    def n_particles(self) -> int:
+        return self.setup.n_particles
+
+
+def check_run(scene: Scene, output: str | Path | None = None, *, overwrite: bool = False,
+              backend: str | None = None, resume: bool = False) -> RunPlan:
+    """Every check :func:`run_scene` makes before its first step, in its order, without
+    simulating: the output path and file (with ``resume``, the file to continue), the backend,
+    the initial particles, the backend's limits. A refusal is the :class:`InputError`
+    the run gives. ``pbf validate`` is this; ``run_scene`` calls it holding the output's lock.
+    """
+    if resume and overwrite:
+        raise InputError("--resume and --overwrite exclude each other")
+    path = output_path(scene, output)
+    check_output_folder(path)
+    point = _recover(scene, path) if resume and path.exists() else None
+    if point is None or point.frames == 0:  # a file without a complete frame starts afresh
+        overwrite = overwrite or point is not None
+        check_output_path(path, overwrite)
+    setup = prepare(scene, backend)
+    check_backend(setup.backend_name, setup.params, setup.n_particles, setup.capacity)
+    if point is not None and point.frames:
+        _check_same_run(path, setup)
+    return RunPlan(path=path, overwrite=overwrite, resume_point=point, setup=setup,
+                   warnings=tuple(run_warnings(scene, backend)))
 
 
 def expected_speed(scene: Scene, params: SimParams) -> float:
@@ -373,26 +421,23 @@ def run_scene(scene: Scene, output: str | Path | None = None, **options) -> RunS
     path = output_path(scene, output)
     check_output_folder(path)
     with OutputLock(path):
-        return _run_locked(scene, path, **options)
+        return _run_locked(scene, output, **options)
 
 
-def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
+def _run_locked(scene: Scene, output: str | Path | None, *, overwrite: bool = False,
                 backend: str | None = None, progress: bool = False, resume: bool = False,
                 stop: threading.Event | None = None, on_warning=None) -> RunSummary:
+    plan = check_run(scene, output, overwrite=overwrite, backend=backend, resume=resume)
+    path, overwrite = plan.path, plan.overwrite
     start_frame, state = 0, None
-    if resume and path.exists():
-        start_frame, state = _resume_point(path, _recover(scene, path), on_warning)
-        if start_frame == 0:
-            overwrite = True  # nothing complete to keep
-    if state is None:
-        path = check_output_path(path, overwrite)
-    sim = _build(scene, backend)
-    for warning in run_warnings(scene, backend):  # the scene runs: now say what it is worth
+    if plan.resume_point is not None:
+        start_frame, state = _resume_point(path, plan.resume_point, on_warning)
+    sim = _build(scene, backend, plan.setup)
+    for warning in plan.warnings:  # the scene runs: now say what it is worth
         _warn(on_warning, warning)
     params = sim.params
     frames_total = params.n_frames + 1  # frame 0 is the initial state
     if state is not None:
-        _check_same_run(path, sim)
         step, x, v, t, solver_state, inflow = state
         sim.set_state(x, v, step, time=t, solver_state=solver_state)
         if sim.inflow is not None:
@@ -572,9 +617,9 @@ def _is_out_of_memory(exc: BaseException) -> bool:
     return "out of memory" in text or "outofmemory" in text or "memoryallocation" in text
 
 
-def _build(scene: Scene, backend: str | None) -> Simulation:
+def _build(scene: Scene, backend: str | None, setup: Setup) -> Simulation:
     try:
-        return Simulation(scene, backend=backend)
+        return Simulation(scene, backend=backend, setup=setup)
     except PbfError:
         raise
     except Exception as exc:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .backends import create_backend, resolve_backend_name
@@ -14,34 +16,66 @@ from .params import SimParams
 from .scene import Scene
 
 
+@dataclass
+class Setup:
+    """What a simulation starts from, derived and checked before its backend is built: the
+    backend that runs it, the initial particles (obstacles and sinks have taken theirs) and
+    the capacity. :func:`prepare` makes it; a :class:`Simulation` is built from one."""
+
+    params: SimParams
+    backend_name: str
+    backend_reason: str
+    positions: np.ndarray
+    velocities: np.ndarray
+    capacity: int  # the most particles the run holds (the initial count without inflow)
+    inflow: Inflow | None  # emitters and sinks; None without them
+
+    @property
+    def n_particles(self) -> int:
+        """The particles of the first frame."""
+        return len(self.positions)
+
+
+def prepare(scene: Scene, backend: str | None = None, params: SimParams | None = None) -> Setup:
+    """Resolve the backend, place the initial particles and fix the capacity, refusing what
+    cannot run (one line, exit 2) before any backend is built."""
+    params = params or SimParams.from_scene(scene)
+    backend_name, backend_reason = resolve_backend_name(
+        backend or scene.get("simulation.backend"), params)
+    positions, velocities = initial_particles(scene, params, backend_name)
+    # inflow and outflow: the count changes between steps, up to a capacity fixed here
+    inflow: Inflow | None = None
+    capacity = len(positions)
+    if params.varying_count:
+        capacity = emitted_capacity(params, len(positions))
+        if capacity < len(positions):
+            raise SceneError("simulation.capacity", capacity, "at least the initial "
+                             f"fluid's {len(positions):,} particles", scene.source)
+        if backend_name != "gpu":  # the GPU backend checks its own memory
+            check_capacity_memory(scene, capacity, backend_name)
+        inflow = Inflow(params, capacity)
+        # fluid placed inside a sink is gone before the first frame (nothing is emitted yet)
+        kept = inflow.apply(positions, velocities, 0.0, 0.0)
+        if kept is not None:
+            positions, velocities = kept
+    return Setup(params, backend_name, backend_reason, positions, velocities, capacity, inflow)
+
+
 class Simulation:
     """One PBF simulation of a scene on one backend (``"auto"``, ``"gpu"`` or ``"cpu"``)."""
 
     def __init__(self, scene: Scene, backend: str | None = None,
-                 params: SimParams | None = None, backend_options: dict | None = None):
-        """``backend_options`` go to the backend as keywords (the GPU backend's ``lanes``)."""
+                 params: SimParams | None = None, backend_options: dict | None = None,
+                 setup: Setup | None = None):
+        """``backend_options`` go to the backend as keywords (the GPU backend's ``lanes``);
+        ``setup``: what :func:`prepare` made for this scene (made here if None; used once)."""
         self.scene = scene
-        params = params or SimParams.from_scene(scene)
-        self.backend_name, self.backend_reason = resolve_backend_name(
-            backend or scene.get("simulation.backend"), params)
-        positions, velocities = initial_particles(scene, params, self.backend_name)
-        self.n_particles = len(positions)
-        # inflow and outflow: the count changes between steps, up to a capacity fixed here
-        self.inflow: Inflow | None = None
-        self.capacity = self.n_particles
-        if params.varying_count:
-            self.capacity = emitted_capacity(params, self.n_particles)
-            if self.capacity < self.n_particles:
-                raise SceneError("simulation.capacity", self.capacity, "at least the initial "
-                                 f"fluid's {self.n_particles:,} particles", scene.source)
-            if self.backend_name != "gpu":  # the GPU backend checks its own memory
-                check_capacity_memory(scene, self.capacity, self.backend_name)
-            self.inflow = Inflow(params, self.capacity)
-            # fluid placed inside a sink is gone before the first frame (nothing is emitted yet)
-            kept = self.inflow.apply(positions, velocities, 0.0, 0.0)
-            if kept is not None:
-                positions, velocities = kept
-                self.n_particles = len(positions)
+        setup = setup or prepare(scene, backend, params)
+        params = setup.params
+        self.backend_name, self.backend_reason = setup.backend_name, setup.backend_reason
+        positions, velocities = setup.positions, setup.velocities
+        self.n_particles = setup.n_particles
+        self.inflow, self.capacity = setup.inflow, setup.capacity
         options = dict(backend_options or {})
         if self.inflow is not None:  # a GPU allocates for the capacity once
             options["capacity"] = self.capacity

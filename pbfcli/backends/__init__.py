@@ -134,6 +134,21 @@ def _resolve(requested: str) -> tuple[str, str]:
     return _resolve_cpu(f"auto: took the cpu backend ({why})")
 
 
+def check_backend(name: str, params: SimParams, n_particles: int,
+                  capacity: int | None = None) -> None:
+    """The refusals the constructor of backend ``name`` makes for a scene (a grid too large to
+    number, device memory, obstacle grids past their buffer), made without building it."""
+    if name == "cpu":
+        from .numba_backend import check_grid
+        check_grid(params, n_particles)
+    elif name == "gpu":
+        from .cupy_backend import check_device_memory
+        check_device_memory(params, max(n_particles, capacity or 0), kernel_device())
+    if name in ("cpu", "gpu"):
+        from .abi import pack_obstacles
+        pack_obstacles(params)
+
+
 def create_backend(name: str, params: SimParams, n_particles: int, **options) -> Backend:
     """Build the backend called ``name`` ("cpu", "numpy" or "gpu") for ``n_particles``
     particles; ``options`` are the backend's own keywords (the GPU backend's ``lanes``, the cpu

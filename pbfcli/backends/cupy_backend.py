@@ -97,6 +97,24 @@ def bytes_needed(params: SimParams, n_particles: int, frames: bool = False,
             + (2 * buckets + 1 + tiles) * 4 + residual_parts + (1 << 16))
 
 
+def check_device_memory(params: SimParams, capacity: int, dev,
+                        neighbor_list: bool | None = None) -> bool:
+    """Refuse a scene whose ``capacity`` particles need more of the device's free memory than
+    the backend may take; returns whether the step's pairs are listed (``neighbor_list``, or
+    where None, :func:`use_neighbor_list`)."""
+    free, total = dev.memory()
+    if neighbor_list is None:
+        neighbor_list = use_neighbor_list(params, capacity, free)
+    need = bytes_needed(params, capacity, neighbor_list=bool(neighbor_list))
+    if need > MEMORY_FRACTION * free:
+        raise InputError(
+            f"{capacity:,} particles need about {need / 2**30:.2f} GiB on the GPU "
+            f"({need / max(1, capacity):.0f} B/particle), more than the "
+            f"{free / 2**30:.2f} GiB free of {total / 2**30:.1f} GiB on {dev.name}; "
+            "use a larger fluid.spacing")
+    return bool(neighbor_list)
+
+
 def use_neighbor_list(params: SimParams, n_particles: int, free_bytes: int) -> bool:
     """Whether a scene gets the step's pair list by default: from NEIGHBOR_LIST_MIN particles
     (below, the lane groups keep the cell walk short and the list's build would cost more
@@ -143,17 +161,7 @@ class CupyBackend(Backend):
         self.dev = dev = device
         self.grid = grid_layout(params, self.capacity)
         self.dims, self.n_buckets = self.grid.dims, self.grid.n_buckets
-        free, total = dev.memory()
-        if neighbor_list is None:
-            neighbor_list = use_neighbor_list(params, self.capacity, free)
-        self.neighbor_list = bool(neighbor_list)
-        need = bytes_needed(params, self.capacity, neighbor_list=self.neighbor_list)
-        if need > MEMORY_FRACTION * free:
-            raise InputError(
-                f"{self.capacity:,} particles need about {need / 2**30:.2f} GiB on the GPU "
-                f"({need / max(1, self.capacity):.0f} B/particle), more than the "
-                f"{free / 2**30:.2f} GiB free of {total / 2**30:.1f} GiB on {self.device}; "
-                "use a larger fluid.spacing")
+        self.neighbor_list = check_device_memory(params, self.capacity, dev, neighbor_list)
         if lanes is None:
             lanes = lanes_for(self.capacity, dev.resident_threads)
         self.variant = KernelVariant.for_params(params, hashed_grid=self.grid.hashed,

@@ -746,6 +746,17 @@ class _Grid:
         return self.start, self.sorted_numbers, self.sparse
 
 
+def check_grid(params: SimParams, n_particles: int):
+    """The cell layout of a scene, refused where the domain has more cells than the cpu
+    backend numbers (2^62)."""
+    layout = grid_layout(params, n_particles)
+    if layout.hashed and np.prod(layout.dims, dtype=float) >= _MAX_CELLS:
+        raise InputError(f"the domain has {np.prod(layout.dims, dtype=float):.3g} cells "
+                         f"of h = {params.h:g} m, more than the cpu backend numbers (2^62); "
+                         "use a smaller domain or a larger fluid.spacing")
+    return layout
+
+
 class NumbaBackend(Backend):
     """All stages as Numba-compiled loops over the GPU's sorted grid, in float32 or float64,
     on ``numba.get_num_threads()`` threads."""
@@ -765,11 +776,7 @@ class NumbaBackend(Backend):
                              "(NUMBA_NUM_THREADS, this machine's cores unless set)")
         self._asked_threads = numba.get_num_threads() if threads is None else int(threads)
         n, dt = self.n, params.dtype
-        self.layout = grid_layout(params, n)
-        if self.layout.hashed and np.prod(self.layout.dims, dtype=float) >= _MAX_CELLS:
-            raise InputError(f"the domain has {np.prod(self.layout.dims, dtype=float):.3g} cells "
-                             f"of h = {params.h:g} m, more than the cpu backend numbers (2^62); "
-                             "use a smaller domain or a larger fluid.spacing")
+        self.layout = check_grid(params, n)
         self.consts = pack_consts(params, self.layout).view(consts_dtype(dt))
         self.obstacles = pack_obstacles(params)
         self.vorticity = params.vorticity_epsilon is not None
