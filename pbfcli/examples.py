@@ -75,14 +75,24 @@ def scene_file(name: str | Path, kind: str = "scene") -> Path:
 
 
 def format_examples() -> str:
-    """The shipped scenes and sweep files, a line each: name, particles, what it shows."""
+    """The shipped scenes and sweep files, a line each: name, particles of the first frame
+    (obstacles and sinks have taken theirs), what it shows."""
+    from .extras import MissingDependency
     from .lattice import estimate_particle_count
+    from .run import particle_count
     from .scene import load_scene
 
     lines = ["scenes (pbf run NAME; pbf examples NAME > my.toml to edit a copy):"]
     for name, path in list_examples("scene").items():
-        count = estimate_particle_count(load_scene(path))
-        lines.append(f"  {name:<18} {count:>8,} particles  {describe(path)}")
+        scene = load_scene(path)
+        try:
+            count = f"{particle_count(scene):>8,}"  # as `pbf validate` counts them
+        except MissingDependency as exc:  # a mesh without trimesh: the lattice, before it
+            count = f"~{estimate_particle_count(scene):>7,}"
+            name_extra = f" (needs pbfcli[{exc.extra}])"
+        else:
+            name_extra = ""
+        lines.append(f"  {name:<18} {count} particles  {describe(path)}{name_extra}")
     sweeps = list_examples("sweep")
     if sweeps:
         lines.append("sweeps (pbf sweep NAME):")
