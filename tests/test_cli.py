@@ -154,3 +154,94 @@ def test_bench_end_to_end_times_pbf_runs_own_path(cli, tmp_path):
     assert "run ms/step" in result.output.splitlines()[0]
     (row,) = json.loads((tmp_path / "rows.json").read_text())
     assert row["end_to_end_ms"] > 0 and row["ms_per_step"] > 0
+
+
+def test_every_warning_is_one_pbf_warning_line_on_stderr_and_q_prints_nothing_else(cli,
+                                                                                  tmp_path):
+    scene = tmp_path / "block.toml"
+    scene.write_text(small_scene_text(steps=4))
+    result = cli("run", scene, "-o", tmp_path / "out.h5", "-q",
+                 "--set", "simulation.density_error_warning=0")  # any error warns after
+    assert result.exit_code == 0, result.output
+    assert "warning:" not in result.stdout and result.stdout.startswith("wrote 3 frames")
+    assert "1 threads" not in result.stdout
+    (line,) = result.stderr.splitlines()  # -q: no backend line, no progress bar
+    assert line.startswith("pbf: warning: the average density error over the run was")
+    loud = cli("run", scene, "-o", tmp_path / "out.h5", "--overwrite")
+    assert "numpy backend" in loud.stderr or "cpu backend" in loud.stderr
+
+
+@pytest.mark.parametrize("args, needles", [
+    (["run", "block.toml", "--steps", "0"], ["No such option '--steps'", "Did you mean"]),
+    (["run", "block.toml", "--overwrit"], ["Did you mean '--overwrite'?"]),
+    (["run", "block.toml", "--backend", "foo"], ["--backend", "'foo'", "'numpy'"]),
+    (["run", "block.toml", "--zzz"], ["No such option '--zzz'", "pbf run --help"]),
+    (["run"], ["Missing argument 'SCENE'"]),
+    (["bench", "--steps", "0"], ["--steps", "0 is not in the range"]),
+    (["bench", "--json", "."], ["--json", "is a directory"]),
+    (["nosuchcommand"], ["No such command"]),
+])
+def test_click_s_usage_errors_are_one_line_and_exit_2(cli, tmp_path, monkeypatch, args,
+                                                      needles):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "block.toml").write_text(small_scene_text(steps=2))
+    err = assert_one_line_error(cli(*args), *needles, code=2)
+    assert err.startswith("pbf: error: ")
+    if args[0] != "nosuchcommand":
+        assert cli(args[0], "--help").exit_code == 0
+    assert "Usage:" in cli("--help").output
+
+
+def test_a_byte_order_mark_is_accepted_and_a_trajectory_needs_an_hdf5_suffix(cli, tmp_path,
+                                                                              monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    scene = tmp_path / "bom.toml"
+    scene.write_bytes(b"\xef\xbb\xbf" + small_scene_text(steps=2).encode())
+    assert cli("validate", scene).exit_code == 0
+    yml = tmp_path / "bom.yaml"
+    yml.write_bytes(b"\xef\xbb\xbfdomain: {max: [0.6, 0.6, 0.3]}\n"
+                    b"fluid: {spacing: 0.05, block: [{min: [0, 0, 0], max: [0.3, 0.3, 0.3]}]}\n")
+    assert cli("validate", yml, "--backend", "numpy").exit_code == 0
+    for name in ("out.txt", "out.h5.part", "out"):
+        assert_one_line_error(cli("run", scene, "-q", "-o", name), "-o", "suffix", ".h5",
+                              code=2)
+    for name in ("out.hdf5", "out.HDF", "out.vtkhdf"):
+        assert cli("validate", scene, "-o", name).exit_code == 0
+
+
+def test_counts_are_singular_or_plural_and_values_are_shown_as_a_scene_writes_them(cli,
+                                                                                  tmp_path):
+    one = tmp_path / "one.toml"
+    one.write_text(small_scene_text(steps=2).replace("max = [0.3, 0.3, 0.3]",
+                                                     "max = [0.05, 0.05, 0.05]"))
+    result = cli("validate", one, "-o", tmp_path / "one.h5")
+    assert result.exit_code == 0, result.output
+    assert "valid (1 particle)" in result.stdout
+    scene = tmp_path / "block.toml"
+    scene.write_text(small_scene_text(steps=2))
+    err = assert_one_line_error(
+        cli("validate", scene, "--set", "simulation.solver.warm_start=true",
+            "--set", "simulation.iterations=1"), "simulation.solver.warm_start = true", code=2)
+    assert "True" not in err
+    err = assert_one_line_error(cli("validate", scene, "--set", "fluid.block.1.max=[1,1,1]"),
+                                "fluid.block[1].min: missing; required", code=2)
+    assert "None" not in err
+    err = assert_one_line_error(
+        cli("validate", scene, "--set", "obstacle.0.type=box", "--set", "obstacle.0.min=[0,0,0]",
+            "--set", "obstacle.0.max=[0.6,0.6,0.3]"), "obstacle[0] = a table of type, min, max",
+        code=2)
+    assert "{" not in err and "'box'" not in err
+
+
+def test_examples_lists_the_particles_that_validate_counts(cli, tmp_path, monkeypatch):
+    from pbfcli.lattice import estimate_particle_count
+    from pbfcli.scene import load_scene
+
+    monkeypatch.chdir(tmp_path)
+    listed = {line.split()[0]: line.split()[1] for line in cli("examples").stdout.splitlines()
+              if line.startswith("  ") and "particles" in line}
+    for name in ("drop_into_pool", "stirred_tank", "wave_tank"):  # obstacles take some
+        checked = cli("validate", name)
+        assert checked.exit_code == 0, checked.output
+        assert f"valid ({listed[name]} particles)" in checked.stdout, (listed[name], checked)
+        assert int(listed[name].replace(",", "")) < estimate_particle_count(load_scene(name))

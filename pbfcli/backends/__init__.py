@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from ..errors import BackendUnavailable
+from ..errors import BackendUnavailable, plural
 from ..params import SimParams
 from .base import Backend
 
@@ -97,7 +97,7 @@ def cpu_path(threads: int | None = None) -> str:
 
     source = "NUMBA_NUM_THREADS" if os.environ.get("NUMBA_NUM_THREADS") else "the cores"
     threads = numba.get_num_threads() if threads is None else threads
-    return (f"Numba {numba.__version__} parallel JIT, {threads} threads "
+    return (f"Numba {numba.__version__} parallel JIT, {plural(threads, 'thread')} "
             f"(of {numba.config.NUMBA_NUM_THREADS}, from {source})")
 
 
