@@ -22,7 +22,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ..errors import InputError, RunError
+from ..errors import InputError, RunError, errno_cause
 from ..metrics import FrameMetrics
 from . import layout
 from .hdf5 import LIBVER, locked_for_writing, open_file
@@ -344,8 +344,9 @@ def failure_cause(exc: BaseException) -> str:
     cause = exc.cause if isinstance(exc, layout.WriteFailed) else exc
     if "unable to lock file" in str(cause).lower():
         return "another program has the file open (it holds HDF5's lock on it)"
-    if _ERRNO_IN_TEXT.search(str(cause)) or (isinstance(cause, OSError) and cause.errno):
-        return "likely cause: the disk is full or the file system failed"
+    found = _ERRNO_IN_TEXT.search(str(cause))
+    if found or (isinstance(cause, OSError) and cause.errno):
+        return errno_cause(int(found[1]) if found else cause.errno)
     if isinstance(exc, layout.WriteFailed):
         return f"the file's HDF5 structure for {exc.obj} is damaged"
     return "the file's HDF5 structure is damaged"
