@@ -23,6 +23,7 @@ from typing import Any, Iterable
 import yaml
 
 from .errors import InputError, SceneError
+from .scene_guard import check_size, check_toml_keys
 from .render import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
 
 REQUIRED = object()  # sentinel default: the key must be given
@@ -310,7 +311,8 @@ OBSTACLE_OPTIONAL = {"mesh": ("scale", "rotate", "translate")}
 def read_document(path: str | Path) -> tuple[dict, str, str]:
     """Read a TOML or YAML scene file: (document, text, format). Errors are one line.
 
-    A bare name that is no file here (``dam_break``) is the shipped example of that name.
+    A bare name that is no file here (``dam_break``) is the shipped example of that name. The
+    file is UTF-8; a byte-order mark at its start (as some Windows editors write) is skipped.
     """
     from .examples import scene_file
 
@@ -321,8 +323,8 @@ def read_document(path: str | Path) -> tuple[dict, str, str]:
     try:
         if path.stat().st_size > MAX_SCENE_BYTES:
             raise InputError(f"scene file {str(path)!r} is larger than {MAX_SCENE_BYTES:,} "
-                             "bytes; a scene is a few hundred")
-        text = path.read_text(encoding="utf-8")
+                             "bytes; a scene is a few kilobytes")
+        text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise InputError(f"scene file {str(path)!r} does not exist") from None
     except IsADirectoryError:
@@ -348,9 +350,11 @@ MAX_YAML_NODES = 100_000
 MAX_SCENE_BYTES = 1_000_000
 
 
-class _StrictLoader(yaml.SafeLoader):
-    """YAML's safe loader that refuses a key given twice in one mapping, as TOML does, and a
-    document whose aliases expand to more than :data:`MAX_YAML_NODES` values."""
+class _StrictLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):
+    """YAML's safe loader (libyaml's parser where PyYAML has it: the pure-Python one takes
+    seconds on a few hundred kilobytes of nesting) that refuses a key given twice in one
+    mapping, as TOML does, and a document whose aliases expand to more than
+    :data:`MAX_YAML_NODES` values."""
 
     def construct_document(self, node):
         sizes: dict[int, int] = {}
@@ -392,8 +396,12 @@ class _StrictLoader(yaml.SafeLoader):
 
 
 def parse_document(text: str, fmt: str, source: str = "<scene>") -> dict:
-    """Parse scene text; malformed input gives one line with its line number."""
+    """Parse scene text; malformed input gives one line with its line number. Text larger
+    than :data:`MAX_SCENE_BYTES`, or with keys deeper or more numerous than a scene's
+    (:mod:`pbfcli.scene_guard`), is refused before it is parsed."""
+    check_size(text, MAX_SCENE_BYTES, source)
     if fmt == "toml":
+        check_toml_keys(text, source)
         try:
             doc = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
@@ -445,6 +453,7 @@ def _split_key(key: str) -> list[str | int]:
 
 def parse_value(text: str) -> Any:
     """Type a --set value as TOML would (numbers, booleans, lists, quoted strings); else a string."""
+    check_toml_keys(text, "--set")
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except (ValueError, RecursionError):  # not a TOML value (or one Python cannot hold)

@@ -117,3 +117,75 @@ def test_ten_thousand_hostile_scenes_never_reach_an_internal_error():
           f"{len(internal)} internal errors")
     assert not internal, internal[:5]
     assert refused > CASES // 4  # the mutations do reach the checks
+
+
+def _hostile_toml(parts: int) -> dict[str, str]:
+    """Scene texts whose keys cost Python's TOML parser time and memory quadratic in size."""
+    return {
+        "dotted-key": "a" + ".a" * parts + " = 1\n",
+        "dotted-header": "[" + "a." * parts + "a]\n",
+        "array-header": "[[" + "a." * parts + "a]]\n",
+        "inline-dotted-key": "x = {" + "a." * parts + "a = 1}\n",
+        "quoted-parts": "x" + '."=.="' * parts + " = 1\n",
+        "after-a-string": 'x = "a.b"\n' + "'k'." * parts + "k = 1\n",
+        "after-an-array": "x = [\n  1.5,\n]\n" + "a." * parts + "a = 1\n",
+        "many-headers": "".join(f"[t{i}.a.b.c.d]\n" for i in range(parts)),
+        "deep-inline-tables": "x = " + "{a = " * parts + "1" + "}" * parts + "\n",
+    }
+
+
+def test_hostile_toml_keys_are_refused_before_the_parser_runs(monkeypatch):
+    import pbfcli.scene
+
+    class NoParser:
+        @staticmethod
+        def loads(text):
+            raise AssertionError("the TOML parser ran on a hostile text")
+
+    monkeypatch.setattr(pbfcli.scene, "tomllib", NoParser)
+    for parts in (20_000, 100_000):
+        for shape, text in _hostile_toml(parts).items():
+            try:
+                loads_scene(text)
+            except InputError as exc:
+                assert "\n" not in str(exc) and ("key" in str(exc) or "larger" in str(exc)), shape
+            else:
+                raise AssertionError(f"{shape} of {parts} parts was accepted")
+    from pbfcli.scene import apply_overrides
+    try:
+        apply_overrides({}, ["x={" + "a." * 50_000 + "a = 1}"])
+    except InputError as exc:
+        assert "--set" in str(exc)
+    else:
+        raise AssertionError("a --set value of a hostile inline table was accepted")
+
+
+def test_what_the_key_guard_lets_through_is_what_a_scene_holds():
+    """Dots in strings, numbers, comments and multi-line arrays are no key's parts."""
+    text = (CONFIGS / "dam_break.toml").read_text() + (
+        '\n# a.b.c.d.e.f.g.h.i.j.k\n[sim2]\ncolor_by = "speed" # x.y.z.w.v.u.t.s.r\n'
+        "[[obstacle]]\ntype = 'mesh'\npath = 'a.b.c.d.e.f.g.h.i.j.obj'\n"
+        '[obstacle.motion]\ntype = "keyframes"\naxis = [0.0, 1.0, 0.0]\n'
+        "center = [0.5, 0.1, 0.15]\ntimes = [\n  0.0, 0.5,\n  1.0, 1.5, 2.5,\n]\n"
+        'angles = [0.0, 1.5, 2.5, 3.5, 4.5]\nnote = """a.b.c.d.e.f.g.h.i.j.k = 1\n"""\n')
+    from pbfcli.scene_guard import check_toml_keys
+    check_toml_keys(text)  # nothing refused
+    import tomllib
+    assert tomllib.loads(text)["obstacle"][0]["motion"]["times"][-1] == 2.5
+
+
+def test_hostile_yaml_is_refused_in_one_line():
+    shapes = {
+        "deep-flow": "x: " + "[" * 100_000 + "1" + "]" * 100_000,
+        "deep-flow-mapping": "x: " + "{a: " * 50_000 + "1" + "}" * 50_000,
+        "wide-aliases": "a: &a [" + ",".join(["1"] * 1000) + "]\nb: [" +
+                        ",".join(["*a"] * 50_000) + "]\n",
+        "too-large": "a: 1\n" * 300_000,
+    }
+    for shape, text in shapes.items():
+        try:
+            loads_scene(text, "yaml")
+        except InputError as exc:
+            assert "\n" not in str(exc), shape
+        else:
+            raise AssertionError(f"{shape} was accepted")
