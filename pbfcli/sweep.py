@@ -76,7 +76,7 @@ def load_sweep(path: str | Path, output: str | Path | None = None) -> SweepSpec:
 
     path = scene_file(path, "sweep")
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        doc = tomllib.loads(_guarded_text(path))
     except FileNotFoundError:
         raise InputError(f"sweep file {str(path)!r} does not exist") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -122,6 +122,20 @@ def load_sweep(path: str | Path, output: str | Path | None = None) -> SweepSpec:
                      reference=tuple(ref), folder=folder)
 
 
+def _guarded_text(path: Path) -> str:
+    """A sweep file's text, refused before parsing where a scene's would be (its size, its
+    keys' depth: :mod:`pbfcli.scene_guard`)."""
+    from .scene import MAX_SCENE_BYTES
+    from .scene_guard import check_size, check_toml_keys
+
+    if path.stat().st_size > MAX_SCENE_BYTES:
+        raise InputError(f"sweep file {str(path)!r} is larger than {MAX_SCENE_BYTES:,} bytes")
+    text = path.read_text(encoding="utf-8-sig")
+    check_size(text, MAX_SCENE_BYTES, str(path))
+    check_toml_keys(text, str(path))
+    return text
+
+
 def is_sweep_file(path: str | Path) -> bool:
     """Whether ``path`` (a file or a shipped name) is a sweep file rather than a scene."""
     from .examples import find_example
@@ -133,8 +147,8 @@ def is_sweep_file(path: str | Path) -> bool:
     if path.suffix != ".toml":
         return False
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        doc = tomllib.loads(_guarded_text(path))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError, InputError):
         return False  # the scene loader says what is wrong with it
     return isinstance(doc.get("scene"), str) and "grid" in doc
 

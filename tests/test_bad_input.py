@@ -104,3 +104,26 @@ def test_good_scene_from_text_still_runs(cli, tmp_path):
     result = cli("run", scene, "-o", tmp_path / "ok.h5", "-q")
     assert result.exit_code == 0, result.output
     assert (tmp_path / "ok.h5").exists()
+
+
+@pytest.mark.parametrize("command", ["validate", "run", "sweep"])
+def test_a_hostile_scene_file_is_refused_before_any_toml_parser_runs(cli, tmp_path,
+                                                                    monkeypatch, command):
+    import pbfcli.scene
+    import pbfcli.sweep
+
+    class NoParser:
+        TOMLDecodeError = ValueError
+
+        @staticmethod
+        def loads(text):
+            raise AssertionError("a TOML parser ran on a hostile file")
+
+    monkeypatch.setattr(pbfcli.scene, "tomllib", NoParser)
+    monkeypatch.setattr(pbfcli.sweep, "tomllib", NoParser)
+    monkeypatch.chdir(tmp_path)
+    hostile = tmp_path / "hostile.toml"
+    for text in ("a" + ".a" * 40_000 + " = 1\n", "[" + "a." * 100_000 + "a]\n"):
+        hostile.write_text(text)
+        check_refused(cli, tmp_path, [command, hostile], "hostile.toml", "line 1",
+                      "dotted parts")
