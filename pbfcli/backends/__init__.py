@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from ..errors import BackendUnavailable
+from ..errors import BackendUnavailable, plural
 from ..params import SimParams
 from .base import Backend
 
@@ -97,7 +97,7 @@ def cpu_path(threads: int | None = None) -> str:
 
     source = "NUMBA_NUM_THREADS" if os.environ.get("NUMBA_NUM_THREADS") else "the cores"
     threads = numba.get_num_threads() if threads is None else threads
-    return (f"Numba {numba.__version__} parallel JIT, {threads} threads "
+    return (f"Numba {numba.__version__} parallel JIT, {plural(threads, 'thread')} "
             f"(of {numba.config.NUMBA_NUM_THREADS}, from {source})")
 
 
@@ -132,6 +132,21 @@ def _resolve(requested: str) -> tuple[str, str]:
     if ok:
         return "gpu", "auto: took the gpu backend (CuPy sees a CUDA device)"
     return _resolve_cpu(f"auto: took the cpu backend ({why})")
+
+
+def check_backend(name: str, params: SimParams, n_particles: int,
+                  capacity: int | None = None) -> None:
+    """The refusals the constructor of backend ``name`` makes for a scene (a grid too large to
+    number, device memory, obstacle grids past their buffer), made without building it."""
+    if name == "cpu":
+        from .numba_backend import check_grid
+        check_grid(params, n_particles)
+    elif name == "gpu":
+        from .cupy_backend import check_device_memory
+        check_device_memory(params, max(n_particles, capacity or 0), kernel_device())
+    if name in ("cpu", "gpu"):
+        from .abi import pack_obstacles
+        pack_obstacles(params)
 
 
 def create_backend(name: str, params: SimParams, n_particles: int, **options) -> Backend:
