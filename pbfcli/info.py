@@ -15,6 +15,7 @@ import numpy as np
 from .errors import InputError, one_line
 from .metrics import FRAME_METRICS
 from .trajectory import IsolationFailed, Trajectory, isolated, writer_alive
+from .trajectory.repair import progress
 
 
 def _number(value):
@@ -29,7 +30,7 @@ def trajectory_info(path: str | Path) -> dict:
     a child process: a file whose damage crashes the HDF5 library or makes it loop is reported
     as damaged, one line, within seconds."""
     try:
-        return isolated(lambda alive: _checked_describe(path, alive))
+        return isolated(_checked_describe, path)
     except IsolationFailed as exc:
         raise InputError(f"{str(path)!r}: damaged pbf trajectory ({exc})") from None
 
@@ -42,9 +43,9 @@ def damage_error(info: dict) -> InputError | None:
                       f"{info['frames_verified']} of {info['frames']} frames verify)")
 
 
-def _checked_describe(path: str | Path, alive=None) -> dict:
+def _checked_describe(path: str | Path) -> dict:
     try:
-        return _describe(path, alive)
+        return _describe(path, progress)
     except InputError:
         raise
     except Exception as exc:  # a damaged value that the reader let through

@@ -26,6 +26,7 @@ from .scene import Scene
 from .simulation import Simulation
 from .trajectory import (IsolationFailed, OutputLock, ResumePoint, Trajectory, TrajectoryWriter,
                          isolated, writer_alive)
+from .trajectory.repair import progress
 from .trajectory.writer import failure_cause
 
 
@@ -448,11 +449,18 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
     already_complete = final is None  # resumed a file that held every frame
     if already_complete:
         final = sim.metrics()
+    return _summary(scene, path, sim, writer.frames, final, time.perf_counter() - start,
+                    already_complete=already_complete)
+
+
+def _summary(scene: Scene, path: Path, sim: Simulation, frames: int, final: FrameMetrics,
+             wall_time: float, already_complete: bool) -> RunSummary:
+    """The :class:`RunSummary` of a run that left ``frames`` frames in ``path``."""
     with Trajectory(path) as traj:
         errors = traj.metrics()["avg_density_error"]
     mean_error = float(np.mean(errors)) if len(errors) else 0.0
-    return RunSummary(path=path, frames=writer.frames, steps=sim.step_count,
-                      n_particles=sim.n_particles, wall_time=time.perf_counter() - start,
+    return RunSummary(path=path, frames=frames, steps=sim.step_count,
+                      n_particles=sim.n_particles, wall_time=wall_time,
                       backend=sim.backend_name, device=sim.backend.device,
                       backend_reason=sim.backend_reason, final=final,
                       mean_density_error=mean_error,
@@ -468,17 +476,17 @@ def _warn(on_warning, line: str) -> None:
 
 
 def _recover(scene: Scene, path: Path) -> ResumePoint:
-    """Where the trajectory at ``path`` continues, checked in a child process first (read
+    """Where the trajectory at ``path`` continues, checked in a helper process first (read
     only), so that a file whose damage crashes the HDF5 library or makes it loop is reported,
     not the crash or the hang of this process, and a refused file is left as it was."""
     try:
-        return isolated(lambda alive: _check_resumable(scene, path, alive))
+        return isolated(_check_resumable, scene, path)
     except IsolationFailed as exc:
         raise InputError(f"--resume: {str(path)!r} is damaged past repair ({exc}); pass "
                          "--overwrite (without --resume) to start afresh") from None
 
 
-def _check_resumable(scene: Scene, path: Path, alive=None) -> ResumePoint:
+def _check_resumable(scene: Scene, path: Path) -> ResumePoint:
     """Refuse a trajectory written from another scene, still being written, or damaged where
     a resume would build on it; else where it continues (:meth:`Trajectory.resume_point`)."""
     try:
@@ -503,7 +511,7 @@ def _check_resumable(scene: Scene, path: Path, alive=None) -> ResumePoint:
                              f"(differs in {shown}); give the same scene and --set overrides, or "
                              "another -o")
         try:
-            return traj.resume_point(progress=alive)
+            return traj.resume_point(progress=progress)
         except InputError as exc:
             raise InputError(f"--resume: {exc}; pass --overwrite (without --resume) to start "
                              "afresh") from None

@@ -3,6 +3,7 @@ uninterrupted run writes (every dataset identical)."""
 
 from __future__ import annotations
 
+import os
 import random
 import subprocess
 import sys
@@ -231,27 +232,31 @@ def test_resume_of_something_else_is_refused(cli, scene, tmp_path):
     assert result.exit_code == 2 and "exclude" in result.stderr, result.output
 
 
+#: a sitecustomize that makes reading the resume point crash, in every interpreter that starts
+#: with it on its path (the helper that checks the file too)
 CRASHING_RESUME = """
-import os, signal, sys
+import os, signal
 from pbfcli.trajectory import Trajectory
 Trajectory.resume_point = lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV)
-from pbfcli.cli import main
-sys.argv = ["pbf", *sys.argv[1:]]
-main()
 """
 
 
 def test_resume_of_a_file_that_crashes_hdf5_is_one_line_and_leaves_it(scene, tmp_path):
-    """Once in eight CI runs, HDF5 crashed resuming a file killed mid-flush: that crash now
-    happens in a child, and the user gets a line, exit 2 and the file as it was."""
+    """Once in eight CI runs, HDF5 crashed resuming a file killed mid-flush: that crash
+    happens in a helper process, and the user gets a line, exit 2 and the file as it was."""
     out = tmp_path / "killed.h5"
     left = kill_at(scene, out, 20, 0.0)
     assert left > 0
     before = datasets(out)
-    proc = subprocess.run([sys.executable, "-c", CRASHING_RESUME, "run", "--resume", str(scene),
-                           "-o", str(out), "-q"], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2, proc.stderr
-    message = proc.stderr.strip()
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(CRASHING_RESUME)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(site), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    proc = pbf_process("run", "--resume", scene, "-o", out, "-q", env=env)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    message = err.strip()
     assert "\n" not in message and "damaged past repair" in message and "SIGSEGV" in message, \
         message
     after = datasets(out)

@@ -115,53 +115,68 @@ def test_a_resume_writes_the_frame_in_flight_again_in_place(tmp_path):
 
 
 CRASHES_IN_A_CHILD = """
-import os, signal, threading, time
+import ctypes, os, signal, sys, threading, time
+sys.path.append(sys.argv[1])
+def no_fork():
+    raise AssertionError("isolated() forked")
+os.fork = no_fork  # (and -W error: CPython's fork-with-threads DeprecationWarning fails too)
+# a native thread, which threading does not see (CUDA's, Numba's, a BLAS library's are such)
+libc = ctypes.CDLL(None, use_errno=True)
+thread = ctypes.c_ulong()
+sleep = ctypes.cast(libc.sleep, ctypes.c_void_p)
+assert libc.pthread_create(ctypes.byref(thread), None, sleep, ctypes.c_void_p(60)) == 0
+assert threading.active_count() == 1 and len(os.listdir("/proc/self/task")) >= 2
 from pbfcli.trajectory.repair import IsolationFailed, isolated
-assert threading.active_count() == 1
-assert isolated(lambda alive: os.getpid()) != os.getpid()  # it ran in a child
-assert isolated(lambda alive: {"big": b"x" * 3_000_000})["big"] == b"x" * 3_000_000
+from tests import isolation_work as work
+pid, in_helper = isolated(work.where)
+assert pid != os.getpid() and in_helper  # it ran in a helper
+assert isolated(work.where)[0] == pid  # the same helper, kept
+assert isolated(work.big, 3_000_000)["big"] == b"x" * 3_000_000
 try:
-    isolated(lambda alive: 1 / 0)
+    isolated(work.divide, 1, 0)
 except ZeroDivisionError:
     pass  # what the work raised, raised here
 else:
-    raise AssertionError("the child's error was lost")
+    raise AssertionError("the helper's error was lost")
 try:
-    isolated(lambda alive: os.kill(os.getpid(), signal.SIGSEGV))
+    isolated(work.crash)
 except IsolationFailed as exc:
     assert exc.signal_number == signal.SIGSEGV and "SIGSEGV" in str(exc), exc
 else:
     raise AssertionError("the crash was not reported")
+assert isolated(work.where)[0] not in (pid, os.getpid())  # a new helper after the crash
 start = time.monotonic()
 try:
-    isolated(lambda alive: time.sleep(30), stall=0.5)
+    isolated(work.hang, 30, stall=0.5)
 except IsolationFailed as exc:
     assert "no progress" in str(exc) and time.monotonic() - start < 10, exc
 else:
     raise AssertionError("the hang was not stopped")
-def steady(alive):  # slow but alive: not stopped
-    for _ in range(8):
-        time.sleep(0.15)
-        alive()
-    return "done"
-assert isolated(steady, stall=0.5) == "done"
+assert isolated(work.steady, 8, 0.15, stall=0.5) == "done"  # slow but alive: not stopped
+os.chdir(sys.argv[2])
+os.environ["PBF_TEST_VALUE"] = "seen"
+assert isolated(work.current_folder_and, "PBF_TEST_VALUE") == (os.getcwd(), "seen")
 print("survived", flush=True)
 """
 
 
-def test_a_crash_or_hang_of_the_hdf5_library_is_taken_by_a_child():
-    # a fresh interpreter: the tests before this one may have left threads in this process
-    proc = subprocess.run([sys.executable, "-c", CRASHES_IN_A_CHILD], cwd=REPO,
-                          capture_output=True, text=True, timeout=120)
+def test_a_crash_or_hang_of_the_hdf5_library_is_taken_by_a_helper_never_a_fork(tmp_path):
+    """With a native thread running (invisible to threading) and fork's DeprecationWarning an
+    error: the work runs in a fresh interpreter, crashes and hangs are reported."""
+    proc = subprocess.run([sys.executable, "-W", "error", "-c", CRASHES_IN_A_CHILD, str(REPO),
+                           str(tmp_path)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "survived", proc.stderr
 
 
-def test_no_fork_while_other_threads_run():
+def test_isolated_work_runs_in_a_helper_while_other_threads_run():
+    from tests import isolation_work
+
     release = threading.Event()
     other = threading.Thread(target=release.wait)
     other.start()
     try:
-        assert isolated(lambda alive: os.getpid()) == os.getpid()  # run here, unguarded
+        pid, in_helper = isolated(isolation_work.where)
+        assert pid != os.getpid() and in_helper
     finally:
         release.set()
         other.join()

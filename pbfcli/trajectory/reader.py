@@ -407,24 +407,25 @@ class Trajectory:
 
 
 def _check_in_child(path: Path, locking: bool | None) -> None:
-    """Open the trajectory and read its metadata (every attribute) in a forked child first
+    """Open the trajectory and read its metadata (every attribute) in a helper process first
     (:func:`.repair.isolated`), raising what that raised. Some of HDF5's metadata carries no
     checksum, and HDF5 can loop on it for ever where no signal reaches Python: a zeroed block
     in the global heap that holds the variable-length strings of the attributes was seen to.
-    There the child is killed once it stalls, and the file is reported damaged. Frames are
-    chunked datasets under checksums, read here directly. A process that is such a child
-    already, or runs other threads (no safe fork), opens the file directly."""
+    There the helper is killed once it stalls, and the file is reported damaged. Frames are
+    chunked datasets under checksums, read here directly. A process that is such a helper
+    already opens the file directly."""
     if in_isolated_child():
         return
-
-    def check(alive):
-        with Trajectory(path, locking=locking, _check_first=False) as traj:
-            traj.attrs  # noqa: B018 (read, to see that it reads)
-
     try:
-        isolated(check, stall=repair.STALL_SECONDS)
+        isolated(_read_metadata, path, locking, stall=repair.STALL_SECONDS)
     except IsolationFailed as exc:
         raise InputError(f"{str(path)!r}: damaged pbf trajectory ({exc})") from None
+
+
+def _read_metadata(path: Path, locking: bool | None) -> None:
+    """Open the trajectory and read every attribute (the work of :func:`_check_in_child`)."""
+    with Trajectory(path, locking=locking, _check_first=False) as traj:
+        traj.attrs  # noqa: B018 (read, to see that it reads)
 
 
 def open_hdf5(path: Path, locking: bool | None = None) -> h5py.File:

@@ -14,13 +14,15 @@ Why each mechanism exists:
   a writer has (or had) the file open: only then is it opened in SWMR mode, because a SWMR
   reader skips HDF5's end-of-file check and retries bad reads, which on a truncated file means a
   hang. A closed file whose superblock promises more bytes than it has is refused as truncated.
-- **Crash and hang isolation by fork** (:func:`isolated`). HDF5's C library can crash
-  (SIGSEGV) on a file that a writer killed mid-flush left behind, and no Python handler survives
-  that; on a damaged file it may also loop where no signal can stop it. The check of a file
-  runs first in a forked child, which takes the crash instead of the user's process and is
-  killed when it makes no progress for a while; the child ends with ``os._exit`` so that it
-  never runs the parent's cleanup (atexit, HDF5's shutdown, buffered output) on state it only
-  holds a copy of.
+- **Crash and hang isolation in a helper interpreter** (:func:`isolated`). HDF5's C library
+  can crash (SIGSEGV) on a file that a writer killed mid-flush left behind, and no Python
+  handler survives that; on a damaged file it may also loop where no signal can stop it. The
+  check of a file runs first in a helper, which takes the crash instead of the user's process
+  and is killed when it makes no progress for a while. The helper is a fresh interpreter
+  (``python -c``), never a fork: a process that holds a CUDA context, Numba's thread pool or
+  a BLAS library's threads (numpy starts OpenBLAS's at import) may deadlock in a forked
+  child, and ``threading`` does not see those threads. Starting an interpreter that imports
+  h5py costs about 0.4 s, so the helper is kept for later checks while it stays healthy.
 - **Writer-alive check through /proc** (:func:`writer_alive`). A file marked "running" is either
   being written right now or was left by a killed run; only the second may be resumed. The
   writer's pid and host are in the file; ``kill(pid, 0)`` says whether the pid exists, and
@@ -29,8 +31,13 @@ Why each mechanism exists:
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal as signals
 import socket
+import subprocess
+import sys
+import threading
 from pathlib import Path
 
 from ..errors import InputError
@@ -163,100 +170,207 @@ class IsolationFailed(Exception):
         self.signal_number = signal_number
 
 
-def isolated(work, stall: float = STALL_SECONDS):
-    """``work(alive)`` run in a forked child: what it returns (pickled back), or what it raised,
-    raised here. ``alive()`` is for the work to call as it makes progress (a frame read).
+def isolated(work, *args, stall: float = STALL_SECONDS):
+    """``work(*args)`` run in a helper interpreter: what it returns (pickled back), or what it
+    raised, raised here. ``work`` is a function importable by name (a module's, not a lambda);
+    it calls :func:`progress` as it makes progress (a frame read).
 
-    A child that dies by a signal (HDF5 crashed) or goes ``stall`` seconds without calling
-    ``alive()`` (HDF5 loops; it is killed) raises :class:`IsolationFailed`. Where forking is
-    unsafe (other threads run, or no fork) the work runs in this process, unguarded.
+    A helper that dies by a signal (HDF5 crashed) or goes ``stall`` seconds without calling
+    :func:`progress` (HDF5 loops; it is killed) raises :class:`IsolationFailed`. Never forks:
+    a process holding CUDA, Numba's or a BLAS library's threads cannot fork safely, and those
+    threads are invisible to ``threading``. Work asked for from within a helper runs there, and
+    where no helper starts (no interpreter that imports pbfcli), here, unguarded.
     """
-    import faulthandler
-    import pickle
-    import select
-    import signal as signals
-    import threading
-
-    if not hasattr(os, "fork") or threading.active_count() > 1:
-        return work(lambda: None)
-    read_end, write_end = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the child: quiet (the parent reports), no cleanup of the parent's state
-        global _IN_CHILD
-        _IN_CHILD = True
-        try:
-            os.close(read_end)
-            faulthandler.disable()
-            os.dup2(os.open(os.devnull, os.O_WRONLY), 2)
-            try:
-                reply = ("return", work(lambda: os.write(write_end, b".")))
-            except BaseException as exc:  # noqa: BLE001 (every outcome goes to the parent)
-                reply = ("raise", exc)
-            try:
-                data = pickle.dumps(reply)
-                pickle.loads(data)
-            except Exception:  # noqa: BLE001 (an exception that does not travel: its text does)
-                data = pickle.dumps(("raise", RuntimeError(str(reply[1]))))
-            os.write(write_end, b"=" + len(data).to_bytes(8, "little"))
-            view = memoryview(data)
-            while view:
-                view = view[os.write(write_end, view):]
-        finally:
-            os._exit(0)
-    os.close(write_end)
-    received, done = bytearray(), False
-    try:
-        while True:
-            ready, _, _ = select.select([read_end], [], [], stall)
-            if not ready:
-                break  # no progress for `stall` seconds
-            chunk = os.read(read_end, 1 << 20)
-            if not chunk:
-                done = True
-                break
-            received += chunk
-        _, status = os.waitpid(pid, 0 if done else os.WNOHANG)
-    finally:
-        os.close(read_end)
-        if not done:
-            _kill(pid)
-    start = received.find(b"=")
-    if done and start >= 0:
-        size = int.from_bytes(received[start + 1:start + 9], "little")
-        data = bytes(received[start + 9:])
-        if len(data) == size:
-            kind, value = pickle.loads(data)
-            if kind == "raise":
-                raise value
-            return value
-    if done and os.WIFSIGNALED(status):
-        number = os.WTERMSIG(status)
-        try:
-            name = signals.Signals(number).name
-        except ValueError:
-            name = f"signal {number}"
-        raise IsolationFailed(f"reading it crashed the HDF5 library: {name}", number)
-    if done:
-        raise IsolationFailed("the process reading it ended without an answer")
-    raise IsolationFailed(f"reading it made no progress for {stall:g} s")
+    if _IN_CHILD or not sys.executable:
+        return work(*args)
+    with _HELPER_LOCK:
+        global _HELPER
+        helper = _HELPER if _HELPER is not None and _HELPER.owner == os.getpid() else None
+        _HELPER = None  # taken: put back only once it answered in full
+        if helper is None or helper.process.poll() is not None:
+            helper = _Helper()
+            if not helper.started():
+                helper.close(kill=True)
+                return work(*args)  # no interpreter to run it in: here, unguarded
+        reply = helper.run(work, args, stall)
+        if reply.get("reusable"):
+            _HELPER = helper
+        else:
+            helper.close()
+    if reply["kind"] == "raise":
+        raise reply["value"]
+    return reply["value"]
 
 
-#: whether this process is a child doing :func:`isolated` work (whose reads are guarded already)
+def progress() -> None:
+    """Within :func:`isolated` work: the work goes on (resets its stall timer); elsewhere,
+    nothing."""
+    if _REPLY_FD is not None:
+        os.write(_REPLY_FD, b".")
+
+
+#: seconds a new helper interpreter may take to start (import h5py and pbfcli) on a busy machine
+START_SECONDS = 120.0
+
+#: whether this process is a helper doing :func:`isolated` work (whose reads are guarded already)
 _IN_CHILD = False
+#: where a helper writes its progress and replies; None outside a helper
+_REPLY_FD: int | None = None
+#: the helper interpreter of this process, started on first use and kept while it is healthy
+_HELPER: "_Helper | None" = None
+_HELPER_LOCK = threading.Lock()
 
 
 def in_isolated_child() -> bool:
-    """Whether this process is the child of an :func:`isolated` call."""
+    """Whether this process is the helper of an :func:`isolated` call."""
     return _IN_CHILD
 
 
-def _kill(pid: int) -> None:
-    import signal as signals
-    try:
-        os.kill(pid, signals.SIGKILL)
-        os.waitpid(pid, 0)
-    except (ProcessLookupError, ChildProcessError):
-        pass
+class _Helper:
+    """A fresh interpreter (``python -c``) that runs :func:`isolated` work, one call at a time.
+
+    Started with this process's ``sys.path``; each request carries the current folder and
+    environment, so a relative path or an ``HDF5_USE_FILE_LOCKING`` set since means the same
+    there. Requests come on its stdin, progress dots and replies go out on its stdout, both
+    length-prefixed pickles. It ends when its stdin closes (this process ended or let it go),
+    and after a call that left HDF5 objects open (a later open of the same file would share
+    them), so every call reads the file as it is on disk.
+    """
+
+    def __init__(self):
+        code = (f"import sys; sys.path[:] = {[p or os.getcwd() for p in sys.path]!r}; "
+                "from pbfcli.trajectory.repair import _serve; _serve()")
+        self.process = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                        bufsize=0, close_fds=True)
+        self.owner = os.getpid()
+
+    def started(self) -> bool:
+        """Wait until the helper has started (its imports done: not counted against a
+        call's stall time); False if it ended or went :data:`START_SECONDS` without."""
+        import select
+
+        fd = self.process.stdout.fileno()
+        ready, _, _ = select.select([fd], [], [], START_SECONDS)
+        return bool(ready) and os.read(fd, 1) == b"+"
+
+    def run(self, work, args, stall: float) -> dict:
+        """Send one request and wait for its reply (see :func:`isolated`)."""
+        import pickle
+
+        request = pickle.dumps((os.getcwd(), dict(os.environ), work, args))
+        done = False
+        try:
+            try:
+                self.process.stdin.write(len(request).to_bytes(8, "little") + request)
+            except BrokenPipeError:
+                pass  # it died (read below)
+            reply = self._reply(stall)
+            done = True
+            return reply
+        finally:
+            if not done:
+                self.close(kill=True)
+
+    def _reply(self, stall: float) -> dict:
+        import pickle
+        import select
+
+        fd, received = self.process.stdout.fileno(), bytearray()
+        while True:
+            dots = len(received) - len(received.lstrip(b"."))
+            del received[:dots]
+            if received[:1] == b"=" and len(received) >= 9:
+                size = int.from_bytes(received[1:9], "little")
+                if len(received) >= 9 + size:
+                    return pickle.loads(bytes(received[9:9 + size]))
+            ready, _, _ = select.select([fd], [], [], stall)
+            if not ready:
+                self.close(kill=True)
+                raise IsolationFailed(f"reading it made no progress for {stall:g} s")
+            chunk = os.read(fd, 1 << 20)
+            if not chunk:
+                status = self.process.wait()
+                if status < 0:
+                    number = -status
+                    try:
+                        name = signals.Signals(number).name
+                    except ValueError:
+                        name = f"signal {number}"
+                    raise IsolationFailed(f"reading it crashed the HDF5 library: {name}",
+                                          number)
+                raise IsolationFailed("the process reading it ended without an answer")
+            received += chunk
+
+    def close(self, kill: bool = False) -> None:
+        """Let the helper go (its stdin closed, it ends); ``kill``: end it now."""
+        if self.owner != os.getpid():
+            return  # a forked copy's: the helper is its parent's
+        with contextlib.suppress(OSError):
+            self.process.stdin.close()
+        if kill:
+            with contextlib.suppress(OSError):
+                self.process.kill()
+        with contextlib.suppress(OSError):
+            self.process.stdout.close()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.process.wait(timeout=None if kill else 5)
+
+
+def _serve() -> None:
+    """The helper's loop (see :class:`_Helper`): quiet, deaf to Ctrl-C (its parent stops it)."""
+    import gc
+    import pickle
+
+    global _IN_CHILD, _REPLY_FD
+    _IN_CHILD = True
+    signals.signal(signals.SIGINT, signals.SIG_IGN)
+    requests, _REPLY_FD = os.dup(0), os.dup(1)
+    quiet = os.open(os.devnull, os.O_RDWR)
+    for fd in (0, 1, 2):
+        os.dup2(quiet, fd)
+    os.write(_REPLY_FD, b"+")  # started
+    while True:
+        head = _read_exactly(requests, 8)
+        if head is None:
+            return
+        body = _read_exactly(requests, int.from_bytes(head, "little"))
+        if body is None:
+            return
+        try:
+            cwd, environ, work, args = pickle.loads(body)
+            os.chdir(cwd)
+            if environ != os.environ:
+                os.environ.clear()
+                os.environ.update(environ)
+            reply = {"kind": "return", "value": work(*args)}
+        except BaseException as exc:  # noqa: BLE001 (every outcome goes to the parent)
+            reply = {"kind": "raise", "value": exc}
+        gc.collect()
+        h5py = sys.modules.get("h5py")
+        reply["reusable"] = h5py is None or h5py.h5f.get_obj_count(types=h5py.h5f.OBJ_FILE) == 0
+        try:
+            data = pickle.dumps(reply)
+            pickle.loads(data)
+        except Exception:  # noqa: BLE001 (an exception that does not travel: its text does)
+            data = pickle.dumps({"kind": "raise", "value": RuntimeError(str(reply["value"])),
+                                 "reusable": reply["reusable"]})
+        view = memoryview(b"=" + len(data).to_bytes(8, "little") + data)
+        while view:
+            view = view[os.write(_REPLY_FD, view):]
+        if not reply["reusable"]:
+            return
+
+
+def _read_exactly(fd: int, size: int) -> bytes | None:
+    """``size`` bytes from ``fd``; None where it closes first."""
+    out = bytearray()
+    while len(out) < size:
+        chunk = os.read(fd, size - len(out))
+        if not chunk:
+            return None
+        out += chunk
+    return bytes(out)
 
 
 def writer_alive(attrs: dict, elsewhere: bool = True) -> bool:
