@@ -356,8 +356,9 @@ def run_scene(scene: Scene, output: str | Path | None = None, **options) -> RunS
     """Simulate ``scene`` and stream its trajectory to ``output`` (see :func:`output_path`).
 
     With ``resume``, an existing trajectory of the same scene is continued from its last complete
-    frame, giving the file an uninterrupted run gives (a missing file, or one without a complete
-    frame, is started afresh). Every failure mid-run is a :class:`RunError` naming the step and the
+    frame, giving the file an uninterrupted run gives (a missing file, with a warning, or one
+    without a complete frame, is started afresh; a complete one is left as it is, not one byte
+    changed). Every failure mid-run is a :class:`RunError` naming the step and the
     likely cause; the complete frames stay readable and the file is marked interrupted. What
     makes the run's numbers worth less (:func:`run_warnings`) goes to ``on_warning(line)`` before
     the first step, or to Python's warnings as a :class:`RunWarning`.
@@ -380,9 +381,12 @@ def run_scene(scene: Scene, output: str | Path | None = None, **options) -> RunS
 def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
                 backend: str | None = None, progress: bool = False, resume: bool = False,
                 stop: threading.Event | None = None, on_warning=None) -> RunSummary:
-    start_frame, state = 0, None
-    if resume and path.exists():
-        start_frame, state = _resume_point(path, _recover(scene, path), on_warning)
+    start_frame, state, finished = 0, None, False
+    if resume and not path.exists():
+        _warn(on_warning, f"--resume: {str(path)!r} does not exist; starting a new run")
+    elif resume:
+        point, finished = _recover(scene, path)
+        start_frame, state = _resume_point(path, point, on_warning)
         if start_frame == 0:
             overwrite = True  # nothing complete to keep
     if state is None:
@@ -398,6 +402,9 @@ def _run_locked(scene: Scene, path: Path, *, overwrite: bool = False,
         sim.set_state(x, v, step, time=t, solver_state=solver_state)
         if sim.inflow is not None:
             sim.inflow.set_state(inflow)
+        if finished and start_frame >= frames_total:  # nothing to run: the file is left as it is
+            return _summary(scene, path, sim, start_frame, sim.metrics(), 0.0,
+                            already_complete=True)
     _check_stop(stop)  # asked to stop while setting up: nothing written yet
     bar = None
     if progress:
@@ -475,10 +482,11 @@ def _warn(on_warning, line: str) -> None:
         warnings.warn(line, RunWarning, stacklevel=4)  # the caller of run_scene
 
 
-def _recover(scene: Scene, path: Path) -> ResumePoint:
-    """Where the trajectory at ``path`` continues, checked in a helper process first (read
-    only), so that a file whose damage crashes the HDF5 library or makes it loop is reported,
-    not the crash or the hang of this process, and a refused file is left as it was."""
+def _recover(scene: Scene, path: Path) -> tuple[ResumePoint, bool]:
+    """Where the trajectory at ``path`` continues, and whether it is marked complete, checked
+    in a helper process first (read only), so that a file whose damage crashes the HDF5
+    library or makes it loop is reported, not the crash or the hang of this process, and a
+    refused file is left as it was."""
     try:
         return isolated(_check_resumable, scene, path)
     except IsolationFailed as exc:
@@ -486,9 +494,10 @@ def _recover(scene: Scene, path: Path) -> ResumePoint:
                          "--overwrite (without --resume) to start afresh") from None
 
 
-def _check_resumable(scene: Scene, path: Path) -> ResumePoint:
+def _check_resumable(scene: Scene, path: Path) -> tuple[ResumePoint, bool]:
     """Refuse a trajectory written from another scene, still being written, or damaged where
-    a resume would build on it; else where it continues (:meth:`Trajectory.resume_point`)."""
+    a resume would build on it; else where it continues (:meth:`Trajectory.resume_point`) and
+    whether it is marked complete."""
     try:
         traj = Trajectory(path)
     except InputError as exc:
@@ -511,7 +520,7 @@ def _check_resumable(scene: Scene, path: Path) -> ResumePoint:
                              f"(differs in {shown}); give the same scene and --set overrides, or "
                              "another -o")
         try:
-            return traj.resume_point(progress=progress)
+            return traj.resume_point(progress=progress), traj.status == "complete"
         except InputError as exc:
             raise InputError(f"--resume: {exc}; pass --overwrite (without --resume) to start "
                              "afresh") from None

@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import os
 import random
-import subprocess
-import sys
+import shutil
 import time
 
 import h5py
@@ -190,6 +189,32 @@ def test_resume_twice_and_resume_of_a_complete_file(cli, scene, reference, tmp_p
     result = cli("run", "--resume", scene, "-o", out, "-q")  # complete: nothing to do
     assert result.exit_code == 0, result.output
     assert_same_datasets(reference, out)
+
+
+def test_resume_of_a_complete_file_leaves_it_as_it_is(cli, scene, reference, tmp_path):
+    """Nothing to resume: not one byte of the file changes, nor its modification time (no
+    resume counted, no writer recorded)."""
+    out = tmp_path / "done.h5"
+    shutil.copy2(reference, out)
+    before, stat = out.read_bytes(), out.stat()
+    result = cli("run", "--resume", scene, "-o", out, "-q")
+    assert result.exit_code == 0, result.output
+    assert "already complete" in result.stdout and "nothing to resume" in result.stdout
+    assert out.read_bytes() == before and out.stat().st_mtime_ns == stat.st_mtime_ns
+    assert trajectory_info(out)["resumed"] == 0
+
+
+def test_resume_of_a_missing_file_says_it_starts_a_new_run(cli, tmp_path):
+    """The batch-job idiom (always --resume) starts the first run, and says so in one line."""
+    scene = tmp_path / "tiny.toml"
+    scene.write_text(small_scene_text(steps=2))
+    out = tmp_path / "new.h5"
+    result = cli("run", "--resume", scene, "-o", out, "-q")
+    assert result.exit_code == 0, result.output
+    warning = (f"pbf: warning: --resume: {str(out)!r} does not exist; starting a new run")
+    assert result.stderr.splitlines()[0] == warning, result.stderr
+    with Trajectory(out) as traj:
+        assert traj.status == "complete" and traj.n_frames == 2
 
 
 def test_info_says_interrupted_and_resume_completes_it(cli, scene, reference, tmp_path):
