@@ -8,8 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import pyvista as pv
-import trimesh
 from click.testing import CliRunner
 
 from pbfcli.cli import main
@@ -38,6 +36,24 @@ fps = 20
 
 
 @pytest.fixture(scope="module")
+def pv():
+    """PyVista (the render extra): a test that needs it skips without it."""
+    return pytest.importorskip("pyvista")
+
+
+@pytest.fixture(scope="module")
+def trimesh():
+    """trimesh, the second library that reads the files back: skipped without it."""
+    return pytest.importorskip("trimesh")
+
+
+@pytest.fixture(scope="module")
+def surface_extra(pv):
+    """What surface reconstruction needs (pysplashsurf and PyVista): skipped without it."""
+    return pytest.importorskip("pysplashsurf")
+
+
+@pytest.fixture(scope="module")
 def splash(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("export") / "splash.h5"
     run_scene(loads_scene(SPLASH), path, backend="cpu")
@@ -46,11 +62,11 @@ def splash(tmp_path_factory) -> Path:
 
 def ply_vertex_table(path: Path) -> np.ndarray:
     """The PLY's vertex element as trimesh parsed it (every property, by name)."""
-    loaded = trimesh.load(path, process=False)
+    loaded = pytest.importorskip("trimesh").load(path, process=False)
     return loaded.metadata["_ply_raw"]["vertex"]["data"]
 
 
-def test_frame_k_holds_the_files_fields(splash):
+def test_frame_k_holds_the_files_fields(splash, pv):
     with Trajectory(splash) as traj:
         assert traj.n_frames == 4
         for k in (0, 2, -1):
@@ -69,7 +85,7 @@ def test_frame_k_holds_the_files_fields(splash):
             traj.frame(traj.n_frames)
 
 
-def test_particles_ply_reads_back_in_trimesh(splash, tmp_path):
+def test_particles_ply_reads_back_in_trimesh(splash, tmp_path, pv, trimesh):
     result = export(splash, tmp_path / "out", frames="1:3", format="ply")
     assert [p.name for p in result.files] == ["particles_00001.ply", "particles_00002.ply"]
     with Trajectory(splash) as traj:
@@ -84,7 +100,7 @@ def test_particles_ply_reads_back_in_trimesh(splash, tmp_path):
             assert np.array_equal(table["density"], traj.field("density", k))
 
 
-def test_surface_ply_and_obj_read_back_closed(splash, tmp_path):
+def test_surface_ply_and_obj_read_back_closed(splash, tmp_path, surface_extra, trimesh):
     out = tmp_path / "surf"
     ply = export(splash, out, frames="-1", format="ply", surface=True)
     obj = export(splash, out, frames="-1", format="obj", surface=True)
@@ -100,7 +116,7 @@ def test_surface_ply_and_obj_read_back_closed(splash, tmp_path):
         assert loaded.volume == pytest.approx(enclosed_volume(mesh), rel=1e-4)
 
 
-def test_surface_ply_holds_normals_and_fields(splash, tmp_path):
+def test_surface_ply_holds_normals_and_fields(splash, tmp_path, surface_extra, trimesh):
     with Trajectory(splash) as traj:
         mesh = traj.surface(2, fields=traj.fields)
     path = tmp_path / "surface.ply"
@@ -115,7 +131,7 @@ def test_surface_ply_holds_normals_and_fields(splash, tmp_path):
     assert np.array_equal(table["density"], mesh.point_data["density"])
 
 
-def test_vtk_formats_keep_every_field(splash, tmp_path):
+def test_vtk_formats_keep_every_field(splash, tmp_path, pv, surface_extra):
     out = tmp_path / "vtk"
     vtu = export(splash, out, frames="0", format="vtu")
     both = export(splash, out, frames="0", format="vtp", surface=True, particles=True)
@@ -131,7 +147,7 @@ def test_vtk_formats_keep_every_field(splash, tmp_path):
     assert both.kinds == ("surface", "particles")
 
 
-def test_write_ply_of_a_triangle(tmp_path):
+def test_write_ply_of_a_triangle(tmp_path, trimesh):
     """The PLY writer on its own: a vertex property beyond x y z, one face."""
     path = tmp_path / "t.ply"
     write_ply(path, [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]],
@@ -141,7 +157,7 @@ def test_write_ply_of_a_triangle(tmp_path):
     assert ply_vertex_table(path)["density"].tolist() == [1.0, 2.0, 3.0]
 
 
-def test_cli_exports_a_frame_range_beside_the_trajectory(splash, tmp_path):
+def test_cli_exports_a_frame_range_beside_the_trajectory(splash, tmp_path, pv):
     import shutil
 
     copy = tmp_path / "run.h5"
@@ -161,7 +177,7 @@ def test_cli_exports_a_frame_range_beside_the_trajectory(splash, tmp_path):
     (["--surface", "--cube-size", "0"], "cube_size"),
     (["--frames", "9:"], "out of range"),
 ])
-def test_bad_input_is_one_line_and_exit_2(splash, tmp_path, args, message):
+def test_bad_input_is_one_line_and_exit_2(splash, tmp_path, args, message, pv):
     result = CliRunner().invoke(main, ["export", str(splash), "-o", str(tmp_path / "x"), "-q",
                                        *args])
     assert result.exit_code == 2, result.output
@@ -170,7 +186,7 @@ def test_bad_input_is_one_line_and_exit_2(splash, tmp_path, args, message):
     assert not (tmp_path / "x").exists()
 
 
-def test_output_that_is_a_file_is_refused(splash, tmp_path):
+def test_output_that_is_a_file_is_refused(splash, tmp_path, pv):
     target = tmp_path / "file"
     target.write_text("keep me")
     result = CliRunner().invoke(main, ["export", str(splash), "-o", str(target), "-q"])

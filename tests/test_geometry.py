@@ -21,8 +21,11 @@ from pbfcli.scene import loads_scene
 from pbfcli.simulation import Simulation
 from tests.conftest import assert_one_line_error
 
-trimesh = pytest.importorskip("trimesh")
-pytest.importorskip("rtree")
+
+def mesh_extra():
+    """trimesh (with rtree), the mesh extra: a test that needs it skips without it."""
+    pytest.importorskip("rtree")
+    return pytest.importorskip("trimesh")
 
 NVCC = shutil.which("nvcc")
 
@@ -30,6 +33,7 @@ NVCC = shutil.which("nvcc")
 @pytest.fixture(scope="module")
 def sphere_obj(tmp_path_factory):
     """A unit icosphere (1,280 faces) as OBJ, in a folder of its own (its SDF cache beside)."""
+    trimesh = mesh_extra()
     folder = tmp_path_factory.mktemp("meshes")
     path = folder / "ball.obj"
     path.write_text(trimesh.exchange.obj.export_obj(
@@ -81,7 +85,7 @@ PADDLE = ('type = "box"\nmin = [0.15, 0.02, 0.1]\nmax = [0.25, 0.3, 0.14]\n'
 # ---------------------------------------------------------------------------------- the field
 def test_sampled_field_is_the_exact_distance_of_a_sphere(sphere_obj):
     h = 0.08
-    mesh = trimesh.load_mesh(str(sphere_obj))
+    mesh = mesh_extra().load_mesh(str(sphere_obj))
     mesh.apply_scale(0.1)
     sdf = sample_sdf(mesh, h / SDF_CELLS_PER_H, h, np.zeros(3))
     rng = np.random.default_rng(1)
@@ -325,6 +329,7 @@ def _write_scene(tmp_path, obstacle: str, extra: str = "") -> str:
     ("\x00\xff garbage \x01" * 20, ["obstacle[0].path"]),
 ])
 def test_a_bad_mesh_is_one_line(cli, tmp_path, mesh_text, needles):
+    mesh_extra()
     if mesh_text is not None:
         (tmp_path / "part.obj").write_text(mesh_text, encoding="latin-1")
     scene = _write_scene(tmp_path, 'type = "mesh"\npath = "part.obj"\n')
@@ -335,6 +340,7 @@ def test_a_bad_mesh_is_one_line(cli, tmp_path, mesh_text, needles):
 
 
 def test_a_mesh_thinner_than_the_spacing_is_refused(cli, tmp_path):
+    trimesh = mesh_extra()
     plate = trimesh.creation.box(extents=(0.3, 0.005, 0.2))  # 5 mm thick, spacing 40 mm
     (tmp_path / "plate.stl").write_bytes(trimesh.exchange.stl.export_stl(plate))
     scene = _write_scene(tmp_path, 'type = "mesh"\npath = "plate.stl"\n'

@@ -4,10 +4,8 @@ import json
 
 import pytest
 
-pytest.importorskip("distributed")
-
-from pbfcli.sweep import pareto_front, worker_specs  # noqa: E402
-from tests.conftest import CONFIGS  # noqa: E402
+from pbfcli.sweep import pareto_front, worker_specs
+from tests.conftest import CONFIGS
 
 SWEEP = f"""
 scene = "{CONFIGS / 'dam_break.toml'}"
@@ -21,6 +19,7 @@ set = ["simulation.iterations=12", "simulation.substeps=2", "simulation.precisio
 
 
 def test_sweep_writes_results_and_skips_done_variants(cli, tmp_path):
+    pytest.importorskip("distributed")  # a real Dask cluster
     sweep = tmp_path / "tiny.toml"
     sweep.write_text(SWEEP)
     out = tmp_path / "results"
@@ -42,6 +41,7 @@ def test_sweep_writes_results_and_skips_done_variants(cli, tmp_path):
 
 
 def test_failed_variant_is_reported_and_the_sweep_goes_on(cli, tmp_path):
+    pytest.importorskip("distributed")  # a real Dask cluster
     sweep = tmp_path / "bad.toml"
     sweep.write_text(SWEEP.replace('"simulation.substeps" = [1, 2]',
                                    '"simulation.substeps" = [1, -1]'))
@@ -54,6 +54,7 @@ def test_failed_variant_is_reported_and_the_sweep_goes_on(cli, tmp_path):
 
 
 def test_one_worker_per_gpu_each_seeing_only_its_gpu():
+    pytest.importorskip("distributed")
     specs = worker_specs([0, 1, 3], None)
     assert list(specs) == ["gpu0", "gpu1", "gpu3"]
     assert [s["options"]["env"]["CUDA_VISIBLE_DEVICES"] for s in specs.values()] == ["0", "1", "3"]
@@ -62,6 +63,7 @@ def test_one_worker_per_gpu_each_seeing_only_its_gpu():
 
 
 def test_gpu_scene_without_gpus_is_one_line_before_any_worker(cli, tmp_path, monkeypatch):
+    pytest.importorskip("distributed")
     from pbfcli import backends
 
     monkeypatch.setattr(backends, "gpu_available", lambda: (False, "no CUDA device (test)"))
