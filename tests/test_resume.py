@@ -15,6 +15,7 @@ import pytest
 from pbfcli import Trajectory
 from pbfcli.backends import gpu_available
 from pbfcli.info import trajectory_info
+from pbfcli.trajectory import layout
 from tests.conftest import (assert_same_datasets, datasets, frames_now, pbf_process,
                             small_scene_text, wait_for_frames)
 from tests.host_device import GXX
@@ -166,13 +167,34 @@ def test_emulated_gpu_warm_started_solve_resumes_bit_for_bit(tmp_path):
     assert any(s > 0 for s in seen), seen
 
 
+def killed_in_its_last_frame(source, out):
+    """A copy of the complete trajectory ``source`` as a run killed while it wrote its last
+    frame leaves it: that frame's rows stored but not counted, the status running, the writer
+    gone. A resume continues from the saved state of the frame before it."""
+    shutil.copy2(source, out)
+    with h5py.File(out, "r+", libver="latest") as f:
+        layout.set_frame_count(f, layout.frames_counted(f) - 1)
+        f["pbf"].attrs.modify("status", layout.fixed_text("running", layout.STATUS_LEN))
+        f["pbf"].attrs.modify("writer_pid", np.int64(2 ** 22 + 1))  # above Linux's pid_max
+    return out
+
+
+def resume_of_the_last_frame_is_bit_for_bit(scene, reference, tmp_path, module="pbfcli.cli"):
+    out = killed_in_its_last_frame(reference, tmp_path / "cut.h5")
+    proc = pbf_process("run", "--resume", scene, "-o", out, "-q", module=module)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert_same_datasets(reference, out)
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not GPU_OK, reason=f"no GPU: {GPU_WHY}")
 def test_gpu_warm_started_solve_resumes_bit_for_bit(tmp_path):
-    scene, reference = warm_started_reference(tmp_path, "gpu", steps=4 * STEPS)
-    seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=3, seed=9,
-                                      steps=4 * STEPS)
-    assert any(s > 0 for s in seen), seen
+    """Resumed from a saved frame, the summed lambda its warm start carries included, a GPU run
+    writes what the uninterrupted one wrote, bit for bit. The frame is cut, not killed at a
+    random point (test_gpu_kill_anywhere_... kills GPU runs): two runs of pbf, not nine."""
+    scene, reference = warm_started_reference(tmp_path, "gpu")
+    resume_of_the_last_frame_is_bit_for_bit(scene, reference, tmp_path)
 
 
 def test_resume_twice_and_resume_of_a_complete_file(cli, scene, reference, tmp_path):
