@@ -15,7 +15,7 @@ import numpy as np
 from .errors import InputError, one_line
 from .metrics import FRAME_METRICS
 from .trajectory import IsolationFailed, Trajectory, isolated, writer_alive
-from .trajectory.repair import progress
+from .trajectory.repair import progress, resume_write_problem
 
 
 def _number(value):
@@ -58,8 +58,9 @@ def _describe(path: str | Path, alive=None) -> dict:
 
     ``state`` is one of ``complete``; ``running`` (a live writer); ``interrupted`` (the run
     stopped on an error, see ``message``, or was killed); ``resumable`` says whether
-    ``pbf run --resume`` can continue it (it has a complete frame, is not complete, and its
-    last frames and saved state verify). Every complete frame is read, which verifies its
+    ``pbf run --resume`` can continue it (it has a complete frame, is not complete, its last
+    frames and saved state verify, and a trial of the resume's writes in memory succeeds:
+    :func:`.trajectory.repair.resume_write_problem`). Every complete frame is read, which verifies its
     checksums: ``frames_verified`` counts those that verify from the first, ``damaged`` says
     what is wrong with the next one (None: nothing), and the metrics cover the verified ones.
     """
@@ -82,11 +83,12 @@ def _describe(path: str | Path, alive=None) -> dict:
         scene = traj.scene
         verified = check.verified
         resumable = state == "interrupted" and frames > 0
-        if resumable:
+        if resumable:  # as --resume decides: the frames kept verify, and writing on works
             try:
-                resumable = traj.resume_point(check=check).frames > 0
+                kept = traj.resume_point(check=check).frames
             except InputError:
-                resumable = False
+                kept = 0
+            resumable = kept > 0 and resume_write_problem(path, kept) is None
         metrics = traj.metrics(verified) if verified else {}
         times = metrics["time"] if verified else []
         summary = {}

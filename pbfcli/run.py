@@ -26,7 +26,7 @@ from .scene import Scene
 from .simulation import Simulation
 from .trajectory import (IsolationFailed, OutputLock, ResumePoint, Trajectory, TrajectoryWriter,
                          isolated, writer_alive)
-from .trajectory.repair import progress
+from .trajectory.repair import progress, resume_write_problem
 from .trajectory.writer import failure_cause
 
 
@@ -520,10 +520,20 @@ def _check_resumable(scene: Scene, path: Path) -> tuple[ResumePoint, bool]:
                              f"(differs in {shown}); give the same scene and --set overrides, or "
                              "another -o")
         try:
-            return traj.resume_point(progress=progress), traj.status == "complete"
+            point = traj.resume_point(progress=progress)
         except InputError as exc:
             raise InputError(f"--resume: {exc}; pass --overwrite (without --resume) to start "
                              "afresh") from None
+        expected = traj.frames_expected
+        finished = traj.status == "complete" and expected is not None and \
+            point.frames >= expected
+        problem = resume_write_problem(path, point.frames) if point.frames and not finished \
+            else None
+        if problem:  # refused before anything is written: the file stays as it was
+            raise InputError(f"--resume: {str(path)!r}: damaged pbf trajectory (its frames "
+                             f"read, but continuing it fails: {problem}); pass --overwrite "
+                             "(without --resume) to start afresh")
+        return point, finished
 
 
 def _resume_point(path: Path, point: ResumePoint, on_warning):

@@ -97,30 +97,39 @@ def clear_write_flags(path: str | Path, room: int = 0) -> bool:
     says so, so that it never promises bytes the file lacks. Returns whether anything changed.
     """
     with open(path, "r+b") as fh:
-        head = fh.read(64)
-        if head[:8] != SIGNATURE or len(head) < 12 or head[8] not in (2, 3):
+        cleared = _cleared_superblock(fh.read(64), os.fstat(fh.fileno()).st_size, room, path)
+        if cleared is None:
             return False
-        o = head[9]
-        end = 12 + 4 * o
-        if o not in (2, 4, 8) or len(head) < end + 4:
-            return False
-        if lookup3(head[:end]) != int.from_bytes(head[end:end + 4], "little"):
-            raise InputError(f"{str(path)!r}: damaged HDF5 superblock (bad checksum)")
-        base = int.from_bytes(head[12:12 + o], "little")
-        eoa = int.from_bytes(head[12 + 2 * o:12 + 3 * o], "little")
-        if head[11] == 0:  # closed properly: its end of allocated space is right
-            return False
-        held = os.fstat(fh.fileno()).st_size - base
-        new_eoa = max(eoa, held + room) if room else eoa
-        if new_eoa > held:
-            os.ftruncate(fh.fileno(), base + new_eoa)
-        block = head[:11] + b"\x00" + head[12:12 + 2 * o] + new_eoa.to_bytes(o, "little") + \
-            head[12 + 3 * o:end]
+        block, size = cleared
+        if size > os.fstat(fh.fileno()).st_size:
+            os.ftruncate(fh.fileno(), size)
         fh.seek(0)
-        fh.write(block + lookup3(block).to_bytes(4, "little"))
+        fh.write(block)
         fh.flush()
         os.fsync(fh.fileno())
     return True
+
+
+def _cleared_superblock(head: bytes, size: int, room: int, path) -> tuple[bytes, int] | None:
+    """(the superblock of :func:`clear_write_flags`, the file size it needs) for a file of
+    ``size`` bytes starting with ``head``; None where there is nothing to clear."""
+    if head[:8] != SIGNATURE or len(head) < 12 or head[8] not in (2, 3):
+        return None
+    o = head[9]
+    end = 12 + 4 * o
+    if o not in (2, 4, 8) or len(head) < end + 4:
+        return None
+    if lookup3(head[:end]) != int.from_bytes(head[end:end + 4], "little"):
+        raise InputError(f"{str(path)!r}: damaged HDF5 superblock (bad checksum)")
+    base = int.from_bytes(head[12:12 + o], "little")
+    eoa = int.from_bytes(head[12 + 2 * o:12 + 3 * o], "little")
+    if head[11] == 0:  # closed properly: its end of allocated space is right
+        return None
+    held = size - base
+    new_eoa = max(eoa, held + room) if room else eoa
+    block = head[:11] + b"\x00" + head[12:12 + 2 * o] + new_eoa.to_bytes(o, "little") + \
+        head[12 + 3 * o:end]
+    return block + lookup3(block).to_bytes(4, "little"), max(size, base + new_eoa)
 
 
 def superblock_state(path: Path) -> tuple[int, bool]:
@@ -155,6 +164,155 @@ def has_hdf5_signature(path: Path) -> bool:
             if head == SIGNATURE:
                 return True
             offset = 512 if offset == 0 else offset * 2
+
+
+# --------------------------------------------------------------------------- a resume tried
+def resume_write_problem(path: str | Path, frames: int) -> str | None:
+    """What fails when a resume that keeps the first ``frames`` complete frames writes the
+    file at ``path``, tried on an overlay of it in memory (:class:`MemoryOverlay`: the file is
+    only read); None: nothing failed.
+
+    The trial does what :class:`~.writer.TrajectoryWriter` does to continue: clear the write
+    flags, reopen, count ``frames`` frames and mark the run, write one frame (the last kept
+    one's data again, in the next frame's place) with its saved state and count it, and close.
+    Reading every kept frame does not touch all that: a chunk index or a heap block that only
+    a write reads can be damaged, and a resume that fails there fails on every try after.
+    """
+    import h5py
+
+    from . import layout
+
+    overlay = MemoryOverlay(path)
+    try:
+        cleared = _cleared_superblock(overlay.read(64), overlay.size, 1 << 24, path)
+        if cleared is not None:
+            overlay.truncate(max(overlay.size, cleared[1]))
+            overlay.seek(0)
+            overlay.write(cleared[0])
+        with h5py.File(overlay, "r+") as f:
+            k = frames - 1
+            n = int(f[layout.PBF].attrs["n_particles"])
+            saved = layout.state_parts_saved(f)
+            frame = _frame_again(f, k, n) if frames > 0 else None
+            if layout.frames_counted(f) != frames:
+                layout.set_frame_count(f, frames)
+            pbf = f[layout.PBF]
+            layout.mark_running(pbf, resumed=int(pbf.attrs.get("resumed", 0)) + 1)
+            f.flush()
+            if frame is not None and frames < int(pbf.attrs.get("frames_expected", -1)):
+                world, x, v, values, metrics, solver_state, inflow = frame
+                layout.append_frame(f, frames, n, tuple(values), world, values, metrics)
+                layout.write_resume_state(f, frames, x, v, saved, solver_state, metrics.step,
+                                          inflow)
+                f.flush()
+                layout.count_frame(f, frames, metrics.step)
+                f.flush()
+            layout.mark_status(f, "complete", "")
+        return None
+    except Exception as exc:  # noqa: BLE001 (whatever HDF5 or the layout raised: the cause)
+        return layout.read_problem("writing the frame after them", exc) \
+            if isinstance(exc, layout.READ_ERRORS) else str(exc).splitlines()[0]
+    finally:
+        overlay.close()
+
+
+def _frame_again(f, k: int, n: int):
+    """(world positions, x, v, point fields, metrics, solver state, emitters' state) of frame
+    ``k``, as the writer is handed a frame."""
+    from ..metrics import FRAME_METRICS, FrameMetrics
+    from . import layout
+
+    start, count = layout.frame_points(f, k, n)
+    world = layout.read_rows(f[layout.POINTS], start, start + count)
+    x, v = layout.read_state(f, k, n)
+    values = {name: layout.read_rows(f[layout.POINT_DATA][name], start, start + count)
+              for name in f[layout.POINT_DATA]}
+    metrics = FrameMetrics(**{name: layout.read_rows(f[layout.METRICS][name], k, k + 1)[0].item()
+                              for name in FRAME_METRICS if name in f[layout.METRICS]})
+    inflow = None if layout.capacity_of(f) is None else \
+        layout.read_rows(f[layout.RESUME][layout.inflow_name(k)])[1:]
+    return world, x, v, values, metrics, layout.read_solver_state(f, k), inflow
+
+
+class MemoryOverlay:
+    """A file as HDF5's file-object driver sees it: read from disk, written to memory only
+    (pages of :data:`PAGE` bytes), so that a trial write leaves the file as it was."""
+
+    PAGE = 4096
+
+    def __init__(self, path: str | Path):
+        self._disk = open(path, "rb")
+        self._disk_size = os.fstat(self._disk.fileno()).st_size  # bytes read from the disk
+        self.size = self._disk_size
+        self._pages: dict[int, bytearray] = {}
+        self._position = 0
+
+    def _page(self, index: int) -> bytes:
+        page = self._pages.get(index)
+        if page is not None:
+            return page
+        start = index * self.PAGE
+        if start >= self._disk_size:
+            return bytes(self.PAGE)
+        self._disk.seek(start)
+        data = self._disk.read(min(self.PAGE, self._disk_size - start))
+        return data + bytes(self.PAGE - len(data))
+
+    def readinto(self, buffer) -> int:
+        view = memoryview(buffer).cast("B")
+        position, end, done = self._position, min(self._position + len(view), self.size), 0
+        while position < end:
+            index, at = divmod(position, self.PAGE)
+            piece = self._page(index)[at:at + end - position]
+            view[done:done + len(piece)] = piece
+            done += len(piece)
+            position += len(piece)
+        self._position = position
+        return done
+
+    def read(self, size: int = -1) -> bytes:
+        buffer = bytearray(max(0, self.size - self._position) if size < 0 else size)
+        return bytes(buffer[:self.readinto(buffer)])
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        done = 0
+        while done < len(view):
+            index, at = divmod(self._position, self.PAGE)
+            page = self._pages.get(index)
+            if page is None:
+                page = self._pages[index] = bytearray(self._page(index))
+            piece = min(self.PAGE - at, len(view) - done)
+            page[at:at + piece] = view[done:done + piece]
+            done += piece
+            self._position += piece
+        self.size = max(self.size, self._position)
+        return done
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        self._position = offset + (0, self._position, self.size)[whence]
+        return self._position
+
+    def tell(self) -> int:
+        return self._position
+
+    def truncate(self, size: int | None = None) -> int:
+        size = self._position if size is None else size
+        if size < self.size:  # what lies beyond reads as zeros if the file grows again
+            self._disk_size = min(self._disk_size, size)
+            for index in [i for i in self._pages if i * self.PAGE >= size]:
+                del self._pages[index]
+            index, at = divmod(size, self.PAGE)
+            if index in self._pages:
+                self._pages[index][at:] = bytes(self.PAGE - at)
+        self.size = size
+        return size
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self._disk.close()
 
 
 # --------------------------------------------------------------------------- processes
