@@ -60,9 +60,10 @@ def _describe(path: str | Path, alive=None) -> dict:
     stopped on an error, see ``message``, or was killed); ``resumable`` says whether
     ``pbf run --resume`` can continue it (it has a complete frame, is not complete, its last
     frames and saved state verify, and a trial of the resume's writes in memory succeeds:
-    :func:`.trajectory.repair.resume_write_problem`). Every complete frame is read, which verifies its
-    checksums: ``frames_verified`` counts those that verify from the first, ``damaged`` says
-    what is wrong with the next one (None: nothing), and the metrics cover the verified ones.
+    :func:`.trajectory.repair.resume_write_problem`). Every complete frame is read, which
+    verifies its checksums: ``frames_verified`` counts those that verify from the first,
+    ``damaged`` says what is wrong with the next one (None: nothing), and the metrics cover the
+    verified ones.
     """
     with Trajectory(path) as traj:
         check = traj.verify(alive)

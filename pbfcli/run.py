@@ -26,7 +26,7 @@ from .scene import Scene
 from .simulation import Simulation
 from .trajectory import (IsolationFailed, OutputLock, ResumePoint, Trajectory, TrajectoryWriter,
                          isolated, writer_alive)
-from .trajectory.repair import progress, resume_write_problem
+from .trajectory import repair
 from .trajectory.writer import failure_cause
 
 
@@ -520,15 +520,15 @@ def _check_resumable(scene: Scene, path: Path) -> tuple[ResumePoint, bool]:
                              f"(differs in {shown}); give the same scene and --set overrides, or "
                              "another -o")
         try:
-            point = traj.resume_point(progress=progress)
+            point = traj.resume_point(progress=repair.progress)
         except InputError as exc:
             raise InputError(f"--resume: {exc}; pass --overwrite (without --resume) to start "
                              "afresh") from None
         expected = traj.frames_expected
         finished = traj.status == "complete" and expected is not None and \
             point.frames >= expected
-        problem = resume_write_problem(path, point.frames) if point.frames and not finished \
-            else None
+        problem = repair.resume_write_problem(path, point.frames) \
+            if point.frames and not finished else None
         if problem:  # refused before anything is written: the file stays as it was
             raise InputError(f"--resume: {str(path)!r}: damaged pbf trajectory (its frames "
                              f"read, but continuing it fails: {problem}); pass --overwrite "
