@@ -28,6 +28,7 @@ from .backends import check_backend
 from .files import refuse_link
 from .trajectory import (IsolationFailed, OutputLock, ResumePoint, Trajectory, TrajectoryWriter,
                          isolated, writer_alive)
+from .trajectory import repair
 from .trajectory.writer import failure_cause
 
 
@@ -172,6 +173,7 @@ class RunPlan:
     path: Path  # the trajectory file
     overwrite: bool  # whether the file is written afresh over one that exists
     resume_point: ResumePoint | None  # where a --resume continues an existing file
+    finished: bool  # the file to resume is complete: nothing to run, the file left as it is
     setup: Setup  # the backend and the initial particles
     warnings: tuple[str, ...]  # what makes the run's numbers worth less (run_warnings)
 
@@ -192,7 +194,11 @@ def check_run(scene: Scene, output: str | Path | None = None, *, overwrite: bool
     path = output_path(scene, output)
     check_output_folder(path)
     refuse_link(path)  # --resume writes into the file itself, never into one a link points to
-    point = _recover(scene, path) if resume and path.exists() else None
+    point, finished, notes = None, False, []
+    if resume and path.exists():
+        point, finished = _recover(scene, path)
+    elif resume:
+        notes.append(f"--resume: {str(path)!r} does not exist; starting a new run")
     if point is None or point.frames == 0:  # a file without a complete frame starts afresh
         overwrite = overwrite or point is not None
         check_output_path(path, overwrite)
@@ -200,8 +206,8 @@ def check_run(scene: Scene, output: str | Path | None = None, *, overwrite: bool
     check_backend(setup.backend_name, setup.params, setup.n_particles, setup.capacity)
     if point is not None and point.frames:
         _check_same_run(path, setup)
-    return RunPlan(path=path, overwrite=overwrite, resume_point=point, setup=setup,
-                   warnings=tuple(run_warnings(scene, backend)))
+    return RunPlan(path=path, overwrite=overwrite, resume_point=point, finished=finished,
+                   setup=setup, warnings=(*notes, *run_warnings(scene, backend)))
 
 
 def expected_speed(scene: Scene, params: SimParams) -> float:
@@ -436,8 +442,9 @@ def run_scene(scene: Scene, output: str | Path | None = None, **options) -> RunS
     """Simulate ``scene`` and stream its trajectory to ``output`` (see :func:`output_path`).
 
     With ``resume``, an existing trajectory of the same scene is continued from its last complete
-    frame, giving the file an uninterrupted run gives (a missing file, or one without a complete
-    frame, is started afresh). Every failure mid-run is a :class:`RunError` naming the step and the
+    frame, giving the file an uninterrupted run gives (a missing file, with a warning, or one
+    without a complete frame, is started afresh; a complete one is left as it is, not one byte
+    changed). Every failure mid-run is a :class:`RunError` naming the step and the
     likely cause; the complete frames stay readable and the file is marked interrupted. What
     makes the run's numbers worth less (:func:`run_warnings`) goes to ``on_warning(line)`` before
     the first step, or to Python's warnings as a :class:`RunWarning`.
@@ -480,6 +487,9 @@ def _run_locked(scene: Scene, output: str | Path | None, *, overwrite: bool = Fa
         sim.set_state(x, v, step, time=t, solver_state=solver_state)
         if sim.inflow is not None:
             sim.inflow.set_state(inflow)
+        if plan.finished and start_frame >= frames_total:  # nothing to run: the file stays
+            return _summary(scene, path, sim, sim.metrics(), started, on_warning,
+                            already_complete=True)
     _check_stop(stop)  # asked to stop while setting up: nothing written yet
     bar = None
     if progress:
@@ -537,12 +547,26 @@ def _run_locked(scene: Scene, output: str | Path | None, *, overwrite: bool = Fa
     already_complete = final is None  # resumed a file that held every frame
     if already_complete:
         final = sim.metrics()
+    return _summary(scene, path, sim, final, started, on_warning,
+                    already_complete=already_complete,
+                    frames_written=writer.frames - frames_before,
+                    steps_run=sim.step_count - steps_before,
+                    stepping_time=stepping_end - first_step if stepped else 0.0,
+                    startup_time=first_step - started if stepped else None,
+                    first_frame_time=(frames.written_at[first_stepped_frame] - started
+                                      if stepped else None))
+
+
+def _summary(scene: Scene, path: Path, sim: Simulation, final: FrameMetrics, started: float,
+             on_warning, **work) -> RunSummary:
+    """The :class:`RunSummary` of a run over the file it left at ``path``; ``work`` is what
+    this call itself did (the fields of RunSummary after ``already_complete``)."""
     with Trajectory(path) as traj:
         metrics, counts = traj.metrics(), traj.counts
     errors = metrics["avg_density_error"]
     mean_error = float(np.mean(errors)) if len(errors) else 0.0
     held = metrics["at_speed_limit"] / np.maximum(1, counts)
-    if len(held) and held.max() > SPEED_LIMIT_WARN_FRACTION:
+    if work.get("frames_written") and len(held) and held.max() > SPEED_LIMIT_WARN_FRACTION:
         worst = int(np.argmax(held))
         _warn(on_warning, f"the speed limiter held {100 * held[worst]:.2g} % of the particles at "
                           f"one smoothing radius per step (frame {worst}; "
@@ -551,19 +575,12 @@ def _run_locked(scene: Scene, output: str | Path | None, *, overwrite: bool = Fa
                           "limit's, not the flow's; dt is too large for the flow (a smaller "
                           "simulation.dt, more simulation.substeps or dt = \"auto\"), or a term "
                           "blows up (physics.vorticity.epsilon, physics.viscosity.xsph)")
-    return RunSummary(path=path, frames=writer.frames, steps=sim.step_count,
+    return RunSummary(path=path, frames=len(errors), steps=sim.step_count,
                       n_particles=sim.n_particles, wall_time=time.perf_counter() - started,
                       backend=sim.backend_name, device=sim.backend.device,
                       backend_reason=sim.backend_reason, final=final,
                       mean_density_error=mean_error,
-                      accuracy_warning=accuracy_warning(scene, mean_error),
-                      already_complete=already_complete,
-                      frames_written=writer.frames - frames_before,
-                      steps_run=sim.step_count - steps_before,
-                      stepping_time=stepping_end - first_step if stepped else 0.0,
-                      startup_time=first_step - started if stepped else None,
-                      first_frame_time=(frames.written_at[first_stepped_frame] - started
-                                        if stepped else None))
+                      accuracy_warning=accuracy_warning(scene, mean_error), **work)
 
 
 def _warn(on_warning, line: str) -> None:
@@ -573,20 +590,22 @@ def _warn(on_warning, line: str) -> None:
         warnings.warn(line, RunWarning, stacklevel=4)  # the caller of run_scene
 
 
-def _recover(scene: Scene, path: Path) -> ResumePoint:
-    """Where the trajectory at ``path`` continues, checked in a child process first (read
-    only), so that a file whose damage crashes the HDF5 library or makes it loop is reported,
-    not the crash or the hang of this process, and a refused file is left as it was."""
+def _recover(scene: Scene, path: Path) -> tuple[ResumePoint, bool]:
+    """Where the trajectory at ``path`` continues, and whether it is marked complete, checked
+    in a helper process first (read only), so that a file whose damage crashes the HDF5
+    library or makes it loop is reported, not the crash or the hang of this process, and a
+    refused file is left as it was."""
     try:
-        return isolated(lambda alive: _check_resumable(scene, path, alive))
+        return isolated(_check_resumable, scene, path)
     except IsolationFailed as exc:
         raise InputError(f"--resume: {str(path)!r} is damaged past repair ({exc}); pass "
                          "--overwrite (without --resume) to start afresh") from None
 
 
-def _check_resumable(scene: Scene, path: Path, alive=None) -> ResumePoint:
+def _check_resumable(scene: Scene, path: Path) -> tuple[ResumePoint, bool]:
     """Refuse a trajectory written from another scene, still being written, or damaged where
-    a resume would build on it; else where it continues (:meth:`Trajectory.resume_point`)."""
+    a resume would build on it; else where it continues (:meth:`Trajectory.resume_point`) and
+    whether it is marked complete."""
     try:
         traj = Trajectory(path)
     except InputError as exc:
@@ -609,10 +628,20 @@ def _check_resumable(scene: Scene, path: Path, alive=None) -> ResumePoint:
                              f"(differs in {shown}); give the same scene and --set overrides, or "
                              "another -o")
         try:
-            return traj.resume_point(progress=alive)
+            point = traj.resume_point(progress=repair.progress)
         except InputError as exc:
             raise InputError(f"--resume: {exc}; pass --overwrite (without --resume) to start "
                              "afresh") from None
+        expected = traj.frames_expected
+        finished = traj.status == "complete" and expected is not None and \
+            point.frames >= expected
+        problem = repair.resume_write_problem(path, point.frames) \
+            if point.frames and not finished else None
+        if problem:  # refused before anything is written: the file stays as it was
+            raise InputError(f"--resume: {str(path)!r}: damaged pbf trajectory (its frames "
+                             f"read, but continuing it fails: {problem}); pass --overwrite "
+                             "(without --resume) to start afresh")
+        return point, finished
 
 
 def _resume_point(path: Path, point: ResumePoint, on_warning):

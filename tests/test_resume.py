@@ -3,9 +3,9 @@ uninterrupted run writes (every dataset identical)."""
 
 from __future__ import annotations
 
+import os
 import random
-import subprocess
-import sys
+import shutil
 import time
 
 import h5py
@@ -15,6 +15,7 @@ import pytest
 from pbfcli import Trajectory
 from pbfcli.backends import gpu_available
 from pbfcli.info import trajectory_info
+from pbfcli.trajectory import layout
 from tests.conftest import (assert_same_datasets, datasets, frames_now, pbf_process,
                             small_scene_text, wait_for_frames)
 from tests.host_device import GXX
@@ -166,13 +167,34 @@ def test_emulated_gpu_warm_started_solve_resumes_bit_for_bit(tmp_path):
     assert any(s > 0 for s in seen), seen
 
 
+def killed_in_its_last_frame(source, out):
+    """A copy of the complete trajectory ``source`` as a run killed while it wrote its last
+    frame leaves it: that frame's rows stored but not counted, the status running, the writer
+    gone. A resume continues from the saved state of the frame before it."""
+    shutil.copy2(source, out)
+    with h5py.File(out, "r+", libver="latest") as f:
+        layout.set_frame_count(f, layout.frames_counted(f) - 1)
+        f["pbf"].attrs.modify("status", layout.fixed_text("running", layout.STATUS_LEN))
+        f["pbf"].attrs.modify("writer_pid", np.int64(2 ** 22 + 1))  # above Linux's pid_max
+    return out
+
+
+def resume_of_the_last_frame_is_bit_for_bit(scene, reference, tmp_path, module="pbfcli.cli"):
+    out = killed_in_its_last_frame(reference, tmp_path / "cut.h5")
+    proc = pbf_process("run", "--resume", scene, "-o", out, "-q", module=module)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert_same_datasets(reference, out)
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not GPU_OK, reason=f"no GPU: {GPU_WHY}")
 def test_gpu_warm_started_solve_resumes_bit_for_bit(tmp_path):
-    scene, reference = warm_started_reference(tmp_path, "gpu", steps=4 * STEPS)
-    seen = kill_and_resume_everywhere(scene, reference, tmp_path, kills=3, seed=9,
-                                      steps=4 * STEPS)
-    assert any(s > 0 for s in seen), seen
+    """Resumed from a saved frame, the summed lambda its warm start carries included, a GPU run
+    writes what the uninterrupted one wrote, bit for bit. The frame is cut, not killed at a
+    random point (test_gpu_kill_anywhere_... kills GPU runs): two runs of pbf, not nine."""
+    scene, reference = warm_started_reference(tmp_path, "gpu")
+    resume_of_the_last_frame_is_bit_for_bit(scene, reference, tmp_path)
 
 
 def test_resume_twice_and_resume_of_a_complete_file(cli, scene, reference, tmp_path):
@@ -189,6 +211,32 @@ def test_resume_twice_and_resume_of_a_complete_file(cli, scene, reference, tmp_p
     result = cli("run", "--resume", scene, "-o", out, "-q")  # complete: nothing to do
     assert result.exit_code == 0, result.output
     assert_same_datasets(reference, out)
+
+
+def test_resume_of_a_complete_file_leaves_it_as_it_is(cli, scene, reference, tmp_path):
+    """Nothing to resume: not one byte of the file changes, nor its modification time (no
+    resume counted, no writer recorded)."""
+    out = tmp_path / "done.h5"
+    shutil.copy2(reference, out)
+    before, stat = out.read_bytes(), out.stat()
+    result = cli("run", "--resume", scene, "-o", out, "-q")
+    assert result.exit_code == 0, result.output
+    assert "already complete" in result.stdout and "nothing to resume" in result.stdout
+    assert out.read_bytes() == before and out.stat().st_mtime_ns == stat.st_mtime_ns
+    assert trajectory_info(out)["resumed"] == 0
+
+
+def test_resume_of_a_missing_file_says_it_starts_a_new_run(cli, tmp_path):
+    """The batch-job idiom (always --resume) starts the first run, and says so in one line."""
+    scene = tmp_path / "tiny.toml"
+    scene.write_text(small_scene_text(steps=2))
+    out = tmp_path / "new.h5"
+    result = cli("run", "--resume", scene, "-o", out, "-q")
+    assert result.exit_code == 0, result.output
+    warning = (f"pbf: warning: --resume: {str(out)!r} does not exist; starting a new run")
+    assert result.stderr.splitlines()[0] == warning, result.stderr
+    with Trajectory(out) as traj:
+        assert traj.status == "complete" and traj.n_frames == 2
 
 
 def test_info_says_interrupted_and_resume_completes_it(cli, scene, reference, tmp_path):
@@ -231,27 +279,31 @@ def test_resume_of_something_else_is_refused(cli, scene, tmp_path):
     assert result.exit_code == 2 and "exclude" in result.stderr, result.output
 
 
+#: a sitecustomize that makes reading the resume point crash, in every interpreter that starts
+#: with it on its path (the helper that checks the file too)
 CRASHING_RESUME = """
-import os, signal, sys
+import os, signal
 from pbfcli.trajectory import Trajectory
 Trajectory.resume_point = lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGSEGV)
-from pbfcli.cli import main
-sys.argv = ["pbf", *sys.argv[1:]]
-main()
 """
 
 
 def test_resume_of_a_file_that_crashes_hdf5_is_one_line_and_leaves_it(scene, tmp_path):
-    """Once in eight CI runs, HDF5 crashed resuming a file killed mid-flush: that crash now
-    happens in a child, and the user gets a line, exit 2 and the file as it was."""
+    """Once in eight CI runs, HDF5 crashed resuming a file killed mid-flush: that crash
+    happens in a helper process, and the user gets a line, exit 2 and the file as it was."""
     out = tmp_path / "killed.h5"
     left = kill_at(scene, out, 20, 0.0)
     assert left > 0
     before = datasets(out)
-    proc = subprocess.run([sys.executable, "-c", CRASHING_RESUME, "run", "--resume", str(scene),
-                           "-o", str(out), "-q"], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2, proc.stderr
-    message = proc.stderr.strip()
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(CRASHING_RESUME)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(site), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    proc = pbf_process("run", "--resume", scene, "-o", out, "-q", env=env)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    message = err.strip()
     assert "\n" not in message and "damaged past repair" in message and "SIGSEGV" in message, \
         message
     after = datasets(out)
