@@ -9,8 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import pyvista as pv
-import trimesh
+
+# every test here reconstructs or reads a surface: without the render extra the module skips
+pv = pytest.importorskip("pyvista")
+trimesh = pytest.importorskip("trimesh")
+pytest.importorskip("pysplashsurf")
 
 from pbfcli.export import export
 from pbfcli.run import run_scene
