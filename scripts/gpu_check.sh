@@ -8,7 +8,7 @@
 #   bench     `pbf bench` float32 and float64 (PBF_COUNTS, default 2k,12k,27k,80k,1M)
 #   bench10M  a short bench at 10M particles (GPU memory per particle)
 #   endtoend  `pbf bench --end-to-end` (PBF_E2E_COUNTS, default 16k,1M): the bench step beside
-#             `pbf run`'s own path with a frame every 10 steps
+#             `pbf run`'s own path with a frame every 10 steps (PBF_E2E_REPEAT: --repeat N)
 #   ncu       Nsight Compute on pbf_lambda and pbf_delta at 80k and 1M (what bounds them)
 #   e2e       the packaged dam break at spacing 0.004 (840k particles) with dt = "auto"
 #   sweep     the dam break's iterations x substeps trade on GPU 0 (needs dask.distributed)
@@ -82,7 +82,8 @@ for step in $steps; do
         done ;;
     endtoend)
         (cd "$out" && "$PY" -P -m pbfcli.cli bench --counts "${PBF_E2E_COUNTS:-16k,1M}" \
-            --end-to-end --backend gpu --json "$out/bench_end_to_end.json") ;;
+            --end-to-end --backend gpu ${PBF_E2E_REPEAT:+--repeat "$PBF_E2E_REPEAT"} \
+            --json "$out/bench_end_to_end.json") ;;
     ncu)
         NCU=$(command -v ncu || ls /usr/local/cuda*/bin/ncu 2>/dev/null | head -1)
         [ -n "$NCU" ] || echo "no ncu (Nsight Compute) on this machine"
