@@ -18,6 +18,7 @@ from pbfcli import Simulation, Trajectory
 from pbfcli.info import trajectory_info
 from tests.conftest import (CONFIGS, REPO, assert_one_line_error, assert_same_datasets,
                             frames_now, pbf_process, small_scene_text)
+from tests.test_kill_windows import faults, pbf  # noqa: F401 (the fault library's fixture)
 
 
 @pytest.fixture
@@ -226,3 +227,45 @@ def test_a_real_full_disk_counts_only_frames_that_reached_it(tmp_path):
             assert f["pbf"].attrs["status"].decode().strip("\x00 ") == "interrupted"
     finally:
         subprocess.run(["umount", str(mount)], capture_output=True)
+
+
+def test_a_file_system_shut_down_at_any_moment_of_a_frame_is_one_line_and_no_crash(
+        faults, tmp_path):  # noqa: F811 (the fixture imported above)
+    """Every read, write and sync of the trajectory fails with EIO from some moment on (as on
+    an ext4 file system shut down under the run): wherever in a frame's writes that moment
+    falls (its data, its count, between frames), the run exits 1 with one line, by no signal,
+    and every frame it counted reads back as the run wrote it."""
+    def scene(steps):
+        path = tmp_path / f"s{steps}.toml"
+        path.write_text(small_scene_text(steps=steps))  # a frame every 2 steps
+        return path
+
+    def run(steps, out, **fault):
+        return pbf("run", scene(steps), "-o", out, "-q", "--set", "simulation.backend=numpy",
+                   faults=faults, **fault)
+
+    writes = {}
+    for steps in (2, 4):  # 2 frames, 3 frames: one frame's writes are their difference
+        count = tmp_path / f"count{steps}.txt"
+        assert run(steps, tmp_path / f"ref{steps}.h5", count=count)[0] == 0
+        writes[steps] = int(count.read_text())
+    per_frame = writes[4] - writes[2]
+    assert per_frame > 4
+    with Trajectory(tmp_path / "ref4.h5") as ref:
+        expected = [ref.positions(k) for k in range(ref.n_frames)]
+    # moments a quarter of a frame's writes apart, over one frame's worth of writes that ends
+    # where a 2-frame run's close begins: the middle frame's data, its count, and what follows
+    for at in range(writes[2] - per_frame, writes[2], -(-per_frame // 4)):
+        out = tmp_path / f"shut{at}.h5"
+        code, err = run(4, out, fault="shutdown", at=at)
+        lines = err.strip().splitlines()
+        assert code == 1, (at, code, err)  # not -11 nor 139 (SIGSEGV)
+        assert len(lines) == 1 and lines[0].startswith("pbf: error:") and \
+            "Input/output error" in lines[0], (at, err)
+        if not out.exists():  # no frame reached the path
+            continue
+        info = trajectory_info(out)
+        assert info["frames_verified"] == info["frames"] >= 1 and not info["damaged"], info
+        with Trajectory(out) as traj:
+            for k in range(traj.n_frames):
+                np.testing.assert_array_equal(traj.positions(k), expected[k])

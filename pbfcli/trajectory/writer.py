@@ -61,6 +61,9 @@ class TrajectoryWriter:
         self.overwrite = overwrite
         self.identity: tuple[int, int] | None = None  # (device, inode) once at its path
         self.file: h5py.File | None = None
+        #: HDF5's file driver failed under this writer (see :func:`driver_failed`): the file is
+        #: never written to or closed again
+        self.driver_failed = False
         if _reopen:
             return
         part = part_path(self.path)
@@ -74,7 +77,7 @@ class TrajectoryWriter:
             self.file.swmr_mode = True  # readers may open the file from here on
         except BaseException as exc:
             if self.file is not None:
-                self._close_or_abandon()
+                self._close_or_abandon(exc)
             part.unlink(missing_ok=True)
             if isinstance(exc, (OSError, RuntimeError)):
                 raise RunError(f"output {str(self.path)!r}: creating the file failed "
@@ -113,7 +116,7 @@ class TrajectoryWriter:
             self.identity = self._open_identity()
         except BaseException as exc:
             if self.file is not None:
-                self._close_or_abandon()
+                self._close_or_abandon(exc)
             if isinstance(exc, layout.WRITE_ERRORS):
                 raise RunError(f"--resume: reopening {str(self.path)!r} failed "
                                f"({write_error(exc).strerror}); {failure_cause(exc)}; its "
@@ -242,6 +245,7 @@ class TrajectoryWriter:
             self.frames = k + 1
             self.file.flush()
         except layout.WRITE_ERRORS as exc:
+            self.driver_failed = driver_failed(exc)
             raise FrameWriteFailed(exc) from None
         if self.identity is None:
             self._place()
@@ -250,13 +254,17 @@ class TrajectoryWriter:
         """Mark the run complete or interrupted and close the file.
 
         Best effort when the run failed (a full disk may refuse even this): the file's complete
-        frames are counted by ``frames_complete`` whatever happens here.
+        frames are counted by ``frames_complete`` whatever happens here. A file whose driver
+        failed is left as its last flush left it (see :meth:`_abandon`).
         """
         if self.file is None or not self.file.id.valid:
             return
         if self.identity is None:  # no frame reached the path: nothing to keep
             self._close_or_abandon()
             part_path(self.path).unlink(missing_ok=True)
+            return
+        if self.driver_failed:
+            self._abandon()
             return
         lost = None
         if status == "complete":
@@ -277,24 +285,28 @@ class TrajectoryWriter:
         if lost is not None:
             raise lost
 
-    def _close_or_abandon(self) -> None:
+    def _close_or_abandon(self, failure: BaseException | None = None) -> None:
+        """Close the file, or abandon it where its driver failed (in ``failure``, or in the
+        close itself)."""
+        if failure is not None and driver_failed(failure):
+            self.driver_failed = True
+        if self.driver_failed:
+            self._abandon()
+            return
         try:
             self.file.close()
         except Exception:  # noqa: BLE001 (HDF5 could not write it: see _abandon)
             self._abandon()
 
     def _abandon(self) -> None:
-        """Give up a file HDF5 can no longer write (disk full, file too large).
+        """Give up a file HDF5 can no longer write (a failing disk, a file system shut down).
 
-        Its complete frames are already on disk; what HDF5 still holds dirty cannot be written,
-        and closing it again (now, or when the interpreter ends) only repeats the write error.
-        So: close what can be closed, free what the failed writes left now, and keep the file
-        referenced (see :func:`abandoned_files`).
+        Its complete frames are already on disk; what HDF5 still holds dirty cannot be written.
+        A file whose driver failed, or whose close failed once, is not closed (again): HDF5's
+        close of it repeats the failed writes and can crash the process (SIGSEGV, seen on an
+        ext4 file system shut down under a run). So: free the objects the failed writes left
+        now, and keep the file referenced (see :func:`abandoned_files`) until the process ends.
         """
-        try:
-            self.file.close()
-        except Exception:
-            pass  # the write error it repeats was reported already
         gc.collect()
         _ABANDONED.append((self.path, self.file))
 
@@ -349,6 +361,14 @@ def failure_cause(exc: BaseException) -> str:
     if isinstance(exc, layout.WriteFailed):
         return f"the file's HDF5 structure for {exc.obj} is damaged"
     return "the file's HDF5 structure is damaged"
+
+
+def driver_failed(exc: BaseException) -> bool:
+    """Whether ``exc`` reports a failure of HDF5's file driver: the system refused one of its
+    reads or writes (HDF5's report carries the errno, see :func:`write_error`). HDF5 then holds
+    data and metadata it cannot write, and only ending the process is safe."""
+    cause = exc.cause if isinstance(exc, layout.WriteFailed) else exc
+    return bool(_ERRNO_IN_TEXT.search(str(cause)))
 
 
 class FrameWriteFailed(OSError):
