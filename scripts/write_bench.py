@@ -1,14 +1,17 @@
-"""Time one frame's write into a trajectory at N particles (float32 points, velocity, density):
-HDF5's Fletcher-32 filter against whole chunks checksummed by pbf (`pbfcli.trajectory.checksum`),
-alternating in one process so both see the same machine.
+"""Time one frame's write into a trajectory at N particles (float32 points, velocity, density,
+Fletcher-32 checksums included): what `TrajectoryWriter.write_frame` costs a run, per frame.
 
-Usage: python scripts/write_bench.py [N] [FRAMES]  (default 1000000 10)
+Usage: python scripts/write_bench.py [N ...] [--frames F] [--profile]
+  (default N: 16200 1000000; F: 20 frames, the first one not timed)
+  --profile: a cProfile summary of the timed frames instead of the timing
 """
 
 from __future__ import annotations
 
+import argparse
+import cProfile
+import pstats
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -18,46 +21,58 @@ import numpy as np
 from pbfcli.metrics import FrameMetrics
 from pbfcli.params import SimParams
 from pbfcli.scene import load_scene
-from pbfcli.trajectory import checksum
 from pbfcli.trajectory.writer import TrajectoryWriter
 
 
-def main() -> None:
-    n = int(float(sys.argv[1])) if len(sys.argv) > 1 else 1_000_000
-    frames = int(sys.argv[2]) if len(sys.argv) > 2 else 10
+def frame_times(n: int, frames: int, profile: cProfile.Profile | None = None) -> list[float]:
+    """Seconds per ``write_frame`` of frames 1 .. frames-1 of a new trajectory of n particles."""
     scene = load_scene("dam_break", ["simulation.precision=float32"])
     params = SimParams.from_scene(scene)
     rng = np.random.default_rng(0)
     x = rng.random((n, 3), dtype=np.float32)
     v = rng.random((n, 3), dtype=np.float32)
-    rho = rng.random(n, dtype=np.float32)
-    checksum.fletcher32(x[:8])  # compiled before the clock starts
-    fast = checksum.available
-    times: dict[str, list[float]] = {"hdf5 filter": [], "pbf checksum": []}
+    rho = rng.random(n, dtype=np.float32) + 0.5
+    times = []
     with tempfile.TemporaryDirectory() as work:
-        writers = {}
-        for mode in times:
-            writers[mode] = TrajectoryWriter(Path(work) / f"{mode[:4]}.h5", scene=scene,
-                                             params=params, n_particles=n, backend="cpu",
-                                             device="bench", overwrite=True)
-        for k in range(frames):
-            metrics = FrameMetrics(time=0.01 * k, step=10 * k, avg_density_error=0.0,
-                                   max_density_error=0.0, kinetic_energy=0.0,
-                                   potential_energy=0.0, outside_domain=0, max_speed=0.0,
-                                   iterations=4.0)
-            for mode, writer in writers.items():
-                checksum.available = (lambda: False) if mode == "hdf5 filter" else fast
+        with TrajectoryWriter(Path(work) / "bench.h5", scene=scene, params=params,
+                              n_particles=n, backend="cpu", device="bench") as writer:
+            for k in range(frames):
+                metrics = FrameMetrics(time=0.01 * k, step=10 * k, avg_density_error=0.0,
+                                       max_density_error=0.0, kinetic_energy=1.0,
+                                       potential_energy=0.0, outside_domain=0, max_speed=0.0,
+                                       iterations=4.0)
+                if profile is not None and k > 0:
+                    profile.enable()
                 start = time.perf_counter()
                 writer.write_frame(x, v, rho, metrics, world=x)
-                times[mode].append(time.perf_counter() - start)
-        checksum.available = fast
-        for writer in writers.values():
-            writer.close()
-    frame_mb = n * 7 * 4 / 1e6
-    print(f"{n:,} particles, {frame_mb:.0f} MB a frame, median of {frames - 1} frames")
-    for mode, values in times.items():
-        ms = 1e3 * statistics.median(values[1:])
-        print(f"  {mode:13s} {ms:7.1f} ms/frame  {frame_mb / ms:5.2f} GB/s")
+                elapsed = time.perf_counter() - start
+                if profile is not None:
+                    profile.disable()
+                if k > 0:
+                    times.append(elapsed)
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("counts", nargs="*", type=lambda s: int(float(s)),
+                        default=[16_200, 1_000_000])
+    parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--profile", action="store_true")
+    args = parser.parse_args()
+    for n in args.counts:
+        frame_mb = n * 7 * 4 / 1e6
+        if args.profile:
+            profile = cProfile.Profile()
+            frame_times(n, args.frames, profile)
+            print(f"{n:,} particles, {args.frames - 1} frames:")
+            pstats.Stats(profile).sort_stats("cumulative").print_stats(20)
+            continue
+        times = frame_times(n, args.frames)
+        fastest, median = 1e3 * min(times), 1e3 * statistics.median(times)
+        print(f"{n:>10,} particles  {frame_mb:6.2f} MB/frame  min {fastest:7.2f} ms "
+              f"({frame_mb / fastest:5.2f} GB/s)  median {median:7.2f} ms "
+              f"({frame_mb / median:5.2f} GB/s)  of {len(times)} frames")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ import time
 
 import h5py
 import numpy as np
+from h5py import h5a, h5s
 
 from .. import __version__
 from ..metrics import FRAME_METRICS, OPTIONAL_FRAME_METRICS, FrameMetrics
@@ -102,40 +103,125 @@ def checksummed(group: h5py.Group, name: str, data=None, *, shape=None, dtype=No
                                 maxshape=(None, *shape[1:]), fletcher32=True)
 
 
-#: rows of at least this many bytes that fill one chunk are written as the chunk, checksummed
-#: here (:mod:`.checksum`); smaller ones go through HDF5's filter, where the call costs more
-DIRECT_CHUNK_BYTES = 1 << 16
+#: rows per chunk of the datasets that grow by one row a frame (times, VTK's step offsets,
+#: metrics): each frame rewrites its row's chunk whole, so a small chunk (512 bytes of float64)
+#: keeps that write small; files written with other chunks are written in theirs
+FRAME_ROW_CHUNK = 64
 
 
-def put_rows(dataset: h5py.Dataset, start: int, rows) -> None:
+class Appendable:
+    """A dataset of :func:`appendable` as a writer holds it open: its extent, chunking and type
+    read once, and the chunk it last wrote part of kept, so that every write is of whole
+    chunks (``H5Dwrite_chunk``, checksummed by :mod:`.checksum`) where the dataset's only
+    filter is Fletcher-32, and goes through HDF5's filter pipeline where not (files of
+    earlier versions)."""
+
+    def __init__(self, dataset: h5py.Dataset):
+        self.dataset = dataset
+        self.id = dataset.id
+        self.name = dataset.name
+        self.dtype = dataset.dtype
+        self.rows = dataset.shape[0]
+        self.row_shape = tuple(dataset.shape[1:])
+        self.chunk_rows = dataset.chunks[0] if dataset.chunks is not None else 0
+        self.whole_chunks = (dataset.chunks is not None and dataset.fletcher32
+                             and dataset.compression is None and not dataset.shuffle
+                             and dataset.scaleoffset is None
+                             and tuple(dataset.chunks[1:]) == self.row_shape
+                             and self.dtype.byteorder in "=<|")
+        self._stored: np.ndarray | None = None  # a chunk's stored bytes, 4 for the checksum
+        self._chunk: np.ndarray | None = None  # its rows, a view of those bytes
+        self._chunk_start = -1  # its first row
+        self._sums: tuple[int, int] | None = None  # its checksum's sums, where kept
+
+    def grow(self, rows: int) -> None:
+        """Extend the dataset to at least ``rows`` rows."""
+        if rows > self.rows:
+            self.id.set_extent((rows, *self.row_shape))
+            self.rows = rows
+
+    def put(self, start: int, rows: np.ndarray) -> None:
+        """Write ``rows`` (in the dataset's type) at row ``start``, growing it to hold them."""
+        end = start + len(rows)
+        before = self.rows
+        self.grow(end)
+        if not self.whole_chunks:
+            self.dataset[start:end] = rows
+            return
+        size = self.chunk_rows
+        while start < end:
+            first = start - start % size
+            stop = min(end, first + size)
+            part = rows[:stop - start]
+            rows = rows[stop - start:]
+            if start == first and stop - first == size:  # a whole chunk: written as it is
+                if first == self._chunk_start:
+                    self._chunk_start = -1
+                self.id.write_direct_chunk((first, *(0,) * len(self.row_shape)),
+                                           checksum.chunk_bytes(part))
+            else:
+                self._put_in_chunk(first, start, part, before)
+            start = stop
+
+    def _put_in_chunk(self, first: int, start: int, rows: np.ndarray, before: int) -> None:
+        """Write rows that fill part of the chunk from row ``first``: the chunk is rewritten
+        whole, its other rows as stored (rows past what the dataset held ``before`` are the
+        fill value, 0). The chunk's checksum follows its rows' changes
+        (:func:`.checksum.word_sums`) while the chunk is small."""
+        if self._chunk_start != first:
+            if self._stored is None:
+                shape = (self.chunk_rows, *self.row_shape)
+                nbytes = int(np.prod(shape)) * self.dtype.itemsize
+                self._stored = np.zeros(nbytes + 4, dtype=np.uint8)
+                self._chunk = self._stored[:nbytes].view(self.dtype).reshape(shape)
+            self._chunk[...] = 0
+            kept = min(before, first + self.chunk_rows) - first
+            if kept > 0:
+                self._chunk[:kept] = read_rows(self.dataset, first, first + kept)
+            self._chunk_start = first
+            words = (len(self._stored) - 4) // 2
+            self._sums = checksum.word_sums(self._stored[:-4], 0, words) \
+                if words <= RUNNING_SUM_WORDS and len(self._stored) % 2 == 0 else None
+        place = self._chunk[start - first:start - first + len(rows)]
+        if self._sums is not None:
+            words = (len(self._stored) - 4) // 2
+            at = (start - first) * (place.nbytes // max(1, len(rows))) // 2
+            old = checksum.word_sums(place, at, words)
+            place[...] = rows
+            new = checksum.word_sums(place, at, words)
+            self._sums = (self._sums[0] + new[0] - old[0], self._sums[1] + new[1] - old[1])
+            value = checksum.from_sums(*self._sums)
+        else:
+            place[...] = rows
+            value = checksum.fletcher32(self._stored[:-4])
+        self._stored[-4:] = np.frombuffer(value.to_bytes(4, "little"), dtype=np.uint8)
+        self.id.write_direct_chunk((first, *(0,) * len(self.row_shape)), self._stored)
+
+
+#: chunks of up to this many 16-bit words keep a running checksum (:meth:`Appendable.put`)
+RUNNING_SUM_WORDS = 1 << 16
+
+
+def put_rows(dataset: Appendable | h5py.Dataset, start: int, rows) -> None:
     """Write one row (or several) of an :func:`appendable` dataset at row ``start``, growing it
     to hold them (rows already there, of a frame a killed run left in flight, are replaced).
 
-    Rows that fill one whole chunk (a frame's points and fields) are stored as that chunk with
-    its Fletcher-32 checksum computed here: the same stored bytes as HDF5's filter writes, at a
-    fraction of its cost."""
+    Every chunk is written whole with its Fletcher-32 checksum computed here: the same stored
+    bytes as HDF5's filter writes, at a fraction of its cost (see :class:`Appendable`)."""
+    if isinstance(dataset, h5py.Dataset):
+        dataset = Appendable(dataset)
     rows = np.asarray(rows, dtype=dataset.dtype)
-    if rows.ndim == len(dataset.shape) - 1:
+    if rows.ndim == len(dataset.row_shape):
         rows = rows[None]
-    end = start + len(rows)
-    if dataset.shape[0] < end:
-        dataset.resize(end, axis=0)
-    if _whole_chunk(dataset, start, rows):
-        dataset.id.write_direct_chunk((start,) + (0,) * (rows.ndim - 1),
-                                      checksum.chunk_bytes(rows))
-    else:
-        dataset[start:end] = rows
+    dataset.put(start, rows)
 
 
 def _whole_chunk(dataset: h5py.Dataset, start: int, rows: np.ndarray) -> bool:
     """Whether ``rows`` at ``start`` are exactly one chunk of a dataset whose only filter is
     Fletcher-32 (so that its stored bytes are the rows and their checksum)."""
-    chunks = dataset.chunks
-    return (checksum.available() and chunks is not None and rows.nbytes >= DIRECT_CHUNK_BYTES
-            and dataset.fletcher32 and dataset.compression is None and not dataset.shuffle
-            and dataset.scaleoffset is None and len(rows) == chunks[0]
-            and start % chunks[0] == 0 and tuple(chunks[1:]) == rows.shape[1:]
-            and rows.dtype == dataset.dtype and rows.dtype.byteorder in "=<|")
+    table = Appendable(dataset)
+    return (table.whole_chunks and len(rows) == table.chunk_rows
+            and start % table.chunk_rows == 0 and rows.dtype == table.dtype)
 
 
 def resume_names(frame: int) -> tuple[str, str]:
@@ -226,13 +312,13 @@ def capacity_of(file: h5py.File) -> int | None:
 
 def varying_layout(root: h5py.Group, capacity: int, dtype) -> None:
     """The point count and topology datasets of a file whose count varies."""
-    appendable(root, "NumberOfPoints", (), np.int64, 1024)
+    appendable(root, "NumberOfPoints", (), np.int64, FRAME_ROW_CHUNK)
     appendable(root, "Points", (3,), dtype, point_chunk(capacity))
     for topo in TOPOLOGIES:
         g = root.create_group(topo)
         cells = capacity if topo == "Vertices" else 0
-        appendable(g, "NumberOfCells", (), np.int64, 1024)
-        appendable(g, "NumberOfConnectivityIds", (), np.int64, 1024)
+        appendable(g, "NumberOfCells", (), np.int64, FRAME_ROW_CHUNK)
+        appendable(g, "NumberOfConnectivityIds", (), np.int64, FRAME_ROW_CHUNK)
         checksummed(g, "Offsets", np.arange(cells + 1, dtype=np.int64))
         checksummed(g, "Connectivity", np.arange(cells, dtype=np.int64))
 
@@ -289,14 +375,14 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     steps = root.create_group("Steps")
     steps.attrs["NSteps"] = np.int64(0)
     for name in ("Values",):
-        appendable(steps, name, (), np.float64, 1024)
+        appendable(steps, name, (), np.float64, FRAME_ROW_CHUNK)
     for name in ("PartOffsets", "NumberOfParts", "PointOffsets"):
-        appendable(steps, name, (), np.int64, 1024)
+        appendable(steps, name, (), np.int64, FRAME_ROW_CHUNK)
     for name in ("CellOffsets", "ConnectivityIdOffsets"):
-        appendable(steps, name, (4,), np.int64, 1024)
+        appendable(steps, name, (4,), np.int64, FRAME_ROW_CHUNK)
     offsets = steps.create_group("PointDataOffsets")
     for name in fields:
-        appendable(offsets, name, (), np.int64, 1024)
+        appendable(offsets, name, (), np.int64, FRAME_ROW_CHUNK)
 
     pbf = f.create_group(PBF)
     pbf.attrs["format_version"] = FORMAT_VERSION
@@ -322,7 +408,7 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     for name in FRAME_METRICS:
         appendable(metrics, name, (), np.int64 if name in ("step", "outside_domain",
                                                             "solver_fallbacks")
-                   else np.float64, 1024)
+                   else np.float64, FRAME_ROW_CHUNK)
     resume = pbf.create_group("resume")
     saved = saved_state_parts(fields, origin, solver_parts(params))
     resume.attrs["saved"] = ascii_text(",".join(saved))
@@ -393,37 +479,72 @@ def mark_status(file: h5py.File, status: str, message: str) -> None:
                         ("message", fixed_text(message, MESSAGE_LEN))))
 
 
-def append_frame(file: h5py.File, frame: int, n_particles: int, fields: tuple,
-                 world: np.ndarray, values: dict, metrics: FrameMetrics) -> None:
-    """Append frame ``frame``'s rows: points in world coordinates, the ``fields`` taken from
-    ``values``, VTK's step rows and the metrics. It counts only once :func:`count_frame` marks
-    it, after a flush."""
+class FrameDatasets:
+    """What a writer writes every frame, opened once: the datasets a frame appends rows to (as
+    :class:`Appendable`), the resume slots and the complete-frame marker."""
+
+    def __init__(self, file: h5py.File):
+        self.file = file
+        self.varying = capacity_of(file) is not None
+        self.fields = tuple(file[POINT_DATA].keys())
+        present = file[METRICS]
+        #: the metrics this file stores (a file written before an optional metric existed,
+        #: resumed, is left without it)
+        self.metrics = tuple(name for name in FRAME_METRICS
+                             if name not in OPTIONAL_FRAME_METRICS or name in present)
+        self.pbf, self.resume, self.steps = file[PBF], file[RESUME], file[STEPS]
+        self.marker = self.pbf[FRAMES_COMPLETE]
+        self._open: dict[str, Appendable] = {}
+        self._points: tuple[int, int, int] | None = None  # (frame, first row, count) written
+
+    def __getitem__(self, name: str) -> Appendable:
+        table = self._open.get(name)
+        if table is None:
+            table = self._open[name] = Appendable(self.file[name])
+        return table
+
+    def next_point_row(self, frame: int) -> int:
+        """Where the points of ``frame`` start (a file whose count varies)."""
+        if self._points is not None and self._points[0] == frame - 1:
+            _, start, count = self._points
+            return aligned(start + count, point_chunk(capacity_of(self.file)))
+        return next_point_row(self.file, frame)
+
+
+def append_frame(datasets: FrameDatasets, frame: int, n_particles: int, world: np.ndarray,
+                 values: dict, metrics: FrameMetrics) -> None:
+    """Append frame ``frame``'s rows: points in world coordinates, the file's point fields
+    taken from ``values``, VTK's step rows and the metrics. It counts only once
+    :func:`count_frame` marks it, after a flush."""
     k, n = frame, n_particles
     start, part = k * n, 0
     rows = []
-    if capacity_of(file) is not None:  # this frame's count, its points from the next chunk
-        n, start, part = len(world), next_point_row(file, k), k
+    if datasets.varying:  # this frame's count, its points from the next chunk
+        n, start, part = len(world), datasets.next_point_row(k), k
         rows += [(f"{VTKHDF}/NumberOfPoints", k, n)]
         for topo in TOPOLOGIES:
             cells = n if topo == "Vertices" else 0
             rows += [(f"{VTKHDF}/{topo}/NumberOfCells", k, cells),
                      (f"{VTKHDF}/{topo}/NumberOfConnectivityIds", k, cells)]
     rows += [(POINTS, start, world)]
-    rows += [(f"{POINT_DATA}/{name}", start, values[name]) for name in fields]
+    rows += [(f"{POINT_DATA}/{name}", start, values[name]) for name in datasets.fields]
     rows += [(TIMES, k, metrics.time), (f"{STEPS}/PartOffsets", k, part),
              (f"{STEPS}/NumberOfParts", k, 1), (f"{STEPS}/PointOffsets", k, start),
-             (f"{STEPS}/CellOffsets", k, np.zeros(4)),
-             (f"{STEPS}/ConnectivityIdOffsets", k, np.zeros(4))]
-    rows += [(f"{STEPS}/PointDataOffsets/{name}", k, start) for name in fields]
-    rows += [(f"{METRICS}/{name}", k, value) for name, value in metrics.as_dict().items()
-             # a file written before an optional metric existed (resumed) is left without it
-             if name not in OPTIONAL_FRAME_METRICS or name in file[METRICS]]
-    for name, start, data in rows:
+             (f"{STEPS}/CellOffsets", k, _NO_OFFSETS),
+             (f"{STEPS}/ConnectivityIdOffsets", k, _NO_OFFSETS)]
+    rows += [(f"{STEPS}/PointDataOffsets/{name}", k, start) for name in datasets.fields]
+    rows += [(f"{METRICS}/{name}", k, getattr(metrics, name)) for name in datasets.metrics]
+    for name, first, data in rows:
         with writing(f"/{name}"):
-            put_rows(file[name], start, data)
+            put_rows(datasets[name], first, data)
+    if datasets.varying:
+        datasets._points = (k, start, n)
 
 
-def write_resume_state(file: h5py.File, frame: int, positions: np.ndarray,
+_NO_OFFSETS = np.zeros(4, dtype=np.int64)
+
+
+def write_resume_state(datasets: FrameDatasets, frame: int, positions: np.ndarray,
                        velocities: np.ndarray, saved: tuple[str, ...] = STATE_PARTS,
                        solver_state: dict | None = None, step: int = -1,
                        inflow: np.ndarray | None = None) -> None:
@@ -437,21 +558,23 @@ def write_resume_state(file: h5py.File, frame: int, positions: np.ndarray,
     values = {"positions": positions, "velocities": velocities, **(solver_state or {})}
     names = dict(zip(STATE_PARTS, resume_names(frame)), **solver_names(frame))
     for part in saved:
-        dataset, rows = file[RESUME][names[part]], values[part]
-        if len(rows) != dataset.shape[0]:
-            rows = np.concatenate([rows, np.zeros((dataset.shape[0] - len(rows),
-                                                   *dataset.shape[1:]), dtype=dataset.dtype)])
-        with writing(f"/{RESUME}/{names[part]}"):
-            dataset[...] = rows
+        name = f"{RESUME}/{names[part]}"
+        dataset, rows = datasets[name], np.asarray(values[part], dtype=datasets[name].dtype)
+        if len(rows) != dataset.rows:
+            rows = np.concatenate([rows, np.zeros((dataset.rows - len(rows),
+                                                   *dataset.row_shape), dtype=dataset.dtype)])
+        with writing(f"/{name}"):
+            dataset.put(0, rows)
         if part in SOLVER_PARTS:
-            _modify(file, f"{RESUME}/{names[part]}", (("step", np.int64(step)),))
-    if capacity_of(file) is not None:
-        table = np.zeros(file[RESUME][inflow_name(frame)].shape, dtype=np.float64)
+            _modify(datasets.file, name, (("step", np.int64(step)),))
+    if datasets.varying:
+        name = f"{RESUME}/{inflow_name(frame)}"
+        table = np.zeros((datasets[name].rows, *datasets[name].row_shape), dtype=np.float64)
         table[0, 0] = count
         if inflow is not None and len(inflow):
             table[1:] = inflow
-        with writing(f"/{RESUME}/{inflow_name(frame)}"):
-            file[RESUME][inflow_name(frame)][...] = table
+        with writing(f"/{name}"):
+            datasets[name].put(0, table)
 
 
 def read_solver_state(file: h5py.File, frame: int) -> dict[str, np.ndarray]:
@@ -479,10 +602,21 @@ def read_state(file: h5py.File, frame: int, n_particles: int) -> tuple[np.ndarra
     return x, v
 
 
-def count_frame(file: h5py.File, frame: int, step: int) -> None:
+def count_frame(datasets: FrameDatasets, frame: int, step: int) -> None:
     """Mark frame ``frame`` (and every one before it) complete, in place."""
-    _modify(file, RESUME, (("slot", np.int64(frame % 2)), ("step", np.int64(step))))
-    set_frame_count(file, frame + 1)  # the frame counts from here on, and VTK's readers see it
+    _set_attributes(datasets.resume, (("slot", np.int64(frame % 2)), ("step", np.int64(step))))
+    frames = np.int64(frame + 1)  # the frame counts from here on, and VTK's readers see it
+    with writing(f"/{PBF}/{FRAMES_COMPLETE}"):
+        datasets.marker.id.write(h5s.ALL, h5s.ALL, np.asarray(frames))
+    _set_attributes(datasets.steps, (("NSteps", frames),))
+
+
+def _set_attributes(group: h5py.Group, values) -> None:
+    """Rewrite existing attributes of ``group`` in place, of their own type and shape:
+    ``values`` of (name, value)."""
+    with writing(f"{group.name} (its attributes)"):
+        for name, value in values:
+            h5a.open(group.id, name.encode()).write(np.asarray(value))
 
 
 def set_frame_count(file: h5py.File, frames: int) -> None:

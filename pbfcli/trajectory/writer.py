@@ -61,6 +61,7 @@ class TrajectoryWriter:
         self.overwrite = overwrite
         self.identity: tuple[int, int] | None = None  # (device, inode) once at its path
         self.file: h5py.File | None = None
+        self.datasets: layout.FrameDatasets | None = None  # opened at the first frame
         #: HDF5's file driver failed under this writer (see :func:`driver_failed`): the file is
         #: never written to or closed again
         self.driver_failed = False
@@ -236,12 +237,14 @@ class TrajectoryWriter:
         if world is None:
             world = (np.asarray(positions, dtype=np.float64) + self.origin).astype(self.dtype)
         try:
-            layout.append_frame(self.file, k, self.n, self.fields, world,
+            if self.datasets is None:
+                self.datasets = layout.FrameDatasets(self.file)
+            layout.append_frame(self.datasets, k, self.n, world,
                                 {"velocity": velocities, "density": density}, metrics)
-            layout.write_resume_state(self.file, k, positions, velocities, self.saved_state,
-                                      solver_state, metrics.step, inflow)
+            layout.write_resume_state(self.datasets, k, positions, velocities,
+                                      self.saved_state, solver_state, metrics.step, inflow)
             self.file.flush()  # the frame's data is on disk before it is counted
-            layout.count_frame(self.file, k, metrics.step)
+            layout.count_frame(self.datasets, k, metrics.step)
             self.frames = k + 1
             self.file.flush()
         except layout.WRITE_ERRORS as exc:
