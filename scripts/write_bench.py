@@ -37,10 +37,12 @@ def frame_times(n: int, frames: int, profile: cProfile.Profile | None = None) ->
         with TrajectoryWriter(Path(work) / "bench.h5", scene=scene, params=params,
                               n_particles=n, backend="cpu", device="bench") as writer:
             for k in range(frames):
-                metrics = FrameMetrics(time=0.01 * k, step=10 * k, avg_density_error=0.0,
-                                       max_density_error=0.0, kinetic_energy=1.0,
-                                       potential_energy=0.0, outside_domain=0, max_speed=0.0,
-                                       iterations=4.0)
+                # as a run's: the measured values change every frame, the counts stay 0
+                error, energy, speed = rng.random(3)
+                metrics = FrameMetrics(time=0.01 * k, step=10 * k, avg_density_error=error,
+                                       max_density_error=2 * error, kinetic_energy=energy,
+                                       potential_energy=1 - energy, outside_domain=0,
+                                       max_speed=speed, iterations=4.0)
                 if profile is not None and k > 0:
                     profile.enable()
                 start = time.perf_counter()

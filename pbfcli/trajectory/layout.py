@@ -132,6 +132,7 @@ class Appendable:
         self._stored: np.ndarray | None = None  # a chunk's stored bytes, 4 for the checksum
         self._chunk: np.ndarray | None = None  # its rows, a view of those bytes
         self._chunk_start = -1  # its first row
+        self._chunk_stored = False  # whether the file holds that copy
         self._sums: tuple[int, int] | None = None  # its checksum's sums, where kept
 
     def grow(self, rows: int) -> None:
@@ -165,9 +166,11 @@ class Appendable:
 
     def _put_in_chunk(self, first: int, start: int, rows: np.ndarray, before: int) -> None:
         """Write rows that fill part of the chunk from row ``first``: the chunk is rewritten
-        whole, its other rows as stored (rows past what the dataset held ``before`` are the
-        fill value, 0). The chunk's checksum follows its rows' changes
-        (:func:`.checksum.word_sums`) while the chunk is small."""
+        whole, the rows before them as stored, those after them the fill value, 0 (what the
+        chunk holds when its rows are written in order; rows there of a frame a killed run
+        left in flight are written again after these). The chunk's checksum follows its rows' changes
+        (:func:`.checksum.word_sums`) while the chunk is small; a chunk the rows leave as
+        it is stored (a row of zeros, of a constant) is not written again."""
         if self._chunk_start != first:
             if self._stored is None:
                 shape = (self.chunk_rows, *self.row_shape)
@@ -175,14 +178,17 @@ class Appendable:
                 self._stored = np.zeros(nbytes + 4, dtype=np.uint8)
                 self._chunk = self._stored[:nbytes].view(self.dtype).reshape(shape)
             self._chunk[...] = 0
-            kept = min(before, first + self.chunk_rows) - first
+            kept = min(before, start) - first  # rows after these: a frame in flight, or none
             if kept > 0:
                 self._chunk[:kept] = read_rows(self.dataset, first, first + kept)
             self._chunk_start = first
+            self._chunk_stored = False  # the file's chunk may hold more (a frame in flight)
             words = (len(self._stored) - 4) // 2
             self._sums = checksum.word_sums(self._stored[:-4], 0, words) \
                 if words <= RUNNING_SUM_WORDS and len(self._stored) % 2 == 0 else None
         place = self._chunk[start - first:start - first + len(rows)]
+        if self._chunk_stored and rows.nbytes <= 256 and place.tobytes() == rows.tobytes():
+            return
         if self._sums is not None:
             words = (len(self._stored) - 4) // 2
             at = (start - first) * (place.nbytes // max(1, len(rows))) // 2
@@ -196,6 +202,7 @@ class Appendable:
             value = checksum.fletcher32(self._stored[:-4])
         self._stored[-4:] = np.frombuffer(value.to_bytes(4, "little"), dtype=np.uint8)
         self.id.write_direct_chunk((first, *(0,) * len(self.row_shape)), self._stored)
+        self._chunk_stored = True
 
 
 #: chunks of up to this many 16-bit words keep a running checksum (:meth:`Appendable.put`)
