@@ -71,12 +71,12 @@ print(sorted(m for m in sys.modules if m.split(".")[0] in ("numba", "llvmlite"))
 
 
 def test_put_rows_writes_whole_chunks_that_read_back_and_catch_damage(tmp_path):
-    n = 20_000  # 240 kB rows: above DIRECT_CHUNK_BYTES, so they go as whole chunks
+    n = 20_000  # 240 kB rows, a frame's points: each written as its whole chunk
     rows = np.random.default_rng(2).random((n, 3)).astype(np.float32)
     path = tmp_path / "f.h5"
     with h5py.File(path, "w") as f:
         ds = layout.appendable(f, "points", (3,), np.float32, n)
-        assert layout._whole_chunk(ds, 0, rows)
+        assert layout.Appendable(ds).whole_chunks
         for frame in range(3):
             layout.put_rows(ds, frame * n, rows + frame)
         layout.put_rows(ds, n, rows - 1)  # a frame written again in place

@@ -24,6 +24,15 @@ filter changes how values are stored, never the values); HDF5's own metadata car
 too. Rows are written at their frame's place (:func:`put_rows`), not after whatever is stored:
 ``--resume`` writes the frame that was in flight again over its partial rows, and the file
 becomes the one an uninterrupted run writes without ever being cut.
+
+Writing a frame costs what its bytes cost: a writer opens the datasets a frame writes once
+(:class:`FrameDatasets`), and writes every chunk whole (``H5Dwrite_chunk``) with the checksum
+HDF5's filter would store, computed by :mod:`.checksum` (:class:`Appendable`): a frame's points
+and fields are each one chunk, and the datasets that grow a row a frame have small chunks
+(:data:`FRAME_ROW_CHUNK`) kept in memory. The stored bytes are those of HDF5's filter, so every
+reader checks them as it checks any Fletcher-32 chunk. A frame is two flushes, the data's and
+its count's: one flush gives no order between its writes, and the count must never reach the
+disk before the frame's data does.
 """
 
 from __future__ import annotations
@@ -221,14 +230,6 @@ def put_rows(dataset: Appendable | h5py.Dataset, start: int, rows) -> None:
     if rows.ndim == len(dataset.row_shape):
         rows = rows[None]
     dataset.put(start, rows)
-
-
-def _whole_chunk(dataset: h5py.Dataset, start: int, rows: np.ndarray) -> bool:
-    """Whether ``rows`` at ``start`` are exactly one chunk of a dataset whose only filter is
-    Fletcher-32 (so that its stored bytes are the rows and their checksum)."""
-    table = Appendable(dataset)
-    return (table.whole_chunks and len(rows) == table.chunk_rows
-            and start % table.chunk_rows == 0 and rows.dtype == table.dtype)
 
 
 def resume_names(frame: int) -> tuple[str, str]:
