@@ -491,10 +491,10 @@ class FrameDatasets:
     """What a writer writes every frame, opened once: the datasets a frame appends rows to (as
     :class:`Appendable`), the resume slots and the complete-frame marker."""
 
-    def __init__(self, file: h5py.File):
+    def __init__(self, file: h5py.File, fields: tuple):
         self.file = file
         self.varying = capacity_of(file) is not None
-        self.fields = tuple(file[POINT_DATA].keys())
+        self.fields = fields  # the point fields written, of POINT_FIELDS
         present = file[METRICS]
         #: the metrics this file stores (a file written before an optional metric existed,
         #: resumed, is left without it)
