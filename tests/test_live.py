@@ -15,7 +15,8 @@ from tests.conftest import pbf_process, small_scene_text
 
 def test_readers_see_a_growing_number_of_readable_frames(tmp_path):
     scene = tmp_path / "block.toml"
-    scene.write_text(small_scene_text(steps=400))
+    # long enough for a few reads (each a second or so), however fast the frames are written
+    scene.write_text(small_scene_text(steps=1200))
     out = tmp_path / "live.h5"
     proc = pbf_process("run", scene, "-o", out, "-q")
     counts, held_counts, h5py_counts, states = [], [], [], set()
@@ -70,5 +71,5 @@ def test_readers_see_a_growing_number_of_readable_frames(tmp_path):
     assert len(set(counts)) >= 3 and len(set(held_counts)) >= 3, (counts, held_counts)
     assert "running" in states
     with Trajectory(out) as traj:
-        assert traj.n_frames == 201 and traj.status == "complete"
-        assert final_held == 201
+        assert traj.n_frames == 601 and traj.status == "complete"
+        assert final_held == 601
