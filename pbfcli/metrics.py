@@ -12,6 +12,8 @@ FRAME_METRICS = ("time", "step", "avg_density_error", "max_density_error", "kine
                  "solver_fallbacks", "at_speed_limit")
 #: Metrics a file written before they existed may lack (readers give zeros for them).
 OPTIONAL_FRAME_METRICS = ("solver_fallbacks", "at_speed_limit")
+#: Metrics that count particles or steps (stored as integers).
+COUNT_METRICS = ("step", "outside_domain", "solver_fallbacks", "at_speed_limit")
 
 
 @dataclass(frozen=True)

@@ -49,7 +49,7 @@ import numpy as np
 from h5py import h5a, h5s
 
 from .. import __version__
-from ..metrics import FRAME_METRICS, OPTIONAL_FRAME_METRICS, FrameMetrics
+from ..metrics import COUNT_METRICS, FRAME_METRICS, OPTIONAL_FRAME_METRICS, FrameMetrics
 from . import checksum, hdf5
 
 FORMAT_VERSION = 1
@@ -414,9 +414,8 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     pbf.create_dataset(FRAMES_COMPLETE, data=np.int64(0))
     metrics = pbf.create_group("metrics")
     for name in FRAME_METRICS:
-        appendable(metrics, name, (), np.int64 if name in ("step", "outside_domain",
-                                                            "solver_fallbacks")
-                   else np.float64, FRAME_ROW_CHUNK)
+        appendable(metrics, name, (), np.int64 if name in COUNT_METRICS else np.float64,
+                   FRAME_ROW_CHUNK)
     resume = pbf.create_group("resume")
     saved = saved_state_parts(fields, origin, solver_parts(params))
     resume.attrs["saved"] = ascii_text(",".join(saved))
