@@ -201,11 +201,13 @@ def resume_write_problem(path: str | Path, frames: int) -> str | None:
             f.flush()
             if frame is not None and frames < int(pbf.attrs.get("frames_expected", -1)):
                 world, x, v, values, metrics, solver_state, inflow = frame
-                layout.append_frame(f, frames, n, tuple(values), world, values, metrics)
-                layout.write_resume_state(f, frames, x, v, saved, solver_state, metrics.step,
-                                          inflow)
+                datasets = layout.FrameDatasets(
+                    f, tuple(name for name in layout.POINT_FIELDS if name in values))
+                layout.append_frame(datasets, frames, n, world, values, metrics)
+                layout.write_resume_state(datasets, frames, x, v, saved, solver_state,
+                                          metrics.step, inflow)
                 f.flush()
-                layout.count_frame(f, frames, metrics.step)
+                layout.count_frame(datasets, frames, metrics.step)
                 f.flush()
             layout.mark_status(f, "complete", "")
         return None
