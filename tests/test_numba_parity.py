@@ -8,6 +8,8 @@ wherever Numba imports. Errors are norm-wise with the GPU parity tests' toleranc
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -181,16 +183,17 @@ def test_a_stopped_run_resumed_gives_the_uninterrupted_file(backend, tmp_path):
 
 def test_the_cpu_backend_says_which_path_and_how_many_threads(cli, tmp_path):
     name, reason = resolve_backend_name("cpu")
-    assert name == "cpu" and "Numba" in reason and "threads" in reason
+    assert name == "cpu" and "Numba" in reason and re.search(r"\b\d+ threads? \(of \d+", reason)
     assert resolve_backend_name("numpy")[0] == "numpy"
     scene = tmp_path / "block.toml"
     scene.write_text(small_scene_text(steps=4))
-    result = cli("run", scene, "-o", tmp_path / "out.h5", "-q", "--backend", "cpu")
+    result = cli("run", scene, "-o", tmp_path / "out.h5", "--backend", "cpu")  # -q hides it
     assert result.exit_code == 0, result.output
-    assert "Numba" in result.stderr and "threads" in result.stderr
+    assert "Numba" in result.stderr and re.search(r"\b\d+ threads? \(of", result.stderr)
     with Trajectory(tmp_path / "out.h5") as traj:
-        assert traj.attrs["backend"] == "cpu" and "threads" in traj.attrs["device"]
-    result = cli("run", scene, "-o", tmp_path / "ref.h5", "-q", "--backend", "numpy")
+        assert traj.attrs["backend"] == "cpu" and re.search(r"\b\d+ threads?\b",
+                                                            traj.attrs["device"])
+    result = cli("run", scene, "-o", tmp_path / "ref.h5", "--backend", "numpy")
     assert result.exit_code == 0, result.output
     assert "NumPy" in result.stderr
     result = cli("run", scene, "-o", tmp_path / "ref.h5", "-q", "--backend", "cpu", "--resume")
@@ -200,7 +203,7 @@ def test_the_cpu_backend_says_which_path_and_how_many_threads(cli, tmp_path):
 def test_bench_reports_the_cpu_path_and_its_compile_time(cli):
     result = cli("bench", "--counts", "500", "--steps", "2", "--backend", "cpu")
     assert result.exit_code == 0, result.output
-    assert "threads" in result.output and "JIT" in result.output
+    assert re.search(r"\b\d+ threads? \(of \d+", result.output) and "JIT" in result.output
 
 
 def test_the_cache_falls_back_to_a_temporary_folder(monkeypatch):
