@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import functools
 import os
 import signal
@@ -199,7 +198,7 @@ def run(scene, output, overrides, backend, overwrite, resume, explain, quiet):
                         stop=click.get_current_context().meta["pbf.stop"], on_warning=_warn)
     if not quiet:
         click.echo(summary.backend_reason, err=True)
-    click.echo(format_summary(dataclasses.replace(summary, accuracy_warning=None)))
+    click.echo(format_summary(summary))
     if summary.accuracy_warning:
         _warn(summary.accuracy_warning)
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, PbfError, RunError
+from .errors import InputError, PbfError, RunError, plural
 from .lattice import estimate_particle_count
 from .memory import HOST_BYTES_PER_PARTICLE
 from .backends.base import FrameBuffers
@@ -938,24 +938,26 @@ def _check_stop(stop) -> None:
 
 def format_summary(summary: RunSummary) -> str:
     """The run's summary line: what this run wrote and its stepping rate, the file's total
-    where it resumed one, its start-up and first frame, the density error."""
+    where it resumed one, its start-up and first frame, the density error. The accuracy warning
+    (``summary.accuracy_warning``) is the caller's to give, as the run's other warnings are."""
     f = summary.final
+    particles = plural(summary.n_particles, "particle")
     if summary.already_complete:
-        return (f"{summary.path} is already complete ({summary.frames} frames of "
-                f"{summary.n_particles:,} particles); nothing to resume")
+        return (f"{summary.path} is already complete ({plural(summary.frames, 'frame')} of "
+                f"{particles}); nothing to resume")
     first = summary.frames - summary.frames_written  # the first frame this run wrote
     which = f" ({first} to {summary.frames - 1})" if summary.resumed else ""
-    text = (f"wrote {summary.frames_written} frames{which} of {summary.n_particles:,} particles "
-            f"to {summary.path}: {summary.steps_run} steps in {summary.stepping_time:.2f} s "
-            f"({summary.ms_per_step:.2f} ms/step, {summary.backend} on {summary.device})")
+    text = (f"wrote {plural(summary.frames_written, 'frame')}{which} of {particles} "
+            f"to {summary.path}: {plural(summary.steps_run, 'step')} in "
+            f"{summary.stepping_time:.2f} s ({summary.ms_per_step:.2f} ms/step, "
+            f"{summary.backend} on {summary.device})")
     if summary.resumed:
-        text += f"; the file holds {summary.frames} frames, {summary.steps} steps"
+        text += (f"; the file holds {plural(summary.frames, 'frame')}, "
+                 f"{plural(summary.steps, 'step')}")
     if summary.startup_time is not None:
         text += (f"; start-up {summary.startup_time:.2f} s, first frame at "
                  f"{summary.first_frame_time:.2f} s, {summary.wall_time:.2f} s in all")
     text += (f"; density error avg {100 * f.avg_density_error:.2f} % max "
              f"{100 * f.max_density_error:.2f} % at the end, avg "
              f"{100 * summary.mean_density_error:.2f} % over the run")
-    if summary.accuracy_warning:
-        text += f"\nwarning: {summary.accuracy_warning}"
     return text

@@ -13,31 +13,13 @@ from pbfcli.backends.cupy_backend import CupyBackend
 from pbfcli.run import take_frame
 from tests.conftest import assert_same_datasets, kernel_device_param
 from tests.host_device import HostDevice, use_host_device
+from tests.test_inflow import NOZZLE
 from tests.test_numba_parity import _StopAfter
 
-#: a pool, a nozzle shooting up out of it, an inlet inside the pool (blocked while the pool
-#: stands at it, emitting when it has room), an overflow sink at the far wall
-FOUNTAIN = """
-[simulation]
-duration = {duration}
-dt = 0.005
-precision = "{precision}"
-backend = "cpu"
-
-[fluid]
-spacing = 0.05
-
-[[fluid.block]]
-min = [0.0, 0.0, 0.0]
-max = [0.6, 0.1, 0.3]
-
-[[emitter]]
-center = [0.2, 0.2, 0.15]
-direction = [0.3, 1.0, 0.0]
-radius = 0.06
-speed = 2.0
-
-[[emitter]]
+#: the nozzle scene of tests/test_inflow.py (a pool, a nozzle shooting up out of it, an overflow
+#: sink at the far wall) with an inlet inside the pool, blocked while the pool stands at it and
+#: emitting when it has room
+FOUNTAIN = NOZZLE.replace("[[sink]]", """[[emitter]]
 shape = "rectangle"
 center = [0.42, 0.05, 0.15]
 direction = [-1.0, 0.0, 0.0]
@@ -45,16 +27,7 @@ size = [0.1, 0.1]
 speed = 0.5
 start = 0.05
 
-[[sink]]
-min = [0.5, 0.0, 0.0]
-max = [0.6, 0.1, 0.3]
-
-[domain]
-max = [0.6, 0.8, 0.3]
-
-[output]
-fps = 50
-"""
+[[sink]]""")
 
 ON_EACH_DEVICE = pytest.mark.parametrize(
     "kernel_backend", [kernel_device_param(d) for d in ("host", "cupy")], indirect=True)

@@ -9,7 +9,8 @@ import re
 import pytest
 
 from pbfcli import loads_scene, run_scene
-from pbfcli.run import format_summary, process_started
+from pbfcli.errors import plural
+from pbfcli.run import RunSummary, format_summary, process_started
 
 
 class StopAfter:
@@ -47,7 +48,7 @@ def test_a_resumed_run_counts_only_its_own_frames_and_steps(scene, tmp_path):
     assert summary.ms_per_step == pytest.approx(1e3 * summary.stepping_time / summary.steps_run)
     assert 0 < summary.stepping_time <= summary.wall_time
     line = format_summary(summary)
-    assert line.startswith(f"wrote {summary.frames_written} frames ({kept} to 10) of ")
+    assert line.startswith(f"wrote {plural(summary.frames_written, 'frame')} ({kept} to 10) of ")
     assert f": {summary.steps_run} steps in " in line
     assert "the file holds 11 frames, 50 steps" in line
 
@@ -79,3 +80,12 @@ def test_explain_says_how_long_start_up_took_to_its_report(cli, tmp_path,
     result = cli("run", tmp_path / "s.toml", "--explain")
     assert result.exit_code == 0, result.output
     assert re.search(r"^start-up +\d+\.\d\d s to this report", result.output, re.MULTILINE)
+
+
+def test_the_summary_counts_one_as_one_and_leaves_the_warning_to_its_caller(scene, tmp_path):
+    summary = run_scene(scene, tmp_path / "f.h5", on_warning=quiet)
+    one = RunSummary(**{**summary.__dict__, "n_particles": 1, "frames_written": 1,
+                        "steps_run": 1, "frames": 1, "accuracy_warning": "too inaccurate"})
+    line = format_summary(one)
+    assert line.startswith("wrote 1 frame of 1 particle to ") and ": 1 step in " in line
+    assert "warning" not in line and "\n" not in line
