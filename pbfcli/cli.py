@@ -402,8 +402,9 @@ def sweep(sweep_file, scheduler, workers, gpus, output, quiet):
 def examples(name):
     """List the shipped example scenes, or print the one called NAME."""
     from .examples import example_text, format_examples
+    from .run import particle_count
 
-    click.echo(example_text(name) if name else format_examples(), nl=not name)
+    click.echo(example_text(name) if name else format_examples(particle_count), nl=not name)
 
 
 @main.command()

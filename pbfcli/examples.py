@@ -74,12 +74,12 @@ def scene_file(name: str | Path, kind: str = "scene") -> Path:
                      f"(shipped: {names}; `pbf examples` lists them)")
 
 
-def format_examples() -> str:
-    """The shipped scenes and sweep files, a line each: name, particles of the first frame
-    (obstacles and sinks have taken theirs), what it shows."""
+def format_examples(particle_count) -> str:
+    """The shipped scenes and sweep files, a line each: name, particles of the first frame as
+    ``particle_count(scene)`` counts them (obstacles and sinks have taken theirs; the caller
+    gives :func:`pbfcli.run.particle_count`, which this low layer cannot import), what it shows."""
     from .extras import MissingDependency
     from .lattice import estimate_particle_count
-    from .run import particle_count
     from .scene import load_scene
 
     lines = ["scenes (pbf run NAME; pbf examples NAME > my.toml to edit a copy):"]
