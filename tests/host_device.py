@@ -89,11 +89,20 @@ inline T __shfl_xor_sync(unsigned int, T value, int lane_mask, int) {
 // (each kernel thread writes only its own outputs, and the atomics are real ones, so the result
 // is the same whatever the split, as on the GPU). Lane groups (lanes > 1): the lanes of each
 // group run together, one std::thread each; the groups run one after another.
+// host_workers: the threads a grid is split over (0: the cores, at most 4). Built with -fopenmp,
+// the same split is one OpenMP parallel-for over its pool of threads.
+static unsigned int host_workers = 0;
+extern "C" void pbf_host_set_workers(unsigned int n) { host_workers = n; }
 template <class F>
 void host_launch(int threads, int lanes, F f) {
     if (lanes == 1) {
         const unsigned int cores = std::max(1u, std::thread::hardware_concurrency());
-        const int workers = threads < 4096 ? 1 : (int)std::min(4u, cores);
+        const unsigned int most = host_workers ? host_workers : std::min(4u, cores);
+        const int workers = threads < 4096 ? 1 : (int)most;
+#ifdef _OPENMP
+        #pragma omp parallel for schedule(static) num_threads(workers)
+        for (int t = 0; t < threads; ++t) { threadIdx.x = (unsigned int)t; f(); }
+#else
         const int chunk = (threads + workers - 1) / workers;
         auto run = [&](int begin, int end) {
             for (int t = begin; t < end; ++t) { threadIdx.x = (unsigned int)t; f(); }
@@ -103,6 +112,7 @@ void host_launch(int threads, int lanes, F f) {
             pool.emplace_back(run, w * chunk, std::min(threads, (w + 1) * chunk));
         run(0, std::min(threads, chunk));
         for (auto& t : pool) t.join();
+#endif
         return;
     }
     std::barrier<> group_start(lanes);
@@ -159,20 +169,28 @@ def compile_library(source: str, name: str, flags: tuple[str, ...] = ()) -> Path
     return lib
 
 
-_LIBRARIES: dict[str, ctypes.CDLL] = {}
+_LIBRARIES: dict[tuple, ctypes.CDLL] = {}
 
 
-def host_library(variant) -> tuple[ctypes.CDLL, tuple[abi.Kernel, ...]]:
-    """The variant's translation unit built for the host, with ``pbf_host_<kernel>(threads,
-    args)`` for every kernel it exports but the two scans (built once per source)."""
+#: g++ flags of each build of the kernels (a :class:`HostDevice` option; "openmp" is what
+#: scripts/host_kernels_bench.py times against Numba)
+HOST_BUILDS = {"default": (), "openmp": ("-O3", "-march=native", "-fopenmp")}
+
+
+def host_library(variant, flags: tuple[str, ...] = ()
+                 ) -> tuple[ctypes.CDLL, tuple[abi.Kernel, ...]]:
+    """The variant's translation unit built for the host (with g++ ``flags`` added), with
+    ``pbf_host_<kernel>(threads, args)`` for every kernel it exports but the two scans (built
+    once per source and flags)."""
     kernels = tuple(k for k in abi.kernels_of(variant) if k.name not in SCANS)
     wrappers = [f'extern "C" void pbf_host_{k.name}(int threads, void** args) '
                 f'{{ pbf_run_grid({k.name}, threads, {"PBF_LANES" if k.shape.lanes else 1}, args); }}'
                 for k in kernels]
     source = "\n".join([PRELUDE, LAUNCHER, variant_source(variant), *wrappers])
-    if source not in _LIBRARIES:
-        _LIBRARIES[source] = ctypes.CDLL(str(compile_library(source, variant.tag, ("-w",))))
-    return _LIBRARIES[source], kernels
+    key = (source, flags)
+    if key not in _LIBRARIES:
+        _LIBRARIES[key] = ctypes.CDLL(str(compile_library(source, variant.tag, ("-w", *flags))))
+    return _LIBRARIES[key], kernels
 
 
 def _holder(value):
@@ -216,8 +234,12 @@ class HostDevice(Device):
 
     null = None
 
-    def __init__(self):
+    def __init__(self, threads: int | None = None, build: str = "default"):
+        """``threads``: how many a grid is split over (None: the cores, at most 4; a setting
+        of the loaded library, so the last device to load in a process sets it); ``build``: a key
+        of HOST_BUILDS."""
         self._recording: list | None = None
+        self.threads, self.build = threads, build
 
     @property
     def name(self) -> str:
@@ -237,7 +259,8 @@ class HostDevice(Device):
     def load(self, variant):
         if GXX is None:
             raise RuntimeError("g++ is needed to build the kernels for the host")
-        lib, kernels = host_library(variant)
+        lib, kernels = host_library(variant, HOST_BUILDS[self.build])
+        lib.pbf_host_set_workers(ctypes.c_uint(self.threads or 0))
         launches = {name: self._launcher(name, None) for name in SCANS}
         for k in kernels:
             entry = getattr(lib, f"pbf_host_{k.name}")
