@@ -133,12 +133,14 @@ def from_sums(sum1: int, sum2: int) -> int:
     return _result(sum1, sum2)
 
 
-def chunk_bytes(values: np.ndarray) -> np.ndarray:
+def chunk_bytes(values: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """The stored bytes (uint8) of a chunk holding ``values`` (already in the file's type and
-    layout) under HDF5's Fletcher-32 filter: the data, then its checksum, little-endian."""
+    layout) under HDF5's Fletcher-32 filter: the data, then its checksum, little-endian.
+    ``out``: a buffer of that size to hold them (reused from chunk to chunk, it spares a
+    writer a fresh allocation of a frame's size for every chunk)."""
     values = np.ascontiguousarray(values)
     raw = values.reshape(-1).view(np.uint8)
-    stored = np.empty(raw.size + 4, dtype=np.uint8)
+    stored = np.empty(raw.size + 4, dtype=np.uint8) if out is None else out
     stored[:raw.size] = raw
-    stored[raw.size:] = np.frombuffer(fletcher32(raw).to_bytes(4, "little"), dtype=np.uint8)
+    struct.pack_into("<I", stored, raw.size, fletcher32(stored[:raw.size]))
     return stored

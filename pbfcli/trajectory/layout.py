@@ -42,6 +42,7 @@ import json
 import math
 import os
 import socket
+import struct
 import time
 
 import h5py
@@ -143,6 +144,15 @@ class Appendable:
         self._chunk_start = -1  # its first row
         self._chunk_stored = False  # whether the file holds that copy
         self._sums: tuple[int, int] | None = None  # its checksum's sums, where kept
+        self._whole: np.ndarray | None = None  # see _whole_buffer
+        self._row_origin = (0,) * len(self.row_shape)  # a chunk's offset past its first axis
+
+    def _whole_buffer(self) -> np.ndarray:
+        """A whole chunk's stored bytes, the buffer reused for every whole chunk written."""
+        if self._whole is None:
+            rows = (self.chunk_rows, *self.row_shape)
+            self._whole = np.empty(int(np.prod(rows)) * self.dtype.itemsize + 4, dtype=np.uint8)
+        return self._whole
 
     def grow(self, rows: int) -> None:
         """Extend the dataset to at least ``rows`` rows."""
@@ -167,8 +177,8 @@ class Appendable:
             if start == first and stop - first == size:  # a whole chunk: written as it is
                 if first == self._chunk_start:
                     self._chunk_start = -1
-                self.id.write_direct_chunk((first, *(0,) * len(self.row_shape)),
-                                           checksum.chunk_bytes(part))
+                self.id.write_direct_chunk((first, *self._row_origin),
+                                           checksum.chunk_bytes(part, self._whole_buffer()))
             else:
                 self._put_in_chunk(first, start, part, before)
             start = stop
@@ -209,8 +219,8 @@ class Appendable:
         else:
             place[...] = rows
             value = checksum.fletcher32(self._stored[:-4])
-        self._stored[-4:] = np.frombuffer(value.to_bytes(4, "little"), dtype=np.uint8)
-        self.id.write_direct_chunk((first, *(0,) * len(self.row_shape)), self._stored)
+        struct.pack_into("<I", self._stored, len(self._stored) - 4, value)
+        self.id.write_direct_chunk((first, *self._row_origin), self._stored)
         self._chunk_stored = True
 
 
@@ -503,12 +513,22 @@ class FrameDatasets:
         self.marker = self.pbf[FRAMES_COMPLETE]
         self._open: dict[str, Appendable] = {}
         self._points: tuple[int, int, int] | None = None  # (frame, first row, count) written
+        self._count_attributes: tuple | None = None
 
     def __getitem__(self, name: str) -> Appendable:
         table = self._open.get(name)
         if table is None:
             table = self._open[name] = Appendable(self.file[name])
         return table
+
+    def count_attributes(self) -> tuple:
+        """The attributes :func:`count_frame` rewrites (the resume slot and its step, VTK's
+        ``NSteps``), opened once."""
+        if self._count_attributes is None:
+            self._count_attributes = (h5a.open(self.resume.id, b"slot"),
+                                      h5a.open(self.resume.id, b"step"),
+                                      h5a.open(self.steps.id, b"NSteps"))
+        return self._count_attributes
 
     def next_point_row(self, frame: int) -> int:
         """Where the points of ``frame`` start (a file whose count varies)."""
@@ -541,9 +561,14 @@ def append_frame(datasets: FrameDatasets, frame: int, n_particles: int, world: n
              (f"{STEPS}/ConnectivityIdOffsets", k, _NO_OFFSETS)]
     rows += [(f"{STEPS}/PointDataOffsets/{name}", k, start) for name in datasets.fields]
     rows += [(f"{METRICS}/{name}", k, getattr(metrics, name)) for name in datasets.metrics]
-    for name, first, data in rows:
-        with writing(f"/{name}"):
+    name = ""
+    try:  # as writing() does for each dataset, at one try's cost for the frame
+        for name, first, data in rows:
             put_rows(datasets[name], first, data)
+    except WriteFailed:
+        raise
+    except WRITE_ERRORS as exc:
+        raise WriteFailed(f"/{name}", exc) from exc
     if datasets.varying:
         datasets._points = (k, start, n)
 
@@ -611,11 +636,15 @@ def read_state(file: h5py.File, frame: int, n_particles: int) -> tuple[np.ndarra
 
 def count_frame(datasets: FrameDatasets, frame: int, step: int) -> None:
     """Mark frame ``frame`` (and every one before it) complete, in place."""
-    _set_attributes(datasets.resume, (("slot", np.int64(frame % 2)), ("step", np.int64(step))))
-    frames = np.int64(frame + 1)  # the frame counts from here on, and VTK's readers see it
+    slot, step_attr, steps_attr = datasets.count_attributes()
+    with writing(f"{datasets.resume.name} (its attributes)"):
+        slot.write(np.asarray(frame % 2, dtype=np.int64))
+        step_attr.write(np.asarray(step, dtype=np.int64))
+    frames = np.asarray(frame + 1, dtype=np.int64)  # counts from here on, and VTK's readers see it
     with writing(f"/{PBF}/{FRAMES_COMPLETE}"):
-        datasets.marker.id.write(h5s.ALL, h5s.ALL, np.asarray(frames))
-    _set_attributes(datasets.steps, (("NSteps", frames),))
+        datasets.marker.id.write(h5s.ALL, h5s.ALL, frames)
+    with writing(f"{datasets.steps.name} (its attributes)"):
+        steps_attr.write(frames)
 
 
 def _set_attributes(group: h5py.Group, values) -> None:
