@@ -4,13 +4,15 @@ file's total; start-up and the first frame apart from the stepping rate."""
 
 from __future__ import annotations
 
+import inspect
 import re
+import warnings
 
 import pytest
 
 from pbfcli import loads_scene, run_scene
 from pbfcli.errors import plural
-from pbfcli.run import RunSummary, format_summary, process_started
+from pbfcli.run import RunSummary, RunWarning, format_summary, process_started
 
 
 class StopAfter:
@@ -89,3 +91,19 @@ def test_the_summary_counts_one_as_one_and_leaves_the_warning_to_its_caller(scen
     line = format_summary(one)
     assert line.startswith("wrote 1 frame of 1 particle to ") and ": 1 step in " in line
     assert "warning" not in line and "\n" not in line
+
+
+def test_every_warning_of_a_run_is_its_caller_s(tmp_path):
+    """A RunWarning given to Python's warnings names the line that called run_scene, whether
+    it is said before the first step (the expected CFL number) or after the run (the speed
+    limiter), never a line of pbfcli's own."""
+    from tests.test_speed_limit import THROWN
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        call_line = inspect.currentframe().f_lineno + 1
+        run_scene(loads_scene(THROWN.format(speed=2 * 0.1 / 0.004)), tmp_path / "thrown.h5")
+    ours = [w for w in caught if issubclass(w.category, RunWarning)]
+    said = {str(w.message).split(" ", 2)[1] for w in ours}
+    assert {"CFL", "speed"} <= said, said  # "expected CFL number ...", "the speed limiter ..."
+    assert {(w.filename, w.lineno) for w in ours} == {(__file__, call_line)}
