@@ -285,6 +285,8 @@ def _surface_params(kwargs) -> dict:
 def render(trajectory, output, frames, color_by, size, fps, camera, surface, particles, quiet,
            **surface_kwargs):
     """Render TRAJECTORY offscreen to an MP4, a GIF or PNG frames."""
+    # VTK's EGL window, chosen before VTK creates its first: offscreen without an X server
+    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     from .render import format_result, render as render_trajectory
 
     result = render_trajectory(trajectory, output, frames=frames, color_by=color_by, size=size,

@@ -601,6 +601,28 @@ def test_image_limit_needs_no_vtk():
     assert proc.stdout.split() == [str(MAX_IMAGE_SIDE), "(8192,", "16)", "False"]
 
 
+@needs_render
+def test_rendering_leaves_the_process_environment_alone(resting, tmp_path):
+    """The library changes no process-wide state: a whole render through the API leaves
+    os.environ as it found it. VTK's window is its caller's choice, and `pbf render` makes it
+    (EGL): without a display and without the variable, the command renders and says nothing."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("VTK_DEFAULT_OPENGL_WINDOW", "DISPLAY", "WAYLAND_DISPLAY")}
+    code = ("import os, sys; from pbfcli.render import render; before = dict(os.environ); "
+            "render(sys.argv[1], sys.argv[2], frames='0', size=(64, 48)); "
+            "print(dict(os.environ) == before, 'VTK_DEFAULT_OPENGL_WINDOW' in os.environ)")
+    proc = subprocess.run([sys.executable, "-c", code, str(resting), str(tmp_path / "api.png")],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["True", "False"]
+    assert (tmp_path / "api.png").is_file()
+    proc = subprocess.run([sys.executable, "-m", "pbfcli.cli", "render", str(resting), "-q",
+                           "--frames", "0", "--size", "64x48", "-o", str(tmp_path / "cli.png")],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    assert (tmp_path / "cli.png").is_file()
+
+
 # --------------------------------------------------------------------------- surfaces, views, scale
 @needs_render
 def test_surface_pixels_where_the_block_projects(resting, tmp_path):

@@ -93,6 +93,9 @@ def render(trajectory, output=None, frames=None, color_by=None, size=None, fps=N
     particles : with ``surface``, draw the particles too, beneath a translucent surface.
     surface_params : :class:`pbfcli.surface.SurfaceParams` fields overriding the scene's
         defaults (``iso_value``, ``cube_size``, ``smoothing_length``, ``smoothing_iterations``).
+
+    Which OpenGL window VTK draws in is the caller's choice (the environment variable
+    ``VTK_DEFAULT_OPENGL_WINDOW``, read by VTK; ``pbf render`` sets ``vtkEGLRenderWindow``).
     """
     start = time.perf_counter()
     path = Path(trajectory)

@@ -1,9 +1,11 @@
 """The render extra's libraries, imported when first needed, and the offscreen OpenGL probe.
 
-Offscreen needs OpenGL through EGL (VTK's PyPI wheel; Mesa's llvmpipe on a machine without a
-GPU). Whether it is there is tested once per process in a child process, because VTK crashes
-the process that tries and fails; no OpenGL is one line, an :class:`InputError`, and so is a
-missing PyVista, VTK, imageio-ffmpeg or Pillow.
+Offscreen needs OpenGL: VTK's PyPI wheel draws through EGL (Mesa's llvmpipe on a machine without
+a GPU) or an X server. Which window VTK creates is its caller's choice
+(``VTK_DEFAULT_OPENGL_WINDOW``; ``pbf render`` chooses EGL), never made here. Whether it works
+is tested once per process in a child process of the same environment, because VTK crashes the
+process that tries and fails; no OpenGL is one line, an :class:`InputError`, and so is a missing
+PyVista, VTK, imageio-ffmpeg or Pillow.
 """
 
 from __future__ import annotations
@@ -32,16 +34,14 @@ def require(module: str):
 
 
 def pyvista():
-    """PyVista, imported with VTK's EGL window chosen before any plotter exists."""
-    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+    """PyVista, or the one line that says how to install it."""
     return require("pyvista")
 
 
 _OPENGL: dict[str, str] = {}
 # Plain VTK, not PyVista: importing PyVista costs the child 1-2 s more here, for an 8 x 8 test.
 _PROBE = r"""
-import os, sys
-os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+import sys
 import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (the OpenGL factory)
 from vtkmodules.vtkRenderingCore import vtkRenderWindow, vtkRenderer
 from vtkmodules.vtkCommonCore import vtkUnsignedCharArray
