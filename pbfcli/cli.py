@@ -401,10 +401,10 @@ def sweep(sweep_file, scheduler, workers, gpus, output, quiet):
 @handled
 def examples(name):
     """List the shipped example scenes, or print the one called NAME."""
-    from .examples import example_text, format_examples
-    from .run import particle_count
+    from .example_listing import format_examples
+    from .examples import example_text
 
-    click.echo(example_text(name) if name else format_examples(particle_count), nl=not name)
+    click.echo(example_text(name) if name else format_examples(), nl=not name)
 
 
 @main.command()

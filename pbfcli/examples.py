@@ -74,32 +74,6 @@ def scene_file(name: str | Path, kind: str = "scene") -> Path:
                      f"(shipped: {names}; `pbf examples` lists them)")
 
 
-def format_examples(particle_count) -> str:
-    """The shipped scenes and sweep files, a line each: name, particles of the first frame as
-    ``particle_count(scene)`` counts them (obstacles and sinks have taken theirs; the caller
-    gives :func:`pbfcli.run.particle_count`, which this low layer cannot import), what it shows."""
-    from .extras import MissingDependency
-    from .lattice import estimate_particle_count
-    from .scene import load_scene
-
-    lines = ["scenes (pbf run NAME; pbf examples NAME > my.toml to edit a copy):"]
-    for name, path in list_examples("scene").items():
-        scene = load_scene(path)
-        try:
-            count = f"{particle_count(scene):>8,}"  # as `pbf validate` counts them
-        except MissingDependency as exc:  # a mesh without trimesh: the lattice, before it
-            count = f"~{estimate_particle_count(scene):>7,}"
-            name_extra = f" (needs pbfcli[{exc.extra}])"
-        else:
-            name_extra = ""
-        lines.append(f"  {name:<18} {count} particles  {describe(path)}{name_extra}")
-    sweeps = list_examples("sweep")
-    if sweeps:
-        lines.append("sweeps (pbf sweep NAME):")
-        lines += [f"  {name:<18} {describe(path)}" for name, path in sweeps.items()]
-    return "\n".join(lines)
-
-
 def example_text(name: str) -> str:
     """The text of the shipped scene or sweep file ``name``."""
     path = find_example(name) or find_example(name, "sweep")

@@ -102,7 +102,7 @@ def initial_particles(scene: Scene, params: SimParams,
     ``backend`` (resolved: "cpu" or "gpu") sets the memory check made before any allocation.
     The lattice is made in chunks, so the host holds little more than the result.
     """
-    check_memory(scene, backend)
+    check_memory(scene, estimate_particle_count(scene), backend)
     s = params.spacing
     shapes = list(_shapes(scene))
     if _any_overlap([box for box, _, _ in shapes], s):

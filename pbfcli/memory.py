@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
 from .errors import SceneError
 from .scene import Scene
 
@@ -36,20 +38,16 @@ def available_memory() -> int:
 
 def setup_bytes_per_particle(precision: str) -> int:
     """Host bytes a particle needs while a GPU simulation is set up."""
-    import numpy as np
-
     return SETUP_VALUES_PER_PARTICLE * np.dtype(precision).itemsize + SETUP_INT_BYTES_PER_PARTICLE
 
 
-def check_memory(scene: Scene, backend: str = "cpu") -> int:
-    """Refuse a scene whose particle count needs more host memory than the machine has.
+def check_memory(scene: Scene, count: int, backend: str = "cpu") -> None:
+    """Refuse a scene whose ``count`` particles (the lattice's estimate,
+    :func:`pbfcli.lattice.estimate_particle_count`) need more host memory than the machine has.
 
     ``backend`` is the resolved one ("cpu", "numpy" or "gpu"); the GPU backend checks device
     memory itself.
     """
-    from .lattice import estimate_particle_count
-
-    count = estimate_particle_count(scene)
     per_particle = HOST_BYTES_PER_PARTICLE.get(backend) or setup_bytes_per_particle(
         scene.get("simulation.precision"))
     need, have = count * per_particle, available_memory()
@@ -58,7 +56,6 @@ def check_memory(scene: Scene, backend: str = "cpu") -> int:
                          f"{count:,} particles need about {need / 2**30:,.1f} GiB of host memory "
                          f"on the {backend} backend, more than the {have / 2**30:.1f} GiB "
                          "available; use a larger spacing", scene.source)
-    return count
 
 
 def check_capacity_memory(scene: Scene, capacity: int, backend: str = "cpu") -> None:

@@ -38,15 +38,13 @@ import numpy as np
 
 from .errors import InputError
 from .files import refuse_link, temporary_beside
+from .mesh import load_mesh, resolve_mesh_path
+from .motion import Motion
+from .scene import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE, piston_position
 
 if TYPE_CHECKING:  # h5py loads when a trajectory is opened, not with the scene's size checks
     from .trajectory import Trajectory
 
-# Image sides in pixels, for `pbf render` and the scene's render.size alike. VTK's EGL window on
-# Mesa's llvmpipe renders up to 16384 a side (16385 comes back as garbage, with no error); 8192
-# keeps a margin below that and bounds a frame to 192 MiB of RGB (seconds each on a CPU).
-MIN_IMAGE_SIDE = 16
-MAX_IMAGE_SIDE = 8192
 INSTALL_RENDER = "pip install 'pbfcli[render]'"
 _DISTRIBUTIONS = {"vtkmodules": "vtk", "PIL": "pillow", "imageio_ffmpeg": "imageio-ffmpeg"}
 
@@ -724,9 +722,6 @@ class FrameRenderer:
     def _mesh_obstacle(self, pv, ob: dict):
         """A mesh obstacle as PyVista's PolyData, transformed as the scene says (None: its
         file cannot be read here; the frames are drawn without it)."""
-        from .errors import InputError
-        from .mesh import load_mesh, resolve_mesh_path
-
         try:
             tri = load_mesh(resolve_mesh_path(ob["path"], self.scene_source), "obstacle.path",
                             self.scene_source, ob.get("scale", 1.0),
@@ -739,8 +734,6 @@ class FrameRenderer:
     def _add_piston(self, pv, piston: dict) -> None:
         axis = "xyz".index(piston["face"][1])
         lower = piston["face"][0] == "-"
-        from .scene import piston_position
-
         fluid = self.scene.get("fluid") or {}
         h = float(fluid.get("spacing", 0.02)) * float(fluid.get("smoothing_ratio", 2.0))
         position = piston_position(piston, h)
@@ -756,8 +749,6 @@ class FrameRenderer:
         self._track(actor, piston["motion"])
 
     def _track(self, actor, motion_table: dict) -> None:
-        from .motion import Motion
-
         try:  # the scene as resolved in the file; one that is not understood stays put
             self._moving.append((actor, Motion.from_table(motion_table, self.lo)))
         except (KeyError, TypeError, ValueError):

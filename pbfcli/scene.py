@@ -20,14 +20,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+import numpy as np
 import yaml
 
 from .errors import InputError, SceneError
+from .examples import scene_file
+from .inflow import check_inflow
+from .mesh import load_mesh, resolve_mesh_path
 from .scene_guard import check_size, check_toml_keys
-from .render import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE
 
 REQUIRED = object()  # sentinel default: the key must be given
 MAX_STEPS = 10**12  # most solver steps a run may ask for (a run of years on any machine)
+# Image sides in pixels, for the scene's render.size and `pbf render` alike. VTK's EGL window on
+# Mesa's llvmpipe renders up to 16384 a side (16385 comes back as garbage, with no error); 8192
+# keeps a margin below that and bounds a frame to 192 MiB of RGB (seconds each on a CPU).
+MIN_IMAGE_SIDE = 16
+MAX_IMAGE_SIDE = 8192
 
 
 @dataclass(frozen=True)
@@ -314,8 +322,6 @@ def read_document(path: str | Path) -> tuple[dict, str, str]:
     A bare name that is no file here (``dam_break``) is the shipped example of that name. The
     file is UTF-8; a byte-order mark at its start (as some Windows editors write) is skipped.
     """
-    from .examples import scene_file
-
     path = scene_file(path)
     if path.is_dir():
         raise InputError(f"scene file {str(path)!r} is a folder, not a file")
@@ -638,7 +644,6 @@ def validate_document(doc: dict, source: str = "<scene>") -> dict:
     _check_magnitudes(resolved, source)
     _check_solver(resolved, source)
     if resolved.get("emitter") or resolved.get("sink"):
-        from .inflow import check_inflow
         check_inflow(resolved, source)
     return resolved
 
@@ -662,8 +667,6 @@ def _check_solver(doc: dict, source: str) -> None:
 def _check_magnitudes(doc: dict, source: str) -> None:
     """Numbers the solver cannot hold: beyond the precision, kernels that overflow, runs of
     more steps than any machine finishes."""
-    import numpy as np
-
     precision = doc["simulation"]["precision"]
     largest, tiny = float(np.finfo(precision).max), float(np.finfo(precision).tiny)
 
@@ -798,8 +801,6 @@ def _check_motion(motion: dict, key: str, source: str) -> None:
 
 def _check_mesh(obs: dict, i: int, source: str) -> None:
     """A mesh obstacle's file: there, readable, non-empty and watertight (pbfcli.mesh)."""
-    from .mesh import load_mesh, resolve_mesh_path
-
     load_mesh(resolve_mesh_path(obs["path"], source), f"obstacle[{i}].path", source)
 
 
@@ -891,8 +892,6 @@ class Scene:
 
 def load_scene(path: str | Path, overrides: Iterable[str] = ()) -> Scene:
     """Load, override and validate a scene file (TOML or YAML), or a shipped example by name."""
-    from .examples import scene_file
-
     path = scene_file(path)
     doc, text, fmt = read_document(path)
     return scene_from_document(doc, text=text, fmt=fmt, source=str(path), overrides=overrides)

@@ -20,13 +20,14 @@ Semantics every backend must match (the parity tests hold them to each other):
 
 from __future__ import annotations
 
+import dataclasses
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-from ..metrics import FRAME_SUMS, frame_sums
+from ..metrics import FRAME_SUMS, density_error, frame_sums
 from ..params import SimParams
 from .device import DONE
 
@@ -229,12 +230,10 @@ class Backend(ABC):
         Used by the adaptive solve between iterations. This default reads the densities back;
         a GPU backend may reduce on the device.
         """
-        from ..metrics import density_error
         return density_error(self.read("density"), self.params.rest_density)[0]
 
     def set_time_step(self, dt: float) -> None:
         """Change the solver step (dt = "auto"); a backend caching dt must override this."""
-        import dataclasses
         self.params = dataclasses.replace(self.params, dt=float(dt))
 
     # ------------------------------------------------------------------ execution
