@@ -10,8 +10,9 @@ import numpy as np
 
 from .errors import SceneError
 from .memory import check_memory
-from .params import JITTER_FRACTION, Obstacle, SimParams
+from .params import JITTER_FRACTION, SimParams
 from .scene import Scene
+from .shapes import Obstacle, obstacle_distance
 
 def _block_axis(lo: float, hi: float, s: float) -> np.ndarray:
     n = max(1, int(math.floor((hi - lo) / s + 1e-6)))
@@ -34,20 +35,7 @@ def estimate_particle_count(scene: Scene) -> int:
 def obstacle_sdf(obs: Obstacle, p: np.ndarray) -> np.ndarray:
     """Signed distance of points p [N, 3] to an obstacle (negative inside), where it is at
     time 0 (float64)."""
-    if obs.kind == "mesh" or obs.motion is not None:
-        from .backends.numpy_backend import obstacle_distance
-        return obstacle_distance(obs, np.ascontiguousarray(p.T, dtype=np.float64),
-                                 obs.pose(0.0))[0]
-    a = np.asarray(obs.a)
-    if obs.kind == "sphere":
-        return np.linalg.norm(p - a, axis=1) - obs.b[0]
-    if obs.kind == "plane":
-        return (p - a) @ np.asarray(obs.b)
-    b = np.asarray(obs.b)
-    centre, half = (a + b) / 2, (b - a) / 2
-    d = np.abs(p - centre) - half
-    outside = np.linalg.norm(np.maximum(d, 0.0), axis=1)
-    return outside + np.minimum(d.max(axis=1), 0.0)
+    return obstacle_distance(obs, np.ascontiguousarray(p.T, dtype=np.float64), obs.pose(0.0))[0]
 
 
 #: Lattice sites made at a time: the float64 temporaries of one chunk stay small (about

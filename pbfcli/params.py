@@ -10,18 +10,22 @@ coordinates is ``[0, domain_size]``.
 
 from __future__ import annotations
 
+import functools
 import math
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from .boundary_akinci2012 import wall_lattice_scale
 from .mesh import MeshSDF, mesh_sdf, resolve_mesh_path
-from .motion import IDENTITY, Motion, Pose
+from .motion import Motion
 from .scene import Scene, piston_position
+from .shapes import Obstacle, as_vec3
 from .solver import SolverSettings
+from .sph_kernels import POLY6, SPIKY, lattice_offsets, poly6
 
-POLY6 = 315.0 / (64.0 * math.pi)  # K1: W = POLY6 / h^9 * (h^2 - r^2)^3
-SPIKY = -45.0 / math.pi  # K2: grad W = SPIKY / h^6 * (h - r)^2 * r/|r|
 JITTER_FRACTION = 0.01  # initial lattice jitter, as a fraction of spacing, when seed != 0
 VORTICITY_ETA_FLOOR = 1e-12  # E7: |eta| / max(1, |omega|) below this is no direction
 #: a particle with |v|^2 >= (1 - this) x speed_limit^2 counts as held at the speed limit: the
@@ -36,21 +40,6 @@ class Tensile:
     k: float  # the scene's k expressed in lambda's unit: k / D0 (see SimParams.from_scene)
     n: int
     inv_w_dq: float  # 1 / W(|dq|, h), precomputed
-
-
-@dataclass(frozen=True)
-class Obstacle:
-    """An obstacle in solver coordinates (its body frame: where it is at time 0, when moving)."""
-
-    kind: str  # "sphere" | "box" | "plane" | "mesh"
-    a: tuple[float, float, float]  # sphere centre | box min | plane point | mesh grid origin
-    b: tuple[float, float, float]  # (radius, 0, 0) | box max | unit normal | (grid spacing, 0, 0)
-    motion: Motion | None = None  # prescribed motion (pbfcli.motion); None = static
-    sdf: MeshSDF | None = field(default=None, compare=False)  # mesh: its distance field
-
-    def pose(self, t: float) -> Pose:
-        """Body -> solver pose and its velocity at time t (the identity when static)."""
-        return IDENTITY if self.motion is None else self.motion.pose(t)
 
 
 @dataclass(frozen=True)
@@ -145,7 +134,7 @@ class SimParams:
     @property
     def wall_number_density(self) -> float:
         """rho0 / m x wall_scale: its number density, which turns sum_j grad W into the
-        integral of grad W beyond the wall (wall_gradient, E3)."""
+        integral of grad W beyond the wall (boundary_akinci2012.wall_gradient, E3)."""
         return self.rest_density / self.mass * self.wall_scale
 
     @property
@@ -258,56 +247,18 @@ class SimParams:
         origin = np.array(g("domain.min"), dtype=np.float64)
         size = np.array(g("domain.max"), dtype=np.float64) - origin
         substeps = g("simulation.substeps")
-        dt = g("simulation.dt")
-        cfl = None
-        if dt == "auto":  # the frame interval is fixed; its steps are chosen per frame (CFL)
-            cfl = g("simulation.cfl")
-            dt = 1.0 / g("output.fps")  # until Simulation fits the steps to the initial state
-            dt_per_frame = 1
-            n_frames = math.ceil(g("simulation.duration") * g("output.fps") - 1e-9)
-        else:
-            total_dt_steps = g("simulation.steps") or max(1, round(g("simulation.duration") / dt))
-            dt_per_frame = max(1, round(1.0 / (g("output.fps") * dt)))
-            n_frames = math.ceil(total_dt_steps / dt_per_frame)
+        dt, dt_per_frame, n_frames, cfl = _frame_steps(scene)
         target = g("simulation.max_density_error")
         mass = calibrated_mass(spacing, h, rest_density)
         # D0 sets the scale of lambda (E4). Relaxation and s_corr are given relative to it, so
         # that one value behaves the same at every resolution (D0 grows as 1/spacing^2).
         resting = lattice_gradient_sum(spacing, h, mass / rest_density)
-        tensile = None
-        if scene.enabled("physics.tensile"):
-            w_dq = poly6(g("physics.tensile.dq") * h, h)
-            # E5 adds s_corr to lambda_i + lambda_j; the paper's k is a constraint value (like
-            # C), so it enters in lambda's unit as k / D0, the lambda that C = k would give.
-            tensile = Tensile(g("physics.tensile.k") / resting, g("physics.tensile.n"),
-                              1.0 / w_dq)
-        obstacles = []
-        for i, obs in enumerate(g("obstacle") or []):
-            motion = Motion.from_table(obs["motion"], origin) if "motion" in obs else None
-            if obs["type"] == "mesh":
-                sdf = mesh_sdf(resolve_mesh_path(obs["path"], scene.source),
-                               f"obstacle[{i}].path", scene.source, h, origin,
-                               scale=obs.get("scale", 1.0),
-                               rotate=tuple(obs.get("rotate", (0.0, 0.0, 0.0))),
-                               translate=tuple(obs.get("translate", (0.0, 0.0, 0.0))))
-                obstacles.append(Obstacle("mesh", sdf.origin, (sdf.spacing, 0.0, 0.0), motion,
-                                          sdf))
-            elif obs["type"] == "sphere":
-                obstacles.append(Obstacle("sphere", _vec(np.array(obs["center"]) - origin),
-                                          (float(obs["radius"]), 0.0, 0.0), motion))
-            elif obs["type"] == "box":
-                obstacles.append(Obstacle("box", _vec(np.array(obs["min"]) - origin),
-                                          _vec(np.array(obs["max"]) - origin), motion))
-            else:
-                n = np.array(obs["normal"], dtype=np.float64)
-                obstacles.append(Obstacle("plane", _vec(np.array(obs["point"]) - origin),
-                                          _vec(n / np.linalg.norm(n)), motion))
-        if scene.enabled("domain.piston"):
-            obstacles.append(piston_obstacle(g("domain.piston"), size, origin, h))
+        tensile = _tensile(scene, h, resting)
+        obstacles = _obstacles(scene, origin, size, h)
         return cls(
             precision=g("simulation.precision"),
-            origin=_vec(origin),
-            domain_size=_vec(size),
+            origin=as_vec3(origin),
+            domain_size=as_vec3(size),
             spacing=spacing,
             h=h,
             mass=mass,
@@ -321,7 +272,7 @@ class SimParams:
             steps_per_frame=dt_per_frame * substeps,
             n_frames=n_frames,
             frame_dt=dt / substeps * (dt_per_frame * substeps),
-            gravity=_vec(g("physics.gravity")),
+            gravity=as_vec3(g("physics.gravity")),
             restitution=g("domain.restitution"),
             friction=g("domain.friction"),
             poly6_coeff=POLY6 / h**9,
@@ -334,9 +285,79 @@ class SimParams:
                 "physics.vorticity") else None,
             xsph=g("physics.viscosity.xsph") if scene.enabled("physics.viscosity") else None,
             solver=SolverSettings.from_scene(scene),
-            obstacles=tuple(obstacles),
+            obstacles=obstacles,
             **_inflow_params(scene, origin),
         )
+
+
+def _frame_steps(scene: Scene) -> tuple[float, int, int, float | None]:
+    """(dt of one frame step, those steps per frame, frames, the Courant number under
+    dt = "auto", else None). Under "auto" the frame interval is fixed and its steps are chosen
+    per frame (CFL); dt is the interval until Simulation fits the steps to the initial state."""
+    g = scene.get
+    dt = g("simulation.dt")
+    if dt == "auto":
+        n_frames = math.ceil(g("simulation.duration") * g("output.fps") - 1e-9)
+        return 1.0 / g("output.fps"), 1, n_frames, g("simulation.cfl")
+    total_dt_steps = g("simulation.steps") or max(1, round(g("simulation.duration") / dt))
+    dt_per_frame = max(1, round(1.0 / (g("output.fps") * dt)))
+    return dt, dt_per_frame, math.ceil(total_dt_steps / dt_per_frame), None
+
+
+def _tensile(scene: Scene, h: float, resting: float) -> Tensile | None:
+    """s_corr's parameters (E5), None when the scene has no [physics.tensile]."""
+    if not scene.enabled("physics.tensile"):
+        return None
+    g = scene.get
+    w_dq = poly6(g("physics.tensile.dq") * h, h)
+    # E5 adds s_corr to lambda_i + lambda_j; the paper's k is a constraint value (like C), so
+    # it enters in lambda's unit as k / D0, the lambda that C = k would give.
+    return Tensile(g("physics.tensile.k") / resting, g("physics.tensile.n"), 1.0 / w_dq)
+
+
+def _obstacles(scene: Scene, origin: np.ndarray, size: np.ndarray,
+               h: float) -> tuple[Obstacle, ...]:
+    """The scene's obstacles in solver coordinates, then the piston's plane (if any)."""
+    obstacles = []
+    for i, obs in enumerate(scene.get("obstacle") or []):
+        motion = Motion.from_table(obs["motion"], origin) if "motion" in obs else None
+        if obs["type"] == "mesh":
+            sdf = _mesh_field(str(resolve_mesh_path(obs["path"], scene.source)),
+                              f"obstacle[{i}].path", scene.source, h, as_vec3(origin),
+                              obs.get("scale", 1.0), as_vec3(obs.get("rotate", (0, 0, 0))),
+                              as_vec3(obs.get("translate", (0, 0, 0))))
+            obstacles.append(Obstacle.mesh(sdf, motion))
+        elif obs["type"] == "sphere":
+            obstacles.append(Obstacle.sphere(np.array(obs["center"]) - origin, obs["radius"],
+                                             motion))
+        elif obs["type"] == "box":
+            obstacles.append(Obstacle.box(np.array(obs["min"]) - origin,
+                                          np.array(obs["max"]) - origin, motion))
+        else:
+            n = np.array(obs["normal"], dtype=np.float64)
+            obstacles.append(Obstacle.plane(np.array(obs["point"]) - origin,
+                                            n / np.linalg.norm(n), motion))
+    if scene.enabled("domain.piston"):
+        obstacles.append(piston_obstacle(scene.get("domain.piston"), size, origin, h))
+    return tuple(obstacles)
+
+
+def _mesh_field(path: str, key: str, source: str, h: float, origin: tuple, scale: float,
+                rotate: tuple, translate: tuple) -> MeshSDF:
+    """A mesh obstacle's distance field (pbfcli.mesh.mesh_sdf), read once per process for a
+    file as it is on disk now: a run derives its parameters more than once."""
+    try:
+        info = os.stat(path)
+        stamp = (info.st_mtime_ns, info.st_size)
+    except OSError:
+        stamp = None  # mesh_sdf says what is wrong with the path
+    return _mesh_field_of(path, stamp, key, source, h, origin, scale, rotate, translate)
+
+
+@functools.lru_cache(maxsize=4)
+def _mesh_field_of(path, stamp, key, source, h, origin, scale, rotate, translate) -> MeshSDF:
+    return mesh_sdf(Path(path), key, source, h, np.asarray(origin), scale=scale, rotate=rotate,
+                    translate=translate)
 
 
 def piston_obstacle(piston: dict, size: np.ndarray, origin: np.ndarray, h: float) -> Obstacle:
@@ -350,40 +371,20 @@ def piston_obstacle(piston: dict, size: np.ndarray, origin: np.ndarray, h: float
     position = piston_position(piston, h)
     point = np.zeros(3)
     point[axis] = position if lower else size[axis] - position
-    return Obstacle("plane", _vec(point), _vec(normal),
-                    Motion.from_table(piston["motion"], origin))
+    return Obstacle.plane(point, normal, Motion.from_table(piston["motion"], origin))
 
 
 def _inflow_params(scene: Scene, origin: np.ndarray) -> dict:
     """The emitters, sinks and capacity of a scene, in solver coordinates."""
     emitters = tuple(
-        Emitter(shape=em["shape"], center=_vec(np.array(em["center"]) - origin),
-                direction=_vec(em["direction"]), radius=em.get("radius"),
+        Emitter(shape=em["shape"], center=as_vec3(np.array(em["center"]) - origin),
+                direction=as_vec3(em["direction"]), radius=em.get("radius"),
                 size=tuple(em["size"]) if "size" in em else None, speed=em.get("speed"),
                 rate=em.get("rate"), start=float(em["start"]), stop=em.get("stop"))
         for em in scene.get("emitter") or [])
-    sinks = tuple((_vec(np.array(b["min"]) - origin), _vec(np.array(b["max"]) - origin))
-                  for b in scene.get("sink") or [])
+    sinks = tuple((as_vec3(np.array(b["min"]) - origin),
+                   as_vec3(np.array(b["max"]) - origin)) for b in scene.get("sink") or [])
     return {"emitters": emitters, "sinks": sinks, "capacity": scene.get("simulation.capacity")}
-
-
-def _vec(a) -> tuple[float, float, float]:
-    return tuple(float(x) for x in a)
-
-
-def poly6(r, h):
-    """K1 poly6 kernel W(r, h) of a distance (scalar or array), zero outside h."""
-    r = np.asarray(r, dtype=np.float64)
-    q = np.clip(h * h - r * r, 0.0, None)
-    return POLY6 / h**9 * q**3
-
-
-def lattice_offsets(spacing: float, h: float) -> np.ndarray:
-    """Offsets [K, 3] from a point of a cubic lattice to every lattice point within reach of h
-    along each axis (the neighbourhood every lattice sum below runs over)."""
-    reach = int(math.floor(h / spacing))
-    k = np.arange(-reach, reach + 1, dtype=np.float64) * spacing
-    return np.stack(np.meshgrid(k, k, k, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
 def lattice_density_sum(spacing: float, h: float) -> float:
@@ -401,45 +402,6 @@ def lattice_gradient_sum(spacing: float, h: float, volume: float) -> float:
     r = r[(r > 0) & (r <= h)]
     grad = volume * -SPIKY / h**6 * (h - r) ** 2
     return float(np.sum(grad * grad))
-
-
-def wall_density(d, h):
-    """Fraction of a particle's kernel support (K1) that lies beyond a plane at distance d.
-
-    F(d) = integral of W over the half-space beyond the plane
-         = (pi c / 4) integral_d^h (h^2 - z^2)^4 dz with c = 315 / (64 pi h^9); F(0) = 1/2.
-    Walls are treated as fluid at rest continuing beyond them (a continuum of boundary
-    particles, after Akinci et al. 2012), so that a particle at a wall sees a full neighbourhood
-    and resists compression there as it does inside the fluid.
-    """
-    d = np.clip(np.asarray(d, dtype=np.float64), 0.0, h)
-
-    def antiderivative(z):
-        return (h**8 * z - 4 * h**6 * z**3 / 3 + 6 * h**4 * z**5 / 5 - 4 * h**2 * z**7 / 7
-                + z**9 / 9)
-
-    return (math.pi / 4) * (POLY6 / h**9) * (antiderivative(h) - antiderivative(d))
-
-
-def wall_gradient(d, h):
-    """|integral of grad W (K2) over the half-space beyond a plane at distance d|.
-
-    By the divergence theorem it is the spiky kernel integrated over the plane:
-    S(d) = (30 / h^6) [h (h - d)^4 / 4 - (h - d)^5 / 5]; the vector points towards the wall.
-    """
-    reach = np.clip(h - np.asarray(d, dtype=np.float64), 0.0, h)
-    return 30.0 / h**6 * (h * reach**4 / 4 - reach**5 / 5)
-
-
-def wall_lattice_scale(spacing: float, h: float, mass: float, rest_density: float) -> float:
-    """The lattice's missing density over the continuum's, for a particle s/2 from a wall.
-
-    Scaling the wall terms by it puts the initial lattice at rest next to a wall too.
-    """
-    offsets = lattice_offsets(spacing, h)
-    beyond = offsets[offsets[:, 1] < 0]  # the layers a particle half a spacing above lacks
-    missing = mass * float(np.sum(poly6(np.linalg.norm(beyond, axis=1), h)))
-    return missing / (rest_density * float(wall_density(spacing / 2, h)))
 
 
 def calibrated_mass(spacing: float, h: float, rest_density: float) -> float:

@@ -6,6 +6,7 @@ and the extremes."""
 from __future__ import annotations
 
 import math
+import os
 import shutil
 import subprocess
 
@@ -13,11 +14,11 @@ import numpy as np
 import pytest
 
 from pbfcli.backends.kernels import KernelVariant, variant_source
-from pbfcli.backends.numpy_backend import obstacle_distance, surface_velocity
 from pbfcli.mesh import SDF_CELLS_PER_H, mesh_sdf, sample_sdf
 from pbfcli.motion import Motion
 from pbfcli.params import SimParams
 from pbfcli.scene import loads_scene
+from pbfcli.shapes import obstacle_distance, surface_velocity
 from pbfcli.simulation import Simulation
 from tests.conftest import assert_one_line_error
 
@@ -119,6 +120,35 @@ def test_field_is_cached_by_content_and_transform(sphere_obj, monkeypatch):
     np.testing.assert_array_equal(first.values, again.values)
     with pytest.raises(AssertionError, match="sampled again"):  # another scale: another key
         mesh_sdf(sphere_obj, "obstacle[0].path", "<t>", 0.08, (0, 0, 0), scale=0.06)
+
+
+
+def test_a_run_reads_each_mesh_field_once(sphere_obj, tmp_path, monkeypatch):
+    """A run derives its parameters more than once (warnings, the simulation): each mesh
+    obstacle's field is still read once, and a file changed on disk is read again."""
+    import pbfcli.params as params_module
+    from pbfcli.run import run_scene
+
+    mesh = tmp_path / "ball.obj"  # a path of its own: no earlier test has read it
+    mesh.write_bytes(sphere_obj.read_bytes())
+    reads = []
+
+    def counted(path, *args, **kwargs):
+        reads.append(path)
+        return mesh_sdf(path, *args, **kwargs)
+
+    monkeypatch.setattr(params_module, "mesh_sdf", counted)
+    two = (mesh_ball(mesh, center=(0.1, 0.08, 0.12), radius=0.05) + "\n[[obstacle]]\n"
+           + mesh_ball(mesh, center=(0.3, 0.08, 0.12), radius=0.05))
+    scene = loads_scene(scene_text(two, steps=2).replace('backend = "cpu"', 'backend = "numpy"'))
+    run_scene(scene, tmp_path / "run.h5", on_warning=lambda line: None)
+    assert len(reads) == 2  # one per mesh obstacle
+    SimParams.from_scene(scene)
+    assert len(reads) == 2
+    mesh.write_text(mesh.read_text() + "\n")  # another file now: its field is read again
+    os.utime(mesh, ns=(1, 1))
+    SimParams.from_scene(scene)
+    assert len(reads) == 4
 
 
 # ---------------------------------------------------------------------------------- mesh = sphere

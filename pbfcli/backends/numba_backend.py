@@ -76,6 +76,7 @@ from numba import prange  # noqa: E402
 
 from ..errors import InputError  # noqa: E402
 from ..params import SimParams  # noqa: E402
+from .. import boundary_akinci2012, shapes  # noqa: E402
 from .abi import (MESH_HEADER, OBSTACLE_FIELDS, OBSTACLE_KINDS, OBSTACLE_STRIDE, Grid,  # noqa: E402
                   consts_dtype, motion_rows, motion_start, pack_consts, pack_obstacles)
 from .base import READABLE, Backend  # noqa: E402
@@ -85,6 +86,15 @@ from .cupy_backend import grid_layout  # noqa: E402  (a pure function: CuPy is n
 #: error model: a float division by zero gives inf/nan as in C, no check in the loops.
 _jit = partial(numba.njit, cache=True, nogil=True, error_model="numpy")
 _parallel = partial(numba.njit, cache=True, nogil=True, error_model="numpy", parallel=True)
+
+# the shapes' signed distances and rigid motion (pbfcli.shapes), compiled for scalars
+_sphere_distance, _plane_distance = _jit(shapes.sphere_distance), _jit(shapes.plane_distance)
+_box_excess, _box_distance = _jit(shapes.box_excess), _jit(shapes.box_distance)
+_rotate, _rotate_back = _jit(shapes.rotate), _jit(shapes.rotate_back)
+_rigid_velocity = _jit(shapes.rigid_velocity)
+# the fluid continued beyond walls and obstacles (pbfcli.boundary_akinci2012)
+_wall_fraction = _jit(boundary_akinci2012.wall_fraction)
+_wall_strength = _jit(boundary_akinci2012.wall_strength)
 
 _OFFSET = dict(zip([name for name, _ in OBSTACLE_FIELDS],
                    np.cumsum([0] + [width for _, width in OBSTACLE_FIELDS[:-1]]).tolist()))
@@ -189,21 +199,19 @@ def _is_pair(pos, j, xi, yi, zi, pair_h2):
 @_jit
 def _obstacle_distance(obstacles, k, px, py, pz):
     """Signed distance (negative inside) and outward unit normal of obstacle k at p (the
-    record layout of abi.pack_obstacles; as NumPy's obstacle_distance): a moving obstacle's
-    (its record's pad names its frame block) in its body frame, R^T (p - t), normal turned
-    back by R."""
+    record layout of abi.pack_obstacles; as pbfcli.shapes.obstacle_distance): a moving
+    obstacle's (its record's pad names its frame block) in its body frame, R^T (p - t), normal
+    turned back by R."""
     o = k * OBSTACLE_STRIDE
     f = int(obstacles[o + _OB_PAD])
     if f == 0:
         return _shape_distance(obstacles, o, px, py, pz)
     r = obstacles[f:f + 9]
-    rx, ry, rz = px - obstacles[f + 9], py - obstacles[f + 10], pz - obstacles[f + 11]
-    bx = r[0] * rx + r[3] * ry + r[6] * rz
-    by = r[1] * rx + r[4] * ry + r[7] * rz
-    bz = r[2] * rx + r[5] * ry + r[8] * rz
+    bx, by, bz = _rotate_back(r, px - obstacles[f + 9], py - obstacles[f + 10],
+                              pz - obstacles[f + 11])
     d, nx, ny, nz = _shape_distance(obstacles, o, bx, by, bz)
-    return (d, r[0] * nx + r[1] * ny + r[2] * nz, r[3] * nx + r[4] * ny + r[5] * nz,
-            r[6] * nx + r[7] * ny + r[8] * nz)
+    nx, ny, nz = _rotate(r, nx, ny, nz)
+    return d, nx, ny, nz
 
 
 @_jit
@@ -213,10 +221,11 @@ def _surface_velocity(obstacles, k, px, py, pz):
     real = type(px)
     if f == 0:
         return False, real(0), real(0), real(0)
-    rx, ry, rz = px - obstacles[f + 9], py - obstacles[f + 10], pz - obstacles[f + 11]
-    vx, vy, vz = obstacles[f + 12], obstacles[f + 13], obstacles[f + 14]
-    wx, wy, wz = obstacles[f + 15], obstacles[f + 16], obstacles[f + 17]
-    return True, vx + (wy * rz - wz * ry), vy + (wz * rx - wx * rz), vz + (wx * ry - wy * rx)
+    vx, vy, vz = _rigid_velocity(obstacles[f + 12], obstacles[f + 13], obstacles[f + 14],
+                                 obstacles[f + 15], obstacles[f + 16], obstacles[f + 17],
+                                 px - obstacles[f + 9], py - obstacles[f + 10],
+                                 pz - obstacles[f + 11])
+    return True, vx, vy, vz
 
 
 @_jit
@@ -264,7 +273,8 @@ def _mesh_distance(obstacles, o, px, py, pz):
 
 @_jit
 def _shape_distance(obstacles, o, px, py, pz):
-    """Signed distance and outward unit normal of the shape of the record at o, body frame."""
+    """Signed distance and outward unit normal of the shape of the record at o, body frame
+    (the distances of pbfcli.shapes; a box's record holds its centre and half extent)."""
     real = type(px)
     kind = int(obstacles[o + _OB_KIND])
     if kind == _MESH:
@@ -273,13 +283,13 @@ def _shape_distance(obstacles, o, px, py, pz):
     bx, by, bz = obstacles[o + _OB_B], obstacles[o + _OB_B + 1], obstacles[o + _OB_B + 2]
     rx, ry, rz = px - ax, py - ay, pz - az
     if kind == _SPHERE:
-        dist = np.sqrt(rx * rx + ry * ry + rz * rz)
-        if dist > 0:
-            return dist - bx, rx / dist, ry / dist, rz / dist
-        return dist - bx, real(0), real(1), real(0)  # the centre leaves upwards
+        dist, length = _sphere_distance(rx, ry, rz, bx)
+        if length > 0:
+            return dist, rx / length, ry / length, rz / length
+        return dist, real(0), real(1), real(0)  # the centre leaves upwards
     if kind == _PLANE:
-        return rx * bx + ry * by + rz * bz, bx, by, bz
-    dx, dy, dz = abs(rx) - bx, abs(ry) - by, abs(rz) - bz
+        return _plane_distance(rx, ry, rz, bx, by, bz), bx, by, bz
+    dx, dy, dz = _box_excess(rx, ry, rz, bx, by, bz)
     axis, dmax = 0, dx  # the face nearest to (or the most outside) the point; first on ties
     if dy > dmax:
         axis, dmax = 1, dy
@@ -288,10 +298,8 @@ def _shape_distance(obstacles, o, px, py, pz):
     rel = rx if axis == 0 else (ry if axis == 1 else rz)
     sign = real(1) if rel >= 0 else real(-1)
     zero = real(0)
-    ox, oy, oz = max(dx, zero), max(dy, zero), max(dz, zero)
-    outside = np.sqrt(ox * ox + oy * oy + oz * oz)
-    return (outside + min(dmax, zero), sign if axis == 0 else zero, sign if axis == 1 else zero,
-            sign if axis == 2 else zero)
+    return (_box_distance(dx, dy, dz, dmax, zero), sign if axis == 0 else zero,
+            sign if axis == 1 else zero, sign if axis == 2 else zero)
 
 
 @_jit
@@ -311,37 +319,10 @@ def _boundary_distance(c, obstacles, k, px, py, pz):
 
 
 @_jit
-def _wall_fraction(c, d):
-    """F(d), the fraction of the kernel support (K1) beyond a plane at distance d
-    (params.wall_density): F = (pi c / 4) int_d^h (h^2 - z^2)^4 dz, c = 315 / (64 pi h^9)."""
-    real = type(d)
-    d = min(max(d, real(0)), c.h)
-    h, h2 = c.h, c.h2
-    h4 = h2 * h2
-    h6, h8 = h4 * h2, h4 * h4
-    d2 = d * d
-    at_d = d * (h8 + d2 * (real(-4) / real(3) * h6 + d2 * (real(6) / real(5) * h4
-                + d2 * (real(-4) / real(7) * h2 + d2 / real(9)))))
-    at_h = h * h8 * real(128.0 / 315.0)
-    return real(np.pi / 4) * c.poly6 * (at_h - at_d)
-
-
-@_jit
-def _wall_strength(c, d):
-    """|integral of grad W (K2) beyond a plane at distance d| (params.wall_gradient):
-    S = (30 / h^6) [h (h - d)^4 / 4 - (h - d)^5 / 5]."""
-    real = type(d)
-    reach = min(max(c.h - d, real(0)), c.h)
-    r4 = reach * reach * reach * reach
-    h6 = c.h2 * c.h2 * c.h2
-    return real(30) / h6 * (c.h * r4 / real(4) - r4 * reach / real(5))
-
-
-@_jit
 def _wall_terms(c, obstacles, px, py, pz):
     """Density and sum_j grad W that fluid continued beyond the walls and obstacles adds at p
     (E1, E3): boundaries within h combined as independent, 1 - prod_k (1 - F_k); the gradient
-    points towards each wall (as NumpyBackend._wall_terms and common.cuh's wall_terms)."""
+    points towards each wall (as boundary_akinci2012.wall_terms and common.cuh's wall_terms)."""
     real = type(px)
     n_bounds = 6 + c.n_obstacles
     free = real(1)

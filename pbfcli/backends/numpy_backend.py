@@ -11,9 +11,10 @@ import platform
 
 import numpy as np
 
+from ..boundary_akinci2012 import wall_terms
 from ..neighbors import NeighborPairs
-from ..motion import Pose
-from ..params import Obstacle, SimParams, wall_density, wall_gradient
+from ..params import SimParams
+from ..shapes import obstacle_distance, surface_velocity
 from ..solver import ChebyshevSchedule
 from .base import READABLE, Backend
 
@@ -47,59 +48,6 @@ class PairKernels:
         # K2; exactly 0 at r = 0 (d = 0 there) and beyond h (reach = 0)
         scale = f(params.spiky_coeff) * reach * reach / np.where(r > 0, r, 1)
         self.grad = self.d * scale  # [3, M]
-
-
-def obstacle_distance(obs: Obstacle, p: np.ndarray,
-                      pose: Pose | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Signed distance (negative inside) and outward unit normal of an obstacle at p [3, K];
-    a moving one's at its ``pose`` (body -> solver, :mod:`pbfcli.motion`): the distance is
-    evaluated in its body frame, at R^T (p - t), and the normal turned back by R."""
-    if obs.motion is None or pose is None:
-        return _shape_distance(obs, p)
-    rot = pose.rotation.astype(p.dtype)
-    rel = p - pose.translation.astype(p.dtype)[:, None]
-    body = np.stack([rot[0, a] * rel[0] + rot[1, a] * rel[1] + rot[2, a] * rel[2]
-                     for a in range(3)])
-    dist, n = _shape_distance(obs, body)
-    n = np.broadcast_to(n, p.shape)
-    return dist, np.stack([rot[a, 0] * n[0] + rot[a, 1] * n[1] + rot[a, 2] * n[2]
-                           for a in range(3)])
-
-
-def surface_velocity(pose: Pose, p: np.ndarray) -> np.ndarray:
-    """v + omega x (p - t) of a moving obstacle at p [3, K] (p's dtype), as the kernels."""
-    v, w = pose.velocity.astype(p.dtype), pose.omega.astype(p.dtype)
-    r = p - pose.translation.astype(p.dtype)[:, None]
-    return np.stack([v[0] + (w[1] * r[2] - w[2] * r[1]), v[1] + (w[2] * r[0] - w[0] * r[2]),
-                     v[2] + (w[0] * r[1] - w[1] * r[0])])
-
-
-def _shape_distance(obs: Obstacle, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Signed distance and outward normal of an obstacle's shape at p [3, K], body frame."""
-    f = p.dtype.type
-    if obs.kind == "mesh":
-        return obs.sdf.distance(p)
-    a = np.asarray(obs.a, dtype=p.dtype)[:, None]
-    if obs.kind == "sphere":
-        rel = p - a
-        dist = _norm(rel)
-        up = np.zeros_like(p)
-        up[1] = 1  # a point exactly at the centre leaves upwards
-        normal = np.where(dist > 0, rel / np.where(dist > 0, dist, 1), up)
-        return dist - f(obs.b[0]), normal
-    if obs.kind == "plane":
-        n = np.asarray(obs.b, dtype=p.dtype)[:, None]
-        return np.einsum("ij,ij->j", p - a, np.broadcast_to(n, p.shape)), \
-            np.broadcast_to(n, p.shape)
-    b = np.asarray(obs.b, dtype=p.dtype)[:, None]
-    centre, half = (a + b) / 2, (b - a) / 2
-    rel = p - centre
-    d = np.abs(rel) - half
-    axis = np.argmax(d, axis=0)  # the face nearest to (or the most outside) the point
-    cols = np.arange(p.shape[1])
-    normal = np.zeros_like(p)
-    normal[axis, cols] = np.where(rel[axis, cols] >= 0, 1, -1)
-    return _norm(np.maximum(d, 0)) + np.minimum(d.max(axis=0), 0), normal
 
 
 class NumpyBackend(Backend):
@@ -200,32 +148,11 @@ class NumpyBackend(Backend):
             yield obstacle_distance(obs, p, pose)
 
     def _wall_terms(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Density and sum_j grad W that the fluid beyond walls and obstacles adds (E1, E3).
-
-        Each boundary k within h covers a fraction F_k of the kernel support; several are
-        combined as independent, 1 - prod_k (1 - F_k), so that edges and corners are not
-        counted twice. The wall does not move: it adds to particle i's own gradient only and so
-        pushes with lambda_i alone in E6. Only particles within h of a boundary are evaluated.
-        """
+        """Density and sum_j grad W that the fluid beyond walls and obstacles adds (E1, E3;
+        pbfcli.boundary_akinci2012)."""
         prm = self.params
-        free = np.ones(p.shape[1], dtype=np.float64)
-        touching = []
-        for dist, normal in self._boundaries(p):
-            near = np.flatnonzero(dist < prm.h)
-            if not len(near):
-                continue
-            d = dist[near].astype(np.float64)
-            covered = wall_density(d, prm.h)
-            free[near] *= 1.0 - covered
-            touching.append((near, covered, wall_gradient(d, prm.h),
-                             normal if normal.shape[1] == 1 else normal[:, near]))
-        rho = (prm.wall_rest_density * (1.0 - free)).astype(p.dtype)
-        grad = np.zeros_like(p)
-        for near, covered, strength, normal in touching:
-            others = free[near] / (1.0 - covered)  # F <= 1/2: never a division by zero
-            grad[:, near] -= (prm.wall_number_density * strength * others).astype(p.dtype) \
-                * normal
-        return rho, grad
+        return wall_terms(self._boundaries(p), p, prm.h, prm.wall_rest_density,
+                          prm.wall_number_density)
 
     # ------------------------------------------------------------------ stages
     def predict(self):
