@@ -6,6 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
+from ..mesh import load_mesh, resolve_mesh_path
+from ..motion import Motion
+from ..scene import piston_position
 from .style import OBSTACLE
 
 
@@ -64,8 +67,6 @@ def obstacle_mesh(pv, ob: dict, lo, hi, scene_source: str = ""):
 def _mesh_obstacle(pv, ob: dict, scene_source: str):
     """A mesh obstacle as PyVista's PolyData, transformed as the scene says (None: its
     file cannot be read here; the frames are drawn without it)."""
-    from ..mesh import load_mesh, resolve_mesh_path
-
     try:
         tri = load_mesh(resolve_mesh_path(ob["path"], scene_source), "obstacle.path",
                         scene_source, ob.get("scale", 1.0),
@@ -80,8 +81,6 @@ def _add_piston(plotter, pv, scene: dict, piston: dict, lo, hi):
     """Draw the piston's plate where it starts; its actor."""
     axis = "xyz".index(piston["face"][1])
     lower = piston["face"][0] == "-"
-    from ..scene import piston_position
-
     fluid = scene.get("fluid") or {}
     h = float(fluid.get("spacing", 0.02)) * float(fluid.get("smoothing_ratio", 2.0))
     position = piston_position(piston, h)
@@ -98,8 +97,6 @@ def _add_piston(plotter, pv, scene: dict, piston: dict, lo, hi):
 
 def _track(moving: list, actor, motion_table: dict, lo) -> None:
     """Add (actor, its motion) to ``moving``."""
-    from ..motion import Motion
-
     try:  # the scene as resolved in the file; one that is not understood stays put
         moving.append((actor, Motion.from_table(motion_table, lo)))
     except (KeyError, TypeError, ValueError):

@@ -7,12 +7,7 @@ import math
 import numpy as np
 
 from ..errors import InputError
-
-# Image sides in pixels, for `pbf render` and the scene's render.size alike. VTK's EGL window on
-# Mesa's llvmpipe renders up to 16384 a side (16385 comes back as garbage, with no error); 8192
-# keeps a margin below that and bounds a frame to 192 MiB of RGB (seconds each on a CPU).
-MIN_IMAGE_SIDE = 16
-MAX_IMAGE_SIDE = 8192
+from ..scene import MAX_IMAGE_SIDE, MIN_IMAGE_SIDE  # the scene's render.size shares the range
 MAX_FPS = 240
 
 
