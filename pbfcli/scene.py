@@ -306,6 +306,12 @@ OBSTACLE_KEYS = {"sphere": ("center", "radius"), "box": ("min", "max"), "plane":
 OBSTACLE_OPTIONAL = {"mesh": ("scale", "rotate", "translate")}
 
 
+def smoothing_radius(fluid: dict) -> float:
+    """The smoothing radius h of K1 and K2 (m): ``spacing`` x ``smoothing_ratio`` of a resolved
+    ``[fluid]`` table."""
+    return fluid["spacing"] * fluid["smoothing_ratio"]
+
+
 # --------------------------------------------------------------------------- loading
 
 def read_document(path: str | Path) -> tuple[dict, str, str]:
@@ -687,7 +693,7 @@ def _check_magnitudes(doc: dict, source: str) -> None:
 
     walk(doc, "")
     fluid = doc["fluid"]
-    h = fluid["spacing"] * fluid["smoothing_ratio"]
+    h = smoothing_radius(fluid)
     try:  # K1 and K2's normalisations, 315 / (64 pi h^9) and 45 / (pi h^6)
         coefficients = (315.0 / (64.0 * math.pi * h**9), 45.0 / (math.pi * h**6))
     except (OverflowError, ZeroDivisionError):
@@ -823,7 +829,7 @@ def _check_piston(doc: dict, source: str) -> None:
     dom = doc["domain"]
     size = dom["max"][axis] - dom["min"][axis]
     travel = piston_travel(piston)
-    position = piston_position(piston, doc["fluid"]["spacing"] * doc["fluid"]["smoothing_ratio"])
+    position = piston_position(piston, smoothing_radius(doc["fluid"]))
     if position < travel[0] - 1e-12 or position + travel[1] > size:
         raise SceneError("domain.piston.position", position, f"the piston travels "
                          f"{travel[0]:g} m out of and {travel[1]:g} m into the tank from its "
