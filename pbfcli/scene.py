@@ -440,6 +440,7 @@ def parse_document(text: str, fmt: str, source: str = "<scene>") -> dict:
 # --------------------------------------------------------------------------- overrides
 
 _INDEX = re.compile(r"^(\w+)\[(\d+)\]$")
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
 def _split_key(key: str) -> list[str | int]:
@@ -474,28 +475,78 @@ def apply_overrides(doc: dict, overrides: Iterable[str]) -> dict:
         key = key.strip()
         if not sep or not key:
             raise InputError(f"--set {item!r}: expected KEY=VALUE, e.g. fluid.spacing=0.05")
-        parts = _split_key(key)
-        node: Any = doc
-        for i, part in enumerate(parts[:-1]):
-            nxt = parts[i + 1]
-            if isinstance(part, int):
-                if not isinstance(node, list) or part > len(node):
-                    raise InputError(f"--set {key}: index {part} is out of range "
-                                     f"(the list has {len(node) if isinstance(node, list) else 0})")
-                if part == len(node):
-                    node.append({})
-                node = node[part]
-            else:
-                if not isinstance(node, dict):
-                    raise InputError(f"--set {key}: {part!r} is not inside a table")
-                if part not in node:
-                    node[part] = [] if isinstance(nxt, int) else {}
-                node = node[part]
-        last = parts[-1]
-        if isinstance(last, int) or not isinstance(node, dict):
-            raise InputError(f"--set {key}: must name a key, not a list element")
-        node[last] = parse_value(raw.strip())
+        _set_value(doc, _split_key(key), parse_value(raw.strip()), f"--set {key}")
     return doc
+
+
+def _set_value(doc: dict, parts: list[str | int], value: Any, shown: str) -> None:
+    """Set the key at ``parts`` of ``doc`` to ``value``, making the tables and list elements
+    on the way (an index one past a list's end appends a table)."""
+    node: Any = doc
+    for i, part in enumerate(parts[:-1]):
+        nxt = parts[i + 1]
+        if isinstance(part, int):
+            if not isinstance(node, list) or part > len(node):
+                raise InputError(f"{shown}: index {part} is out of range "
+                                 f"(the list has {len(node) if isinstance(node, list) else 0})")
+            if part == len(node):
+                node.append({})
+            node = node[part]
+        else:
+            if not isinstance(node, dict):
+                raise InputError(f"{shown}: {part!r} is not inside a table")
+            if part not in node:
+                node[part] = [] if isinstance(nxt, int) else {}
+            node = node[part]
+    last = parts[-1]
+    if isinstance(last, int) or not isinstance(node, dict):
+        raise InputError(f"{shown}: must name a key, not a list element")
+    node[last] = value
+
+
+def format_value(value: Any) -> str:
+    """``value`` as a ``--set`` value: the TOML that :func:`parse_value` reads back as it
+    (``0.02``, ``true``, ``"float64"``, ``[0.0, -9.81, 0.0]``, ``{type = "oscillate"}``)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(int(value))
+    if isinstance(value, float):
+        return repr(float(value))
+    if isinstance(value, str):  # a TOML basic string: JSON's escapes, and DEL escaped too
+        return json.dumps(value, ensure_ascii=False).replace("\x7f", "\\u007f")
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(format_value(v) for v in value) + "]"
+    if isinstance(value, dict):  # an inline table; a key that is no bare TOML key is quoted
+        keys = [str(k) if _BARE_KEY.match(str(k)) else format_value(str(k)) for k in value]
+        return "{" + ", ".join(f"{k} = {format_value(v)}"
+                               for k, v in zip(keys, value.values())) + "}"
+    raise InputError(f"{value!r}: not a scene value (numbers, true or false, strings, lists "
+                     "and tables)")
+
+
+def dotted_key(parts: Iterable[str | int]) -> str:
+    """The ``--set`` key of a path: ``["fluid", "block", 0, "max"]`` -> ``fluid.block[0].max``."""
+    out = ""
+    for part in parts:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def nested_values(values: dict[str, Any]) -> dict:
+    """Dotted keys with their values (a sweep file's grid point) as the nested mapping of
+    :meth:`Scene.with_values`: ``{"simulation.iterations": 4}`` -> ``{"simulation":
+    {"iterations": 4}}``; an index (``fluid.block[0].max``) becomes an integer key."""
+    out: dict = {}
+    for key, value in values.items():
+        parts = _split_key(key)
+        node: Any = out
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise InputError(f"{key}: lies inside the value given to another key")
+        node[parts[-1]] = value
+    return out
 
 
 # --------------------------------------------------------------------------- validation
@@ -863,23 +914,51 @@ def piston_travel(piston: dict) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class Scene:
-    """A validated scene: the document as given and as resolved (defaults filled in)."""
+    """A validated scene: the document as given and as resolved (defaults filled in).
+
+    ``overrides`` are the changes made to the text as given, in order, each as ``KEY=VALUE``:
+    the ``--set`` strings as typed, and :meth:`with_values`' changes in the form
+    :func:`format_value` writes, so that the text and its overrides rebuild the scene.
+    ``document`` is the text's document with the overrides applied, before defaults.
+    """
 
     resolved: dict
     given_text: str = ""
     given_format: str = "toml"
     source: str = "<scene>"
     overrides: tuple[str, ...] = field(default_factory=tuple)
+    document: dict | None = field(default=None, compare=False, repr=False)
+
+    def with_values(self, changes: dict) -> "Scene":
+        """A new validated Scene with ``changes`` set, typed values in nested tables::
+
+            scene.with_values({"simulation": {"iterations": 8}, "fluid": {"spacing": 0.03}})
+
+        A table of the scene (``physics.vorticity``) is merged key by key, and made if the scene
+        lacks it (``{}`` makes it with its defaults); an integer key picks an element of a list
+        of tables, one past its end appends one (``{"fluid": {"block": {0: {"max": [...]}}}}``);
+        any other value, a list of tables included, replaces what the key held (a tuple is
+        taken as a list). Validation and its errors are those of ``--set``; the changes are
+        recorded in :attr:`overrides`.
+        """
+        from dataclasses import replace
+
+        doc = copy.deepcopy(self.document if self.document is not None else self.resolved)
+        recorded = []
+        for parts, value in _leaves(changes):
+            shown = dotted_key(parts)
+            if value == {} and isinstance(_lookup(doc, parts), dict):
+                continue  # a table the scene already has
+            _set_value(doc, parts, _as_document_value(value), shown)
+            recorded.append((shown, value))
+        scene = _validated_scene(doc, self.given_text, self.given_format, self.source,
+                                 self.overrides)
+        return replace(scene, overrides=self.overrides + tuple(
+            f"{key}={format_value(value)}" for key, value in recorded))
 
     def get(self, key: str, default: Any = None) -> Any:
         """Value of a dotted key of the resolved scene (``scene.get("fluid.spacing")``)."""
-        node: Any = self.resolved
-        for part in _split_key(key):
-            try:
-                node = node[part]
-            except (KeyError, IndexError, TypeError):
-                return default
-        return node
+        return _lookup(self.resolved, _split_key(key), default)
 
     def enabled(self, section: str) -> bool:
         """Whether an optional section (``physics.vorticity``, ``obstacle``) is present."""
@@ -893,6 +972,16 @@ class Scene:
 
     def resolved_json(self) -> str:
         return json.dumps(self.resolved, sort_keys=True)
+
+
+def _lookup(node: Any, parts: Iterable[str | int], default: Any = None) -> Any:
+    """The value at ``parts`` of nested tables and lists, or ``default`` where there is none."""
+    for part in parts:
+        try:
+            node = node[part]
+        except (KeyError, IndexError, TypeError):
+            return default
+    return node
 
 
 def load_scene(path: str | Path, overrides: Iterable[str] = ()) -> Scene:
@@ -910,6 +999,15 @@ def scene_from_document(doc: dict, text: str = "", fmt: str = "toml", source: st
     overrides = tuple(overrides)
     try:
         doc = apply_overrides(doc, overrides)
+    except RecursionError:
+        raise InputError(f"{source}: the scene is nested too deeply") from None
+    return _validated_scene(doc, text, fmt, source, overrides)
+
+
+def _validated_scene(doc: dict, text: str, fmt: str, source: str,
+                     overrides: tuple[str, ...]) -> Scene:
+    """The :class:`Scene` of a document that its overrides are applied to."""
+    try:
         resolved = validate_document(doc, source)
         if not text:
             text = json.dumps(doc)
@@ -917,7 +1015,44 @@ def scene_from_document(doc: dict, text: str = "", fmt: str = "toml", source: st
     except RecursionError:
         raise InputError(f"{source}: the scene is nested too deeply") from None
     return Scene(resolved=resolved, given_text=text, given_format=fmt, source=source,
-                 overrides=overrides)
+                 overrides=overrides, document=doc)
+
+
+def _as_document_value(value: Any) -> Any:
+    """A copy of a typed value for a scene document: a tuple is taken as a list."""
+    if isinstance(value, (list, tuple)):
+        return [_as_document_value(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _as_document_value(v) for k, v in value.items()}
+    return copy.deepcopy(value)
+
+
+def _leaves(changes: Any, path: str = "", parts: tuple = ()):
+    """(path parts, value) of every value of :meth:`Scene.with_values`' nested ``changes``;
+    ``path`` is the registry path of the table they are in."""
+    from .errors import toml_value
+
+    if not isinstance(changes, dict):
+        raise InputError(f"{dotted_key(parts) or 'changes'} = {toml_value(changes)}: a table of "
+                         "keys and values, e.g. {\"fluid\": {\"spacing\": 0.02}}")
+    for key, value in changes.items():
+        if not isinstance(key, str):
+            shown = dotted_key(parts + (key,)) if isinstance(key, int) else repr(key)
+            raise InputError(f"{shown}: a key is a string (an integer only picks an element of "
+                             "a list of tables)")
+        here = parts + (key,)
+        rpath = f"{path}.{key}" if path else key
+        if isinstance(value, dict) and value and rpath in SECTIONS:
+            yield from _leaves(value, rpath, here)
+        elif (isinstance(value, dict) and value and rpath + "[]" in SECTIONS
+              and all(isinstance(i, int) and not isinstance(i, bool) for i in value)):
+            for index, element in value.items():
+                if isinstance(element, dict):
+                    yield from _leaves(element, rpath + "[]", here + (index,))
+                else:
+                    yield here + (index,), element
+        else:
+            yield here, value
 
 
 def loads_scene(text: str, fmt: str = "toml", overrides: Iterable[str] = ()) -> Scene:
