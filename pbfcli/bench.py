@@ -77,8 +77,9 @@ def parse_counts(text: str) -> list[int]:
     return counts
 
 
-def scaled_overrides(scene, count: int) -> list[str]:
-    """--set overrides giving the bench scene about ``count`` particles."""
+def scaled_values(scene, count: int) -> dict:
+    """The changes (:meth:`Scene.with_values`) that give the bench scene about ``count``
+    particles: its spacing, and where that shrinks, its dt."""
     from .lattice import estimate_particle_count
 
     spacing = scene.get("fluid.spacing")
@@ -88,26 +89,25 @@ def scaled_overrides(scene, count: int) -> list[str]:
     s = spacing * (current / count) ** (1 / 3)
     best, best_miss = s, math.inf
     for _ in range(40):
-        got = estimate_particle_count(scene_with(scene, [f"fluid.spacing={s!r}"]))
+        got = estimate_particle_count(scene.with_values({"fluid": {"spacing": s}}))
         miss = abs(got - count) / count
         if miss < best_miss:
             best, best_miss = s, miss
         if miss <= 0.01:
             break
         s *= (got / count) ** (1 / 3) * (1 + 0.003 * (1 if got > count else -1))
-    overrides = [f"fluid.spacing={best!r}"]
+    changes = {"fluid": {"spacing": best}}
     if best < spacing:
         # Keep the scene's CFL number (speed x dt / h): the fall speed does not depend on the
         # resolution, so dt shrinks with the spacing. A fixed dt at 1M particles would move
         # particles about h per step, where PBF's density error runs away.
-        overrides.append(f"simulation.dt={scene.get('simulation.dt') * best / spacing!r}")
-    return overrides
+        changes["simulation"] = {"dt": scene.get("simulation.dt") * best / spacing}
+    return changes
 
 
-def scene_with(scene, overrides: list[str]):
-    from .scene import load_scene
-
-    return load_scene(scene.source, list(scene.overrides) + overrides)
+def scaled_scene(scene, count: int):
+    """The bench scene with about ``count`` particles (:func:`scaled_values`)."""
+    return scene.with_values(scaled_values(scene, count))
 
 
 def bench_one(scene, backend: str, steps: int, interval: int,
@@ -173,10 +173,10 @@ def end_to_end_ms(scene, backend: str, steps: int) -> float:
 
     steps = max(steps, 10 * END_TO_END_FRAME_STEPS)
     dt = scene.get("simulation.dt")
-    overrides = [f"simulation.steps={steps}", "simulation.substeps=1",
-                 f"output.fps={1.0 / (END_TO_END_FRAME_STEPS * dt)!r}",
-                 'output.fields=["position", "velocity", "density"]']
-    timed = scene_with(scene, overrides)
+    timed = scene.with_values({
+        "simulation": {"steps": steps, "substeps": 1},
+        "output": {"fps": 1.0 / (END_TO_END_FRAME_STEPS * dt),
+                   "fields": ["position", "velocity", "density"]}})
     with tempfile.TemporaryDirectory(prefix="pbf-bench-") as folder:
         summary = run_scene(timed, Path(folder) / "bench.h5", backend=backend,
                             on_warning=lambda line: None)
@@ -225,14 +225,14 @@ def run_bench(counts: list[int], backend: str = "auto", precision: str = "float3
         raise InputError(f"--steps {steps}: at least 1")
     if repeat < 1:
         raise InputError(f"--repeat {repeat}: at least 1")
-    base = load_scene(scene_path or "bench", [f"simulation.precision={precision}",
-                             f"simulation.iterations={iterations}"])
+    base = load_scene(scene_path or "bench").with_values(
+        {"simulation": {"precision": precision, "iterations": iterations}})
     names = ["cpu", "gpu"] if backend == "both" else [resolve_backend_name(backend)[0]]
     if "gpu" in names:
         resolve_backend_name("gpu")  # one clear line if there is none
     rows = []
     for count in counts:
-        scene = scene_with(base, scaled_overrides(base, count))
+        scene = scaled_scene(base, count)
         for name in names:
             row = bench_one(scene, name, steps, interval, end_to_end, repeat)
             rows.append(row)

@@ -12,7 +12,7 @@ import sys
 import cupy
 
 from pbfcli.backends.kernels import LANE_CHOICES, lanes_for
-from pbfcli.bench import parse_counts, scaled_overrides, scene_with, time_steps
+from pbfcli.bench import parse_counts, scaled_scene, time_steps
 from pbfcli.scene import load_scene
 from pbfcli.simulation import Simulation
 
@@ -20,14 +20,14 @@ from pbfcli.simulation import Simulation
 def main() -> None:
     counts = parse_counts(sys.argv[1] if len(sys.argv) > 1 else "2k,12k,27k,80k,250k,1M")
     precision = sys.argv[2] if len(sys.argv) > 2 else "float32"
-    base = load_scene("bench", [f"simulation.precision={precision}"])
+    base = load_scene("bench").with_values({"simulation": {"precision": precision}})
     props = cupy.cuda.runtime.getDeviceProperties(cupy.cuda.Device().id)
     resident = props["multiProcessorCount"] * props["maxThreadsPerMultiProcessor"]
     name = props["name"].decode() if isinstance(props["name"], bytes) else props["name"]
     print(f"{name}, {precision}, {resident} resident threads")
     print("particles | " + " | ".join(f"lanes {k}" for k in LANE_CHOICES) + " | best | rule")
     for count in counts:
-        scene = scene_with(base, scaled_overrides(base, count))
+        scene = scaled_scene(base, count)
         row = []
         for lanes in LANE_CHOICES:
             sim = Simulation(scene, backend="gpu", backend_options={"lanes": lanes})

@@ -11,7 +11,7 @@ import sys
 
 import cupy
 
-from pbfcli.bench import parse_counts, scaled_overrides, scene_with
+from pbfcli.bench import parse_counts, scaled_scene
 from pbfcli.scene import load_scene
 from pbfcli.simulation import Simulation
 
@@ -19,8 +19,8 @@ from pbfcli.simulation import Simulation
 def main() -> None:
     count = parse_counts(sys.argv[1] if len(sys.argv) > 1 else "1M")[0]
     precision = sys.argv[2] if len(sys.argv) > 2 else "float32"
-    base = load_scene("bench", [f"simulation.precision={precision}"])
-    sim = Simulation(scene_with(base, scaled_overrides(base, count)), backend="gpu")
+    base = load_scene("bench").with_values({"simulation": {"precision": precision}})
+    sim = Simulation(scaled_scene(base, count), backend="gpu")
     b = sim.backend
     stages = ["predict", "find_neighbors"] + ["compute_lambda", "apply_delta"] * \
         sim.params.iterations + ["update_velocity", "commit_positions"]

@@ -57,3 +57,25 @@ def test_without_repeat_the_table_has_no_spread_and_the_json_min_max_equal_the_f
     (row,) = json.loads((tmp_path / "rows.json").read_text())
     assert row["repeats"] == 1 and row["ms_per_step_min"] == row["ms_per_step"] == \
         row["ms_per_step_max"]
+
+
+def test_the_scaled_bench_scene_is_built_from_typed_values():
+    """The count's spacing and dt are typed values set on the scene: the scene they give is the
+    one their --set strings give, and they are recorded in its overrides in that form."""
+    from pbfcli.bench import scaled_scene, scaled_values
+    from pbfcli.lattice import estimate_particle_count
+    from pbfcli.scene import load_scene
+
+    base = load_scene("bench").with_values({"simulation": {"precision": "float64",
+                                                           "iterations": 3}})
+    changes = scaled_values(base, 20_000)  # more than the scene's 6,656: a finer spacing
+    spacing, dt = changes["fluid"]["spacing"], changes["simulation"]["dt"]
+    assert isinstance(spacing, float) and spacing < base.get("fluid.spacing")
+    assert dt == base.get("simulation.dt") * spacing / base.get("fluid.spacing")
+    scene = scaled_scene(base, 20_000)
+    assert abs(estimate_particle_count(scene) - 20_000) <= 0.05 * 20_000
+    by_set = load_scene("bench", ["simulation.precision=float64", "simulation.iterations=3",
+                                  f"fluid.spacing={spacing!r}", f"simulation.dt={dt!r}"])
+    assert scene.resolved == by_set.resolved
+    assert scene.overrides == ('simulation.precision="float64"', "simulation.iterations=3",
+                               f"fluid.spacing={spacing!r}", f"simulation.dt={dt!r}")
