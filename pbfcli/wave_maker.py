@@ -139,8 +139,8 @@ def flume_scene(kd: float, depth: float, spacing: float, length: float, width_la
     doc = {
         "simulation": {"duration": duration, "dt": dt, "iterations": iterations,
                        "precision": "float32", "backend": backend},
-        "fluid": {"spacing": spacing},
-        "fluid.block": None,
+        "fluid": {"spacing": spacing,
+                  "block": [{"min": [0.0, 0.0, 0.0], "max": [length, depth, width]}]},
         # no XSPH: its smoothing damps the waves, and a flume needs no numerical viscosity
         "physics": {"gravity": [0.0, -G, 0.0]},
         "domain": {"max": [length, 2.5 * depth, width],
@@ -149,8 +149,6 @@ def flume_scene(kd: float, depth: float, spacing: float, length: float, width_la
                        "period": period}}},
         "output": {"fps": max(25.0, 16.0 / period)},
     }
-    del doc["fluid.block"]
-    doc["fluid"]["block"] = [{"min": [0.0, 0.0, 0.0], "max": [length, depth, width]}]
     return scene_from_document(doc, source=f"<flume kd={kd:g}>"), period, stroke
 
 
