@@ -47,7 +47,7 @@ DEFAULT_REFERENCE = ("simulation.iterations=40", "simulation.substeps=4",
 
 @dataclass(frozen=True)
 class SweepSpec:
-    """A parsed sweep file."""
+    """A parsed sweep file: its ``set`` lists as written, its grid's values as TOML typed them."""
 
     source: Path
     scene: Path
@@ -56,19 +56,29 @@ class SweepSpec:
     reference: tuple[str, ...]
     folder: Path
 
-    def variants(self) -> list[tuple[str, tuple[str, ...]]]:
-        """(label, overrides) of every grid point, in grid order."""
+    def variants(self) -> list[tuple[str, dict]]:
+        """(label, changes) of every grid point, in grid order: the label its ``KEY=VALUE``
+        pairs, the changes its typed values for :meth:`Scene.with_values`."""
+        from .scene import format_value, nested_values
+
         keys = list(self.grid)
         out = []
         for values in itertools.product(*(self.grid[k] for k in keys)):
-            sets = tuple(f"{k}={_toml_value(v)}" for k, v in zip(keys, values))
-            out.append((",".join(sets), sets))
+            label = ",".join(f"{k}={format_value(v)}" for k, v in zip(keys, values))
+            out.append((label, nested_values(dict(zip(keys, values)))))
         return out
 
+    def base_scene(self):
+        """The base scene: the sweep's scene with its ``set`` list."""
+        from .scene import load_scene
 
-def _toml_value(value) -> str:
-    return json.dumps(value) if isinstance(value, str) else str(value).lower() \
-        if isinstance(value, bool) else repr(value) if isinstance(value, float) else str(value)
+        return load_scene(self.scene, self.base)
+
+    def reference_scene(self):
+        """The converged reference: the base scene with the ``reference.set`` list."""
+        from .scene import load_scene
+
+        return load_scene(self.scene, self.base + self.reference)
 
 
 def load_sweep(path: str | Path, output: str | Path | None = None) -> SweepSpec:
@@ -116,11 +126,10 @@ def load_sweep(path: str | Path, output: str | Path | None = None) -> SweepSpec:
             raise InputError(f"{path}: output.folder = {named!r}: a folder name")
         folder = inside_current_folder(Path(named), f"{path}: output.folder = {named!r}",
                                        "pass -o to write elsewhere")
-    scene = (path.parent / doc["scene"]).resolve()
-    from .scene import load_scene
-    load_scene(scene, base)  # the base scene itself must be valid
-    return SweepSpec(source=path, scene=scene, base=tuple(base), grid=dict(grid),
-                     reference=tuple(ref), folder=folder)
+    spec = SweepSpec(source=path, scene=(path.parent / doc["scene"]).resolve(),
+                     base=tuple(base), grid=dict(grid), reference=tuple(ref), folder=folder)
+    spec.base_scene()  # the base scene itself must be valid
+    return spec
 
 
 def _guarded_text(path: Path) -> str:
@@ -156,24 +165,21 @@ def is_sweep_file(path: str | Path) -> bool:
 
 def check_sweep(path: str | Path) -> SweepSpec:
     """Every scene a sweep would run (each variant and the reference) validates; else one line."""
-    from .scene import load_scene
-
     spec = load_sweep(path)
-    for label, sets in spec.variants():
-        load_scene(spec.scene, spec.base + sets)
-    load_scene(spec.scene, spec.base + spec.reference)
+    base = spec.base_scene()
+    for _, changes in spec.variants():
+        base.with_values(changes)
+    spec.reference_scene()
     return spec
 
 
 # --------------------------------------------------------------------------- one run (a task)
 
-def simulate(scene_path: str, overrides: tuple[str, ...]) -> dict:
+def simulate(scene) -> dict:
     """Run one scene without writing a trajectory; per-frame state and timings (a Dask task)."""
     from .metrics import surge_front
-    from .scene import load_scene
     from .simulation import Simulation
 
-    scene = load_scene(scene_path, overrides)
     sim = Simulation(scene)
     frames, metrics = [], []
 
@@ -224,11 +230,12 @@ def compare(run: dict, reference: dict) -> dict:
     }
 
 
-def run_variant(scene_path: str, label: str, overrides: tuple[str, ...], reference: dict) -> dict:
-    """One sweep variant as a Dask task: simulate, compare, return a result row (never raises)."""
+def run_variant(base, label: str, changes: dict, reference: dict) -> dict:
+    """One sweep variant as a Dask task: the base scene with the variant's changes, simulated
+    and compared; a result row (never raises: a variant the scene refuses is a failed row)."""
     row = {"variant": label}
     try:
-        run = simulate(scene_path, overrides)
+        run = simulate(base.with_values(changes))
         row.update(status="ok", backend=run["backend"], device=run["device"],
                    precision=run["precision"], particles=run["particles"], steps=run["steps"],
                    ms_per_step=run["ms_per_step"], s_per_simulated_s=run["s_per_simulated_s"],
@@ -313,8 +320,7 @@ def _reference(client, spec: SweepSpec) -> dict:
                             "metrics": json.loads(str(data["metrics"]))}
         except (OSError, ValueError, KeyError):
             pass  # not a cache of ours: the reference is run again, and the cache replaced
-    ref = client.submit(simulate, str(spec.scene), spec.base + spec.reference,
-                        pure=False).result()
+    ref = client.submit(simulate, spec.reference_scene(), pure=False).result()
     write_beside(cache, lambda fh: np.savez(fh, key=key, times=ref["times"],
                                             positions=np.stack(ref["positions"]),
                                             metrics=json.dumps(ref["metrics"])))
@@ -324,10 +330,9 @@ def _reference(client, spec: SweepSpec) -> dict:
 def _refuse_gpu_scenes_without_gpus(spec: SweepSpec) -> None:
     """One clear line before any worker starts, instead of every task failing on CPU workers."""
     from .backends import resolve_backend_name
-    from .scene import load_scene
 
-    for overrides in (spec.base, spec.base + spec.reference):
-        if load_scene(spec.scene, overrides).get("simulation.backend") == "gpu":
+    for scene in (spec.base_scene(), spec.reference_scene()):
+        if scene.get("simulation.backend") == "gpu":
             resolve_backend_name("gpu")  # raises BackendUnavailable, with the reason
 
 
@@ -348,7 +353,7 @@ def run_sweep(path: str | Path, *, scheduler: str | None = None, workers: int | 
             previous = []
     done = {r["variant"]: r for r in previous if r.get("status") == "ok"}
     result = SweepResult(folder=spec.folder, rows=list(done.values()))
-    pending = [(label, sets) for label, sets in spec.variants() if label not in done]
+    pending = [(label, changes) for label, changes in spec.variants() if label not in done]
     result.skipped = len(spec.variants()) - len(pending)
     if pending:
         cluster = None
@@ -365,8 +370,9 @@ def run_sweep(path: str | Path, *, scheduler: str | None = None, workers: int | 
             client = Client(cluster)
         try:
             reference = client.scatter(_reference(client, spec), broadcast=True)
-            futures = [client.submit(run_variant, str(spec.scene), label, spec.base + sets,
-                                     reference, pure=False) for label, sets in pending]
+            base = spec.base_scene()
+            futures = [client.submit(run_variant, base, label, changes, reference, pure=False)
+                       for label, changes in pending]
             bar = None
             if progress:
                 from tqdm import tqdm

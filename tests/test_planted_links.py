@@ -238,7 +238,7 @@ def test_sweep_results(here, outside, name, kind):
             return type("Future", (), {"result": lambda _: reference})()
 
     spec = type("Spec", (), {"folder": here, "scene": here / "s.toml", "base": (),
-                             "reference": ()})()
+                             "reference": (), "reference_scene": lambda self: None})()
     assert np.array_equal(sweep._reference(Client(), spec)["times"], reference["times"])
     assert_outside_untouched(outside)
     for written in ("results.json", "results.csv", "pareto.png", "reference.npz"):

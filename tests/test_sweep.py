@@ -1,6 +1,7 @@
 """pbf sweep on a real Dask cluster of two worker processes."""
 
 import json
+import re
 
 import pytest
 
@@ -75,3 +76,64 @@ def test_gpu_scene_without_gpus_is_one_line_before_any_worker(cli, tmp_path, mon
     err = result.stderr.strip()
     assert len(err.splitlines()) == 1 and "backend = 'gpu'" in err and "no CUDA device" in err
     assert not (tmp_path / "r" / "results.json").exists()
+
+
+def _spec(tmp_path, text=SWEEP):
+    from pbfcli.sweep import load_sweep
+
+    path = tmp_path / "tiny.toml"
+    path.write_text(text)
+    return load_sweep(path, tmp_path / "out")
+
+
+def test_variants_are_typed_changes_giving_the_scene_their_labels_set(tmp_path):
+    """Past the sweep file, a variant is typed values on the base scene: the scene its label's
+    KEY=VALUE strings give with --set, and the labels (the results' keys) as before."""
+    from pbfcli.scene import load_scene
+
+    grid = '"simulation.substeps" = [1, 2]\n'
+    spec = _spec(tmp_path, SWEEP.replace(grid, grid + '"simulation.precision" = ["float32", '
+                                         '"float64"]\n"physics.gravity" = [[0.0, -9.81, 0.0]]\n'))
+    variants = spec.variants()
+    assert len(variants) == 8
+    label, changes = variants[-1]
+    assert label == ('simulation.iterations=4,simulation.substeps=2,'
+                     'simulation.precision="float64",physics.gravity=[0.0, -9.81, 0.0]')
+    assert changes == {"simulation": {"iterations": 4, "substeps": 2, "precision": "float64"},
+                       "physics": {"gravity": [0.0, -9.81, 0.0]}}
+    base = spec.base_scene()
+    for label, changes in variants:
+        sets = tuple(re.split(r",(?=[a-z_.]+=)", label))  # the label's KEY=VALUE strings
+        by_set = load_scene(spec.scene, spec.base + sets)
+        assert base.with_values(changes).resolved == by_set.resolved
+
+
+def test_a_variant_the_scene_refuses_is_a_failed_row_naming_the_key(tmp_path):
+    from pbfcli.sweep import run_variant
+
+    spec = _spec(tmp_path, SWEEP.replace('"simulation.substeps" = [1, 2]',
+                                         '"simulation.substeps" = [-1]'))
+    (label, changes), = [v for v in spec.variants() if v[0].startswith("simulation.iterations=1")]
+    row = run_variant(spec.base_scene(), label, changes, reference={})
+    assert row["status"] == "failed" and row["variant"] == label
+    assert row["error"].startswith("SceneError") and "simulation.substeps = -1" in row["error"]
+
+
+def test_the_reference_cache_key_is_the_sweep_files_set_lists(tmp_path):
+    """A reference cached under the key of the sweep file's own set lists is reused."""
+    import numpy as np
+
+    from pbfcli.sweep import _reference
+
+    spec = _spec(tmp_path)
+    spec.folder.mkdir()
+    key = json.dumps({"scene": str(spec.scene), "set": list(spec.base + spec.reference)})
+    np.savez(spec.folder / "reference.npz", key=key, times=np.zeros(2),
+             positions=np.zeros((2, 1, 3)), metrics=json.dumps([{}, {}]))
+
+    class NoClient:
+        def submit(self, *args, **kwargs):
+            raise AssertionError("the cached reference was run again")
+
+    ref = _reference(NoClient(), spec)
+    assert list(ref["times"]) == [0.0, 0.0] and ref["metrics"] == [{}, {}]
