@@ -947,7 +947,7 @@ class Scene:
         recorded = []
         for parts, value in _leaves(changes):
             shown = dotted_key(parts)
-            if value == {} and isinstance(_lookup(doc, parts), dict):
+            if isinstance(value, dict) and not value and isinstance(_lookup(doc, parts), dict):
                 continue  # a table the scene already has
             _set_value(doc, parts, _as_document_value(value), shown)
             recorded.append((shown, value))

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -160,6 +161,9 @@ def test_with_values_refuses_a_shape_that_is_no_scene_change():
         base.with_values({"fluid": {0: {"spacing": 0.1}}})
     with pytest.raises(InputError, match=r"fluid.block\[5\].min: index 5 is out of range"):
         base.with_values({"fluid": {"block": {5: {"min": [0, 0, 0]}}}})
+    with pytest.raises(SceneError, match="a list of 3 finite numbers") as err:  # no array
+        base.with_values({"domain": {"max": np.array([1.0, 1.0, 1.0])}})
+    assert err.value.key == "domain.max"
 
 
 _VALUES = st.one_of(
