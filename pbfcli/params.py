@@ -21,7 +21,7 @@ import numpy as np
 from .boundary_akinci2012 import wall_lattice_scale
 from .mesh import MeshSDF, mesh_sdf, resolve_mesh_path
 from .motion import Motion
-from .scene import Scene, piston_position
+from .scene import Scene, piston_position, smoothing_radius
 from .shapes import Obstacle, as_vec3
 from .solver import SolverSettings
 from .sph_kernels import POLY6, SPIKY, lattice_offsets, poly6
@@ -242,7 +242,7 @@ class SimParams:
         """Derive every parameter of the solver from a validated scene."""
         g = scene.get
         spacing = g("fluid.spacing")
-        h = spacing * g("fluid.smoothing_ratio")
+        h = smoothing_radius(g("fluid"))
         rest_density = g("fluid.rest_density")
         origin = np.array(g("domain.min"), dtype=np.float64)
         size = np.array(g("domain.max"), dtype=np.float64) - origin

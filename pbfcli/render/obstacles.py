@@ -8,7 +8,7 @@ import numpy as np
 from ..errors import InputError
 from ..mesh import load_mesh, resolve_mesh_path
 from ..motion import Motion
-from ..scene import piston_position
+from ..scene import piston_position, smoothing_radius
 from .style import OBSTACLE
 
 
@@ -82,7 +82,8 @@ def _add_piston(plotter, pv, scene: dict, piston: dict, lo, hi):
     axis = "xyz".index(piston["face"][1])
     lower = piston["face"][0] == "-"
     fluid = scene.get("fluid") or {}
-    h = float(fluid.get("spacing", 0.02)) * float(fluid.get("smoothing_ratio", 2.0))
+    # a file's resolved scene holds both; the defaults stand in for a scene that lacks them
+    h = smoothing_radius({"spacing": 0.02, "smoothing_ratio": 2.0, **fluid})
     position = piston_position(piston, h)
     centre = (lo + hi) / 2
     centre[axis] = lo[axis] + position if lower else hi[axis] - position
