@@ -8,7 +8,7 @@ from scipy.integrate import quad
 
 from pbfcli.backends.numpy_backend import PairKernels
 from pbfcli.neighbors import NeighborPairs
-from pbfcli.params import POLY6, SPIKY, poly6
+from pbfcli.params import POLY6, poly6
 from pbfcli.scene import loads_scene
 from pbfcli.params import SimParams
 from tests.conftest import small_scene_text
@@ -55,8 +55,27 @@ def test_spiky_gradient_matches_finite_difference():
         np.testing.assert_allclose(k.grad[:, 0], fd, rtol=1e-6, atol=1e-6)
 
 
-def test_spiky_gradient_constant():
-    assert SPIKY == pytest.approx(-45 / math.pi)
+def test_spiky_gradient_is_that_of_a_kernel_of_unit_integral():
+    """K2's constant makes grad W the gradient of a kernel that integrates to 1: with W(h) = 0,
+    integrating by parts gives int_0^h 4 pi r^2 W dr = -int_0^h (4 pi / 3) r^3 W'(r) dr, W'(r) the
+    radial component of the solver's gradient (its magnitude is not checked anywhere else)."""
+    params = params_with_h()
+    h = params.h
+    nodes, weights = np.polynomial.legendre.leggauss(8)  # exact for the degree-5 integrand
+    radii, weights = 0.5 * h * (nodes + 1), 0.5 * h * weights
+    rng = np.random.default_rng(2)
+    directions = rng.normal(size=(len(radii), 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    points = np.vstack([np.zeros(3), radii[:, None] * directions])
+    k, pairs = pair_kernels(points, params)
+    pair_list = list(zip(pairs.first.tolist(), pairs.second.tolist()))
+    radial = []
+    for i in range(1, len(points)):
+        idx = pair_list.index((0, i))
+        d = k.d[:, idx]
+        radial.append(k.grad[:, idx] @ d / np.linalg.norm(d))  # W'(r), r = |p_0 - p_i|
+    total = -np.sum(weights * 4 * np.pi / 3 * radii**3 * np.array(radial))
+    assert total == pytest.approx(1.0, rel=1e-12)
 
 
 def test_kernels_exactly_zero_beyond_h_and_gradient_zero_at_coincidence():
