@@ -1,11 +1,14 @@
 """Stability at the extremes (docs/design.md §7): no NaN or Inf, every particle inside the domain,
 velocities bounded — or a refusal before the run with a clear message."""
 
+from collections.abc import Sequence
+
 import numpy as np
 import pytest
 
 from pbfcli import Simulation, loads_scene
 from pbfcli.errors import InputError
+from pbfcli.params import SPEED_LIMIT_TOLERANCE
 
 BASE = """
 [simulation]
@@ -54,11 +57,13 @@ CASES = {
 }
 
 
-def build(case: str, backend: str) -> Simulation:
+def build(case: str, backend: str, extra: Sequence[str] = ()) -> Simulation:
+    """The case's simulation on ``backend``, with ``extra`` overrides after the case's own."""
     overrides, layout = CASES[case]
     kwargs = layout if isinstance(layout, dict) else {}
     text = scene_text(**kwargs)
-    sim = Simulation(loads_scene(text, overrides=overrides + [f"simulation.backend={backend}"]))
+    sim = Simulation(loads_scene(text, overrides=[*overrides, *extra,
+                                                  f"simulation.backend={backend}"]))
     x, v = sim.state()
     if layout == "wall":  # exactly on the floor, on a side wall, and in a corner
         x[0] = [0.0, 0.0, 0.0]
@@ -76,13 +81,18 @@ def build(case: str, backend: str) -> Simulation:
 
 
 def check_stable(sim: Simulation, steps: int):
-    speed_limit = 10 * sim.params.h / sim.params.dt + 10.0
+    """Every 10 steps: finite, inside the scene's domain box (solver coordinates [0, max - min],
+    in the state's precision) and no faster than the solver's speed limit h / dt (within the
+    limiter's roundings)."""
+    size = np.subtract(sim.scene.get("domain.max"), sim.scene.get("domain.min"))
+    speed_limit = sim.params.h / sim.params.dt * (1 + SPEED_LIMIT_TOLERANCE)
     for _ in range(steps // 10):
         sim.advance(10)
         x, v = sim.state()
         assert np.isfinite(x).all() and np.isfinite(v).all()
         assert sim.metrics().outside_domain == 0
-        assert np.abs(v).max() <= speed_limit
+        assert (x >= 0).all() and (x <= size.astype(x.dtype)).all(), (x.min(0), x.max(0))
+        assert np.linalg.norm(v.astype(np.float64), axis=1).max() <= speed_limit
     rho = sim.backend.frame_density()
     assert np.isfinite(rho).all()
 
@@ -114,23 +124,14 @@ SOLVER_OPTIONS = {
 }
 
 
-def build_with(case: str, backend: str, solver: list[str]) -> Simulation:
-    overrides, layout = CASES[case]
-    CASES[case] = (overrides + solver, layout)
-    try:
-        return build(case, backend)
-    finally:
-        CASES[case] = (overrides, layout)
-
-
 @pytest.mark.parametrize("option", sorted(SOLVER_OPTIONS))
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_extreme_case_with_solver_option_stays_finite_and_inside(case, option):
     if option == "warm_start" and case == "zero_iterations":
         with pytest.raises(InputError, match="warm_start"):  # refused before the run
-            build_with(case, "cpu", SOLVER_OPTIONS[option])
+            build(case, "cpu", SOLVER_OPTIONS[option])
         return
-    sim = build_with(case, "cpu", SOLVER_OPTIONS[option])
+    sim = build(case, "cpu", SOLVER_OPTIONS[option])
     check_stable(sim, 40 if case != "hundred_iterations" else 10)
 
 
@@ -144,6 +145,6 @@ def test_extreme_case_with_every_solver_option_on_the_kernels(case, kernel_backe
     """Every switch at once (one kernel build): Chebyshev, averaging, a large omega, warm
     start (which needs iterations: zero_iterations runs without it)."""
     warm = [] if case == "zero_iterations" else ["simulation.solver.warm_start=true"]
-    sim = build_with(case, kernel_backend, SOLVER_OPTIONS["chebyshev_overestimated"]
+    sim = build(case, kernel_backend, SOLVER_OPTIONS["chebyshev_overestimated"]
                      + ["simulation.solver.average=true", "simulation.solver.omega=30.0"] + warm)
     check_stable(sim, 40 if case != "hundred_iterations" else 10)
