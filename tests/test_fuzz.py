@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import json
 import shutil
+import tomllib
 
 import h5py
 import numpy as np
 import pytest
 import yaml
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from pbfcli import Trajectory, loads_scene, run_scene
@@ -24,13 +25,27 @@ FAST = settings(max_examples=60, deadline=None,
                                        HealthCheck.too_slow])
 BASE_TOML = small_scene_text(steps=4)
 BASE_DOC = loads_scene(BASE_TOML).resolved
+#: the base scene as each format's own parser reads its text (test_mutated_scene_text)
+BASE_PARSED = {"toml": tomllib.loads(BASE_TOML), "yaml": yaml.safe_load(yaml.safe_dump(BASE_DOC))}
+
+
+def refusal_is_one_line(exc: InputError) -> None:
+    """A refusal says what is wrong on one line. PyYAML's reader errors (a control character in
+    the text) carry a second line 'in "<unicode string>", position N', which the CLI prints
+    escaped on the same line (errors.one_line)."""
+    lines = str(exc).splitlines()
+    assert lines and lines[0].strip(), str(exc)
+    assert len(lines) == 1 or (len(lines) == 2 and "malformed YAML" in lines[0]
+                               and lines[1].lstrip().startswith('in "<unicode string>"')), str(exc)
 
 
 def scene_or_input_error(text: str, fmt: str):
+    """The scene ``text`` gives, or None where it is refused with an InputError of one line;
+    any other exception propagates (and fails the test)."""
     try:
         scene = loads_scene(text, fmt)
-    except InputError as exc:  # (a key holding a newline still gives a 2-line message)
-        assert str(exc), exc
+    except InputError as exc:
+        refusal_is_one_line(exc)
         return None
     from pbfcli.backends import resolve_backend_name
     from pbfcli.lattice import initial_particles
@@ -38,9 +53,25 @@ def scene_or_input_error(text: str, fmt: str):
     try:  # what `pbf validate` does after loading
         params = SimParams.from_scene(scene)
         initial_particles(scene, params, resolve_backend_name("cpu")[0])
-    except InputError:
+    except InputError as exc:
+        refusal_is_one_line(exc)
         return None
     return scene
+
+
+def _repeats_a_key(text: str) -> bool:
+    """Whether a YAML text holds a mapping with a key twice."""
+    nodes = [yaml.compose(text, Loader=yaml.SafeLoader)]
+    while nodes:
+        node = nodes.pop()
+        if isinstance(node, yaml.MappingNode):
+            keys = [key.value for key, _ in node.value]
+            if len(set(keys)) < len(keys):
+                return True
+            nodes.extend(value for _, value in node.value)
+        elif isinstance(node, yaml.SequenceNode):
+            nodes.extend(node.value)
+    return False
 
 
 # ----------------------------------------------------------------- scene documents
@@ -66,18 +97,60 @@ def _set(doc: dict, key: str, value):
     node[parts[-1]] = value
 
 
+#: values each key allows (in the base scene, whatever the other edits of this list)
+valid_values = {
+    "simulation.iterations": st.integers(0, 20),
+    "simulation.steps": st.integers(1, 40),
+    "simulation.precision": st.sampled_from(["float32", "float64"]),
+    "simulation.backend": st.sampled_from(["auto", "cpu", "numpy"]),
+    "fluid.spacing": st.sampled_from([0.05, 0.06, 0.075, 0.1]),
+    "output.fps": st.sampled_from([25, 50, 125, 250]),
+    "physics.vorticity": st.fixed_dictionaries({"epsilon": st.floats(0.0, 0.01)}),
+    "domain.max": st.lists(st.floats(0.3, 1.0), min_size=3, max_size=3),
+}
+valid_edits = st.sampled_from(sorted(valid_values)).flatmap(
+    lambda key: st.tuples(st.just(key), valid_values[key], st.just(True)))
+any_edits = st.tuples(keys, values, st.just(False))
+
+
+def _get(doc: dict, key: str):
+    node = doc
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def surely_invalid(doc: dict) -> bool:
+    """Whether a document breaks a rule whatever else it holds: an unknown section, a negative
+    iteration count, a spacing that is not positive."""
+    iterations, spacing = _get(doc, "simulation.iterations"), _get(doc, "fluid.spacing")
+    return ("nonsense" in doc
+            or (type(iterations) is int and iterations < 0)
+            or (type(spacing) in (int, float) and not spacing > 0))
+
+
 @FAST
-@given(st.lists(st.tuples(keys, values), min_size=1, max_size=4),
+@given(st.lists(st.one_of(valid_edits, any_edits), min_size=1, max_size=4),
        st.sampled_from(["yaml", "json-as-yaml"]))
 def test_generated_scene_documents(edits, fmt):
+    """Allowed values load and are what the scene holds; a document that surely breaks a
+    rule is refused; anything else loads or is refused in one line."""
     doc = json.loads(json.dumps(BASE_DOC))
-    for key, value in edits:
+    for key, value, _ in edits:
         _set(doc, key, value)
     try:
         text = yaml.safe_dump(doc) if fmt == "yaml" else json.dumps(doc)
     except (ValueError, TypeError):
         return
-    scene_or_input_error(text, "yaml")
+    scene = scene_or_input_error(text, "yaml")
+    if all(valid for _, _, valid in edits):
+        assert scene is not None, edits
+        for key, value, _ in edits:
+            assert scene.get(key) == _get(doc, key), key
+    if surely_invalid(doc):
+        assert scene is None, edits
 
 
 @FAST
@@ -101,7 +174,20 @@ def test_mutated_scene_text(data):
             text = "".join(lines[:k + 1] + lines[k:])
         else:
             text = text[:i]
-    scene_or_input_error(text, fmt)
+    scene = scene_or_input_error(text, fmt)
+    # what the format's own parser makes of the text decides the cases it can decide
+    try:
+        doc = tomllib.loads(text) if fmt == "toml" else yaml.safe_load(text)
+    except (tomllib.TOMLDecodeError, yaml.YAMLError):
+        assert scene is None, text  # malformed: refused
+        return
+    except ValueError:  # e.g. an integer of more digits than Python converts
+        assert scene is None, text
+        return
+    if doc == BASE_PARSED[fmt] and not (fmt == "yaml" and _repeats_a_key(text)):
+        # the same document (the edits undone, or only layout); YAML's parser keeps the last of
+        # repeated keys where the scene loader refuses them
+        assert scene is not None and scene.resolved == BASE_DOC, text
 
 
 def test_a_mutated_scene_that_loads_also_runs(tmp_path):
@@ -118,7 +204,9 @@ def good(tmp_path_factory):
     return out
 
 
-def info_or_input_error(path):
+def info_or_input_error(path) -> bool:
+    """Whether every part of the trajectory at ``path`` reads back (True) or it is refused with
+    an InputError of one line (False); any other exception propagates."""
     try:
         info = trajectory_info(path)
         format_info(info)
@@ -133,22 +221,27 @@ def info_or_input_error(path):
                 traj.resume_state()
     except InputError as exc:
         assert str(exc) and "\n" not in str(exc), str(exc)
+        return False
+    return True
 
 
 @FAST
 @given(st.floats(0, 1))
+@example(1.0)
 def test_truncated_trajectories(good, tmp_path, fraction):
     data = good.read_bytes()
     bad = tmp_path / "cut.h5"
     bad.write_bytes(data[:int(len(data) * fraction)])
-    info_or_input_error(bad)
+    assert info_or_input_error(bad) or fraction < 1  # the whole file reads
 
 
 @FAST
 @given(st.lists(st.tuples(st.floats(0, 1), st.binary(min_size=1, max_size=16)),
                 min_size=1, max_size=6))
 def test_corrupted_trajectories(good, tmp_path, flips):
-    info_or_input_error(flipped_copy(good, tmp_path, flips))
+    bad = flipped_copy(good, tmp_path, flips)
+    # bytes written over with what they held: the file reads
+    assert info_or_input_error(bad) or bad.read_bytes() != good.read_bytes()
 
 
 def flipped_copy(source, tmp_path, flips):
@@ -168,7 +261,7 @@ def flipped_copy(source, tmp_path, flips):
 def test_random_bytes(tmp_path, blob):
     bad = tmp_path / "random.h5"
     bad.write_bytes(blob)
-    info_or_input_error(bad)
+    assert not info_or_input_error(bad)  # no trajectory: refused
 
 
 def _all_objects(path):
