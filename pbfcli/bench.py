@@ -310,11 +310,3 @@ def format_reference() -> str:
     lines = [f"reference: {REFERENCE_CARD}, per frame (1 step, 4 iterations)"]
     lines += [f"{n:>10,} {ms:9.3f} {1e3 / ms:9.1f}" for n, ms in REFERENCE_MS.items()]
     return "\n".join(lines)
-
-
-def format_table(rows: list[BenchRow]) -> str:
-    header = table_header(bool(rows) and rows[0].end_to_end_ms is not None,
-                          rows[0].repeats if rows else 1)
-    jit = format_jit(rows)
-    return "\n".join([header, *(format_row(r) for r in rows), *([jit] if jit else []), "",
-                      format_reference()])

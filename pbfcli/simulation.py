@@ -237,11 +237,6 @@ class Simulation:
         """(positions, velocities) on the host, solver coordinates (origin = domain.min)."""
         return self.backend.get_state()
 
-    def world_positions(self) -> np.ndarray:
-        """Positions in the scene's coordinates (float64)."""
-        x, _ = self.state()
-        return x.astype(np.float64) + np.asarray(self.params.origin)
-
     def metrics(self, density: np.ndarray | None = None,
                 state: tuple[np.ndarray, np.ndarray] | None = None) -> FrameMetrics:
         """Density error, energies, particles outside the domain, of the current state."""

@@ -51,8 +51,6 @@ def _tensile(attr: str):
     return lambda p, g: getattr(p.tensile, attr) if p.tensile else 0
 
 
-#: The fields of ``struct PbfConsts``, in order. Doubles first, then reals, then ints: numpy's
-#: aligned record (:func:`consts_dtype`) and the C struct then have the same layout.
 def _solver(attr: str, off):
     return lambda p, g: getattr(p.solver, attr) if p.solver is not None else off
 
@@ -62,6 +60,8 @@ def _chebyshev_rho(p, g) -> float:
     return -1.0 if p.solver is None or p.solver.rho is None else p.solver.rho
 
 
+#: The fields of ``struct PbfConsts``, in order. Doubles first, then reals, then ints: numpy's
+#: aligned record (:func:`consts_dtype`) and the C struct then have the same layout.
 CONSTS = (
     Const("pair_h2", "double", lambda p, g: p.h2,
           "h*h in double: the pair test |p0_i - p0_j|^2 <= h^2 (as cKDTree)"),

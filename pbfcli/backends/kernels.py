@@ -104,10 +104,6 @@ class KernelVariant:
         return {k.name: abi.BoundKernel(k, real, self.block, self.lanes, null, common)
                 for k in abi.kernels_of(self)}
 
-    def threads_per_item(self, kernel: str) -> int:
-        """PBF_LANES for a neighbour-loop kernel (a lane group per particle), else 1."""
-        return self.lanes if abi.KERNELS[kernel].shape.lanes else 1
-
     @property
     def tag(self) -> str:
         on = [f.name for f in fields(self) if f.name not in ("double", "block", "lanes")

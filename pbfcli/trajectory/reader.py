@@ -344,16 +344,6 @@ class Trajectory:
         return self._read(lambda: layout.read_rows(
             self.file[layout.RESUME][layout.inflow_name(k)])[1:])
 
-    @property
-    def resume_time(self) -> float:
-        """Simulated time of the last complete frame, exactly as the solver accumulated it
-        (that of any frame: :attr:`times`)."""
-        if self.n_frames == 0:
-            raise InputError(f"{str(self.path)!r} holds no complete frame to resume from")
-        k = self.n_frames - 1
-        return self._read(lambda: float(layout.read_rows(self.file[layout.METRICS]["time"], k,
-                                                         k + 1)[0]))
-
     # ------------------------------------------------------------------ frames as PyVista objects
     def frame(self, k: int):
         """Frame k as a :class:`pyvista.PolyData`: the particles as points (world coordinates,
