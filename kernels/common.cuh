@@ -16,8 +16,6 @@
 //                   velocity enters the response of pbf_update_velocity
 //   PBF_MESH        1: mesh obstacles: a trilinear signed distance field in the obstacle buffer
 //   PBF_HASHED_GRID 1: cell keys are a hash of the cell coordinates (domain large relative to h)
-//   PBF_NEIGHBOR_LIST 1: find_neighbors lists each step's pairs (pbf_neighbors) and the
-//                   iterations read the list instead of walking the cells
 //   PBF_BLOCK       threads per block of every kernel
 //   PBF_LANES       threads that share one particle in the neighbour loops (1, 2, 4, ..., 32)
 #ifndef PBF_COMMON_CUH
@@ -209,28 +207,6 @@ __device__ __forceinline__ void for_each_pair(const PbfConsts& c, const real4* _
 #endif
         }
     }
-}
-
-// Call f(j) for every pair (i, j) of the step (fixed at p0 by find_neighbors). With
-// PBF_NEIGHBOR_LIST, pbf_neighbors listed them once per step, in for_each_pair's order:
-// neighbors[k * n + i] is i's k-th (column-major: consecutive i are consecutive in memory), and a
-// particle with more than PBF_NEIGHBOR_CAP pairs (neighbor_count[i] says how many) walks the
-// cells instead. One lane visits the same pairs in the same order either way, so the sums have
-// the same bits; lanes take every PBF_LANES-th entry.
-template <class F>
-__device__ __forceinline__ void for_each_step_pair(const PbfConsts& c, const real4* __restrict__ p0,
-                                                   const int* __restrict__ start,
-                                                   const int* __restrict__ neighbors,
-                                                   const int* __restrict__ neighbor_count,
-                                                   int n, int i, F&& f) {
-#if PBF_NEIGHBOR_LIST
-    const int count = neighbor_count[i];
-    if (count <= PBF_NEIGHBOR_CAP) {
-        for (int k = lane_index(); k < count; k += PBF_LANES) f(neighbors[(long long)k * n + i]);
-        return;
-    }
-#endif
-    for_each_pair(c, p0, start, i, p0[i], f);
 }
 
 // ---------------------------------------------------------------------------------- collisions

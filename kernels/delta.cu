@@ -28,7 +28,7 @@ PBF_KERNEL(pbf_delta) {
 #if PBF_SOLVER_AVERAGE
     real neighbours = 0;
 #endif
-    for_each_step_pair(c, p0, start, neighbors, neighbor_count, n, i, [&](int j) {
+    for_each_pair(c, p0, start, i, p0[i], [&](int j) {
         const real3 d = pi - xyz(p[j]);
         const real r2 = dot(d, d);
         real weight = lambda_i + lambdas[j];

@@ -131,21 +131,3 @@ PBF_KERNEL(pbf_gather_positions) {
     pos_out[t] = pos[s];
     id_out[t] = id[s];
 }
-
-// pbf_neighbors: the step's pairs of every particle i, listed once (PBF_NEIGHBOR_LIST only):
-// neighbors[k * n + i] = i's k-th pair partner in for_each_pair's order, for k < PBF_NEIGHBOR_CAP;
-// neighbor_count[i] = how many partners i has (more than the capacity: i walks the cells).
-// p0: [n] real4 sorted predicted positions; start: [n_buckets + 1]. One thread per particle.
-#if PBF_NEIGHBOR_LIST
-PBF_KERNEL(pbf_neighbors) {
-    const int i = thread_index();
-    if (i >= n) return;
-    const PbfConsts& c = *consts;
-    int count = 0;
-    for_each_pair<1>(c, p0, start, i, p0[i], [&](int j) {
-        if (count < PBF_NEIGHBOR_CAP) neighbors[(long long)count * n + i] = j;
-        ++count;
-    });
-    neighbor_count[i] = count;
-}
-#endif

@@ -18,7 +18,7 @@ PBF_KERNEL(pbf_lambda) {
     const real3 pi = xyz(p[i]);
     real w_sum = 0, grad_sq = 0;
     real3 grad_i = make3(0, 0, 0);
-    for_each_step_pair(c, p0, start, neighbors, neighbor_count, n, i, [&](int j) {
+    for_each_pair(c, p0, start, i, p0[i], [&](int j) {
         const real3 d = pi - xyz(p[j]);
         const real r2 = dot(d, d);
         w_sum += poly6(c, r2);

@@ -13,7 +13,7 @@ PBF_KERNEL(pbf_viscosity) {
     const real3 pi = xyz(p[i]);
     const real3 vi = xyz(v[i]);
     real3 sum = make3(0, 0, 0);
-    for_each_step_pair(c, p0, start, neighbors, neighbor_count, n, i, [&](int j) {
+    for_each_pair(c, p0, start, i, p0[i], [&](int j) {
         const real3 d = pi - xyz(p[j]);
         sum += poly6(c, dot(d, d)) * (xyz(v[j]) - vi);
     });

@@ -13,7 +13,7 @@ PBF_KERNEL(pbf_vorticity_omega) {
     const real3 pi = xyz(p[i]);
     const real3 vi = xyz(v[i]);
     real3 sum = make3(0, 0, 0);
-    for_each_step_pair(c, p0, start, neighbors, neighbor_count, n, i, [&](int j) {
+    for_each_pair(c, p0, start, i, p0[i], [&](int j) {
         const real3 d = pi - xyz(p[j]);
         sum += cross(spiky_grad(c, d, dot(d, d)), xyz(v[j]) - vi);
     });
@@ -37,7 +37,7 @@ PBF_KERNEL(pbf_vorticity_apply) {
     const real3 pi = xyz(p[i]);
     const real4 omega_i = omega[i];
     real3 sum = make3(0, 0, 0);
-    for_each_step_pair(c, p0, start, neighbors, neighbor_count, n, i, [&](int j) {
+    for_each_pair(c, p0, start, i, p0[i], [&](int j) {
         const real3 d = pi - xyz(p[j]);
         sum += (omega[j].w - omega_i.w) * spiky_grad(c, d, dot(d, d));
     });

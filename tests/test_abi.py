@@ -66,8 +66,8 @@ def _lambda_kernel(common=None) -> abi.BoundKernel:
 def _lambda_args(n=100, real=np.float64):
     return dict(n=n, consts=np.zeros(abi.consts_dtype(real).itemsize, np.uint8),
                 obstacles=np.zeros(8, real), p0=np.zeros((n, 4), real),
-                p=np.zeros((n, 4), real), start=np.zeros(10, np.int32), neighbors=None,
-                neighbor_count=None, lambda_out=np.zeros(n, real), rho_out=np.zeros(n, real))
+                p=np.zeros((n, 4), real), start=np.zeros(10, np.int32),
+                lambda_out=np.zeros(n, real), rho_out=np.zeros(n, real))
 
 
 def test_a_launch_orders_named_arguments_and_computes_its_grid():
@@ -77,8 +77,13 @@ def test_a_launch_orders_named_arguments_and_computes_its_grid():
     assert all(v is args[a.name] for a, v in zip(abi.KERNELS["pbf_lambda"].args[1:], values[1:])
                if args[a.name] is not None)
     assert values[0] == 100 and values[0].dtype == np.int32
-    assert values[3] is args["p0"] and values[4] is args["p"] and values[9] is args["rho_out"]
-    assert values[6] == values[7] == 0  # no pair list: the null pointer the kernel was bound with
+    assert values[3] is args["p0"] and values[4] is args["p"] and values[7] is args["rho_out"]
+    delta_args = {k: v for k, v in _lambda_args().items() if k not in ("lambda_out", "rho_out")}
+    delta_args.update(lambdas=np.zeros(100), p_out=np.zeros((100, 4)), delta_out=None,
+                      p_prev=None, solver=None, lambda_sum=None)
+    delta_values = KernelVariant(double=True).bind(null=0)["pbf_delta"].prepare(delta_args)[2]
+    assert delta_values[7] is delta_args["p_out"]
+    assert list(delta_values[8:]) == [0] * 4  # the null pointer the kernel was bound with
     common = {k: args.pop(k) for k in ("n", "consts", "obstacles", "start")}
     assert _lambda_kernel(common).prepare(args)[2][3] is args["p0"]  # shared ones bound once
     tiles = KernelVariant().bind()["pbf_scan_tiles"].prepare(

@@ -149,26 +149,20 @@ class Lockstep:
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("size", [1.0, 3000.0], ids=["dense-grid", "hashed-grid"])
-@pytest.mark.parametrize("kernel_backend, lanes, neighbor_list", [
-    *(kernel_device_param("host", lanes, False) for lanes in (1, 4, 32)),
-    *(kernel_device_param("host", lanes, True) for lanes in (1, 4)),
-    *(kernel_device_param("cupy", lanes, False) for lanes in (1, 4, 8, 32)),
-    *(kernel_device_param("cupy", lanes, True) for lanes in (1, 4, 32))],
+@pytest.mark.parametrize("kernel_backend, lanes", [
+    *(kernel_device_param("host", lanes) for lanes in (1, 4, 32)),
+    *(kernel_device_param("cupy", lanes) for lanes in (1, 4, 8, 32))],
     indirect=["kernel_backend"])
-def test_each_stage_matches_numpy(kernel_backend, precision, size, lanes, neighbor_list):
+def test_each_stage_matches_numpy(kernel_backend, precision, size, lanes):
     """Every stage of one all-terms step, with one thread per particle and with lane groups
-    splitting the neighbour loops, walking the cells or reading the step's pair list (the
-    compressed cloud has particles with more pairs than the list holds: they walk the cells),
-    against the NumPy stage."""
-    from pbfcli.backends.abi import NEIGHBOR_CAPACITY
+    splitting the neighbour loops over the cells, against the NumPy stage."""
     from pbfcli.backends.cupy_backend import CupyBackend
 
     scene = all_terms_scene(precision, size)
     params, _, sim = pair(scene, "cpu")
     cpu = sim.backend
-    gpu = CupyBackend(params, cpu.n, lanes=lanes, neighbor_list=neighbor_list)
+    gpu = CupyBackend(params, cpu.n, lanes=lanes)
     assert gpu.variant.lanes == lanes and gpu.variant.hashed_grid == (size > 1.0)
-    assert gpu.variant.neighbor_list == neighbor_list
     x, v = random_cloud(params, cpu.n, seed=7)
     for b in (gpu, cpu):
         b.set_state(x.astype(params.dtype), v.astype(params.dtype))
@@ -179,9 +173,6 @@ def test_each_stage_matches_numpy(kernel_backend, precision, size, lanes, neighb
                                "update_velocity", "apply_vorticity", "apply_viscosity",
                                "commit_positions"]
     assert rel_err(gpu.frame_density(), cpu.frame_density()) < STAGE_TOL[precision]
-    if neighbor_list:
-        counts = gpu.dev.download(gpu.neighbor_count)
-        assert (counts <= NEIGHBOR_CAPACITY).any() and (counts > NEIGHBOR_CAPACITY).any()
 
 
 #: vorticity confinement (E7) far past sense: its velocity change overflows |v|^2 in the working
@@ -216,23 +207,6 @@ def test_the_speed_limit_holds_a_blow_up_as_numpy_does(kernel_backend, precision
     sim.step()
     for backend in (sim.backend.subject, sim.backend.reference):
         assert_held_at_the_limit(backend)
-
-
-@pytest.mark.parametrize("kernel_backend", [kernel_device_param(d) for d in ("host", "cupy")],
-                         indirect=True)
-def test_the_pair_list_gives_the_cell_walks_bits(kernel_backend):
-    """One lane per particle visits the same pairs in the same order from the list as from the
-    cells: 30 steps of a dam break end in the same bits either way."""
-    scene = load_scene(CONFIGS[[p.name for p in CONFIGS].index("dam_break.toml")],
-                       ["fluid.spacing=0.03", "simulation.precision=float32"])
-    states = []
-    for neighbor_list in (False, True):
-        sim = Simulation(scene, backend=kernel_backend,
-                         backend_options={"lanes": 1, "neighbor_list": neighbor_list})
-        sim.advance(30)
-        states.append(sim.state())
-    for a, b in zip(*states):
-        np.testing.assert_array_equal(a, b)
 
 
 def _small(path: Path, target: int = 2500) -> list[str]:

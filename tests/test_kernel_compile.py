@@ -47,10 +47,6 @@ VARIANTS = all_variants() + [
     for switches in ((), ("hashed_grid",), ("double", "tensile", "vorticity", "viscosity",
                                             "obstacles", "solver_scale", "solver_average",
                                             "chebyshev", "warm_start"))] + [
-    KernelVariant(lanes=lanes, neighbor_list=True, **dict.fromkeys(switches, True))
-    for lanes in (1, 4)
-    for switches in ((), ("hashed_grid",), ("double", "tensile", "vorticity", "viscosity",
-                                            "obstacles", "chebyshev", "warm_start"))] + [
     KernelVariant(inflow=True, **dict.fromkeys(switches, True))  # emitters and sinks
     for switches in ((), ("double", "hashed_grid", "tensile", "viscosity"))]
 

@@ -221,9 +221,6 @@ SCAN_TILE = SCAN_THREADS * SCAN_ITEMS  # keys per scan block
 #: Threads of the frame-sums kernel (at most): each sums a fixed grid-stride subset of the
 #: particles, so the rows the host combines, and their order, depend on the count alone.
 FRAME_SUM_THREADS = 16384
-#: Pair partners a particle's list holds (32 at rest on the h = 2 s lattice); a particle with
-#: more walks the cells.
-NEIGHBOR_CAPACITY = 48
 
 
 def frame_sum_threads(n_particles: int) -> int:
@@ -310,10 +307,6 @@ CONSTS_ARG = _in("consts", "PbfConsts", False)
 OBSTACLES_ARG = _in("obstacles", "real", False)  # [n_obstacles * OBSTACLE_STRIDE]
 START = _in("start", "int", False)  # [n_buckets + 1] cell ranges of the sorted order
 M = Arg("m", "int")  # cell-table size
-#: the step's pair list (KernelVariant.neighbor_list; null pointers without it):
-#: [NEIGHBOR_CAPACITY * n] partners, column-major, and [n] partner counts
-NEIGHBORS = Arg("neighbors", "int", "in", False, True)
-NEIGHBOR_COUNT = Arg("neighbor_count", "int", "in", True, True)
 
 KERNELS: dict[str, Kernel] = {k.name: k for k in (
     Kernel("pbf_predict", PER_PARTICLE, (
@@ -339,19 +332,14 @@ KERNELS: dict[str, Kernel] = {k.name: k for k in (
         N, _in("order", "int"), _in("x", "real4"), _in("v", "real4"), _in("p", "real4"),
         _in("id", "int"), _out("x_out", "real4"), _out("v_out", "real4"),
         _out("p0_out", "real4"), _out("id_out", "int"))),
-    Kernel("pbf_neighbors", PER_PARTICLE, (
-        N, CONSTS_ARG, _in("p0", "real4"), START, _out("neighbors", "int", False),
-        _out("neighbor_count", "int")), term="neighbor_list"),
     Kernel("pbf_gather_positions", PER_PARTICLE, (
         N, _in("order", "int"), _in("pos", "real4"), _in("id", "int"),
         _out("pos_out", "real4"), _out("id_out", "int"))),
     Kernel("pbf_lambda", PER_PARTICLE_GROUP, (
-        N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
-        NEIGHBOR_COUNT,
+        N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START,
         _out("lambda_out", "real"), _out("rho_out", "real"))),
     Kernel("pbf_delta", PER_PARTICLE_GROUP, (
-        N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
-        NEIGHBOR_COUNT,
+        N, CONSTS_ARG, OBSTACLES_ARG, _in("p0", "real4"), _in("p", "real4"), START,
         _in("lambdas", "real"), _out("p_out", "real4", nullable=True),
         _out("delta_out", "real4", nullable=True),
         Arg("p_prev", "real4", "in", True, True), Arg("solver", "double", "in", False, True),
@@ -399,16 +387,13 @@ KERNELS: dict[str, Kernel] = {k.name: k for k in (
         N, CONSTS_ARG, Arg("threads", "int"), _in("x", "real4"), _in("v", "real4"),
         _in("rho", "real"), _out("sums_out", "double", False))),
     Kernel("pbf_vorticity_omega", PER_PARTICLE_GROUP, (
-        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
-        NEIGHBOR_COUNT, _in("v", "real4"),
+        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, _in("v", "real4"),
         _out("omega_out", "real4")), term="vorticity"),
     Kernel("pbf_vorticity_apply", PER_PARTICLE_GROUP, (
-        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
-        NEIGHBOR_COUNT, _in("omega", "real4"),
+        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, _in("omega", "real4"),
         _inout("v", "real4")), term="vorticity"),
     Kernel("pbf_viscosity", PER_PARTICLE_GROUP, (
-        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, NEIGHBORS,
-        NEIGHBOR_COUNT, _in("v", "real4"),
+        N, CONSTS_ARG, _in("p0", "real4"), _in("p", "real4"), START, _in("v", "real4"),
         _out("v_out", "real4")), term="viscosity"),
 )}
 
@@ -455,8 +440,6 @@ def cuda_header() -> str:
         "",
         "// a row of the frame's sums (frame.cu; pbfcli/metrics.py FRAME_SUMS): column indices",
         f"#define PBF_FRAME_SUMS {len(FRAME_SUMS)}",
-        "// the step's pair list (grid.cu pbf_neighbors): partners a particle's list holds",
-        f"#define PBF_NEIGHBOR_CAP {NEIGHBOR_CAPACITY}",
         *[f"#define PBF_SUM_{name.upper()} {i}" for i, name in enumerate(FRAME_SUMS)],
         "",
         "// the cell-table scan (grid.cu): threads per block, keys per thread, keys per block",

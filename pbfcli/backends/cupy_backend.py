@@ -36,7 +36,7 @@ from ..metrics import FRAME_SUMS, reduce_sums
 from ..params import SimParams
 from .base import READABLE, Backend, FrameBuffers
 from .abi import FRAME_STRIDE as OBSTACLE_FRAME_WIDTH
-from .abi import (NEIGHBOR_CAPACITY, RESIDUAL_CHUNK, SCAN_TILE, SOLVER_SLOTS, Grid,
+from .abi import (RESIDUAL_CHUNK, SCAN_TILE, SOLVER_SLOTS, Grid,
                   frame_sum_threads, motion_rows, motion_start, pack_consts, pack_obstacles)
 from .device import Device
 from .kernels import DEFAULT_BLOCK, KernelVariant, lanes_for
@@ -51,9 +51,6 @@ DENSE_CELLS_MIN = 1 << 18
 #: Fraction of the free device memory a simulation may take.
 MEMORY_FRACTION = 0.9
 SPEED2_MAX = FRAME_SUMS.index("speed2_max")
-#: Fewest particles for the default pair list, and the share of free memory it may take.
-NEIGHBOR_LIST_MIN = 1 << 62  # off by default until measured faster
-NEIGHBOR_LIST_MEMORY_FRACTION = 0.5
 #: Rows of the state uploaded at a time by set_state.
 UPLOAD_ROWS = 1 << 22
 #: Shortest interval worth capturing in a CUDA graph (a capture costs about one eager run).
@@ -61,13 +58,12 @@ GRAPH_MIN_STEPS = 2
 #: Rows first allocated for the particles near an inlet (pbf_inlet_near; grown when more come).
 NEAR_ROWS = 256
 #: The arrays allocated for the capacity (see CupyBackend.resize) and what their rows count:
-#: particles, pair-list slots, frame-sum threads, or the residual's partial sums
+#: particles, frame-sum threads, or the residual's partial sums
 CAPACITY_ARRAYS = {name: "particle" for name in (
     "x", "v", "spare_x", "spare_v", "p0", "p_a", "p_b", "omega", "lam", "rho", "id",
-    "spare_id", "key", "unsorted", "order", "neighbor_count", "lam_sum", "lam_warm",
+    "spare_id", "key", "unsorted", "order", "lam_sum", "lam_warm",
     "frame_rho")}
-CAPACITY_ARRAYS.update(neighbors="neighbors", _speed_sums="sums", parts_a="parts",
-                       parts_b="parts_of_parts")
+CAPACITY_ARRAYS.update(_speed_sums="sums", parts_a="parts", parts_b="parts_of_parts")
 
 
 def grid_layout(params: SimParams, n_particles: int) -> Grid:
@@ -81,11 +77,10 @@ def grid_layout(params: SimParams, n_particles: int) -> Grid:
     return Grid(dims, buckets, True, 1.0 / cell)
 
 
-def bytes_needed(params: SimParams, n_particles: int, frames: bool = False,
-                 neighbor_list: bool = False) -> int:
+def bytes_needed(params: SimParams, n_particles: int, frames: bool = False) -> int:
     """Device bytes the backend allocates for a scene: state, scratch and cell tables; with
     ``frames`` what writing frames adds (the frame density and the export arrays, allocated at
-    the first frame); with ``neighbor_list`` the step's pair list."""
+    the first frame)."""
     real = params.dtype.itemsize
     chebyshev = params.solver is not None and params.solver.chebyshev
     vectors = 6 + (1 if params.vorticity_epsilon is not None else 0) \
@@ -97,8 +92,6 @@ def bytes_needed(params: SimParams, n_particles: int, frames: bool = False,
         scalars_int += 2  # emitters and sinks: the compaction's keep flags and ranks
     if frames:
         scalars_real += 1 + 3 * 3 + 1  # frame density; exported state, world, velocity, density
-    if neighbor_list:
-        scalars_int += NEIGHBOR_CAPACITY + 1
     _, buckets, _, _ = grid_layout(params, n_particles)
     tiles = -(-(buckets + 1) // SCAN_TILE)
     residual_parts = 2 * 8 * (n_particles // RESIDUAL_CHUNK + 1) if chebyshev else 0
@@ -106,31 +99,17 @@ def bytes_needed(params: SimParams, n_particles: int, frames: bool = False,
             + (2 * buckets + 1 + tiles) * 4 + residual_parts + (1 << 16))
 
 
-def check_device_memory(params: SimParams, capacity: int, dev,
-                        neighbor_list: bool | None = None) -> bool:
+def check_device_memory(params: SimParams, capacity: int, dev) -> None:
     """Refuse a scene whose ``capacity`` particles need more of the device's free memory than
-    the backend may take; returns whether the step's pairs are listed (``neighbor_list``, or
-    where None, :func:`use_neighbor_list`)."""
+    the backend may take."""
     free, total = dev.memory()
-    if neighbor_list is None:
-        neighbor_list = use_neighbor_list(params, capacity, free)
-    need = bytes_needed(params, capacity, neighbor_list=bool(neighbor_list))
+    need = bytes_needed(params, capacity)
     if need > MEMORY_FRACTION * free:
         raise InputError(
             f"{capacity:,} particles need about {need / 2**30:.2f} GiB on the GPU "
             f"({need / max(1, capacity):.0f} B/particle), more than the "
             f"{free / 2**30:.2f} GiB free of {total / 2**30:.1f} GiB on {dev.name}; "
             "use a larger fluid.spacing")
-    return bool(neighbor_list)
-
-
-def use_neighbor_list(params: SimParams, n_particles: int, free_bytes: int) -> bool:
-    """Whether a scene gets the step's pair list by default: from NEIGHBOR_LIST_MIN particles
-    (below, the lane groups keep the cell walk short and the list's build would cost more
-    than it saves), where the list and frames fit in half the free memory."""
-    return (n_particles >= NEIGHBOR_LIST_MIN and
-            bytes_needed(params, n_particles, frames=True, neighbor_list=True)
-            <= NEIGHBOR_LIST_MEMORY_FRACTION * free_bytes)
 
 
 def largest_count(params: SimParams, free_bytes: int, frames: bool = False) -> int:
@@ -154,12 +133,11 @@ class CupyBackend(Backend):
 
     def __init__(self, params: SimParams, n_particles: int, block: int = DEFAULT_BLOCK,
                  lanes: int | None = None, device: Device | None = None,
-                 neighbor_list: bool | None = None, capacity: int | None = None):
+                 capacity: int | None = None):
         """``lanes``: threads per particle in the neighbour loops; None picks them from the
         particle count and the device (kernels.lanes_for). ``device``: where the kernels run
         (None: the one :func:`pbfcli.backends.kernel_device` gives, CuPy's by default).
-        ``neighbor_list``: list each step's pairs once for the iterations (None: where it is
-        faster and the memory allows, :func:`use_neighbor_list`). ``capacity``: the most
+        ``capacity``: the most
         particles :meth:`resize` may give it (emitters, sinks): every array is allocated for
         that many once, and the stages run on the first ``n`` rows (None: ``n_particles``)."""
         super().__init__(params, n_particles)
@@ -170,12 +148,11 @@ class CupyBackend(Backend):
         self.dev = dev = device
         self.grid = grid_layout(params, self.capacity)
         self.dims, self.n_buckets = self.grid.dims, self.grid.n_buckets
-        self.neighbor_list = check_device_memory(params, self.capacity, dev, neighbor_list)
+        check_device_memory(params, self.capacity, dev)
         if lanes is None:
             lanes = lanes_for(self.capacity, dev.resident_threads)
         self.variant = KernelVariant.for_params(params, hashed_grid=self.grid.hashed,
-                                                block=block, lanes=lanes,
-                                                neighbor_list=self.neighbor_list)
+                                                block=block, lanes=lanes)
         self._kernels = dev.load(self.variant)  # compiled and loaded before any capture
         self.block = block
         dt, n = params.dtype, self.capacity
@@ -190,10 +167,6 @@ class CupyBackend(Backend):
         self.start = dev.zeros(self.n_buckets + 1, np.int32)
         self.tiles = -(-self.n_buckets // SCAN_TILE)
         self.tile_sums = dev.zeros(self.tiles, np.int32)
-        self.neighbors = self.neighbor_count = None
-        if self.neighbor_list:
-            self.neighbors = dev.zeros(NEIGHBOR_CAPACITY * n, np.int32)
-            self.neighbor_count = dev.zeros(n, np.int32)
         host_consts, host_obstacles = pack_consts(params, self.grid), pack_obstacles(params)
         self.consts = dev.zeros(host_consts.shape, host_consts.dtype)
         self.obstacles = dev.zeros(host_obstacles.shape, host_obstacles.dtype)
@@ -258,16 +231,13 @@ class CupyBackend(Backend):
         self._bound = self.variant.bind(null=dev.null, common={
             "n": self.n, "consts": self.consts, "obstacles": self.obstacles, "start": self.start,
             "count": self.count, "m": self.n_buckets, "tiles": self.tiles,
-            "tile_sums": self.tile_sums, "neighbors": self.neighbors,
-            "neighbor_count": self.neighbor_count})
+            "tile_sums": self.tile_sums})
 
     # ------------------------------------------------------------------ capacity
     def _rows(self, kind: str, n: int) -> int:
         """Rows of an array of ``kind`` (CAPACITY_ARRAYS) that ``n`` particles use."""
         if kind == "particle":
             return n
-        if kind == "neighbors":
-            return NEIGHBOR_CAPACITY * n
         if kind == "sums":
             return frame_sum_threads(n)
         parts = -(-n // RESIDUAL_CHUNK)  # the residual's partial sums
@@ -321,7 +291,7 @@ class CupyBackend(Backend):
                   self.lam_warm,
                   self.lam, self.rho, self.id, self.spare_id, self.key, self.unsorted, self.order,
                   self.count, self.start, self.tile_sums, self.consts, self.obstacles,
-                  self.frame_rho, self._speed_sums, self.neighbors, self.neighbor_count,
+                  self.frame_rho, self._speed_sums,
                   self.keep, self.rank, self.rank_tiles, self.sinks, self.near_place,
                   self.near_found, self.near_x, self.near_v]
         if self._frame_out is not None:
@@ -555,8 +525,6 @@ class CupyBackend(Backend):
         self.v, self.spare_v = self.spare_v, self.v
         self.id, self.spare_id = self.spare_id, self.id
         self.p = self.p_prev = self.p0
-        if self.neighbor_list:
-            self._launch("pbf_neighbors", p0=self.p0)
         self._grid_valid = True
 
     def compute_lambda(self):

@@ -51,7 +51,6 @@ class KernelVariant:
     viscosity: bool = False
     obstacles: bool = False
     hashed_grid: bool = False
-    neighbor_list: bool = False  # the step's pairs listed once (pbf_neighbors) for the iterations
     solver_scale: bool = False  # Δp scaled by omega (over-relaxation, pbfcli.solver)
     solver_average: bool = False  # ... and divided by the constraint count n_i
     chebyshev: bool = False  # Chebyshev semi-iteration: pbf_solver_check and its sums exist
@@ -64,14 +63,14 @@ class KernelVariant:
 
     @classmethod
     def for_params(cls, params, hashed_grid: bool, block: int = DEFAULT_BLOCK,
-                   lanes: int = 1, neighbor_list: bool = False) -> "KernelVariant":
+                   lanes: int = 1) -> "KernelVariant":
         """The variant a scene needs (its SimParams), chosen once when the backend is built."""
         return cls(double=params.precision == "float64",
                    tensile=params.tensile is not None,
                    vorticity=params.vorticity_epsilon is not None,
                    viscosity=params.xsph is not None,
                    obstacles=bool(params.obstacles),
-                   hashed_grid=hashed_grid, neighbor_list=neighbor_list,
+                   hashed_grid=hashed_grid,
                    solver_scale=params.solver is not None and params.solver.scaled,
                    solver_average=params.solver is not None and params.solver.average,
                    chebyshev=params.solver is not None and params.solver.chebyshev,
@@ -111,12 +110,25 @@ class KernelVariant:
         return "-".join(["f64" if self.double else "f32", *on, f"b{self.block}", f"l{self.lanes}"])
 
 
+#: The switches of the physics' terms and the grid, of which :func:`all_variants` builds every
+#: combination; the others (KernelVariant's remaining booleans) extend a stage or add kernels.
+TERM_SWITCHES = ("double", "tensile", "vorticity", "viscosity", "obstacles", "hashed_grid")
+
+
 def all_variants(block: int = DEFAULT_BLOCK, lanes: int = 1) -> list[KernelVariant]:
-    """Every combination of the scene's switches (what the compile check in CI builds; the
-    neighbour list, which touches no term, is built with every term on and off)."""
-    names = ("double", "tensile", "vorticity", "viscosity", "obstacles", "hashed_grid")
-    return [KernelVariant(**dict(zip(names, bits)), block=block, lanes=lanes)
-            for bits in itertools.product((False, True), repeat=len(names))]
+    """A covering set of the switches, not every combination (what the compile check in CI
+    builds): every combination of :data:`TERM_SWITCHES`; then, in float32 with every other term
+    on, each remaining switch on its own, and every switch at once. The remaining switches are
+    not compiled in float64 here."""
+    others = [f.name for f in fields(KernelVariant)
+              if f.type in (bool, "bool") and f.name not in TERM_SWITCHES]
+    terms = [dict(zip(TERM_SWITCHES, bits))
+             for bits in itertools.product((False, True), repeat=len(TERM_SWITCHES))]
+    every_term = {**dict.fromkeys(TERM_SWITCHES, True), "double": False}
+    extended = [{**every_term, name: True} for name in others]
+    everything = {**every_term, **dict.fromkeys(others, True)}
+    return [KernelVariant(**switches, block=block, lanes=lanes)
+            for switches in (*terms, *extended, everything)]
 
 
 #: (largest particle count as a fraction of the card's resident threads, lanes), from the lane
