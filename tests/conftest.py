@@ -16,6 +16,7 @@ import pbfcli
 from pbfcli.examples import examples_folder
 from pbfcli import backends
 from tests.host_device import GXX, HostDevice
+from tests.scenes import scene_text, write_scene
 
 REPO = Path(__file__).resolve().parents[1]
 #: the example scenes of the pbfcli under test (the installed package's, when it is installed)
@@ -82,36 +83,22 @@ def any_backend(request, monkeypatch) -> str:
     _use_kernel_device(request.param, monkeypatch)
     return "gpu"
 
-SMALL_BLOCK = """
-[simulation]
-steps = {steps}
-dt = 0.004
-iterations = {iterations}
-precision = "{precision}"
-backend = "cpu"
-
-[fluid]
-spacing = 0.05
-
-[[fluid.block]]
-min = [0.0, 0.0, 0.0]
-max = [0.3, 0.3, 0.3]
-
-[domain]
-max = [0.6, 0.6, 0.3]
-
-[output]
-fps = 125
-"""
-
-
 def small_scene_text(steps: int = 10, iterations: int = 4, precision: str = "float64") -> str:
-    return SMALL_BLOCK.format(steps=steps, iterations=iterations, precision=precision)
+    """The tiny test scene (tests/scenes.py) with its step and iteration counts and precision."""
+    return scene_text({"simulation.steps": steps, "simulation.iterations": iterations,
+                       "simulation.precision": precision})
 
 
 @pytest.fixture
 def small_scene_text_factory():
     return small_scene_text
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    """``scene_file(changes=None, name="scene.toml")``: the tiny test scene with ``changes``
+    (tests/scenes.py) written into the test's folder; returns its path."""
+    return lambda changes=None, name="scene.toml": write_scene(tmp_path, changes, name)
 
 
 @pytest.fixture

@@ -9,30 +9,17 @@ import pytest
 from pbfcli import Simulation, loads_scene
 from pbfcli.errors import InputError
 from pbfcli.params import SPEED_LIMIT_TOLERANCE
-
-BASE = """
-[simulation]
-steps = {steps}
-dt = 0.004
-iterations = 4
-precision = "float32"
-[fluid]
-spacing = 0.05
-[[fluid.block]]
-min = [{x0}, {y0}, {z0}]
-max = [{x1}, {y1}, {z1}]
-[domain]
-min = [{dx0}, {dy0}, {dz0}]
-max = [{dx1}, {dy1}, {dz1}]
-"""
-
+from tests import scenes
 
 def scene_text(offset=0.0, block=((0.0, 0.0, 0.0), (0.3, 0.3, 0.3)), domain_max=(0.6, 0.6, 0.3),
                steps=40):
-    (x0, y0, z0), (x1, y1, z1) = [[c + offset for c in corner] for corner in block]
-    dx1, dy1, dz1 = [c + offset for c in domain_max]
-    return BASE.format(steps=steps, x0=x0, y0=y0, z0=z0, x1=x1, y1=y1, z1=z1,
-                       dx0=offset, dy0=offset, dz0=offset, dx1=dx1, dy1=dy1, dz1=dz1)
+    """The tiny scene in float32 (backend and frame rate left to their defaults), its block and
+    domain moved by ``offset`` on every axis."""
+    low, high = [[c + offset for c in corner] for corner in block]
+    return scenes.scene_text({
+        "simulation.steps": steps, "simulation.precision": "float32", "simulation.backend": None,
+        "output": None, "fluid.block.0.min": low, "fluid.block.0.max": high,
+        "domain.min": [offset] * 3, "domain.max": [c + offset for c in domain_max]})
 
 
 def cfl_dt(spacing=0.05, speed=2.0):

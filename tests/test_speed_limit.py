@@ -14,31 +14,17 @@ from pbfcli import Simulation, Trajectory, loads_scene, run_scene
 from pbfcli.info import format_info, trajectory_info
 from pbfcli.run import SPEED_LIMIT_FAIL_FRACTION, SPEED_LIMIT_WARN_FRACTION, RunWarning
 from tests.conftest import assert_one_line_error
+from tests.scenes import scene_document, scene_text, toml_text
 
-#: 216 particles in a box, vorticity confinement on (E7), on the NumPy reference
-VORTEX_BOX = """
-[simulation]
-duration = 0.08
-dt = 0.004
-iterations = 2
-precision = "{precision}"
-backend = "numpy"
-[fluid]
-spacing = 0.05
-[[fluid.block]]
-min = [0.0, 0.0, 0.0]
-max = [0.3, 0.3, 0.3]
-[domain]
-max = [0.6, 0.6, 0.3]
-[physics.vorticity]
-epsilon = {epsilon}
-[output]
-fps = 25
-"""
+#: the tiny scene's 216 particles for 0.08 s at 25 fps, on the NumPy reference
+VORTEX_BOX = {"simulation.steps": None, "simulation.duration": 0.08, "simulation.iterations": 2,
+              "simulation.backend": "numpy", "output.fps": 25}
 
 
 def vortex_box(epsilon: float, precision: str = "float32") -> str:
-    return VORTEX_BOX.format(epsilon=epsilon, precision=precision)
+    """The box with vorticity confinement on (E7)."""
+    return scene_text({**VORTEX_BOX, "simulation.precision": precision,
+                       "physics.vorticity.epsilon": epsilon})
 
 
 def numpy_backend(precision: str):
@@ -114,19 +100,18 @@ def test_a_normal_vortex_run_holds_no_particle_and_says_nothing(tmp_path):
     assert len(held) == 3 and not held.any()
 
 
-#: the vortex box without vorticity, and a small block thrown faster than h / dt beside it
-THROWN = vortex_box(0.0005).replace("[physics.vorticity]\nepsilon = 0.0005\n", "") + """
-[[fluid.block]]
-min = [0.45, 0.0, 0.0]
-max = [0.55, 0.1, 0.1]
-velocity = [{speed}, 0.0, 0.0]
-"""
+def thrown(speed: float) -> str:
+    """The vortex box without vorticity, and a small block thrown at ``speed`` beside it."""
+    doc = scene_document({**VORTEX_BOX, "simulation.precision": "float32"})
+    doc["fluid"]["block"].append({"min": [0.45, 0.0, 0.0], "max": [0.55, 0.1, 0.1],
+                                  "velocity": [speed, 0.0, 0.0]})
+    return toml_text(doc)
 
 
 def test_a_few_particles_at_the_limit_warn_once_after_the_run_and_show_in_info(tmp_path):
     """8 of 224 particles start at twice the limit: frame 0 counts them, the run goes on, and
     warns once; `pbf info` shows the metric."""
-    text = THROWN.format(speed=2 * 0.1 / 0.004)
+    text = thrown(speed=2 * 0.1 / 0.004)
     with pytest.warns(RunWarning, match="speed limiter held") as caught:
         run_scene(loads_scene(text), tmp_path / "thrown.h5")
     assert len([w for w in caught if "speed limiter" in str(w.message)]) == 1

@@ -1,0 +1,100 @@
+"""The tests' scenes as TOML text: one ordinary tiny scene and the keys a test changes in it.
+
+``scene_text({"simulation.steps": 4, "physics.vorticity.epsilon": 0.1})`` is the tiny scene
+(216 particles in a 0.6 x 0.6 x 0.3 m tank, on the CPU) with those keys set; a value of None
+takes a key out. Texts that are the input under test (malformed TOML, fuzz inputs, byte-order
+marks) stay literal in their tests.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from pathlib import Path
+
+#: 216 particles (a 0.3 m cube at spacing 0.05) in a 0.6 x 0.6 x 0.3 m tank, 10 steps
+SMALL_SCENE = {
+    "simulation": {"steps": 10, "dt": 0.004, "iterations": 4, "precision": "float64",
+                   "backend": "cpu"},
+    "fluid": {"spacing": 0.05,
+              "block": [{"min": [0.0, 0.0, 0.0], "max": [0.3, 0.3, 0.3]}]},
+    "domain": {"max": [0.6, 0.6, 0.3]},
+    "output": {"fps": 125},
+}
+
+
+def scene_document(changes: dict | None = None, base: dict = SMALL_SCENE) -> dict:
+    """``base`` (a scene document) with each dotted key of ``changes`` set, or taken out where
+    its value is None; a number in a key indexes an array of tables (``fluid.block.0.max``)."""
+    doc = copy.deepcopy(base)
+    for key, value in (changes or {}).items():
+        *path, last = key.split(".")
+        node = doc
+        for part in path:
+            node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
+        if isinstance(node, list):
+            node[int(last)] = value
+        elif value is None:
+            node.pop(last, None)
+        else:
+            node[last] = copy.deepcopy(value)
+    return doc
+
+
+def scene_text(changes: dict | None = None, base: dict = SMALL_SCENE) -> str:
+    """The TOML text of :func:`scene_document`. ``[output]`` is written last, so that a test
+    may append a key of it to the text."""
+    return toml_text(scene_document(changes, base))
+
+
+def write_scene(folder: Path, changes: dict | None = None, name: str = "scene.toml",
+                base: dict = SMALL_SCENE) -> Path:
+    """:func:`scene_text` written to ``folder / name``; returns the path."""
+    path = Path(folder) / name
+    path.write_text(scene_text(changes, base))
+    return path
+
+
+def toml_text(doc: dict) -> str:
+    """A scene document (sections of keys, tables and arrays of tables) as TOML."""
+    lines: list[str] = []
+    order = sorted(doc, key=lambda section: section == "output")  # stable: output last
+    for section in order:
+        _table(lines, [section], doc[section])
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _table(lines: list[str], path: list[str], table, array: bool = False) -> None:
+    if isinstance(table, list):  # an array of tables
+        for item in table:
+            _table(lines, path, item, array=True)
+        return
+    name = ".".join(path)
+    nested = [(key, value) for key, value in table.items()
+              if isinstance(value, dict) or (isinstance(value, list) and value
+                                             and all(isinstance(v, dict) for v in value))]
+    keys = [(key, value) for key, value in table.items() if (key, value) not in nested]
+    if keys or array or not nested:  # a table of tables only needs no header of its own
+        lines += ["", f"[[{name}]]" if array else f"[{name}]"]
+        lines += [f"{key} = {_value(value)}" for key, value in keys]
+    for key, value in nested:
+        _table(lines, [*path, key], value)
+
+
+def _value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        return repr(value) if math.isfinite(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_value(v)}" for k, v in value.items()) + " }"
+    raise TypeError(f"no TOML for {value!r}")
