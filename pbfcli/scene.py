@@ -429,6 +429,10 @@ def parse_document(text: str, fmt: str, source: str = "<scene>") -> dict:
             mark = exc.problem_mark or exc.context_mark
             line = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown line"
             raise InputError(f"{source}: malformed YAML at {line}: {exc.problem or exc}") from None
+        except yaml.reader.ReaderError as exc:  # a character YAML does not allow, at an offset
+            code = exc.character if isinstance(exc.character, int) else ord(exc.character[:1] or " ")
+            raise InputError(f"{source}: malformed YAML at character {exc.position + 1}: "
+                             f"#x{code:04x}: {exc.reason}") from None
         except yaml.YAMLError as exc:
             raise InputError(f"{source}: malformed YAML: {exc}") from None
         except ValueError as exc:

@@ -30,13 +30,9 @@ BASE_PARSED = {"toml": tomllib.loads(BASE_TOML), "yaml": yaml.safe_load(yaml.saf
 
 
 def refusal_is_one_line(exc: InputError) -> None:
-    """A refusal says what is wrong on one line. PyYAML's reader errors (a control character in
-    the text) carry a second line 'in "<unicode string>", position N', which the CLI prints
-    escaped on the same line (errors.one_line)."""
+    """A refusal says what is wrong on one line."""
     lines = str(exc).splitlines()
-    assert lines and lines[0].strip(), str(exc)
-    assert len(lines) == 1 or (len(lines) == 2 and "malformed YAML" in lines[0]
-                               and lines[1].lstrip().startswith('in "<unicode string>"')), str(exc)
+    assert len(lines) == 1 and lines[0].strip(), str(exc)
 
 
 def scene_or_input_error(text: str, fmt: str):
