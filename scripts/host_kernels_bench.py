@@ -8,9 +8,10 @@ iterations), at each thread count of ``--threads``:
 - ``numba``: the cpu backend, NUMBA_NUM_THREADS threads;
 - ``host``: the gpu backend on tests/host_device.py's HostDevice (g++ -O2, each grid split over
   std::threads);
-- ``openmp``: the same, built with -O3 -march=native -fopenmp, each grid an OpenMP parallel-for;
-- ``openmp-list``: that build with the gpu backend's optional pair list (``neighbor_list``: the
-  iterations visit the step's listed pairs, as Numba's lists, instead of walking 27 cells).
+- ``openmp``: the same, built with -O3 -march=native -fopenmp, each grid an OpenMP parallel-for.
+
+The kernels walk the 27 cells around a particle in every iteration, as the GPU does; Numba's
+loops visit a pair list built once a step (docs/design.md §8 weighs the two).
 
 Every measurement is a process of its own. Each kind gets a cold cache folder (NUMBA_CACHE_DIR,
 or TMPDIR where the host build keeps its libraries): its first process compiles (``first
@@ -24,7 +25,7 @@ same bits. The header gives the whole run's time.
 
 Also counted: the lines of code (no blank lines, comments or docstrings) of each path.
 
-    python scripts/host_kernels_bench.py [--threads 1,2,16] [--kinds numba,host,openmp,openmp-list]
+    python scripts/host_kernels_bench.py [--threads 1,2,16] [--kinds numba,host,openmp]
         [--steps 10] [--repeat 5] [--rounds 1] [--scene dam_break] [--json PATH]
 
 prints a Markdown table (and writes every row as JSON to ``--json``).
@@ -51,8 +52,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 #: kind -> (backend name, HostDevice build or None for Numba, the backend's options)
 KINDS = {"numba": ("cpu", None, {}), "host": ("gpu", "default", {}),
-         "openmp": ("gpu", "openmp", {}),
-         "openmp-list": ("gpu", "openmp", {"neighbor_list": True})}
+         "openmp": ("gpu", "openmp", {})}
 
 
 # ---------------------------------------------------------------------------------- one run
