@@ -97,12 +97,12 @@ def test_every_warning_of_a_run_is_its_caller_s(tmp_path):
     """A RunWarning given to Python's warnings names the line that called run_scene, whether
     it is said before the first step (the expected CFL number) or after the run (the speed
     limiter), never a line of pbfcli's own."""
-    from tests.test_speed_limit import THROWN
+    from tests.test_speed_limit import thrown
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         call_line = inspect.currentframe().f_lineno + 1
-        run_scene(loads_scene(THROWN.format(speed=2 * 0.1 / 0.004)), tmp_path / "thrown.h5")
+        run_scene(loads_scene(thrown(2 * 0.1 / 0.004)), tmp_path / "thrown.h5")
     ours = [w for w in caught if issubclass(w.category, RunWarning)]
     said = {str(w.message).split(" ", 2)[1] for w in ours}
     assert {"CFL", "speed"} <= said, said  # "expected CFL number ...", "the speed limiter ..."
