@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
 import signal
@@ -13,6 +12,7 @@ import traceback
 import click
 
 from . import __version__
+from .entry import quiet_abandoned_file_errors, set_numba_cache_folder
 from .errors import PbfError, one_line
 from .extras import EXTRA_OF, MissingDependency
 
@@ -33,19 +33,11 @@ def _fail(message: str, code: int) -> None:
     sys.exit(code)
 
 
-@contextlib.contextmanager
-def _quiet_abandoned_file_errors():
-    from .trajectory import quiet_abandoned_file_errors  # h5py loads when a command runs
-
-    with quiet_abandoned_file_errors():
-        yield
-
-
 def handled(func):
     """Turn every error into one line on stderr and an exit code (2 input, 1 runtime)."""
 
     @functools.wraps(func)
-    @_quiet_abandoned_file_errors()  # a failed write is reported once, by its own line
+    @quiet_abandoned_file_errors()  # a failed write is reported once, by its own line
     def wrapper(*args, **kwargs):
         try:
             return func(*args, **kwargs)
@@ -128,10 +120,13 @@ def _warn(line: str) -> None:
 
 class _Commands(click.Group):
     """pbf's command group: click's own refusals (an unknown option, a missing argument, a
-    value out of range) are one line and exit 2 like every other error of pbf."""
+    value out of range) are one line and exit 2 like every other error of pbf. Numba's cache
+    folder is set first (:func:`set_numba_cache_folder`); each command runs inside
+    :func:`quiet_abandoned_file_errors` (:func:`handled`)."""
 
     def main(self, args=None, prog_name=None, **extra):
         extra.pop("standalone_mode", None)
+        set_numba_cache_folder()
         try:
             code = super().main(args, prog_name, standalone_mode=False, **extra)
         except click.ClickException as exc:

@@ -21,6 +21,7 @@ try the script where there is no GPU; its times say nothing about a card.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import tempfile
 from pathlib import Path
@@ -68,11 +69,18 @@ def main() -> None:
     parser.add_argument("--host-device", action="store_true",
                         help="the host-built kernels instead of a GPU (to try the script)")
     args = parser.parse_args()
+    devices = contextlib.nullcontext()
     if args.host_device:
         sys.path.append(str(Path(__file__).resolve().parents[1]))
-        from pbfcli.backends import set_kernel_device
+        from pbfcli.backends import use_kernel_device
         from tests.host_device import HostDevice
-        set_kernel_device(HostDevice)
+        devices = use_kernel_device(HostDevice)
+    with devices:
+        measure(args)
+
+
+def measure(args) -> None:
+    """Run the three cases and print their table."""
     overrides = [f"simulation.duration={args.duration}"]
     if args.spacing is not None:
         overrides.append(f"fluid.spacing={args.spacing}")

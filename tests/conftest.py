@@ -58,29 +58,30 @@ def kernel_device_param(device: str, *values, id: str | None = None):
                         id=id or "-".join(map(str, (device, *values))))
 
 
-def _use_kernel_device(device: str, monkeypatch) -> None:
+def _kernel_device(device: str):
+    """The block within which the gpu backend runs its kernels on ``device`` ("host", "cupy")."""
     from pbfcli.backends.device import CupyDevice
 
-    monkeypatch.setattr(backends, "_device_factory",
-                        HostDevice if device == "host" else CupyDevice)
+    return backends.use_kernel_device(HostDevice if device == "host" else CupyDevice)
 
 
 @pytest.fixture(params=[kernel_device_param(d) for d in KERNEL_DEVICES])
-def kernel_backend(request, monkeypatch) -> str:
+def kernel_backend(request):
     """The gpu backend, its kernels on the host ("host") or a CUDA GPU ("cupy"): what
-    ``Simulation(backend="gpu")`` and ``CupyBackend`` get during the test. Returns "gpu"."""
-    _use_kernel_device(request.param, monkeypatch)
-    return "gpu"
+    ``Simulation(backend="gpu")`` and ``CupyBackend`` get during the test. Yields "gpu"."""
+    with _kernel_device(request.param):
+        yield "gpu"
 
 
 @pytest.fixture(params=["cpu", *(kernel_device_param(d) for d in KERNEL_DEVICES)])
-def any_backend(request, monkeypatch) -> str:
-    """Every backend: NumPy ("cpu"), and the gpu backend on each kernel device. Returns the
+def any_backend(request):
+    """Every backend: NumPy ("cpu"), and the gpu backend on each kernel device. Yields the
     backend name Simulation takes."""
     if request.param == "cpu":
-        return "cpu"
-    _use_kernel_device(request.param, monkeypatch)
-    return "gpu"
+        yield "cpu"
+        return
+    with _kernel_device(request.param):
+        yield "gpu"
 
 SMALL_BLOCK = """
 [simulation]

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pbfcli.backends import abi, set_kernel_device
+from pbfcli.backends import abi, use_kernel_device
 from pbfcli.backends.device import Device
 from pbfcli.backends.kernels import variant_source
 
@@ -296,16 +296,14 @@ def _run(name, entry, threads, args) -> None:
     entry(threads, params)
 
 
-def use_host_device(monkeypatch) -> None:
-    """Run the gpu backend on :class:`HostDevice` for one test (undone after it)."""
-    from pbfcli import backends
-
-    monkeypatch.setattr(backends, "_device_factory", HostDevice)
+def use_host_device():
+    """The block within which the gpu backend runs on :class:`HostDevice`."""
+    return use_kernel_device(HostDevice)
 
 
 if __name__ == "__main__":  # `python -m tests.host_device ARGS`: `pbf ARGS` on the host device
-    set_kernel_device(HostDevice)
     from pbfcli.cli import main
 
     sys.argv = ["pbf", *sys.argv[1:]]
-    main()
+    with use_host_device():
+        main()

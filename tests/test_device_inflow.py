@@ -146,16 +146,16 @@ def _reads_per_step_and_frame(sim, reads, frames):
 def test_the_state_leaves_the_device_only_for_frames(via_host, monkeypatch):
     """With a sink (an exchange after every step) and layers due: no step reads the state back
     on the device path, every frame does; taken through the host, every step reads it."""
-    use_host_device(monkeypatch)
-    if via_host:
-        through_host(monkeypatch)
-    reads = _state_reads(monkeypatch)
-    sim = Simulation(fountain(), backend="gpu")
-    removed = sim.inflow.removed  # the pool's part inside the sink, before the first frame
-    steps, exports = _reads_per_step_and_frame(sim, reads, frames=6)
-    assert sim.inflow.removed > removed and sim.inflow.emitted.sum() > 0
-    assert all(exports)
-    if via_host:
-        assert all(steps)
-    else:
-        assert not any(steps)
+    with use_host_device():
+        if via_host:
+            through_host(monkeypatch)
+        reads = _state_reads(monkeypatch)
+        sim = Simulation(fountain(), backend="gpu")
+        removed = sim.inflow.removed  # the pool's part inside the sink, before the first frame
+        steps, exports = _reads_per_step_and_frame(sim, reads, frames=6)
+        assert sim.inflow.removed > removed and sim.inflow.emitted.sum() > 0
+        assert all(exports)
+        if via_host:
+            assert all(steps)
+        else:
+            assert not any(steps)

@@ -206,20 +206,6 @@ def test_bench_reports_the_cpu_path_and_its_compile_time(cli):
     assert re.search(r"\b\d+ threads? \(of \d+", result.output) and "JIT" in result.output
 
 
-def test_the_cache_falls_back_to_a_temporary_folder(monkeypatch):
-    """Where neither the package folder nor the user's cache folder can be written, Numba's
-    cache goes under the temporary folder (cache=True would fail otherwise)."""
-    from pbfcli.backends import numba_backend as nb
-
-    monkeypatch.setattr(numba.config, "CACHE_DIR", "")
-    monkeypatch.setattr(nb, "_writable", lambda folder: False)
-    nb._cache_folder_fallback()
-    assert numba.config.CACHE_DIR.startswith(__import__("tempfile").gettempdir())
-    monkeypatch.setattr(numba.config, "CACHE_DIR", "/given")
-    nb._cache_folder_fallback()
-    assert numba.config.CACHE_DIR == "/given"
-
-
 def test_a_nan_position_is_sorted_into_a_cell_of_the_table():
     """A NaN (a blown-up run, stopped by the run's checks) must not index outside the cell
     table: it goes to cell 0 and the step finishes."""

@@ -14,7 +14,7 @@ import pytest
 
 from pbfcli import Trajectory, load_scene, loads_scene, run_scene
 from pbfcli.info import trajectory_info
-from pbfcli.trajectory import quiet_abandoned_file_errors
+from pbfcli.entry import quiet_abandoned_file_errors
 from tests.conftest import (REPO, assert_same_datasets, frames_now, pbf_process,
                             small_scene_text, wait_for_frames)
 
@@ -139,6 +139,93 @@ def test_quiet_abandoned_file_errors_drops_only_h5pys_dealloc_reports(monkeypatc
         sys.excepthook(KeyError, KeyError("a bug"), None)
     assert (sys.unraisablehook, sys.excepthook) == before
     assert seen == ["something else", "'a bug'"]
+
+
+#: run first in a child process: no folder Numba could cache in can be written (a read-only
+#: install and home)
+READ_ONLY_FOLDERS = r"""
+import tempfile
+temporary_file = tempfile.TemporaryFile
+
+
+def refused(*args, dir=None, **kwargs):
+    if dir is not None:
+        raise PermissionError(13, "Permission denied (read-only for the test)", dir)
+    return temporary_file(*args, **kwargs)
+
+
+tempfile.TemporaryFile = refused
+"""
+
+
+def test_the_cpu_backend_changes_no_setting_of_numbas_where_it_cannot_cache(tmp_path):
+    """Importing the Numba backend leaves numba.config as it was, and with no cache folder it
+    can write it still imports: its loops are then compiled in each process."""
+    code = READ_ONLY_FOLDERS + r"""
+import os
+import numba
+os.environ.pop("NUMBA_CACHE_DIR", None)
+numba.config.CACHE_DIR = ""
+from pbfcli.backends import numba_backend
+assert numba.config.CACHE_DIR == "", numba.config.CACHE_DIR
+assert "NUMBA_CACHE_DIR" not in os.environ
+assert numba_backend._jit.keywords["cache"] is False
+print("unchanged", flush=True)
+"""
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "unchanged", proc.stdout + proc.stderr
+
+
+def test_pbf_points_numbas_cache_at_a_folder_it_can_write(cli, monkeypatch):
+    """Where Numba cannot write its own cache folders, the pbf command (not the library) names
+    one under the temporary folder, for itself and the processes it starts; where it can, or
+    NUMBA_CACHE_DIR is given, pbf leaves the setting alone."""
+    import tempfile
+
+    import numba
+
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setattr(numba.config, "CACHE_DIR", "")
+    assert cli("--version").exit_code == 0
+    assert "NUMBA_CACHE_DIR" not in os.environ and numba.config.CACHE_DIR == ""
+    namespace = {}
+    exec(READ_ONLY_FOLDERS, namespace)
+    monkeypatch.setattr(tempfile, "TemporaryFile", namespace["refused"])
+    assert cli("--version").exit_code == 0
+    folder = os.environ["NUMBA_CACHE_DIR"]
+    assert folder.startswith(tempfile.gettempdir()) and numba.config.CACHE_DIR == folder
+    monkeypatch.setenv("NUMBA_CACHE_DIR", "/given")
+    monkeypatch.setattr(numba.config, "CACHE_DIR", "/given")
+    assert cli("--version").exit_code == 0
+    assert os.environ["NUMBA_CACHE_DIR"] == numba.config.CACHE_DIR == "/given"
+
+
+def test_a_kernel_device_is_the_gpu_backends_within_its_block_only():
+    """use_kernel_device is scoped: nested blocks give the outer choice back, and another
+    thread keeps CuPy's device (the default)."""
+    import threading
+
+    from pbfcli import backends
+
+    class Marked:
+        def __init__(self, mark):
+            self.mark = mark
+
+    default = backends.gpu_available()
+    with backends.use_kernel_device(lambda: Marked("outer")):
+        assert backends.kernel_device().mark == "outer" and backends.gpu_available()[0]
+        with backends.use_kernel_device(lambda: Marked("inner")):
+            assert backends.kernel_device().mark == "inner"
+        assert backends.kernel_device().mark == "outer"
+        seen = []
+        thread = threading.Thread(target=lambda: seen.append(backends.gpu_available()))
+        thread.start()
+        thread.join()
+        assert seen == [default]
+    assert backends.gpu_available() == default
 
 
 def _caught(pid: int, number: int) -> bool:

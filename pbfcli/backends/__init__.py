@@ -5,13 +5,16 @@ core; NumPy/SciPy where Numba cannot be imported), ``numpy`` (the NumPy/SciPy re
 for by name), ``auto`` (gpu where CuPy sees a device, else cpu). CuPy is imported only when the
 GPU backend is asked for or probed (``auto``), Numba only when the cpu backend is, so a machine
 needs neither installed. The GPU backend's kernels run on a :class:`~pbfcli.backends.device.Device`:
-CuPy's CUDA device, unless :func:`set_kernel_device` swaps in another (the tests run the same
-kernels built for the host that way).
+the one passed to :class:`~pbfcli.backends.cupy_backend.CupyBackend`, or within a
+:func:`use_kernel_device` block the one its factory builds (the tests run the same kernels built
+for the host that way), else CuPy's CUDA device.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+import contextlib
+from contextvars import ContextVar
+from typing import Callable, Iterator
 
 from ..errors import BackendUnavailable, plural
 from ..params import SimParams
@@ -19,29 +22,35 @@ from .base import Backend
 
 BACKEND_NAMES = ("auto", "gpu", "cpu", "numpy")
 
-_device_factory: Callable[[], object] | None = None
+#: The kernel devices' factory of the innermost use_kernel_device block (None: CuPy's device).
+_DEVICE_FACTORY: ContextVar[Callable[[], object] | None] = ContextVar("pbf_kernel_device",
+                                                                     default=None)
 
 
-def set_kernel_device(factory: Callable[[], object] | None):
-    """Run the gpu backend's kernels on the devices ``factory()`` builds (None: CuPy's CUDA
-    device again); returns the factory it replaces."""
-    global _device_factory
-    previous, _device_factory = _device_factory, factory
-    return previous
+@contextlib.contextmanager
+def use_kernel_device(factory: Callable[[], object] | None) -> Iterator[None]:
+    """Within the block, the gpu backend builds its devices with ``factory()`` (None: CuPy's
+    CUDA device), in this thread and context only; the previous choice is back after it."""
+    token = _DEVICE_FACTORY.set(factory)
+    try:
+        yield
+    finally:
+        _DEVICE_FACTORY.reset(token)
 
 
 def kernel_device():
-    """A device for the gpu backend's kernels (see :func:`set_kernel_device`)."""
-    if _device_factory is not None:
-        return _device_factory()
+    """A device for the gpu backend's kernels (see :func:`use_kernel_device`)."""
+    factory = _DEVICE_FACTORY.get()
+    if factory is not None:
+        return factory()
     from .device import CupyDevice
     return CupyDevice()
 
 
 def gpu_available() -> tuple[bool, str]:
     """Whether the gpu backend can run: CuPy importable and seeing a CUDA device (or another
-    kernel device set); with the reason when not."""
-    if _device_factory is not None:
+    kernel device in use); with the reason when not."""
+    if _DEVICE_FACTORY.get() is not None:
         return True, ""
     try:
         import cupy

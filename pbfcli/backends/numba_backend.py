@@ -19,73 +19,53 @@ reassociation. A domain too large for a dense cell table (the GPU hashes it) is 
 binary search over the particles' sorted cell numbers instead.
 
 Compiled on first use for the precision and the terms a scene has (a term that is off is never
-compiled nor run) and cached on disk (``cache=True``: next to this module, or in the user's cache
-folder, or under the temporary folder when neither is writable), so a second process starts in a
-fraction of a second. ``NumbaBackend.jit_seconds`` is the time the construction spent compiling
-or loading.
+compiled nor run) and cached on disk where Numba has a folder it can write (``cache=True``:
+``NUMBA_CACHE_DIR`` when set, else next to this module, else the user's cache folder), so a second
+process starts in a fraction of a second. Where none of them can be written (a read-only install
+and home) the loops are compiled in every process; importing this module changes no setting of
+Numba's (the ``pbf`` command sets ``NUMBA_CACHE_DIR`` there, under the temporary folder).
+``NumbaBackend.jit_seconds`` is the time the construction spent compiling or loading.
 """
 
 from __future__ import annotations
 
-import os
 import platform
-import tempfile
 import time
 from functools import partial
 
+import numba
 import numpy as np
+from numba import prange
 
-
-def _cache_folder_fallback() -> None:
-    """Point Numba's cache at a writable folder when its own choices are not writable.
-
-    Numba caches next to the source (``__pycache__``) or else in the user's cache folder; where
-    neither can be written (a read-only install and home), ``cache=True`` would fail at import.
-    NUMBA_CACHE_DIR, when set, is used as given.
-    """
-    import numba
-
-    if numba.config.CACHE_DIR:
-        return
-    here = os.path.join(os.path.dirname(os.path.abspath(__file__)), "__pycache__")
-    candidates = [here]
-    try:
-        from numba.misc.appdirs import user_cache_dir
-        candidates.append(user_cache_dir(appname="numba"))
-    except Exception:  # an older or newer Numba without appdirs: the fallback below decides
-        pass
-    for folder in candidates:
-        if _writable(folder):
-            return
-    numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"pbfcli-numba-{os.getuid()}")
-
-
-def _writable(folder: str) -> bool:
-    try:
-        os.makedirs(folder, exist_ok=True)
-        with tempfile.TemporaryFile(dir=folder):
-            return True
-    except OSError:
-        return False
-
-
-_cache_folder_fallback()
-
-import numba  # noqa: E402  (after the cache folder is settled)
-from numba import prange  # noqa: E402
-
-from ..errors import InputError  # noqa: E402
-from ..params import SimParams  # noqa: E402
-from .abi import (MESH_HEADER, OBSTACLE_FIELDS, OBSTACLE_KINDS, OBSTACLE_STRIDE, Grid,  # noqa: E402
+from ..errors import InputError
+from ..params import SimParams
+from .abi import (MESH_HEADER, OBSTACLE_FIELDS, OBSTACLE_KINDS, OBSTACLE_STRIDE, Grid,
                   consts_dtype, motion_rows, motion_start, pack_consts, pack_obstacles)
-from .base import READABLE, Backend  # noqa: E402
-from .cupy_backend import grid_layout  # noqa: E402  (a pure function: CuPy is not imported)
+from .base import READABLE, Backend
+from .cupy_backend import grid_layout  # a pure function: CuPy is not imported
 
-#: numba.njit for the helpers and the serial passes, and for the loops over particles. The numpy
-#: error model: a float division by zero gives inf/nan as in C, no check in the loops.
-_jit = partial(numba.njit, cache=True, nogil=True, error_model="numpy")
-_parallel = partial(numba.njit, cache=True, nogil=True, error_model="numpy", parallel=True)
 
+def _cache_probe():
+    """Never called: :func:`_disk_cache_works` asks Numba to cache it."""
+
+
+def _disk_cache_works() -> bool:
+    """Whether Numba has a folder it can write to cache this module's loops in (it refuses
+    ``cache=True`` where it has none), asked without changing its settings."""
+    try:
+        numba.njit(cache=True)(_cache_probe)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return False
+    return True
+
+
+#: numba.njit for the helpers and the serial passes, and for the loops over particles, cached on
+#: disk where Numba can. The numpy error model: a float division by zero gives inf/nan as in C,
+#: no check in the loops.
+_DISK_CACHE = _disk_cache_works()
+_jit = partial(numba.njit, cache=_DISK_CACHE, nogil=True, error_model="numpy")
+_parallel = partial(numba.njit, cache=_DISK_CACHE, nogil=True, error_model="numpy",
+                    parallel=True)
 _OFFSET = dict(zip([name for name, _ in OBSTACLE_FIELDS],
                    np.cumsum([0] + [width for _, width in OBSTACLE_FIELDS[:-1]]).tolist()))
 _OB_KIND, _OB_A, _OB_B, _OB_PAD = _OFFSET["kind"], _OFFSET["a"], _OFFSET["b"], _OFFSET["pad"]

@@ -13,9 +13,9 @@ from .layout import FORMAT_VERSION, MESSAGE_LEN, POINT_FIELDS, STATUS_LEN
 from .lock import OutputLock, lock_path
 from .reader import ResumePoint, Trajectory, Verification
 from .repair import IsolationFailed, clear_write_flags, isolated, lookup3, writer_alive
-from .writer import TrajectoryWriter, abandoned_files, part_path, quiet_abandoned_file_errors
+from .writer import TrajectoryWriter, abandoned_files, part_path
 
 __all__ = ["FORMAT_VERSION", "MESSAGE_LEN", "POINT_FIELDS", "STATUS_LEN", "IsolationFailed",
            "OutputLock", "ResumePoint", "Trajectory", "TrajectoryWriter", "Verification",
            "abandoned_files", "clear_write_flags", "isolated", "lock_path", "lookup3",
-           "part_path", "quiet_abandoned_file_errors", "writer_alive"]
+           "part_path", "writer_alive"]

@@ -11,12 +11,10 @@ file-size limit leaves room for the frame.
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import gc
 import os
 import re
-import sys
 from pathlib import Path
 
 import h5py
@@ -386,7 +384,8 @@ class FrameWriteFailed(OSError):
 
 
 #: (path, file) of every trajectory this process gave up writing, kept referenced so that
-#: Python makes no further attempts to free what HDF5 cannot write
+#: Python makes no further attempts to free what HDF5 cannot write. Process-wide as HDF5's own
+#: state of those files is (it lives until the process ends); nothing outside pbfcli reads it.
 _ABANDONED: list[tuple[Path, h5py.File]] = []
 
 
@@ -396,34 +395,8 @@ def abandoned_files() -> tuple[Path, ...]:
 
     HDF5 still holds data of such a file that it cannot write, and its own shutdown at
     interpreter exit repeats the write errors and can crash on it (SIGSEGV). A program that owns
-    its process, as the ``pbf`` command does, ends with ``os._exit`` while this is not empty; the
-    library leaves that choice to it.
+    its process ends with ``os._exit`` while this is not empty, and runs inside
+    :func:`pbfcli.entry.quiet_abandoned_file_errors` so that h5py's repeats of the failure are
+    dropped: the ``pbf`` command does both; the library leaves both to the program.
     """
     return tuple(path for path, _ in _ABANDONED)
-
-
-@contextlib.contextmanager
-def quiet_abandoned_file_errors():
-    """Within: h5py's "Can't decrement id ref count" reports are dropped.
-
-    h5py reports one for every object freed after HDF5 failed to write its file (a full disk):
-    the failure itself is reported once, as a RunError, so these only repeat it. Everything else
-    still reaches the hooks in place before. Swaps ``sys.unraisablehook`` and ``sys.excepthook``
-    (Cython prints unraisable errors through the latter) for the duration, so it is for a
-    program that owns its process, such as the ``pbf`` command; the library never calls it.
-    """
-    old_unraisable, old_except = sys.unraisablehook, sys.excepthook
-
-    def unraisable(report):
-        if "decrement id ref count" not in str(report.exc_value):
-            old_unraisable(report)
-
-    def excepthook(kind, value, tb):
-        if "decrement id ref count" not in str(value):
-            old_except(kind, value, tb)
-
-    sys.unraisablehook, sys.excepthook = unraisable, excepthook
-    try:
-        yield
-    finally:
-        sys.unraisablehook, sys.excepthook = old_unraisable, old_except
