@@ -22,6 +22,7 @@ What it cannot show: races, a device's memory, fused multiply-adds, NVRTC itself
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import shutil
@@ -159,7 +160,10 @@ def compile_library(source: str, name: str, flags: tuple[str, ...] = ()) -> Path
     return lib
 
 
-_LIBRARIES: dict[str, ctypes.CDLL] = {}
+@functools.cache
+def _loaded_library(source: str, name: str) -> ctypes.CDLL:
+    """``source`` built (:func:`compile_library`) and loaded, once per source in a process."""
+    return ctypes.CDLL(str(compile_library(source, name, ("-w",))))
 
 
 def host_library(variant) -> tuple[ctypes.CDLL, tuple[abi.Kernel, ...]]:
@@ -170,9 +174,7 @@ def host_library(variant) -> tuple[ctypes.CDLL, tuple[abi.Kernel, ...]]:
                 f'{{ pbf_run_grid({k.name}, threads, {"PBF_LANES" if k.shape.lanes else 1}, args); }}'
                 for k in kernels]
     source = "\n".join([PRELUDE, LAUNCHER, variant_source(variant), *wrappers])
-    if source not in _LIBRARIES:
-        _LIBRARIES[source] = ctypes.CDLL(str(compile_library(source, variant.tag, ("-w",))))
-    return _LIBRARIES[source], kernels
+    return _loaded_library(source, variant.tag), kernels
 
 
 def _holder(value):

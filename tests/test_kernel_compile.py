@@ -55,6 +55,54 @@ VARIANTS = all_variants() + [
     for switches in ((), ("double", "hashed_grid", "tensile", "viscosity"))]
 
 
+def test_a_variant_is_compiled_once_per_device(monkeypatch):
+    """load_module compiles a variant's module once for each device it is asked on (CuPy's
+    memoize for each device, here a stand-in CuPy with two devices)."""
+    import sys
+    import types
+
+    from pbfcli.backends import kernels
+
+    compiled = []
+
+    class RawModule:
+        def __init__(self, code, backend, options):
+            self.code, self.backend, self.options = code, backend, options
+
+        def compile(self):
+            compiled.append((current["device"], self.code))
+
+    def memoize(for_each_device=False):
+        def decorate(func):
+            memo = {}
+
+            def memoized(*args):
+                key = (current["device"] if for_each_device else -1, args)
+                if key not in memo:
+                    memo[key] = func(*args)
+                return memo[key]
+            return memoized
+        return decorate
+
+    current = {"device": 0}
+    monkeypatch.setitem(sys.modules, "cupy", types.SimpleNamespace(RawModule=RawModule,
+                                                                   memoize=memoize))
+    kernels._module_compiler.cache_clear()
+    try:
+        plain, double = KernelVariant(), KernelVariant(double=True)
+        first = kernels.load_module(plain)
+        assert kernels.load_module(plain) is first and len(compiled) == 1
+        assert first.code == variant_source(plain) and first.backend == "nvrtc"
+        assert first.options == NVRTC_OPTIONS
+        kernels.load_module(double)
+        current["device"] = 1
+        assert kernels.load_module(plain) is not first
+        assert [(device, code == variant_source(plain)) for device, code in compiled] == \
+            [(0, True), (0, False), (1, True)]
+    finally:
+        kernels._module_compiler.cache_clear()  # the stand-in's memo goes with the test
+
+
 def test_lanes_follow_the_measured_steps():
     resident = 132 * 2048  # an H100 SXM: 132 SMs of 2048 threads
     measured_best = {2_057: 32, 12_800: 8, 27_716: 4, 80_771: 4, 250_776: 1, 989_825: 1}

@@ -4,9 +4,9 @@ One :class:`KernelVariant` names what a scene enables (precision, tensile, vorti
 obstacles, hashed grid) and how it is launched (block size, lanes per particle).
 :func:`variant_source` assembles its translation unit (the variant's switches, the declarations
 generated from :mod:`pbfcli.backends.abi`, ``common.cuh`` once, then every stage's ``.cu``);
-:func:`load_module` compiles
-it through NVRTC (``cupy.RawModule``) and caches one module per variant and device. A stage whose
-term is off is preprocessed away, so a scene without vorticity has no vorticity code at all.
+:func:`load_module` compiles it through NVRTC (``cupy.RawModule``), one module per variant and
+device (``cupy.memoize``). A stage whose term is off is preprocessed away, so a scene without
+vorticity has no vorticity code at all.
 Across processes CuPy keeps the compiled module in its disk cache (``CUPY_CACHE_DIR``, by default
 ``~/.cupy/kernel_cache``), keyed by the source text, the options and the compiler: a later run of
 the same variant loads it instead of compiling, so the source holds nothing that varies between
@@ -18,6 +18,7 @@ to compile every variant with nvcc (tests/test_kernel_compile.py).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import re
 from dataclasses import dataclass, fields
@@ -173,22 +174,27 @@ def variant_source(variant: KernelVariant) -> str:
     return "".join(parts)
 
 
-_MODULES: dict[tuple[KernelVariant, int], object] = {}
-
-
-def load_module(variant: KernelVariant):
-    """The compiled ``cupy.RawModule`` of a variant on the current device (cached)."""
+@functools.cache
+def _module_compiler():
+    """``variant -> compiled cupy.RawModule``, memoized by CuPy once per variant and device
+    (``cupy.memoize(for_each_device=True)``, as CuPy's own ``_pba_3d`` does); made on first use,
+    so that importing this module imports no CuPy."""
     import cupy
 
-    device = cupy.cuda.Device().id
-    key = (variant, device)
-    module = _MODULES.get(key)
-    if module is None:
+    @cupy.memoize(for_each_device=True)
+    def compile_module(variant: KernelVariant):
         module = cupy.RawModule(code=variant_source(variant), backend="nvrtc",
                                 options=NVRTC_OPTIONS)
         module.compile()
-        _MODULES[key] = module
-    return module
+        return module
+
+    return compile_module
+
+
+def load_module(variant: KernelVariant):
+    """The compiled ``cupy.RawModule`` of a variant on the current device (compiled once per
+    variant and device)."""
+    return _module_compiler()(variant)
 
 
 def load_kernels(variant: KernelVariant) -> dict[str, object]:
