@@ -4,15 +4,16 @@
 // The loader (pbfcli/backends/kernels.py) puts two things ahead of this header: the variant's
 // switches (below), then the declarations generated from pbfcli/backends/abi.py, the one
 // description of the kernels' contract that the host reads too: the precision types real and
-// real4, struct PbfConsts, the obstacle record, the scan's tile sizes, and PBF_KERNEL(name), each
+// real4, struct PbfConsts, the obstacle and motion records (struct PbfObstacle, struct PbfMotion),
+// the scan's tile sizes, and PBF_KERNEL(name), each
 // kernel's signature (its parameters' names, types and order). The switches:
 //   PBF_DOUBLE      1: real = double, 0: real = float
 //   PBF_TENSILE     1: s_corr (E5) is compiled into pbf_delta
 //   PBF_VORTICITY   1: pbf_vorticity_* kernels exist (E7)
 //   PBF_VISCOSITY   1: pbf_viscosity exists (E8)
 //   PBF_OBSTACLES   1: obstacles are compiled into pbf_delta and pbf_update_velocity
-//   PBF_MOTION      1: obstacles may move: a record's pad names its frame block (pose and
-//                   velocity, rewritten every step by pbf_move_boundaries), and the surface
+//   PBF_MOTION      1: obstacles may move: a record's motion names its PbfMotion record (pose
+//                   and velocity, rewritten every step by pbf_move_boundaries), and the surface
 //                   velocity enters the response of pbf_update_velocity
 //   PBF_MESH        1: mesh obstacles: a trilinear signed distance field in the obstacle buffer
 //   PBF_HASHED_GRID 1: cell keys are a hash of the cell coordinates (domain large relative to h)
@@ -36,6 +37,7 @@ struct real3 {
 
 __device__ __forceinline__ real3 make3(real x, real y, real z) { real3 r = {x, y, z}; return r; }
 __device__ __forceinline__ real3 xyz(const real4 a) { return make3(a.x, a.y, a.z); }
+__device__ __forceinline__ real3 load3(const real* __restrict__ a) { return make3(a[0], a[1], a[2]); }
 __device__ __forceinline__ real4 pack4(const real3 a) {
     real4 r; r.x = a.x; r.y = a.y; r.z = a.z; r.w = real(0); return r;
 }
@@ -238,27 +240,37 @@ __device__ __forceinline__ real clamp_real(real x, real lo, real hi) {
     return x < lo ? lo : (x > hi ? hi : x);
 }
 
-// Obstacles are uploaded as records of PBF_OBSTACLE_STRIDE reals: kind, a[3], b[3], pad (the
-// layout and kind codes are generated from abi.py). sphere: a = centre, b.x = radius; box: a =
-// centre, b = half extent (both computed on the host as NumPy does); plane: a = point, b = unit
-// normal (towards the fluid).
+// The obstacle buffer starts with one struct PbfObstacle per obstacle (generated from abi.py with
+// its kind codes): its kind, the kind's shape (sphere: centre, radius; box: centre, half_extent,
+// computed on the host as NumPy does; plane: point, unit normal towards the fluid; mesh: its
+// grid's origin, spacing and block), and the offset of a moving obstacle's struct PbfMotion.
+__device__ __forceinline__ const PbfObstacle* obstacle_record(const real* __restrict__ obstacles,
+                                                              int k) {
+    return reinterpret_cast<const PbfObstacle*>(obstacles) + k;
+}
+
+__device__ __forceinline__ const PbfMotion* motion_record(const real* __restrict__ obstacles,
+                                                          int offset) {
+    return reinterpret_cast<const PbfMotion*>(obstacles + offset);
+}
 
 #if PBF_MESH
-// A mesh's signed distance (as pbfcli.mesh.MeshSDF.distance): record a = the grid's first point,
-// b = (spacing, offset of its block); the block is [nx, ny, nz, 0] then the values, z fastest.
+// A mesh's signed distance (as pbfcli.mesh.MeshSDF.distance): the record's origin (the grid's
+// first point), spacing and grid (the offset of its block: [nx, ny, nz, 0] then the values, z
+// fastest).
 // u = (p - origin) / dx clamped to the grid; d = trilinear blend of the 8 corners (z, then y,
 // then x); normal = the normalised gradient of the blend; outside the grid, the distance to it
 // is added and the normal points away from it.
 __device__ __forceinline__ real mesh_distance(const real* __restrict__ obstacles,
-                                              const real* __restrict__ o, real3 p, real3& normal) {
-    const real dx = o[PBF_OBSTACLE_B];
-    const int head = int(o[PBF_OBSTACLE_B + 1]);
+                                              const PbfObstacle_mesh& mesh, real3 p, real3& normal) {
+    const real dx = mesh.spacing;
+    const int head = int(mesh.grid);
     const int nx = int(obstacles[head]), ny = int(obstacles[head + 1]), nz = int(obstacles[head + 2]);
     const real* __restrict__ values = obstacles + head + PBF_MESH_HEADER;
     const real inv = real(1) / dx;
-    const real ux = (p.x - o[PBF_OBSTACLE_A]) * inv;
-    const real uy = (p.y - o[PBF_OBSTACLE_A + 1]) * inv;
-    const real uz = (p.z - o[PBF_OBSTACLE_A + 2]) * inv;
+    const real ux = (p.x - mesh.origin[0]) * inv;
+    const real uy = (p.y - mesh.origin[1]) * inv;
+    const real uz = (p.z - mesh.origin[2]) * inv;
     const real cx = clamp_real(ux, real(0), real(nx - 1));
     const real cy = clamp_real(uy, real(0), real(ny - 1));
     const real cz = clamp_real(uz, real(0), real(nz - 1));
@@ -292,26 +304,27 @@ __device__ __forceinline__ real mesh_distance(const real* __restrict__ obstacles
 // Signed distance (negative inside) and outward unit normal of the shape of record o at p, in
 // the obstacle's own frame (as NumPy's _shape_distance).
 __device__ __forceinline__ real shape_distance(const real* __restrict__ obstacles,
-                                               const real* __restrict__ o, real3 p, real3& normal) {
-    const int kind = int(o[PBF_OBSTACLE_KIND]);
+                                               const PbfObstacle* __restrict__ o, real3 p,
+                                               real3& normal) {
+    const int kind = int(o->kind);
 #if PBF_MESH
-    if (kind == PBF_OBSTACLE_MESH) return mesh_distance(obstacles, o, p, normal);
+    if (kind == PBF_OBSTACLE_MESH) return mesh_distance(obstacles, o->mesh, p, normal);
 #endif
-    const real3 a = make3(o[PBF_OBSTACLE_A], o[PBF_OBSTACLE_A + 1], o[PBF_OBSTACLE_A + 2]);
-    const real3 b = make3(o[PBF_OBSTACLE_B], o[PBF_OBSTACLE_B + 1], o[PBF_OBSTACLE_B + 2]);
     if (kind == PBF_OBSTACLE_SPHERE) {
-        const real3 rel = p - a;
+        const real3 rel = p - load3(o->sphere.centre);
         const real dist = sqrt(dot(rel, rel));
         normal = dist > real(0) ? make3(rel.x / dist, rel.y / dist, rel.z / dist) : make3(0, 1, 0);
-        return dist - b.x;
+        return dist - o->sphere.radius;
     }
     if (kind == PBF_OBSTACLE_PLANE) {
-        normal = b;
-        const real3 rel = p - a;
-        return rel.x * b.x + rel.y * b.y + rel.z * b.z;
+        const real3 n = load3(o->plane.normal);
+        normal = n;
+        const real3 rel = p - load3(o->plane.point);
+        return rel.x * n.x + rel.y * n.y + rel.z * n.z;
     }
-    const real3 rel = p - a;
-    const real3 d = make3(fabs(rel.x) - b.x, fabs(rel.y) - b.y, fabs(rel.z) - b.z);
+    const real3 rel = p - load3(o->box.centre);
+    const real3 half = load3(o->box.half_extent);
+    const real3 d = make3(fabs(rel.x) - half.x, fabs(rel.y) - half.y, fabs(rel.z) - half.z);
     int axis = 0;  // the face nearest to (or the most outside) the point; first on ties
     real dmax = d.x;
     if (d.y > dmax) { axis = 1; dmax = d.y; }
@@ -326,16 +339,18 @@ __device__ __forceinline__ real shape_distance(const real* __restrict__ obstacle
 }
 
 // Signed distance (negative inside) and outward unit normal of obstacle k at p (as NumPy's
-// obstacle_distance). A moving obstacle (PBF_MOTION, pad = offset of its frame block: R row-major,
-// t, v, omega) is evaluated in its body frame at R^T (p - t), its normal turned back by R.
+// obstacle_distance). A moving obstacle (PBF_MOTION: its record's motion is the offset of its
+// PbfMotion, rotation R row-major and translation t) is evaluated in its body frame at
+// R^T (p - t), its normal turned back by R.
 __device__ __forceinline__ real obstacle_distance(const real* __restrict__ obstacles, int k, real3 p,
                                                   real3& normal) {
-    const real* __restrict__ o = obstacles + PBF_OBSTACLE_STRIDE * k;
+    const PbfObstacle* __restrict__ o = obstacle_record(obstacles, k);
 #if PBF_MOTION
-    const int f = int(o[PBF_OBSTACLE_PAD]);
+    const int f = int(o->motion);
     if (f != 0) {
-        const real* __restrict__ r = obstacles + f;
-        const real3 rel = make3(p.x - r[9], p.y - r[10], p.z - r[11]);
+        const PbfMotion* __restrict__ m = motion_record(obstacles, f);
+        const real* __restrict__ r = m->rotation;
+        const real3 rel = p - load3(m->translation);
         const real3 body = make3(r[0] * rel.x + r[3] * rel.y + r[6] * rel.z,
                                  r[1] * rel.x + r[4] * rel.y + r[7] * rel.z,
                                  r[2] * rel.x + r[5] * rel.y + r[8] * rel.z);
@@ -353,12 +368,13 @@ __device__ __forceinline__ real obstacle_distance(const real* __restrict__ obsta
 // Whether obstacle k moves, and its surface velocity v + omega x (p - t) at p (pbfcli.motion).
 __device__ __forceinline__ bool surface_velocity(const real* __restrict__ obstacles, int k, real3 p,
                                                  real3& velocity) {
-    const int f = int(obstacles[PBF_OBSTACLE_STRIDE * k + PBF_OBSTACLE_PAD]);
+    const int f = int(obstacle_record(obstacles, k)->motion);
     if (f == 0) return false;
-    const real* __restrict__ r = obstacles + f;
-    const real3 rel = make3(p.x - r[9], p.y - r[10], p.z - r[11]);
-    velocity = make3(r[12] + (r[16] * rel.z - r[17] * rel.y), r[13] + (r[17] * rel.x - r[15] * rel.z),
-                     r[14] + (r[15] * rel.y - r[16] * rel.x));
+    const PbfMotion* __restrict__ m = motion_record(obstacles, f);
+    const real3 rel = p - load3(m->translation);
+    const real3 v = load3(m->velocity), w = load3(m->omega);
+    velocity = make3(v.x + (w.y * rel.z - w.z * rel.y), v.y + (w.z * rel.x - w.x * rel.z),
+                     v.z + (w.x * rel.y - w.y * rel.x));
     return true;
 }
 #endif

@@ -7,6 +7,7 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -44,6 +45,74 @@ int main() {{
     assert {name: int(out[name]) for name in record.names} == \
         {name: record.fields[name][1] for name in record.names}
     assert int(out["sizeof"]) == record.itemsize
+
+
+@pytest.mark.skipif(GXX is None, reason="g++ not on PATH")
+@pytest.mark.parametrize("double", [False, True], ids=["float32", "float64"])
+def test_packed_obstacle_and_motion_records_have_the_c_struct_layout(double, tmp_path):
+    """offsetof every field of struct PbfObstacle (each kind's shape) and struct PbfMotion, and
+    their sizes, from the generated header compiled as C++, equal the records pack_obstacles
+    and motion_rows pack: a box packed from its min and max reads back as centre and
+    half_extent, a moving obstacle's motion as the offset of its rotation, translation, ..."""
+    real = np.float64 if double else np.float32
+    members = [(f"{kind}.{f.name}", abi.record_dtype(abi.obstacle_fields(kind), real), f.name)
+               for kind in abi.OBSTACLE_SHAPES for f in abi.obstacle_fields(kind)
+               if f.name not in ("kind", "motion")]
+    members += [(name, abi.record_dtype(abi.obstacle_fields("box"), real), name)
+                for name in ("kind", "motion")]
+    prints = [f'    std::printf("PbfObstacle.{member} %zu\\n", offsetof(PbfObstacle, {member}));'
+              for member, _, _ in members]
+    prints += [f'    std::printf("PbfMotion.{f.name} %zu\\n", offsetof(PbfMotion, {f.name}));'
+               for f in abi.MOTION_FIELDS]
+    source = tmp_path / "records.cpp"
+    source.write_text(f"""#include <cstddef>
+#include <cstdio>
+#define PBF_DOUBLE {int(double)}
+struct alignas(16) float4 {{ float x, y, z, w; }};
+struct alignas(16) double4 {{ double x, y, z, w; }};
+{abi.cuda_header()}
+int main() {{
+{chr(10).join(prints)}
+    std::printf("sizeof.PbfObstacle %zu\\n", sizeof(PbfObstacle));
+    std::printf("sizeof.PbfMotion %zu\\n", sizeof(PbfMotion));
+}}
+""")
+    exe = tmp_path / "records"
+    subprocess.run([GXX, "-std=c++17", str(source), "-o", str(exe)], check=True, timeout=120)
+    out = dict(line.split() for line in subprocess.run(
+        [str(exe)], capture_output=True, text=True, check=True).stdout.splitlines())
+    motion = abi.record_dtype(abi.MOTION_FIELDS, real)
+    expected = {f"PbfObstacle.{member}": record.fields[name][1]
+                for member, record, name in members}
+    expected.update({f"PbfMotion.{name}": motion.fields[name][1] for name in motion.names})
+    expected.update({"sizeof.PbfObstacle": abi.OBSTACLE_STRIDE * np.dtype(real).itemsize,
+                     "sizeof.PbfMotion": abi.MOTION_STRIDE * np.dtype(real).itemsize})
+    assert {key: int(value) for key, value in out.items()} == expected
+
+
+def test_a_box_is_packed_as_its_centre_and_half_extent_and_a_pose_by_its_field_names():
+    from pbfcli.motion import Pose
+
+    params = SimpleNamespace(dtype=np.dtype(np.float32), obstacles=[
+        SimpleNamespace(kind="box", a=(0.1, 0.2, 0.3), b=(0.5, 0.4, 0.9), motion=None),
+        SimpleNamespace(kind="sphere", a=(1.0, 2.0, 3.0), b=(0.25, 0.0, 0.0), motion="moving")])
+    rotation = np.arange(9.0).reshape(3, 3) / 10
+    pose = Pose(rotation, np.array([1.0, 2.0, 3.0]), np.array([4.0, 5.0, 6.0]),
+                np.array([7.0, 8.0, 9.0]))
+    buffer = abi.pack_obstacles(params, poses=[None, pose])
+    box, sphere = (buffer[k * abi.OBSTACLE_STRIDE:(k + 1) * abi.OBSTACLE_STRIDE].view(
+        abi.record_dtype(abi.obstacle_fields(kind), np.float32))[0]
+        for k, kind in enumerate(("box", "sphere")))
+    assert box["kind"] == abi.OBSTACLE_KINDS["box"] and box["motion"] == 0
+    low, high = np.array(params.obstacles[0].a), np.array(params.obstacles[0].b)
+    assert np.array_equal(box["centre"], np.float32((low + high) / 2))
+    assert np.array_equal(box["half_extent"], np.float32((high - low) / 2))
+    assert sphere["radius"] == np.float32(0.25) and sphere["motion"] == 2 * abi.OBSTACLE_STRIDE
+    record = buffer[int(sphere["motion"]):].view(abi.record_dtype(abi.MOTION_FIELDS,
+                                                                   np.float32))[0]
+    assert np.array_equal(record["rotation"], np.float32(rotation.reshape(9)))
+    assert [list(record[name]) for name in ("translation", "velocity", "omega")] == \
+        [[1, 2, 3], [4, 5, 6], [7, 8, 9]]
 
 
 def test_every_kernel_is_defined_through_its_generated_signature():

@@ -3,11 +3,13 @@
 The host and the CUDA sources both read what is declared here, so they cannot disagree:
 
 * CUDA: :func:`cuda_header` generates the precision types, ``struct PbfConsts``, the obstacle
-  record's and the scan's ``#define``s and one ``PBF_KERNEL_<name>`` signature per kernel; the
-  loader (:mod:`pbfcli.backends.kernels`) puts it ahead of ``common.cuh``, and a kernel's
-  definition is ``PBF_KERNEL(pbf_name) { ... }``. No ``.cu`` file writes these by hand.
+  and motion records (``struct PbfObstacle``, ``struct PbfMotion``), the scan's ``#define``s and
+  one ``PBF_KERNEL_<name>`` signature per kernel; the loader (:mod:`pbfcli.backends.kernels`)
+  puts it ahead of ``common.cuh``, and a kernel's definition is ``PBF_KERNEL(pbf_name) { ... }``.
+  No ``.cu`` file writes these by hand.
 * Host: :func:`pack_consts` fills the struct from :class:`~pbfcli.params.SimParams` (a
-  numpy record with the struct's layout), :func:`pack_obstacles` the obstacle records, and
+  numpy record with the struct's layout), :func:`pack_obstacles` and :func:`motion_rows` the
+  obstacle and motion records (numpy records of the same :class:`Field` declarations), and
   :class:`BoundKernel` turns a launch's named arguments into the ordered tuple a device
   launches, checking names, count, dtypes and particle rows first.
 
@@ -147,19 +149,70 @@ def pack_consts(params, grid: Grid) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------- obstacles
-#: One obstacle record: (field, reals) in order; sphere: a = centre, b.x = radius; box: a =
-#: centre, b = half extent (computed on the host as NumPy does); plane: a = point, b = unit
-#: normal (towards the fluid); mesh: a = its distance grid's first point, b = (grid spacing,
-#: offset of the grid's block, 0). ``pad`` is 0, or for a moving obstacle the offset of its
-#: frame block (both offsets in reals from the buffer's start, exact in float32 below 2^24).
-OBSTACLE_FIELDS = (("kind", 1), ("a", 3), ("b", 3), ("pad", 1))
+@dataclass(frozen=True)
+class Field:
+    """One field of a record of reals (an obstacle's, a moving obstacle's motion): its name,
+    its width in reals (a C array where more than one) and what it is."""
+
+    name: str
+    width: int = 1
+    doc: str = ""
+
+
+def record_dtype(fields: tuple[Field, ...], real) -> np.dtype:
+    """The numpy record with the layout of the C struct of ``fields`` (reals, no padding)."""
+    return np.dtype([(f.name, real) if f.width == 1 else (f.name, real, (f.width,))
+                     for f in fields])
+
+
+def pack_record(fields: tuple[Field, ...], real, **values) -> np.ndarray:
+    """One record of ``fields`` as its reals (the fields not given are 0); values are cast to
+    ``real`` as a whole array's astype casts them."""
+    record = np.zeros(1, dtype=record_dtype(fields, real))
+    for name, value in values.items():
+        record[name] = value
+    return record.view(real)
+
+
 OBSTACLE_KINDS = {"sphere": 0, "box": 1, "plane": 2, "mesh": 3}
+#: What an obstacle record's six reals after its kind hold, by kind (computed on the host as
+#: NumPy does); the kernels read them by these names (``o->box.half_extent``).
+OBSTACLE_SHAPES = {
+    "sphere": (Field("centre", 3), Field("radius"), Field("unused", 2)),
+    "box": (Field("centre", 3), Field("half_extent", 3)),
+    "plane": (Field("point", 3), Field("normal", 3, "unit, towards the fluid")),
+    "mesh": (Field("origin", 3, "its distance grid's first point"),
+             Field("spacing", 1, "of the grid"),
+             Field("grid", 1, "offset of the grid's block: [nx, ny, nz, 0], the values"),
+             Field("unused")),
+}
+#: One obstacle record (``struct PbfObstacle``): its kind code, its shape's reals, and the
+#: offset of its motion record for a moving obstacle (0 for a static one); both offsets (grid,
+#: motion) in reals from the buffer's start, exact in float32 below 2^24.
+OBSTACLE_KIND = Field("kind", 1, "OBSTACLE_KINDS code")
+OBSTACLE_MOTION = Field("motion", 1, "offset of its PbfMotion record; 0: static")
+#: The same record as two 3-vectors: a and b are each kind's first and last three shape reals.
+OBSTACLE_FIELDS = (("kind", 1), ("a", 3), ("b", 3), ("motion", 1))
 OBSTACLE_STRIDE = sum(width for _, width in OBSTACLE_FIELDS)
-#: A moving obstacle's frame block (after every record, moving obstacles in scene order, so that
-#: one step's blocks are one contiguous row: motion_rows): R (body -> solver, row-major), t, the
-#: velocity of t and the angular velocity omega (pbfcli.motion.Pose).
-FRAME_FIELDS = (("rotation", 9), ("translation", 3), ("velocity", 3), ("omega", 3))
-FRAME_STRIDE = sum(width for _, width in FRAME_FIELDS)
+assert all(sum(f.width for f in shape) == 6 and 3 in np.cumsum([f.width for f in shape])
+           for shape in OBSTACLE_SHAPES.values()), "each shape fills a and b"
+
+
+def obstacle_fields(kind: str) -> tuple[Field, ...]:
+    """The fields of the record of an obstacle of ``kind``, in order."""
+    return (OBSTACLE_KIND, *OBSTACLE_SHAPES[kind], OBSTACLE_MOTION)
+
+
+#: A moving obstacle's motion record (``struct PbfMotion``; after every obstacle record, moving
+#: obstacles in scene order, so that one step's records are one contiguous row: motion_rows):
+#: its pose and velocity (pbfcli.motion.Pose).
+MOTION_FIELDS = (
+    Field("rotation", 9, "R, body -> solver, row-major: rotation[3 * row + column]"),
+    Field("translation", 3, "t: solver = R body + t"),
+    Field("velocity", 3, "of t"),
+    Field("omega", 3, "angular velocity"),
+)
+MOTION_STRIDE = sum(f.width for f in MOTION_FIELDS)
 #: A mesh's grid block: [nx, ny, nz, 0] then the nx*ny*nz distances, z fastest.
 MESH_HEADER = 4
 #: the most reals an obstacle buffer may hold (its offsets are reals, exact in float32 below)
@@ -167,45 +220,55 @@ OBSTACLE_BUFFER_MAX = 1 << 24
 
 
 def motion_start(params) -> int:
-    """Offset of the first frame block (the records end there)."""
+    """Offset of the first motion record (the obstacle records end there)."""
     return len(params.obstacles) * OBSTACLE_STRIDE
 
 
 def motion_rows(params, poses) -> np.ndarray:
-    """The frame blocks of the moving obstacles at their ``poses`` (one per obstacle, None
-    for a static one), concatenated: [n_moving * FRAME_STRIDE] reals."""
-    rows = [np.concatenate([pose.rotation.reshape(9), pose.translation, pose.velocity,
-                            pose.omega]) for obs, pose in zip(params.obstacles, poses)
-            if obs.motion is not None]
-    return np.concatenate(rows).astype(params.dtype) if rows else np.zeros(0, params.dtype)
+    """The motion records of the moving obstacles at their ``poses`` (one per obstacle, None
+    for a static one), concatenated: [n_moving * MOTION_STRIDE] reals."""
+    rows = [pack_record(MOTION_FIELDS, params.dtype, rotation=pose.rotation.reshape(9),
+                        translation=pose.translation, velocity=pose.velocity, omega=pose.omega)
+            for obs, pose in zip(params.obstacles, poses) if obs.motion is not None]
+    return np.concatenate(rows) if rows else np.zeros(0, params.dtype)
+
+
+def _shape_values(obs, grid: int) -> dict:
+    """An obstacle's shape reals by field name (OBSTACLE_SHAPES), in double; ``grid``: the
+    offset of a mesh's grid block."""
+    a, b = np.asarray(obs.a, dtype=np.float64), np.asarray(obs.b, dtype=np.float64)
+    if obs.kind == "sphere":
+        return {"centre": a, "radius": b[0]}
+    if obs.kind == "box":  # min and max on the host
+        return {"centre": (a + b) / 2, "half_extent": (b - a) / 2}
+    if obs.kind == "plane":
+        return {"point": a, "normal": b}
+    return {"origin": a, "spacing": obs.sdf.spacing, "grid": grid}
 
 
 def pack_obstacles(params, poses=None) -> np.ndarray:
     """The obstacle buffer: [n_obstacles * OBSTACLE_STRIDE] records, then (only when an
-    obstacle moves or is a mesh) the frame blocks at ``poses`` (their pose at time 0 unless
+    obstacle moves or is a mesh) the motion records at ``poses`` (their pose at time 0 unless
     given) and the meshes' grid blocks; one zero record when there are none."""
     from ..errors import InputError
 
     dt = params.dtype
-    n = len(params.obstacles)
     if poses is None:
         poses = [obs.pose(0.0) if obs.motion is not None else None for obs in params.obstacles]
     moving = [i for i, obs in enumerate(params.obstacles) if obs.motion is not None]
-    frames = motion_rows(params, poses)
-    tail = [frames]
-    offset = motion_start(params) + len(frames)
+    motions = motion_rows(params, poses)
+    tail = [motions]
+    offset = motion_start(params) + len(motions)
     rows = []
     for i, obs in enumerate(params.obstacles):
-        a, b = np.asarray(obs.a, dtype=np.float64), np.asarray(obs.b, dtype=np.float64)
-        if obs.kind == "box":
-            a, b = (a + b) / 2, (b - a) / 2
+        values = _shape_values(obs, offset)
         if obs.kind == "mesh":
-            values = obs.sdf.values
-            b = np.array([obs.sdf.spacing, offset, 0.0])
-            tail.append(np.concatenate([[*values.shape, 0], values.reshape(-1)]).astype(dt))
-            offset += MESH_HEADER + values.size
-        frame = motion_start(params) + FRAME_STRIDE * moving.index(i) if i in moving else 0
-        rows.append(np.concatenate([[OBSTACLE_KINDS[obs.kind]], a, b, [frame]]).astype(dt))
+            grid = obs.sdf.values
+            tail.append(np.concatenate([[*grid.shape, 0], grid.reshape(-1)]).astype(dt))
+            offset += MESH_HEADER + grid.size
+        motion = motion_start(params) + MOTION_STRIDE * moving.index(i) if i in moving else 0
+        rows.append(pack_record(obstacle_fields(obs.kind), dt, kind=OBSTACLE_KINDS[obs.kind],
+                                motion=motion, **values))
     if offset > OBSTACLE_BUFFER_MAX:
         raise InputError(f"the obstacles' distance grids hold {offset:,} values, more than "
                          f"{OBSTACLE_BUFFER_MAX:,}; use a larger fluid.spacing or fewer meshes")
@@ -429,17 +492,27 @@ typedef float4 real4;  // xyz used, w padding: one 16-byte access per particle
 """
 
 
+def _c_fields(fields: tuple[Field, ...]) -> list[str]:
+    decls = [f"real {f.name};" if f.width == 1 else f"real {f.name}[{f.width}];" for f in fields]
+    return [f"    {decl:<24}  // {f.doc}".rstrip() if f.doc else f"    {decl}"
+            for decl, f in zip(decls, fields)]
+
+
+def _c_struct(name: str, fields: tuple[Field, ...]) -> list[str]:
+    return [f"struct {name} {{", *_c_fields(fields), "};"]
+
+
 def cuda_header() -> str:
     """The generated declarations every stage is compiled with (after the variant's switches,
-    before common.cuh): precision types, ``struct PbfConsts``, the obstacle record, the scan's
-    tile sizes and every kernel's ``PBF_KERNEL_<name>`` signature."""
+    before common.cuh): precision types, ``struct PbfConsts``, the obstacle and motion records
+    (``struct PbfObstacle``, ``struct PbfMotion``), the scan's tile sizes and every kernel's
+    ``PBF_KERNEL_<name>`` signature."""
     width = max(len(f"{c.ctype} {c.name};") for c in CONSTS)
     fields = "\n".join(f"    {f'{c.ctype} {c.name};':<{width}}  // {c.doc}" for c in CONSTS)
-    offsets, offset = [], 0
-    for name, size in OBSTACLE_FIELDS:
-        offsets.append(f"#define PBF_OBSTACLE_{name.upper()} {offset}")
-        offset += size
     kinds = [f"#define PBF_OBSTACLE_{kind.upper()} {code}" for kind, code in OBSTACLE_KINDS.items()]
+    shapes = [line for kind, shape in OBSTACLE_SHAPES.items()
+              for line in _c_struct(f"PbfObstacle_{kind}", shape)]
+    union = [f"        PbfObstacle_{kind} {kind};" for kind in OBSTACLE_SHAPES]
     signatures = [f"#define PBF_KERNEL_{k.name} {k.c_signature()}" for k in KERNELS.values()]
     return "\n".join([
         "// ---- generated from pbfcli/backends/abi.py: do not edit",
@@ -449,8 +522,15 @@ def cuda_header() -> str:
         "// into device memory and read through one pointer.",
         "struct PbfConsts {", fields, "};",
         "",
-        f"// obstacle records: {OBSTACLE_STRIDE} reals each, offsets of their fields, kind codes",
-        f"#define PBF_OBSTACLE_STRIDE {OBSTACLE_STRIDE}", *offsets, *kinds,
+        "// an obstacle record (pack_obstacles): kind code, the kind's shape, motion offset",
+        *kinds, *shapes,
+        "struct PbfObstacle {",
+        *_c_fields((OBSTACLE_KIND,)),
+        "    union {  // the kind's", *union, "    };",
+        *_c_fields((OBSTACLE_MOTION,)),
+        "};",
+        "// a moving obstacle's pose and velocity at the step (motion_rows)",
+        *_c_struct("PbfMotion", MOTION_FIELDS),
         f"#define PBF_MESH_HEADER {MESH_HEADER}",
         "",
         "// a row of the frame's sums (frame.cu; pbfcli/metrics.py FRAME_SUMS): column indices",

@@ -35,9 +35,9 @@ from ..inflow import Particles
 from ..metrics import FRAME_SUMS, reduce_sums
 from ..params import SimParams
 from .base import READABLE, Backend, FrameBuffers
-from .abi import FRAME_STRIDE as OBSTACLE_FRAME_WIDTH
-from .abi import (NEIGHBOR_CAPACITY, RESIDUAL_CHUNK, SCAN_TILE, SOLVER_SLOTS, Grid,
-                  frame_sum_threads, motion_rows, motion_start, pack_consts, pack_obstacles)
+from .abi import (MOTION_STRIDE, NEIGHBOR_CAPACITY, RESIDUAL_CHUNK, SCAN_TILE, SOLVER_SLOTS,
+                  Grid, frame_sum_threads, motion_rows, motion_start, pack_consts,
+                  pack_obstacles)
 from .device import Device
 from .kernels import DEFAULT_BLOCK, KernelVariant, lanes_for
 
@@ -200,10 +200,10 @@ class CupyBackend(Backend):
         dev.upload(self.consts, host_consts)
         dev.upload(self.obstacles, host_obstacles)
         self._upload_identity(self.id)
-        # moving obstacles: the interval's frame blocks, a row per step, which
+        # moving obstacles: the interval's motion records, a row per step, which
         # pbf_move_boundaries copies into the obstacle buffer at the start of each step
         self._motion_first = motion_start(params)
-        self._motion_width = OBSTACLE_FRAME_WIDTH * sum(
+        self._motion_width = MOTION_STRIDE * sum(
             obs.motion is not None for obs in params.obstacles)
         self.motion_table = None
         self._motion_row = self._motion_rows = 0

@@ -68,7 +68,7 @@ _parallel = partial(numba.njit, cache=_DISK_CACHE, nogil=True, error_model="nump
                     parallel=True)
 _OFFSET = dict(zip([name for name, _ in OBSTACLE_FIELDS],
                    np.cumsum([0] + [width for _, width in OBSTACLE_FIELDS[:-1]]).tolist()))
-_OB_KIND, _OB_A, _OB_B, _OB_PAD = _OFFSET["kind"], _OFFSET["a"], _OFFSET["b"], _OFFSET["pad"]
+_OB_KIND, _OB_A, _OB_B, _OB_PAD = _OFFSET["kind"], _OFFSET["a"], _OFFSET["b"], _OFFSET["motion"]
 _SPHERE, _PLANE, _MESH = OBSTACLE_KINDS["sphere"], OBSTACLE_KINDS["plane"], OBSTACLE_KINDS["mesh"]
 _MESH_HEADER = MESH_HEADER
 #: Fewest particles per thread: below it a parallel loop's start and join cost more than the work
