@@ -167,22 +167,50 @@ class CupyBackend(Backend):
         if device is None:
             from . import kernel_device
             device = kernel_device()
-        self.dev = dev = device
-        self.grid = grid_layout(params, self.capacity)
+        self.dev = device
+        self._choose_kernels(block, lanes, neighbor_list)
+        self._allocate_state()
+        self._upload_scene()
+        self._allocate_solver()
+        self._allocate_inflow()
+        self._frame_out: FrameBuffers | None = None  # the device side of export_frame (on use)
+        self._frame_out_copied = None  # the mark of its last copies to the host
+        self._speed_sums = None  # max_speed's rows (on use)
+        self._delta_source = None  # positions the last apply_delta started from, while intact
+        self._grid_valid = False
+        self._graphs: dict[tuple, object] = {}
+        self._own_capacity_arrays()
+        # p: the current predicted / corrected positions (one of p0, p_a, spare_x, p_b);
+        # p_prev: the iterate before it (Chebyshev reads both)
+        self.p = self.p_prev = self.p0
+        self._bind()
+        self.place_boundaries(0.0)  # the moving obstacles' motion records at t = 0
+        self.dev.synchronize()
+
+    def _choose_kernels(self, block: int, lanes: int | None,
+                        neighbor_list: bool | None) -> None:
+        """The cell table, the memory check (and with it whether pairs are listed), the kernel
+        variant, and its kernels compiled and loaded (before any capture)."""
+        self.grid = grid_layout(self.params, self.capacity)
         self.dims, self.n_buckets = self.grid.dims, self.grid.n_buckets
-        self.neighbor_list = check_device_memory(params, self.capacity, dev, neighbor_list)
+        self.neighbor_list = check_device_memory(self.params, self.capacity, self.dev,
+                                                 neighbor_list)
         if lanes is None:
-            lanes = lanes_for(self.capacity, dev.resident_threads)
-        self.variant = KernelVariant.for_params(params, hashed_grid=self.grid.hashed,
+            lanes = lanes_for(self.capacity, self.dev.resident_threads)
+        self.variant = KernelVariant.for_params(self.params, hashed_grid=self.grid.hashed,
                                                 block=block, lanes=lanes,
                                                 neighbor_list=self.neighbor_list)
-        self._kernels = dev.load(self.variant)  # compiled and loaded before any capture
+        self._kernels = self.dev.load(self.variant)
         self.block = block
-        dt, n = params.dtype, self.capacity
+
+    def _allocate_state(self) -> None:
+        """The particle arrays ([capacity, 4] vectors, per-particle scalars), the cell table's
+        and the pair list's."""
+        dev, dt, n = self.dev, self.params.dtype, self.capacity
         vec = lambda: dev.zeros((n, 4), dt)  # noqa: E731
         self.x, self.v, self.spare_x, self.spare_v, self.p0, self.p_a = (
             vec(), vec(), vec(), vec(), vec(), vec())
-        self.omega = vec() if params.vorticity_epsilon is not None else None
+        self.omega = vec() if self.params.vorticity_epsilon is not None else None
         self.lam, self.rho = dev.zeros(n, dt), dev.zeros(n, dt)
         self.id, self.spare_id = dev.zeros(n, np.int32), dev.zeros(n, np.int32)
         self.key, self.unsorted, self.order = (dev.zeros(n, np.int32) for _ in range(3))
@@ -194,62 +222,65 @@ class CupyBackend(Backend):
         if self.neighbor_list:
             self.neighbors = dev.zeros(NEIGHBOR_CAPACITY * n, np.int32)
             self.neighbor_count = dev.zeros(n, np.int32)
+        self.frame_rho = None
+
+    def _upload_scene(self) -> None:
+        """The scene's constants and obstacle buffer on the device, the ids in original order,
+        and where the moving obstacles' motion records are: the interval's records, a row per
+        step, which pbf_move_boundaries copies into the obstacle buffer at the start of each
+        step (motion_table, uploaded per interval)."""
+        dev, params = self.dev, self.params
         host_consts, host_obstacles = pack_consts(params, self.grid), pack_obstacles(params)
         self.consts = dev.zeros(host_consts.shape, host_consts.dtype)
         self.obstacles = dev.zeros(host_obstacles.shape, host_obstacles.dtype)
         dev.upload(self.consts, host_consts)
         dev.upload(self.obstacles, host_obstacles)
         self._upload_identity(self.id)
-        # moving obstacles: the interval's motion records, a row per step, which
-        # pbf_move_boundaries copies into the obstacle buffer at the start of each step
         self._motion_first = motion_start(params)
         self._motion_width = MOTION_STRIDE * sum(
             obs.motion is not None for obs in params.obstacles)
         self.motion_table = None
         self._motion_row = self._motion_rows = 0
-        self.frame_rho = None
-        self._frame_out: FrameBuffers | None = None  # the device side of export_frame (on use)
-        self._frame_out_copied = None  # the mark of its last copies to the host
-        self._speed_sums = None  # max_speed's rows (on use)
-        self.p = self.p0  # current predicted / corrected positions (one of p0, p_a, spare_x)
-        # Chebyshev (pbfcli.solver): the iterate before p (p_b: a fourth position buffer), the
-        # residual's partial sums and the iteration's state on the device
-        self.p_prev = self.p0
+
+    def _allocate_solver(self) -> None:
+        """The solver options' arrays (pbfcli.solver): for Chebyshev, the iterate before p
+        (p_b: a fourth position buffer), the residual's partial sums and the iteration's state;
+        for the warm start, this step's summed lambda (storage order) and the previous step's,
+        sorted."""
+        dev, dt, n = self.dev, self.params.dtype, self.capacity
         self.p_b = self.parts_a = self.parts_b = self.solver_state = None
         self._fallbacks_reported = 0
         if self.variant.chebyshev:
-            self.p_b = vec()
+            self.p_b = dev.zeros((n, 4), dt)
             self.parts_a = dev.zeros(-(-n // RESIDUAL_CHUNK), np.float64)
             self.parts_b = dev.zeros(-(-self.parts_a.shape[0] // RESIDUAL_CHUNK), np.float64)
             self.solver_state = dev.zeros(len(SOLVER_SLOTS), np.float64)
-        # warm start: this step's summed lambda (storage order) and the previous step's, sorted
         self.lam_sum = self.lam_warm = None
         if self.variant.warm_start:
             self.lam_sum, self.lam_warm = dev.zeros(n, dt), dev.zeros(n, dt)
-        # emitters and sinks (DeviceParticles): keep flags and their ranks, indexed by original
-        # id (the capacity's rows, not cut by resize), the scan's tile sums, the sink boxes,
-        # and the particles near an inlet (allocated on use)
+
+    def _allocate_inflow(self) -> None:
+        """Emitters and sinks (DeviceParticles): keep flags and their ranks, indexed by original
+        id (the capacity's rows, not cut by resize), the scan's tile sums, the sink boxes, and
+        the particles near an inlet (allocated on use)."""
+        dev, n = self.dev, self.capacity
         self.keep = self.rank = self.rank_tiles = self.sinks = None
         self.near_place = self.near_found = self.near_x = self.near_v = None
-        if self.variant.inflow:
-            self.keep, self.rank = dev.zeros(n, np.int32), dev.zeros(n + 1, np.int32)
-            self.rank_tiles = dev.zeros(max(1, -(-n // SCAN_TILE)), np.int32)
-            boxes = np.array([[*lo, *hi] for lo, hi in params.sinks], np.float64).reshape(-1)
-            self.sinks = dev.zeros(max(1, boxes.size), np.float64)
-            dev.upload(self.sinks[:boxes.size], boxes)
-            self.near_place, self.near_found = dev.zeros(4, np.float64), dev.zeros(1, np.int32)
-        self._delta_source = None  # positions the last apply_delta started from, while intact
-        self._grid_valid = False
-        self._graphs: dict[tuple, object] = {}
-        # the capacity's arrays behind the views the stages use (see resize)
+        if not self.variant.inflow:
+            return
+        self.keep, self.rank = dev.zeros(n, np.int32), dev.zeros(n + 1, np.int32)
+        self.rank_tiles = dev.zeros(max(1, -(-n // SCAN_TILE)), np.int32)
+        boxes = np.array([[*lo, *hi] for lo, hi in self.params.sinks], np.float64).reshape(-1)
+        self.sinks = dev.zeros(max(1, boxes.size), np.float64)
+        dev.upload(self.sinks[:boxes.size], boxes)
+        self.near_place, self.near_found = dev.zeros(4, np.float64), dev.zeros(1, np.int32)
+
+    def _own_capacity_arrays(self) -> None:
+        """The capacity's arrays kept behind the views the stages use (see resize)."""
         self._full: dict[int, tuple[object, str]] = {}
         for name, kind in CAPACITY_ARRAYS.items():
             if getattr(self, name) is not None:
                 setattr(self, name, self._owned(getattr(self, name), kind))
-        self.p = self.p_prev = self.p0
-        self._bind()
-        self.place_boundaries(0.0)  # the moving obstacles' frame blocks at t = 0
-        dev.synchronize()
 
     def _bind(self) -> None:
         """Argument checks and launch shapes, with the arguments every launch shares bound
