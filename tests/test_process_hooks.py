@@ -14,7 +14,7 @@ import pytest
 
 from pbfcli import Trajectory, load_scene, loads_scene, run_scene
 from pbfcli.info import trajectory_info
-from pbfcli.entry import quiet_abandoned_file_errors
+from pbfcli.cli import quiet_abandoned_file_errors
 from tests.conftest import (REPO, assert_same_datasets, frames_now, pbf_process,
                             small_scene_text, wait_for_frames)
 
@@ -141,21 +141,17 @@ def test_quiet_abandoned_file_errors_drops_only_h5pys_dealloc_reports(monkeypatc
     assert seen == ["something else", "'a bug'"]
 
 
-#: run first in a child process: no folder Numba could cache in can be written (a read-only
-#: install and home)
-READ_ONLY_FOLDERS = r"""
-import tempfile
-temporary_file = tempfile.TemporaryFile
-
-
+#: tempfile.TemporaryFile refused in every folder (``temporary_file``: the real one): no folder
+#: Numba could cache in can be written, as with a read-only install and home
+REFUSED = r"""
 def refused(*args, dir=None, **kwargs):
     if dir is not None:
         raise PermissionError(13, "Permission denied (read-only for the test)", dir)
     return temporary_file(*args, **kwargs)
-
-
-tempfile.TemporaryFile = refused
 """
+#: the same, first in a child process
+READ_ONLY_FOLDERS = ("import tempfile\ntemporary_file = tempfile.TemporaryFile\n" + REFUSED
+                     + "tempfile.TemporaryFile = refused\n")
 
 
 def test_the_cpu_backend_changes_no_setting_of_numbas_where_it_cannot_cache(tmp_path):
@@ -187,12 +183,13 @@ def test_pbf_points_numbas_cache_at_a_folder_it_can_write(cli, monkeypatch):
 
     import numba
 
-    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("NUMBA_CACHE_DIR", "")  # what pbf sets is undone after the test
+    monkeypatch.delenv("NUMBA_CACHE_DIR")
     monkeypatch.setattr(numba.config, "CACHE_DIR", "")
     assert cli("--version").exit_code == 0
     assert "NUMBA_CACHE_DIR" not in os.environ and numba.config.CACHE_DIR == ""
-    namespace = {}
-    exec(READ_ONLY_FOLDERS, namespace)
+    namespace = {"temporary_file": tempfile.TemporaryFile}
+    exec(REFUSED, namespace)
     monkeypatch.setattr(tempfile, "TemporaryFile", namespace["refused"])
     assert cli("--version").exit_code == 0
     folder = os.environ["NUMBA_CACHE_DIR"]

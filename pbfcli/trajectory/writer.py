@@ -396,7 +396,7 @@ def abandoned_files() -> tuple[Path, ...]:
     HDF5 still holds data of such a file that it cannot write, and its own shutdown at
     interpreter exit repeats the write errors and can crash on it (SIGSEGV). A program that owns
     its process ends with ``os._exit`` while this is not empty, and runs inside
-    :func:`pbfcli.entry.quiet_abandoned_file_errors` so that h5py's repeats of the failure are
+    :func:`pbfcli.cli.quiet_abandoned_file_errors` so that h5py's repeats of the failure are
     dropped: the ``pbf`` command does both; the library leaves both to the program.
     """
     return tuple(path for path, _ in _ABANDONED)
