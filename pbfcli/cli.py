@@ -361,6 +361,8 @@ def _surface_params(kwargs) -> dict:
 def render(trajectory, output, frames, color_by, size, fps, camera, surface, particles, quiet,
            **surface_kwargs):
     """Render TRAJECTORY offscreen to an MP4, a GIF or PNG frames."""
+    # VTK's EGL window, chosen before VTK creates its first: offscreen without an X server
+    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     from .render import format_result, render as render_trajectory
 
     result = render_trajectory(trajectory, output, frames=frames, color_by=color_by, size=size,
@@ -477,10 +479,10 @@ def sweep(sweep_file, scheduler, workers, gpus, output, quiet):
 @handled
 def examples(name):
     """List the shipped example scenes, or print the one called NAME."""
-    from .examples import example_text, format_examples
-    from .run import particle_count
+    from .example_listing import format_examples
+    from .examples import example_text
 
-    click.echo(example_text(name) if name else format_examples(particle_count), nl=not name)
+    click.echo(example_text(name) if name else format_examples(), nl=not name)
 
 
 @main.command()
