@@ -181,8 +181,8 @@ def _is_pair(pos, j, xi, yi, zi, pair_h2):
 def _obstacle_distance(obstacles, k, px, py, pz):
     """Signed distance (negative inside) and outward unit normal of obstacle k at p (the
     record layout of abi.pack_obstacles; as pbfcli.shapes.obstacle_distance): a moving
-    obstacle's (its record's pad names its frame block) in its body frame, R^T (p - t), normal
-    turned back by R."""
+    obstacle's (its record's motion field names its motion record) in its body frame,
+    R^T (p - t), normal turned back by R."""
     o = k * OBSTACLE_STRIDE
     f = int(obstacles[o + _OB_PAD])
     if f == 0:
