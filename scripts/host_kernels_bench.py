@@ -34,6 +34,7 @@ prints a Markdown table (and writes every row as JSON to ``--json``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import io
 import json
@@ -63,14 +64,16 @@ def run_one(kind: str, threads: int, scene_name: str, steps: int, repeat: int) -
     from pbfcli import Simulation, load_scene
 
     backend, build, options = KINDS[kind]
+    devices = contextlib.nullcontext()
     if build is not None:
-        from pbfcli.backends import set_kernel_device
+        from pbfcli.backends import use_kernel_device
         from tests.host_device import HostDevice
 
-        set_kernel_device(partial(HostDevice, threads=threads, build=build))
+        devices = use_kernel_device(partial(HostDevice, threads=threads, build=build))
     scene = load_scene(scene_name)
     t0 = time.perf_counter()
-    sim = Simulation(scene, backend=backend, backend_options=options)
+    with devices:  # the gpu backend takes its device when it is built
+        sim = Simulation(scene, backend=backend, backend_options=options)
     start_s = time.perf_counter() - t0
     sim.advance(2)
     sim.advance(steps)  # untimed: the gpu backend captures this interval's graph

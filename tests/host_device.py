@@ -22,6 +22,7 @@ What it cannot show: races, a device's memory, fused multiply-adds, NVRTC itself
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import shutil
@@ -33,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pbfcli.backends import abi, set_kernel_device
+from pbfcli.backends import abi, use_kernel_device
 from pbfcli.backends.device import Device
 from pbfcli.backends.kernels import variant_source
 
@@ -169,7 +170,11 @@ def compile_library(source: str, name: str, flags: tuple[str, ...] = ()) -> Path
     return lib
 
 
-_LIBRARIES: dict[tuple, ctypes.CDLL] = {}
+@functools.cache
+def _loaded_library(source: str, name: str, flags: tuple[str, ...]) -> ctypes.CDLL:
+    """``source`` built with ``flags`` (:func:`compile_library`) and loaded, once per source
+    and flags in a process."""
+    return ctypes.CDLL(str(compile_library(source, name, ("-w", *flags))))
 
 
 #: g++ flags of each build of the kernels (a :class:`HostDevice` option; "openmp" is what
@@ -187,10 +192,7 @@ def host_library(variant, flags: tuple[str, ...] = ()
                 f'{{ pbf_run_grid({k.name}, threads, {"PBF_LANES" if k.shape.lanes else 1}, args); }}'
                 for k in kernels]
     source = "\n".join([PRELUDE, LAUNCHER, variant_source(variant), *wrappers])
-    key = (source, flags)
-    if key not in _LIBRARIES:
-        _LIBRARIES[key] = ctypes.CDLL(str(compile_library(source, variant.tag, ("-w", *flags))))
-    return _LIBRARIES[key], kernels
+    return _loaded_library(source, variant.tag, tuple(flags)), kernels
 
 
 def _holder(value):
@@ -319,16 +321,14 @@ def _run(name, entry, threads, args) -> None:
     entry(threads, params)
 
 
-def use_host_device(monkeypatch) -> None:
-    """Run the gpu backend on :class:`HostDevice` for one test (undone after it)."""
-    from pbfcli import backends
-
-    monkeypatch.setattr(backends, "_device_factory", HostDevice)
+def use_host_device():
+    """The block within which the gpu backend runs on :class:`HostDevice`."""
+    return use_kernel_device(HostDevice)
 
 
 if __name__ == "__main__":  # `python -m tests.host_device ARGS`: `pbf ARGS` on the host device
-    set_kernel_device(HostDevice)
     from pbfcli.cli import main
 
     sys.argv = ["pbf", *sys.argv[1:]]
-    main()
+    with use_host_device():
+        main()
