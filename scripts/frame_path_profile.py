@@ -73,10 +73,37 @@ def main() -> None:
     timed(frames_module, "write_frame", "writer: write_frame")
     from pbfcli.trajectory.writer import TrajectoryWriter
     timed(TrajectoryWriter, "write_frame", "writer: file")
+    timelines: list[list[float]] = []
+    real_exit = frames_module.FramePipeline.__exit__
+
+    def keep_timeline(self, *exc):
+        timelines.append(list(self.written_at))
+        return real_exit(self, *exc)
+
+    frames_module.FramePipeline.__exit__ = keep_timeline
     run("as it is")
+    if timelines and len(timelines[-1]) > 1:
+        gaps = [1e3 * (b - a) for a, b in zip(timelines[-1], timelines[-1][1:])]
+        print("  ms between frames in the file:", " ".join(f"{g:.2f}" for g in gaps[:12]),
+              "..." if len(gaps) > 12 else "")
     sys.setswitchinterval(1e-4)
     run("switch interval 0.1 ms")
     sys.setswitchinterval(5e-3)
+    frames_module.FramePipeline.__init__.__defaults__ = (3,)
+    run("three buffer sets")
+    frames_module.FramePipeline.__init__.__defaults__ = (2,)
+    if args.backend == "gpu":
+        from pbfcli.backends import device as device_module
+
+        real_wait = device_module._CupyMark.synchronize
+
+        def poll(mark):  # the GIL free while the copies run
+            while not mark.event.done:
+                time.sleep(2e-5)
+
+        device_module._CupyMark.synchronize = poll
+        run("copies waited for by polling")
+        device_module._CupyMark.synchronize = real_wait
     real_write = TrajectoryWriter.write_frame
 
     def first_frame_only(self, *args, **kwargs):  # the file holds frame 0, the rest are counted
