@@ -167,6 +167,13 @@ class FramePipeline:
             return sim.backend.frame_buffers()
         return self._free.get()
 
+    def reserve(self, sim: Simulation) -> None:
+        """Make every buffer set now, before the first step (page-locked host memory on a
+        GPU takes its time to allocate: set-up, not stepping)."""
+        while self._buffer_sets < self.depth:
+            self._buffer_sets += 1
+            self._free.put(sim.backend.frame_buffers())
+
     def _sized(self, buffers: FrameBuffers, sim: Simulation) -> FrameBuffers:
         """``buffers``, or a new set in their place where the particle count changed since
         they were made (emitters, sinks)."""

@@ -126,6 +126,8 @@ def _stream_frames(sim: Simulation, frames: FramePipeline, frames_total: int, st
     if submitted == 0:
         queue_frame(frames, sim)
         submitted = 1
+    if submitted < frames_total:
+        frames.reserve(sim)
     first_step = None
     while submitted < frames_total:
         _check_stop(stop)

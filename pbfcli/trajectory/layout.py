@@ -521,6 +521,17 @@ class FrameDatasets:
             table = self._open[name] = Appendable(self.file[name])
         return table
 
+    def open_every(self) -> None:
+        """Open now every dataset a frame writes (the growing ones and the resume slots) and the
+        attributes its count rewrites: the writer's set-up, so that its first frame costs what
+        the later ones do."""
+        for dataset, _ in growing_datasets(self.file, 0):
+            self[dataset.name.lstrip("/")]
+        for name, obj in self.resume.items():
+            if isinstance(obj, h5py.Dataset) and obj.chunks is not None:
+                self[f"{RESUME}/{name}"]
+        self.count_attributes()
+
     def count_attributes(self) -> tuple:
         """The attributes :func:`count_frame` rewrites (the resume slot and its step, VTK's
         ``NSteps``), opened once."""

@@ -17,6 +17,11 @@ import os
 import re
 from pathlib import Path
 
+try:
+    import resource
+except ImportError:  # no file-size limits to ask about (Windows)
+    resource = None
+
 import h5py
 import numpy as np
 
@@ -59,7 +64,7 @@ class TrajectoryWriter:
         self.overwrite = overwrite
         self.identity: tuple[int, int] | None = None  # (device, inode) once at its path
         self.file: h5py.File | None = None
-        self.datasets: layout.FrameDatasets | None = None  # opened at the first frame
+        self.datasets: layout.FrameDatasets | None = None  # opened with the file
         #: HDF5's file driver failed under this writer (see :func:`driver_failed`): the file is
         #: never written to or closed again
         self.driver_failed = False
@@ -74,6 +79,7 @@ class TrajectoryWriter:
                                  backend=backend, device=device,
                                  frames_expected=frames_expected, capacity=self.capacity)
             self.file.swmr_mode = True  # readers may open the file from here on
+            self._open_datasets()
         except BaseException as exc:
             if self.file is not None:
                 self._close_or_abandon(exc)
@@ -112,6 +118,7 @@ class TrajectoryWriter:
             pbf = self.file[layout.PBF]
             layout.mark_running(pbf, resumed=int(pbf.attrs.get("resumed", 0)) + 1)
             self.file.flush()
+            self._open_datasets()
             self.identity = self._open_identity()
         except BaseException as exc:
             if self.file is not None:
@@ -125,6 +132,11 @@ class TrajectoryWriter:
         return self
 
     # ------------------------------------------------------------------ frames
+    def _open_datasets(self) -> None:
+        """Open what every frame writes, before the first one (:meth:`FrameDatasets.open_every`)."""
+        self.datasets = layout.FrameDatasets(self.file, self.fields)
+        self.datasets.open_every()
+
     def _check_space(self) -> None:
         """Refuse a frame the file system has no room for, before HDF5 tries to write it.
 
@@ -159,10 +171,11 @@ class TrajectoryWriter:
         Past the limit a write fails half done (EFBIG) and HDF5 leaves metadata it could not
         write; refused before, the run closes the file cleanly and it stays resumable. ``need``:
         the bytes the frame may add to the file."""
+        if resource is None:
+            return
         try:
-            import resource
             limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
-        except (ImportError, OSError, ValueError):
+        except (OSError, ValueError):
             return
         if limit == resource.RLIM_INFINITY:
             return
