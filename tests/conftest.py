@@ -84,10 +84,12 @@ def any_backend(request):
     with _kernel_device(request.param):
         yield "gpu"
 
-def small_scene_text(steps: int = 10, iterations: int = 4, precision: str = "float64") -> str:
-    """The tiny test scene (tests/scenes.py) with its step and iteration counts and precision."""
+def small_scene_text(steps: int = 10, iterations: int = 4, precision: str = "float64",
+                     changes: dict | None = None) -> str:
+    """The tiny test scene (tests/scenes.py) with its step and iteration counts and precision,
+    and the dotted keys of ``changes``."""
     return scene_text({"simulation.steps": steps, "simulation.iterations": iterations,
-                       "simulation.precision": precision})
+                       "simulation.precision": precision, **(changes or {})})
 
 
 @pytest.fixture

@@ -2,8 +2,10 @@
 
 ``scene_text({"simulation.steps": 4, "physics.vorticity.epsilon": 0.1})`` is the tiny scene
 (216 particles in a 0.6 x 0.6 x 0.3 m tank, on the CPU) with those keys set; a value of None
-takes a key out. Texts that are the input under test (malformed TOML, fuzz inputs, byte-order
-marks) stay literal in their tests.
+takes a key out. The other bases (``base=``) are scenes several tests share: a dam break, a
+tank with room for obstacles below its fluid, and a scene with every physics term on. Texts
+that are the input under test (malformed TOML, fuzz inputs, byte-order marks) stay literal in
+their tests.
 """
 
 from __future__ import annotations
@@ -21,6 +23,45 @@ SMALL_SCENE = {
               "block": [{"min": [0.0, 0.0, 0.0], "max": [0.3, 0.3, 0.3]}]},
     "domain": {"max": [0.6, 0.6, 0.3]},
     "output": {"fps": 125},
+}
+
+#: 800 particles: a 0.25 x 0.5 x 0.1 m column in a 1.0 x 0.75 x 0.1 m tank, 30 steps
+DAM_BREAK_SCENE = {
+    "simulation": {"steps": 30, "dt": 0.004, "iterations": 4, "precision": "float64",
+                   "backend": "cpu"},
+    "fluid": {"spacing": 0.025,
+              "block": [{"min": [0.0, 0.0, 0.0], "max": [0.25, 0.5, 0.1]}]},
+    "domain": {"max": [1.0, 0.75, 0.1]},
+    "output": {"fps": 25},
+}
+
+#: 240 particles: a 0.4 x 0.16 x 0.24 m slab (spacing 0.04) over 0.16 m of room for obstacles
+OBSTACLE_TANK = {
+    "simulation": {"steps": 20, "dt": 0.004, "precision": "float64", "backend": "cpu"},
+    "fluid": {"spacing": 0.04,
+              "block": [{"min": [0.0, 0.16, 0.0], "max": [0.4, 0.32, 0.24]}]},
+    "domain": {"max": [0.4, 0.44, 0.24]},
+    "output": {"fps": 125},
+}
+
+#: every physics term on (tensile E5, vorticity E7, XSPH E8, restitution and friction) and one
+#: obstacle of each analytic type: 512 particles, 10 steps, the default backend; no
+#: physics.relaxation (its tests set it)
+ALL_TERMS_SCENE = {
+    "simulation": {"steps": 10, "dt": 0.004, "iterations": 3, "precision": "float64"},
+    "fluid": {"spacing": 0.05,
+              "block": [{"min": [0.2, 0.2, 0.2], "max": [0.6, 0.6, 0.6]}]},
+    "physics": {"gravity": [0.0, -9.81, 0.0],
+                "tensile": {"k": 0.1, "n": 4, "dq": 0.2},
+                "vorticity": {"epsilon": 0.01},
+                "viscosity": {"xsph": 0.05}},
+    "domain": {"min": [0.0, 0.0, 0.0], "max": [1.0, 1.0, 1.0], "restitution": 0.3,
+               "friction": 0.2},
+    "obstacle": [
+        {"type": "sphere", "center": [0.5, 0.1, 0.5], "radius": 0.12},
+        {"type": "box", "min": [0.05, 0.0, 0.05], "max": [0.2, 0.15, 0.2]},
+        {"type": "plane", "point": [0.0, 0.03, 0.0], "normal": [0.0, 1.0, 0.1]},
+    ],
 }
 
 

@@ -21,6 +21,7 @@ from pbfcli.scene import loads_scene
 from pbfcli.shapes import obstacle_distance, surface_velocity
 from pbfcli.simulation import Simulation
 from tests.conftest import assert_one_line_error
+from tests import scenes
 
 
 def mesh_extra():
@@ -42,30 +43,13 @@ def sphere_obj(tmp_path_factory):
     return path
 
 
-BASE = """
-[simulation]
-steps = {steps}
-dt = 0.004
-precision = "{precision}"
-backend = "cpu"
-
-[fluid]
-spacing = 0.04
-
-[[fluid.block]]
-min = [0.0, 0.16, 0.0]
-max = [0.4, 0.32, 0.24]
-
-[domain]
-max = [0.4, 0.44, 0.24]
-
-[output]
-fps = 125
-"""
-
-
-def scene_text(obstacle: str, steps: int = 20, precision: str = "float64", extra: str = "") -> str:
-    return BASE.format(steps=steps, precision=precision) + extra + "\n[[obstacle]]\n" + obstacle
+def scene_text(obstacle: str, steps: int = 20, precision: str = "float64", extra: str = "",
+               backend: str = "cpu") -> str:
+    """The obstacle tank (tests/scenes.py) with its steps, precision and backend, then the TOML
+    ``extra`` and an ``[[obstacle]]`` of the TOML keys ``obstacle``."""
+    tank = scenes.scene_text({"simulation.steps": steps, "simulation.precision": precision,
+                              "simulation.backend": backend}, base=scenes.OBSTACLE_TANK)
+    return tank + extra + "\n[[obstacle]]\n" + obstacle
 
 
 def mesh_ball(path, center=(0.2, 0.08, 0.12), radius=0.07, motion: str = "") -> str:
@@ -140,7 +124,7 @@ def test_a_run_reads_each_mesh_field_once(sphere_obj, tmp_path, monkeypatch):
     monkeypatch.setattr(params_module, "mesh_sdf", counted)
     two = (mesh_ball(mesh, center=(0.1, 0.08, 0.12), radius=0.05) + "\n[[obstacle]]\n"
            + mesh_ball(mesh, center=(0.3, 0.08, 0.12), radius=0.05))
-    scene = loads_scene(scene_text(two, steps=2).replace('backend = "cpu"', 'backend = "numpy"'))
+    scene = loads_scene(scene_text(two, steps=2, backend="numpy"))
     run_scene(scene, tmp_path / "run.h5", on_warning=lambda line: None)
     assert len(reads) == 2  # one per mesh obstacle
     SimParams.from_scene(scene)

@@ -20,61 +20,12 @@ from pbfcli.params import SimParams
 from pbfcli.scene import load_scene, loads_scene
 from pbfcli.simulation import Simulation
 from tests.conftest import kernel_device_param
+from tests.scenes import ALL_TERMS_SCENE, scene_text
 
 CONFIGS = sorted(p for p in (Path(__file__).resolve().parent.parent / "configs").iterdir()
                  if p.suffix in (".toml", ".yaml", ".yml"))
 STAGE_TOL = {"float64": 1e-10, "float32": 1e-5}
 
-ALL_TERMS = """
-[simulation]
-steps = 10
-dt = 0.004
-iterations = 3
-precision = "{precision}"
-
-[fluid]
-spacing = 0.05
-
-[[fluid.block]]
-min = [0.2, 0.2, 0.2]
-max = [0.6, 0.6, 0.6]
-
-[physics]
-gravity = [0.0, -9.81, 0.0]
-relaxation = {relaxation}
-
-[physics.tensile]
-k = 0.1
-n = 4
-dq = 0.2
-
-[physics.vorticity]
-epsilon = 0.01
-
-[physics.viscosity]
-xsph = 0.05
-
-[domain]
-min = [0.0, 0.0, 0.0]
-max = [{size}, 1.0, 1.0]
-restitution = 0.3
-friction = 0.2
-
-[[obstacle]]
-type = "sphere"
-center = [0.5, 0.1, 0.5]
-radius = 0.12
-
-[[obstacle]]
-type = "box"
-min = [0.05, 0.0, 0.05]
-max = [0.2, 0.15, 0.2]
-
-[[obstacle]]
-type = "plane"
-point = [0.0, 0.03, 0.0]
-normal = [0.0, 1.0, 0.1]
-"""
 
 
 def rel_err(a, b) -> float:
@@ -84,10 +35,22 @@ def rel_err(a, b) -> float:
     return float(np.linalg.norm(a - b) / (scale if scale > 0 else 1.0))
 
 
-def all_terms_scene(precision: str, size: float = 1.0):
+def all_terms_text(precision: str, size: float = 1.0, relaxation: float | None = None,
+                   changes: dict | None = None) -> str:
+    """The all-terms scene (tests/scenes.py) in ``precision``, its domain ``size`` m along x,
+    with ``relaxation`` (physics.relaxation's default where None) and ``changes``."""
     from pbfcli.scene import PARAMETERS
-    relaxation = PARAMETERS["physics.relaxation"].default
-    return loads_scene(ALL_TERMS.format(precision=precision, size=size, relaxation=relaxation))
+
+    if relaxation is None:
+        relaxation = PARAMETERS["physics.relaxation"].default
+    return scene_text({"simulation.precision": precision, "physics.relaxation": relaxation,
+                       "domain.max": [size, 1.0, 1.0], **(changes or {})}, base=ALL_TERMS_SCENE)
+
+
+def all_terms_scene(precision: str, size: float = 1.0, relaxation: float | None = None,
+                    changes: dict | None = None):
+    """:func:`all_terms_text`, loaded."""
+    return loads_scene(all_terms_text(precision, size, relaxation, changes))
 
 
 def pair(scene, backend="gpu"):
@@ -181,8 +144,8 @@ BLOWN_UP_EPSILON = {"float32": 1e30, "float64": 1e200}
 
 
 def blown_up_scene(precision: str):
-    return loads_scene(ALL_TERMS.format(precision=precision, size=1.0, relaxation=1e-6)
-                       .replace("epsilon = 0.01", f"epsilon = {BLOWN_UP_EPSILON[precision]}"))
+    return all_terms_scene(precision, relaxation=1e-6,
+                           changes={"physics.vorticity.epsilon": BLOWN_UP_EPSILON[precision]})
 
 
 def assert_held_at_the_limit(backend) -> None:
@@ -290,19 +253,11 @@ def test_two_runs_bitwise_identical_and_graph_equals_eager(any_backend):
 
 
 def _cluster_scene(precision="float64"):
-    return loads_scene(f"""
-[simulation]
-steps = 5
-iterations = 4
-precision = "{precision}"
-[fluid]
-spacing = 0.05
-[[fluid.block]]
-min = [0.4, 0.4, 0.4]
-max = [0.6, 0.6, 0.6]
-[domain]
-max = [1.0, 1.0, 1.0]
-""")
+    return loads_scene(scene_text({
+        "simulation.steps": 5, "simulation.precision": precision, "simulation.dt": None,
+        "simulation.backend": None,
+        "fluid.block": [{"min": [0.4, 0.4, 0.4], "max": [0.6, 0.6, 0.6]}],
+        "domain.max": [1.0, 1.0, 1.0], "output": None}))
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
@@ -436,7 +391,7 @@ def test_frame_export_matches_the_host_path(kernel_backend, precision):
     from pbfcli.backends.base import Backend
     from pbfcli.metrics import frame_metrics, metrics_from_sums, reduce_sums
 
-    scene = loads_scene(ALL_TERMS.format(precision=precision, relaxation=1e-6, size=1.0))
+    scene = all_terms_scene(precision, relaxation=1e-6)
     sim = Simulation(scene, backend=kernel_backend)
     buffers = sim.backend.frame_buffers()
     compressed = 0
@@ -465,7 +420,7 @@ def test_the_frame_counts_the_particles_at_the_speed_limit_as_the_host(kernel_ba
     from pbfcli.backends.base import Backend
     from pbfcli.metrics import frame_metrics, metrics_from_sums, reduce_sums
 
-    scene = loads_scene(ALL_TERMS.format(precision="float32", relaxation=1e-6, size=1.0))
+    scene = all_terms_scene("float32", relaxation=1e-6)
     sim = Simulation(scene, backend=kernel_backend)
     x, v = sim.state()
     limit = sim.params.speed_limit

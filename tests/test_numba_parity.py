@@ -21,9 +21,9 @@ from pbfcli.params import SimParams  # noqa: E402
 from pbfcli.run import run_scene  # noqa: E402
 from pbfcli.simulation import Simulation  # noqa: E402
 from tests.conftest import CONFIGS, assert_same_datasets, small_scene_text  # noqa: E402
-from tests.test_gpu_parity import (ALL_TERMS, STAGE_TOL, Lockstep, _cluster_scene,  # noqa: E402
-                                   all_terms_scene, assert_held_at_the_limit, blown_up_scene,
-                                   random_cloud, rel_err)
+from tests.test_gpu_parity import (STAGE_TOL, Lockstep, _cluster_scene,  # noqa: E402
+                                   all_terms_scene, all_terms_text, assert_held_at_the_limit,
+                                   blown_up_scene, random_cloud, rel_err)
 
 TWO_THREADS = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2,
                                  reason="Numba has one thread here (NUMBA_NUM_THREADS)")
@@ -90,11 +90,7 @@ def test_a_term_that_is_off_is_not_compiled_for_the_scene():
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 def test_bits_do_not_depend_on_the_thread_count(precision):
     """Five all-terms steps (2,744 particles) on one thread and on two give the same bits."""
-    from pbfcli.scene import PARAMETERS
-
-    scene = loads_scene(ALL_TERMS.format(precision=precision, size=1.0,
-                                         relaxation=PARAMETERS["physics.relaxation"].default),
-                        overrides=["fluid.spacing=0.03"])
+    scene = loads_scene(all_terms_text(precision), overrides=["fluid.spacing=0.03"])
     runs = []
     for threads in (1, 2):
         params, fast, _ = numba_and_numpy(scene, threads=threads)

@@ -12,6 +12,7 @@ from pbfcli.errors import InputError
 from pbfcli.params import SimParams
 from pbfcli.solver import RHO_AUTO_MAX, ChebyshevSchedule, SolverSettings, chebyshev_weight
 from tests.conftest import kernel_device_param
+from tests.scenes import DAM_BREAK_SCENE, scene_text
 from tests.test_gpu_parity import STAGE_TOL, Lockstep, all_terms_scene, random_cloud, rel_err
 
 #: the solver options the tests exercise: (name, overrides)
@@ -28,23 +29,7 @@ OPTIONS = {
 #: Accelerated iterations amplify round-off differences (float32: 10 x the plain tolerance).
 SOLVER_TOL = {"float64": STAGE_TOL["float64"], "float32": 10 * STAGE_TOL["float32"]}
 
-DAM_BREAK = """
-[simulation]
-steps = 30
-dt = 0.004
-iterations = 4
-precision = "float64"
-backend = "cpu"
-[fluid]
-spacing = 0.025
-[[fluid.block]]
-min = [0.0, 0.0, 0.0]
-max = [0.25, 0.5, 0.1]
-[domain]
-max = [1.0, 0.75, 0.1]
-[output]
-fps = 25
-"""
+DAM_BREAK = scene_text(base=DAM_BREAK_SCENE)
 
 
 def test_schedule_follows_wang_2015():
