@@ -212,8 +212,7 @@ def test_a_byte_order_mark_is_accepted_and_a_trajectory_needs_an_hdf5_suffix(cli
 def test_counts_are_singular_or_plural_and_values_are_shown_as_a_scene_writes_them(cli,
                                                                                   tmp_path):
     one = tmp_path / "one.toml"
-    one.write_text(small_scene_text(steps=2).replace("max = [0.3, 0.3, 0.3]",
-                                                     "max = [0.05, 0.05, 0.05]"))
+    one.write_text(small_scene_text(steps=2, changes={"fluid.block.0.max": [0.05, 0.05, 0.05]}))
     result = cli("validate", one, "-o", tmp_path / "one.h5")
     assert result.exit_code == 0, result.output
     assert "valid (1 particle)" in result.stdout

@@ -16,23 +16,14 @@ from pbfcli.run import run_scene
 from pbfcli.scene import loads_scene
 from pbfcli.surface import enclosed_volume
 from pbfcli.trajectory import Trajectory
+from tests.scenes import scene_text
 
 # A block of water falling onto the floor of a small tank (343 particles, 4 frames).
-SPLASH = """
-[simulation]
-duration = 0.15
-dt = 0.005
-backend = "cpu"
-[fluid]
-spacing = 0.03
-[[fluid.block]]
-min = [0.1, 0.1, 0.1]
-max = [0.31, 0.31, 0.31]
-[domain]
-max = [0.6, 0.6, 0.4]
-[output]
-fps = 20
-"""
+SPLASH = scene_text({"simulation.steps": None, "simulation.duration": 0.15, "simulation.dt": 0.005,
+                     "simulation.iterations": None, "simulation.precision": None,
+                     "fluid.spacing": 0.03,
+                     "fluid.block": [{"min": [0.1, 0.1, 0.1], "max": [0.31, 0.31, 0.31]}],
+                     "domain.max": [0.6, 0.6, 0.4], "output.fps": 20})
 
 
 @pytest.fixture(scope="module")

@@ -148,26 +148,12 @@ def test_a_sink_removes_every_particle_that_enters_it(tmp_path):
     assert summary.n_particles == counts[-1]
 
 
-def test_a_sink_over_the_whole_domain_ends_empty_and_every_reader_copes(cli, tmp_path):
-    scene = tmp_path / "drain.toml"
-    scene.write_text("""
-[simulation]
-steps = 6
-dt = 0.005
-backend = "cpu"
-[fluid]
-spacing = 0.05
-[[fluid.block]]
-min = [0.0, 0.0, 0.0]
-max = [0.3, 0.3, 0.3]
-[[sink]]
-min = [0.0, 0.0, 0.0]
-max = [0.6, 0.6, 0.3]
-[domain]
-max = [0.6, 0.6, 0.3]
-[output]
-fps = 100
-""")
+def test_a_sink_over_the_whole_domain_ends_empty_and_every_reader_copes(cli, tmp_path,
+                                                                        scene_file):
+    scene = scene_file({"simulation.steps": 6, "simulation.dt": 0.005,
+                        "simulation.iterations": None, "simulation.precision": None,
+                        "sink": [{"min": [0.0, 0.0, 0.0], "max": [0.6, 0.6, 0.3]}],
+                        "output.fps": 100}, name="drain.toml")
     out = tmp_path / "drain.h5"
     assert cli("run", scene, "-o", out, "-q").exit_code == 0
     with Trajectory(out) as traj:

@@ -100,8 +100,8 @@ def test_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(precision, t
     is bit for bit the uninterrupted one."""
     steps = 4 * STEPS  # a GPU writes frames faster: a longer run, so that kills land mid-run
     scene = tmp_path / "gpu.toml"
-    scene.write_text(small_scene_text(steps=steps, precision=precision)
-                     .replace('backend = "cpu"', 'backend = "gpu"'))
+    scene.write_text(small_scene_text(steps=steps, precision=precision,
+                                      changes={"simulation.backend": "gpu"}))
     reference = tmp_path / "ref.h5"
     proc = pbf_process("run", scene, "-o", reference, "-q")
     _, err = proc.communicate(timeout=120)
@@ -119,7 +119,7 @@ def test_emulated_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(tmp
     (tests/host_device.py): its set_state, sorting and graphs resume bit for bit, where no GPU
     is."""
     scene = tmp_path / "gpu.toml"
-    scene.write_text(small_scene_text(steps=STEPS).replace('backend = "cpu"', 'backend = "gpu"'))
+    scene.write_text(small_scene_text(steps=STEPS, changes={"simulation.backend": "gpu"}))
     reference = tmp_path / "ref.h5"
     proc = pbf_process("run", scene, "-o", reference, "-q", module=EMULATED)
     _, err = proc.communicate(timeout=120)
@@ -131,7 +131,7 @@ def test_emulated_gpu_kill_anywhere_then_resume_gives_the_uninterrupted_file(tmp
     assert len({s for s in seen if s > 0}) >= 3, seen
 
 
-WARM_SOLVER = "\n[simulation.solver]\nwarm_start = true\nchebyshev = true\n"
+WARM_SOLVER = {"simulation.solver.warm_start": True, "simulation.solver.chebyshev": True}
 
 
 def warm_started_reference(tmp_path, backend: str, module: str = "pbfcli.cli",
@@ -139,9 +139,8 @@ def warm_started_reference(tmp_path, backend: str, module: str = "pbfcli.cli",
     """A scene whose solver carries its summed lambda from step to step (warm start), and its
     uninterrupted run."""
     scene = tmp_path / "warm.toml"
-    scene.write_text(small_scene_text(steps=steps).replace('backend = "cpu"',
-                                                           f'backend = "{backend}"')
-                     + WARM_SOLVER)
+    scene.write_text(small_scene_text(steps=steps,
+                                      changes={"simulation.backend": backend, **WARM_SOLVER}))
     reference = tmp_path / "ref.h5"
     proc = pbf_process("run", scene, "-o", reference, "-q", module=module)
     _, err = proc.communicate(timeout=120)

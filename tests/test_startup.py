@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from pbfcli.trajectory import checksum
+from tests.scenes import scene_text
 
 #: words per row of the checksum's column sums (65535): sizes on either side of its multiples
 ROW_BYTES = 2 * checksum.MODULUS
@@ -48,31 +49,14 @@ MODULES_AFTER = (
 
 #: a scene of 10,368 particles (a frame's rows above the size written as whole chunks) with a
 #: moving obstacle (its initial clearance is a signed distance of the NumPy backend's geometry)
-GPU_SCENE = """
-[simulation]
-steps = 2
-dt = 0.002
-iterations = 1
-
-[fluid]
-spacing = 0.025
-
-[[fluid.block]]
-min = [0.0, 0.0, 0.0]
-max = [0.9, 0.6, 0.3]
-
-[domain]
-max = [1.6, 0.9, 0.3]
-
-[[obstacle]]
-type = "sphere"
-center = [1.3, 0.3, 0.15]
-radius = 0.1
-motion = { type = "rotate", axis = [0.0, 1.0, 0.0], center = [1.2, 0.3, 0.15], angular_velocity = 1.0 }
-
-[output]
-fps = 250
-"""
+GPU_SCENE = scene_text({
+    "simulation.steps": 2, "simulation.dt": 0.002, "simulation.iterations": 1,
+    "simulation.precision": None, "simulation.backend": None,
+    "fluid.spacing": 0.025, "fluid.block.0.max": [0.9, 0.6, 0.3], "domain.max": [1.6, 0.9, 0.3],
+    "obstacle": [{"type": "sphere", "center": [1.3, 0.3, 0.15], "radius": 0.1,
+                  "motion": {"type": "rotate", "axis": [0.0, 1.0, 0.0],
+                             "center": [1.2, 0.3, 0.15], "angular_velocity": 1.0}}],
+    "output.fps": 250})
 
 
 def loaded_modules(tmp_path, module: str, *args: str) -> set[str]:
