@@ -1,6 +1,6 @@
 """ms per step of the cpu backend (Numba) against the CUDA C kernels built for the host.
 
-The CPU fast path could be the Numba copy of the kernels (pbfcli/backends/numba_backend.py) or
+The CPU fast path could be the Numba copy of the kernels (pbfcli/backends/cpu_backend.py) or
 the kernels themselves (kernels/*.cu) compiled for the host, as tests/host_device.py builds them
 for the tests. This times, on one scene (default: the shipped dam break, float32, its own
 iterations), at each thread count of ``--threads``:
@@ -165,7 +165,7 @@ def code_lines(path: Path) -> int:
 def line_counts() -> dict:
     """Code lines of each path's own files."""
     kernels = sorted((REPO / "kernels").glob("*.cu")) + [REPO / "kernels" / "common.cuh"]
-    return {"numba_backend.py": code_lines(REPO / "pbfcli" / "backends" / "numba_backend.py"),
+    return {"cpu_backend.py": code_lines(REPO / "pbfcli" / "backends" / "cpu_backend.py"),
             "kernels/*.cu + common.cuh": sum(code_lines(p) for p in kernels),
             "tests/host_device.py": code_lines(REPO / "tests" / "host_device.py")}
 

@@ -27,7 +27,7 @@ import tempfile
 from pathlib import Path
 
 from pbfcli import Simulation, run_scene
-from pbfcli.backends.cupy_backend import CupyBackend
+from pbfcli.backends.gpu_backend import GpuBackend
 from pbfcli.examples import scene_file
 from pbfcli.scene import load_scene, read_document, scene_from_document
 
@@ -87,11 +87,11 @@ def measure(args) -> None:
     fountain = load_scene("fountain", overrides)
     cases = {"device": fountain, "host": fountain,
              "plain": without_inflow("fountain", overrides)}
-    through_device = CupyBackend.inflow_particles
+    through_device = GpuBackend.inflow_particles
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         for name, scene in cases.items():
-            CupyBackend.inflow_particles = through_device if name != "host" else \
+            GpuBackend.inflow_particles = through_device if name != "host" else \
                 (lambda self: None)
             out = Path(folder) / f"{name}.h5"
             for _ in range(2):  # the first compiles the kernels
@@ -99,7 +99,7 @@ def measure(args) -> None:
                                     on_warning=lambda line: None)
             moved = bytes_to_host_per_step(scene) if name != "plain" else None
             rows.append((name, summary, moved))
-        CupyBackend.inflow_particles = through_device
+        GpuBackend.inflow_particles = through_device
     print(f"fountain.toml, spacing {fountain.get('fluid.spacing')}, {args.duration:g} s, "
           f"{rows[0][1].device}")
     print(f"{'case':8} {'steps':>6} {'particles at the end':>21} {'ms/step':>8} "

@@ -69,7 +69,7 @@ def _kernel_device(device: str):
 @pytest.fixture(params=[kernel_device_param(d) for d in KERNEL_DEVICES])
 def kernel_backend(request):
     """The gpu backend, its kernels on the host ("host") or a CUDA GPU ("cupy"): what
-    ``Simulation(backend="gpu")`` and ``CupyBackend`` get during the test. Yields "gpu"."""
+    ``Simulation(backend="gpu")`` and ``GpuBackend`` get during the test. Yields "gpu"."""
     with _kernel_device(request.param):
         yield "gpu"
 

@@ -250,7 +250,7 @@ class HostDevice(Device):
     @property
     def resident_threads(self) -> int:
         # 32: kernels.lanes_for picks 1 lane but for a handful of particles (lane groups are
-        # std::threads here, slow; tests that want them ask CupyBackend(lanes=...))
+        # std::threads here, slow; tests that want them ask GpuBackend(lanes=...))
         return 32
 
     def memory(self):

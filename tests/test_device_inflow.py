@@ -1,4 +1,4 @@
-"""Emitters and sinks on the GPU backend's device (kernels/inflow.cu, cupy_backend.DeviceParticles):
+"""Emitters and sinks on the GPU backend's device (kernels/inflow.cu, gpu_backend.DeviceParticles):
 the frames of the state taken through the host, bit for bit; NumPy's within the parity
 tolerance; the state leaving the device only for frames; bit for bit run to run and resumed."""
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from pbfcli import Simulation, Trajectory, loads_scene, run_scene
-from pbfcli.backends import cupy_backend
-from pbfcli.backends.cupy_backend import CupyBackend
+from pbfcli.backends import gpu_backend
+from pbfcli.backends.gpu_backend import GpuBackend
 from pbfcli.run import take_frame
 from tests.conftest import assert_same_datasets, kernel_device_param
 from tests.host_device import HostDevice, use_host_device
@@ -44,7 +44,7 @@ def quiet(line):  # the held emitter's warning is not the point
 def through_host(monkeypatch) -> None:
     """The GPU backend takes the state through the host for every exchange (get_state, the
     rule on host arrays, set_state)."""
-    monkeypatch.setattr(CupyBackend, "inflow_particles", lambda self: None)
+    monkeypatch.setattr(GpuBackend, "inflow_particles", lambda self: None)
 
 
 #: the sink over the whole domain: every layer is gone the step after it came, the state
@@ -60,7 +60,7 @@ def test_the_compaction_on_the_device_gives_the_frames_of_the_state_through_the_
     one row, so that it grows (a launch again with room for all) at every layer due."""
     scene = loads_scene(FOUNTAIN.format(duration=0.3, precision="float32"),
                         overrides=overrides)
-    monkeypatch.setattr(cupy_backend, "NEAR_ROWS", 1)
+    monkeypatch.setattr(gpu_backend, "NEAR_ROWS", 1)
     on_device, via_host = tmp_path / "device.h5", tmp_path / "host.h5"
     run_scene(scene, on_device, backend=kernel_backend, on_warning=quiet)
     through_host(monkeypatch)
@@ -110,9 +110,9 @@ def _state_reads(monkeypatch) -> list[bool]:
     """A record of the host device's downloads: True for one of a backend's state arrays (the
     rows allocated for the capacity: positions, velocities, ids, scratch, frame exports)."""
     reads: list[bool] = []
-    backends: list[CupyBackend] = []
+    backends: list[GpuBackend] = []
     download = HostDevice.download
-    init = CupyBackend.__init__
+    init = GpuBackend.__init__
 
     def spy_init(self, *args, **kwargs):
         init(self, *args, **kwargs)
@@ -123,7 +123,7 @@ def _state_reads(monkeypatch) -> list[bool]:
         reads.append(any(np.shares_memory(array, full) for full in fulls))
         return download(self, array)
 
-    monkeypatch.setattr(CupyBackend, "__init__", spy_init)
+    monkeypatch.setattr(GpuBackend, "__init__", spy_init)
     monkeypatch.setattr(HostDevice, "download", spy_download)
     return reads
 

@@ -244,10 +244,10 @@ def test_numba_follows_numpy_with_meshes_and_motion(sphere_obj, precision):
 
 
 def test_numba_distance_and_normal_equal_numpy(sphere_obj):
-    from pbfcli.backends.numba_backend import NumbaBackend, _obstacle_distance
+    from pbfcli.backends.cpu_backend import CpuBackend, _obstacle_distance
 
     params = SimParams.from_scene(_parity_scene(sphere_obj, "float64"))
-    backend = NumbaBackend(params, 1)
+    backend = CpuBackend(params, 1)
     backend.place_boundaries(0.07)
     rng = np.random.default_rng(3)
     p = rng.uniform(0.0, 0.4, size=(3, 500))

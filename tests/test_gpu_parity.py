@@ -156,12 +156,12 @@ class Lockstep:
 def test_each_stage_matches_numpy(kernel_backend, precision, size, lanes):
     """Every stage of one all-terms step, with one thread per particle and with lane groups
     splitting the neighbour loops over the cells, against the NumPy stage."""
-    from pbfcli.backends.cupy_backend import CupyBackend
+    from pbfcli.backends.gpu_backend import GpuBackend
 
     scene = all_terms_scene(precision, size)
     params, _, sim = pair(scene, "cpu")
     cpu = sim.backend
-    gpu = CupyBackend(params, cpu.n, lanes=lanes)
+    gpu = GpuBackend(params, cpu.n, lanes=lanes)
     assert gpu.variant.lanes == lanes and gpu.variant.hashed_grid == (size > 1.0)
     x, v = random_cloud(params, cpu.n, seed=7)
     for b in (gpu, cpu):

@@ -47,10 +47,10 @@ def test_each_stage_matches_numpy(precision, size):
     """Every stage of one step with every term (tensile, vorticity, viscosity, three obstacles,
     restitution and friction) against the NumPy stage; the domain of 3 km has too many cells
     for a table, so its cells are found by binary search."""
-    from pbfcli.backends.numba_backend import NumbaBackend
+    from pbfcli.backends.cpu_backend import CpuBackend
 
     params, fast, sim = numba_and_numpy(all_terms_scene(precision, size))
-    assert isinstance(fast, NumbaBackend) and fast.layout.hashed == (size > 1.0)
+    assert isinstance(fast, CpuBackend) and fast.layout.hashed == (size > 1.0)
     reference = sim.backend
     sim.backend = lockstep = Lockstep(fast, reference, STAGE_TOL[precision])
     sim.step()
@@ -75,7 +75,7 @@ def test_the_speed_limit_holds_a_blow_up_as_numpy_does(precision):
 
 def test_a_term_that_is_off_is_not_compiled_for_the_scene():
     """Without vorticity and viscosity their loops are neither warmed up nor run."""
-    from pbfcli.backends import numba_backend as nb
+    from pbfcli.backends import cpu_backend as nb
 
     scene = load_scene(CONFIGS / "dam_break.toml", ["fluid.spacing=0.06"])
     sim = Simulation(scene, backend="cpu")

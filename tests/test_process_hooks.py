@@ -162,10 +162,10 @@ import os
 import numba
 os.environ.pop("NUMBA_CACHE_DIR", None)
 numba.config.CACHE_DIR = ""
-from pbfcli.backends import numba_backend
+from pbfcli.backends import cpu_backend
 assert numba.config.CACHE_DIR == "", numba.config.CACHE_DIR
 assert "NUMBA_CACHE_DIR" not in os.environ
-assert numba_backend._jit.keywords["cache"] is False
+assert cpu_backend._jit.keywords["cache"] is False
 print("unchanged", flush=True)
 """
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}

@@ -95,7 +95,7 @@ def test_solver_keys_are_validated():
 
 
 def test_disabled_options_are_not_compiled():
-    from pbfcli.backends.cupy_backend import grid_layout
+    from pbfcli.backends.gpu_backend import grid_layout
     from pbfcli.backends.kernels import KernelVariant, variant_source
 
     def variant(overrides):
@@ -133,14 +133,14 @@ class SolverLockstep(Lockstep):
 def test_accelerated_stages_match_numpy(kernel_backend, precision, size, option):
     """Every stage of an all-terms step with the option on, the GPU backend's kernels against
     NumPy's, and the Chebyshev weights of both equal."""
-    from pbfcli.backends.cupy_backend import CupyBackend
+    from pbfcli.backends.gpu_backend import GpuBackend
 
     scene = all_terms_scene(precision, size)
     scene = loads_scene(scene.given_text, overrides=OPTIONS[option] + ["simulation.iterations=5"])
     params = SimParams.from_scene(scene)
     sim = Simulation(scene, backend="cpu", params=params)
     cpu = sim.backend
-    gpu = CupyBackend(params, cpu.n, lanes=4)
+    gpu = GpuBackend(params, cpu.n, lanes=4)
     x, v = random_cloud(params, cpu.n, seed=3)
     for b in (gpu, cpu):
         b.set_state(x.astype(params.dtype), v.astype(params.dtype))

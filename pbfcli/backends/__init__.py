@@ -5,7 +5,7 @@ core; NumPy/SciPy where Numba cannot be imported), ``numpy`` (the NumPy/SciPy re
 for by name), ``auto`` (gpu where CuPy sees a device, else cpu). CuPy is imported only when the
 GPU backend is asked for or probed (``auto``), Numba only when the cpu backend is, so a machine
 needs neither installed. The GPU backend's kernels run on a :class:`~pbfcli.backends.device.Device`:
-the one passed to :class:`~pbfcli.backends.cupy_backend.CupyBackend`, or within a
+the one passed to :class:`~pbfcli.backends.gpu_backend.GpuBackend`, or within a
 :func:`use_kernel_device` block the one its factory builds (the tests run the same kernels built
 for the host that way), else CuPy's CUDA device.
 """
@@ -148,10 +148,10 @@ def check_backend(name: str, params: SimParams, n_particles: int,
     """The refusals the constructor of backend ``name`` makes for a scene (a grid too large to
     number, device memory, obstacle grids past their buffer), made without building it."""
     if name == "cpu":
-        from .numba_backend import check_grid
+        from .cpu_backend import check_grid
         check_grid(params, n_particles)
     elif name == "gpu":
-        from .cupy_backend import check_device_memory
+        from .gpu_backend import check_device_memory
         check_device_memory(params, max(n_particles, capacity or 0), kernel_device())
     if name in ("cpu", "gpu"):
         from .abi import pack_obstacles
@@ -163,12 +163,12 @@ def create_backend(name: str, params: SimParams, n_particles: int, **options) ->
     particles; ``options`` are the backend's own keywords (the GPU backend's ``lanes``, the cpu
     backend's ``threads``)."""
     if name == "cpu":
-        from .numba_backend import NumbaBackend
-        return NumbaBackend(params, n_particles, **options)
+        from .cpu_backend import CpuBackend
+        return CpuBackend(params, n_particles, **options)
     if name == "numpy":
         from .numpy_backend import NumpyBackend
         return NumpyBackend(params, n_particles, **options)
     if name == "gpu":
-        from .cupy_backend import CupyBackend
-        return CupyBackend(params, n_particles, **options)
+        from .gpu_backend import GpuBackend
+        return GpuBackend(params, n_particles, **options)
     raise BackendUnavailable(f"backend = {name!r}: one of cpu, numpy, gpu")

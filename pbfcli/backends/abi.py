@@ -30,7 +30,7 @@ from ..solver import RHO_AUTO_MAX
 
 
 class Grid(NamedTuple):
-    """The cell table of the GPU's sorted grid (see ``cupy_backend.grid_layout``)."""
+    """The cell table of the GPU's sorted grid (see ``gpu_backend.grid_layout``)."""
 
     dims: tuple[int, int, int]  # cells per axis (clamped)
     n_buckets: int  # cell-table size: nx*ny*nz, or a power of two when hashed

@@ -58,7 +58,7 @@ class FrameBuffers:
 class Backend(ABC):
     """Particle state plus the stages of one PBF step, on one kind of device."""
 
-    #: "cpu" or "gpu"
+    #: "numpy", "cpu" or "gpu": what ``--backend`` calls it (resolve_backend_name's answer)
     name: str = ""
 
     def __init__(self, params: SimParams, n_particles: int):

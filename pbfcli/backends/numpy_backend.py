@@ -57,7 +57,7 @@ class NumpyBackend(Backend):
     gathers and sparse sums run over contiguous memory.
     """
 
-    name = "cpu"
+    name = "numpy"
 
     def __init__(self, params: SimParams, n_particles: int, capacity: int | None = None):
         """``capacity``: the most particles :meth:`resize` gives it (host arrays follow the

@@ -25,7 +25,7 @@ def explain(scene: Scene, backend: str | None = None, started: float | None = No
         per_particle = HOST_BYTES_PER_PARTICLE[name]
         memory = f"about {count * per_particle / 2**20:.1f} MiB ({per_particle} B/particle)"
     else:  # the GPU backend's own allocation plan (no CuPy import needed)
-        from ..backends.cupy_backend import bytes_needed
+        from ..backends.gpu_backend import bytes_needed
         need, with_frames = bytes_needed(params, count), bytes_needed(params, count, frames=True)
         memory = (f"about {with_frames / 2**20:.1f} MiB on the GPU "
                   f"({with_frames / max(1, count):.0f} B/particle; "
@@ -78,7 +78,7 @@ def _inflow_text(params: SimParams, count: int) -> list[str]:
 def _card_capacity(params: SimParams) -> str | None:
     """The largest particle count of this scene's precision and terms that the present GPU's
     free memory holds, with frames and without; None where no GPU answers."""
-    from ..backends.cupy_backend import largest_count
+    from ..backends.gpu_backend import largest_count
 
     try:
         device = kernel_device()

@@ -21,7 +21,7 @@ round trip inside the interval, no per-kernel launch cost.
 
 Emitters and sinks change the state on the device (:class:`DeviceParticles`, kernels/inflow.cu):
 a removal or an emission leaves the state in original order with ids 0..n-1, as
-:meth:`CupyBackend.set_state` of the host's result would, so both give the same bits.
+:meth:`GpuBackend.set_state` of the host's result would, so both give the same bits.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ UPLOAD_ROWS = 1 << 22
 GRAPH_MIN_STEPS = 2
 #: Rows first allocated for the particles near an inlet (pbf_inlet_near; grown when more come).
 NEAR_ROWS = 256
-#: The arrays allocated for the capacity (see CupyBackend.resize) and what their rows count:
+#: The arrays allocated for the capacity (see GpuBackend.resize) and what their rows count:
 #: particles, frame-sum threads, or the residual's partial sums
 CAPACITY_ARRAYS = {name: "particle" for name in (
     "x", "v", "spare_x", "spare_v", "p0", "p_a", "p_b", "omega", "lam", "rho", "id",
@@ -125,7 +125,7 @@ def largest_count(params: SimParams, free_bytes: int, frames: bool = False) -> i
     return low
 
 
-class CupyBackend(Backend):
+class GpuBackend(Backend):
     """All stages as CUDA kernels (kernels/*.cu) on one device, in float32 or float64."""
 
     name = "gpu"
@@ -677,7 +677,7 @@ class CupyBackend(Backend):
 
 
 class DeviceParticles(Particles):
-    """A :class:`CupyBackend`'s state as :meth:`pbfcli.inflow.Inflow.exchange` changes it, on
+    """A :class:`GpuBackend`'s state as :meth:`pbfcli.inflow.Inflow.exchange` changes it, on
     the device: a sink's removal is a stream compaction (pbf_sink_keep, the scan, pbf_compact),
     the particles near an inlet come to the host (pbf_inlet_near), emitted rows go up after
     the state. One per exchange (it knows what that exchange did to the storage order).
@@ -686,7 +686,7 @@ class DeviceParticles(Particles):
     (one integer); per layer due, the count and the rows of the particles near the inlet. The
     state itself stays on the device."""
 
-    def __init__(self, backend: CupyBackend):
+    def __init__(self, backend: GpuBackend):
         self.b, self.dtype = backend, backend.params.dtype
         self._ordered = False  # the state in original order with ids 0..n-1 (compacted)
         self._ranked = False  # rank is the identity (a removal ran and kept every particle)

@@ -24,7 +24,7 @@ compiled nor run) and cached on disk where Numba has a folder it can write (``ca
 process starts in a fraction of a second. Where none of them can be written (a read-only install
 and home) the loops are compiled in every process; importing this module changes no setting of
 Numba's (the ``pbf`` command sets ``NUMBA_CACHE_DIR`` there, under the temporary folder).
-``NumbaBackend.jit_seconds`` is the time the construction spent compiling or loading.
+``CpuBackend.jit_seconds`` is the time the construction spent compiling or loading.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from ..params import SimParams
 from .abi import (MESH_HEADER, OBSTACLE_FIELDS, OBSTACLE_KINDS, OBSTACLE_STRIDE, Grid,
                   consts_dtype, motion_rows, motion_start, pack_consts, pack_obstacles)
 from .base import READABLE, Backend
-from .cupy_backend import grid_layout  # a pure function: CuPy is not imported
+from .gpu_backend import grid_layout  # a pure function: CuPy is not imported
 
 
 def _cache_probe():
@@ -725,7 +725,7 @@ def check_grid(params: SimParams, n_particles: int):
     return layout
 
 
-class NumbaBackend(Backend):
+class CpuBackend(Backend):
     """All stages as Numba-compiled loops over the GPU's sorted grid, in float32 or float64,
     on ``numba.get_num_threads()`` threads."""
 
