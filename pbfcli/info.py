@@ -71,51 +71,16 @@ def _describe(path: str | Path, alive=None) -> dict:
         status = str(attrs.get("status", "unknown"))
         expected = traj.frames_expected
         frames = traj.n_frames
-        message = str(attrs.get("message", "") or "")
-        if status == "complete" and (expected is None or frames >= expected):
-            state = "complete"
-        elif status == "running" and writer_alive(attrs):
-            state = "running"
-        else:
-            state = "interrupted"
-            if status == "running":
-                message = ("the writing process is gone (killed?) "
-                           f"(pid {attrs.get('writer_pid', '?')})")
+        state, message = _run_state(attrs, status, frames, expected)
         scene = traj.scene
         verified = check.verified
-        resumable = state == "interrupted" and frames > 0
-        if resumable:  # as --resume decides: the frames kept verify, and writing on works
-            try:
-                kept = traj.resume_point(check=check).frames
-            except InputError:
-                kept = 0
-            resumable = kept > 0 and resume_write_problem(path, kept) is None
-        metrics = traj.metrics(verified) if verified else {}
-        times = metrics["time"] if verified else []
-        summary = {}
-        for name in FRAME_METRICS if verified else ():
-            values = np.asarray(metrics[name])
-            if len(values) == 0:
-                continue
-            finite = values[np.isfinite(values)] if values.dtype.kind == "f" else values
-            summary[name] = {
-                "first": _number(values[0]), "last": _number(values[-1]),
-                "min": _number(finite.min()) if len(finite) else None,
-                "max": _number(finite.max()) if len(finite) else None,
-            }
+        resumable = _resumable(traj, path, check, state, frames)
+        times, summary = _metrics_summary(traj, verified)
         source = str(attrs.get("scene_source", "") or "")
-        name = Path(source).stem if source and not source.startswith("<") else "scene"
-        # emitters and sinks: the count of each verified frame (none: a fixed count)
-        counts = traj.counts[:verified] if traj.varying and verified else None
-        varying = None if not traj.varying else {
-            "capacity": traj.capacity,
-            "first": int(counts[0]) if counts is not None else None,
-            "last": int(counts[-1]) if counts is not None else None,
-            "min": int(counts.min()) if counts is not None else None,
-            "max": int(counts.max()) if counts is not None else None}
+        counts = _particle_counts(traj, verified)
         return {
             "path": str(path),
-            "scene": name,
+            "scene": _scene_name(source),
             "scene_source": source,
             "scene_overrides": _json_list(attrs.get("scene_overrides", "[]")),
             "backend": str(attrs.get("backend", "?")),
@@ -124,7 +89,7 @@ def _describe(path: str | Path, alive=None) -> dict:
             "software_version": str(attrs.get("software_version", "?")),
             "created": str(attrs.get("created", "")),
             "n_particles": traj.n_particles,
-            "particle_counts": varying,
+            "particle_counts": counts,
             "frames": frames,
             "frames_verified": verified,
             "damaged": check.damage,
@@ -141,6 +106,67 @@ def _describe(path: str | Path, alive=None) -> dict:
             "fields": list(traj.fields),
             "metrics": summary,
         }
+
+
+def _run_state(attrs, status: str, frames: int, expected: int | None) -> tuple[str, str]:
+    """The run's state (complete, running, interrupted) and its message."""
+    message = str(attrs.get("message", "") or "")
+    if status == "complete" and (expected is None or frames >= expected):
+        return "complete", message
+    if status == "running" and writer_alive(attrs):
+        return "running", message
+    if status == "running":
+        message = f"the writing process is gone (killed?) (pid {attrs.get('writer_pid', '?')})"
+    return "interrupted", message
+
+
+def _resumable(traj: Trajectory, path, check, state: str, frames: int) -> bool:
+    """Whether ``pbf run --resume`` can continue the file, as it decides: the frames kept
+    verify, and writing on works."""
+    if state != "interrupted" or frames <= 0:
+        return False
+    try:
+        kept = traj.resume_point(check=check).frames
+    except InputError:
+        kept = 0
+    return kept > 0 and resume_write_problem(path, kept) is None
+
+
+def _metrics_summary(traj: Trajectory, verified: int) -> tuple[list, dict]:
+    """The times of the ``verified`` frames, and first/last/min/max of each frame metric."""
+    if not verified:
+        return [], {}
+    metrics = traj.metrics(verified)
+    summary = {}
+    for name in FRAME_METRICS:
+        values = np.asarray(metrics[name])
+        if len(values) == 0:
+            continue
+        finite = values[np.isfinite(values)] if values.dtype.kind == "f" else values
+        summary[name] = {
+            "first": _number(values[0]), "last": _number(values[-1]),
+            "min": _number(finite.min()) if len(finite) else None,
+            "max": _number(finite.max()) if len(finite) else None,
+        }
+    return metrics["time"], summary
+
+
+def _scene_name(source: str) -> str:
+    """The scene file's stem ("scene" where the scene came from no file)."""
+    return Path(source).stem if source and not source.startswith("<") else "scene"
+
+
+def _particle_counts(traj: Trajectory, verified: int) -> dict | None:
+    """Emitters and sinks: the capacity and the count of the verified frames, first, last,
+    min, max (None: a fixed count)."""
+    if not traj.varying:
+        return None
+    counts = traj.counts[:verified] if verified else None
+    if counts is None:
+        return {"capacity": traj.capacity, "first": None, "last": None, "min": None,
+                "max": None}
+    return {"capacity": traj.capacity, "first": int(counts[0]), "last": int(counts[-1]),
+            "min": int(counts.min()), "max": int(counts.max())}
 
 
 def _particles_text(info: dict) -> str:
