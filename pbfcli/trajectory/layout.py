@@ -370,8 +370,27 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
 
     ``capacity``: a run whose particle count varies (emitters, sinks) holds at most this
     many; its frames then carry their own counts (see :func:`varying_layout`)."""
-    n, f = n_particles, file
-    root = f.create_group(VTKHDF)
+    _create_vtkhdf(file, n_particles, fields, dtype, capacity)
+    pbf = file.create_group(PBF)
+    _write_run_attributes(pbf, scene=scene, params=params, n_particles=n_particles,
+                          origin=origin, backend=backend, device=device,
+                          frames_expected=frames_expected, capacity=capacity)
+    pbf.create_dataset(FRAMES_COMPLETE, data=np.int64(0))
+    metrics = pbf.create_group("metrics")
+    for name in FRAME_METRICS:
+        appendable(metrics, name, (), np.int64 if name in COUNT_METRICS else np.float64,
+                   FRAME_ROW_CHUNK)
+    _create_resume(pbf, params, fields, origin, dtype,
+                   rows=n_particles if capacity is None else capacity,  # varying: the capacity
+                   varying=capacity is not None)
+    file.flush()
+
+
+def _create_vtkhdf(file: h5py.File, n: int, fields: tuple, dtype: np.dtype,
+                   capacity: int | None) -> None:
+    """The VTKHDF PolyData group: points, vertex cells (or the varying count's datasets), the
+    point data of ``fields`` and the Steps group's per-frame offsets, every one empty."""
+    root = file.create_group(VTKHDF)
     root.attrs["Version"] = np.array([2, 2], dtype=np.int64)
     root.attrs["Type"] = ascii_text("PolyData")
     if capacity is None:
@@ -402,13 +421,18 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     for name in fields:
         appendable(offsets, name, (), np.int64, FRAME_ROW_CHUNK)
 
-    pbf = f.create_group(PBF)
+
+def _write_run_attributes(pbf: h5py.Group, *, scene, params, n_particles: int,
+                          origin: np.ndarray, backend: str, device: str,
+                          frames_expected: int | None, capacity: int | None) -> None:
+    """The pbf group's attributes: format and software, backend, the scene as given and as
+    resolved, the derived parameters, and the run's status (running, no frame yet)."""
     pbf.attrs["format_version"] = FORMAT_VERSION
     pbf.attrs["software_version"] = __version__
     pbf.attrs["backend"] = backend
     pbf.attrs["device"] = device
     pbf.attrs["precision"] = params.precision
-    pbf.attrs["n_particles"] = n
+    pbf.attrs["n_particles"] = n_particles
     if capacity is not None:
         pbf.attrs["capacity"] = np.int64(capacity)
     pbf.attrs["origin"] = origin
@@ -421,16 +445,16 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
     pbf.attrs["frames_expected"] = np.int64(-1 if frames_expected is None else frames_expected)
     mark_running(pbf, resumed=0)
     pbf.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    pbf.create_dataset(FRAMES_COMPLETE, data=np.int64(0))
-    metrics = pbf.create_group("metrics")
-    for name in FRAME_METRICS:
-        appendable(metrics, name, (), np.int64 if name in COUNT_METRICS else np.float64,
-                   FRAME_ROW_CHUNK)
+
+
+def _create_resume(pbf: h5py.Group, params, fields: tuple, origin: np.ndarray,
+                   dtype: np.dtype, rows: int, varying: bool) -> None:
+    """The resume group: two slots of the saved state (``rows`` rows each), the solver's parts
+    and, for a ``varying`` count, the emitters' state; slot 0, step 0."""
     resume = pbf.create_group("resume")
     saved = saved_state_parts(fields, origin, solver_parts(params))
     resume.attrs["saved"] = ascii_text(",".join(saved))
     for frame in (0, 1):
-        rows = n if capacity is None else capacity  # a varying count: the capacity's rows
         for part, name in zip(STATE_PARTS, resume_names(frame)):
             if part in saved:
                 checksummed(resume, name, shape=(rows, 3), dtype=dtype)
@@ -438,12 +462,11 @@ def create_layout(file: h5py.File, *, scene, params, n_particles: int, fields: t
             if part in saved:  # its step says which frame's it is: no frame row to check it by
                 checksummed(resume, name, shape=(rows,), dtype=dtype).attrs["step"] = \
                     np.int64(-1)
-        if capacity is not None:  # the frame's count, then the emitters' state (pbfcli.inflow)
+        if varying:  # the frame's count, then the emitters' state (pbfcli.inflow)
             checksummed(resume, inflow_name(frame), shape=(1 + len(params.emitters), 3),
                         dtype=np.float64)
     resume.attrs["slot"] = np.int64(0)
     resume.attrs["step"] = np.int64(0)
-    f.flush()
 
 
 class WriteFailed(OSError):
