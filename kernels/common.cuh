@@ -370,7 +370,8 @@ __device__ __forceinline__ real boundary_distance(const PbfConsts& c, const real
     return obstacle_distance(obstacles, k - 6, p, normal);
 }
 
-// Fraction F(d) of the kernel support (K1) beyond a plane at distance d (params.wall_density):
+// Fraction F(d) of the kernel support (K1) beyond a plane at distance d
+// (pbfcli/boundary_akinci2012.py, wall_density):
 // F = (pi c / 4) int_d^h (h^2 - z^2)^4 dz, c = 315 / (64 pi h^9).
 __device__ __forceinline__ real wall_fraction(const PbfConsts& c, real d) {
     d = clamp_real(d, real(0), c.h);
@@ -382,7 +383,8 @@ __device__ __forceinline__ real wall_fraction(const PbfConsts& c, real d) {
     return real(3.14159265358979323846 / 4) * c.poly6 * (at_h - at_d);
 }
 
-// |integral of grad W (K2) beyond a plane at distance d| (params.wall_gradient):
+// |integral of grad W (K2) beyond a plane at distance d|
+// (pbfcli/boundary_akinci2012.py, wall_gradient):
 // S = (30 / h^6) [h (h - d)^4 / 4 - (h - d)^5 / 5].
 __device__ __forceinline__ real wall_strength(const PbfConsts& c, real d) {
     const real reach = clamp_real(c.h - d, real(0), c.h);

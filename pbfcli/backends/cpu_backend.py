@@ -750,7 +750,7 @@ class CpuBackend(Backend):
         self.vorticity = params.vorticity_epsilon is not None
         self.viscosity = params.xsph is not None
         self._motion_start = motion_start(params)
-        self.place_boundaries(0.0)  # the moving obstacles' frame blocks at t = 0
+        self.place_boundaries(0.0)  # the moving obstacles' motion records at t = 0
         self._allocate(n)
         self.jit_seconds, self.jit_compiled = self._warm_up()
 

@@ -507,8 +507,9 @@ class GpuBackend(Backend):
                             motion_rows(self.params, self.poses))
 
     def schedule_motion(self, t0, dt, steps):
-        """Upload the interval's frame blocks, one row per step (the steps' end times
-        t0 + k dt, as the base class's schedule): a captured interval replays them."""
+        """Upload the interval's motion records (struct PbfMotion), one row per step (the
+        steps' end times t0 + k dt, as the base class's schedule): a captured interval replays
+        them."""
         if not self._motion_width or steps <= 0:
             return
         obstacles = self.params.obstacles

@@ -56,7 +56,7 @@ class KernelVariant:
     solver_average: bool = False  # ... and divided by the constraint count n_i
     chebyshev: bool = False  # Chebyshev semi-iteration: pbf_solver_check and its sums exist
     warm_start: bool = False  # lambda summed per step and carried to the next (pbf_gather_lambda)
-    motion: bool = False  # moving obstacles: frame blocks, surface velocity, pbf_move_boundaries
+    motion: bool = False  # moving obstacles: motion records, surface velocity, pbf_move_boundaries
     mesh: bool = False  # mesh obstacles: trilinear signed distance fields
     inflow: bool = False  # emitters or sinks: the compaction's kernels exist (inflow.cu)
     block: int = DEFAULT_BLOCK
