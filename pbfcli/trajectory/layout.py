@@ -548,7 +548,7 @@ class FrameDatasets:
         """Open now every dataset a frame writes (the growing ones and the resume slots) and the
         attributes its count rewrites: the writer's set-up, so that its first frame costs what
         the later ones do."""
-        for dataset, _ in growing_datasets(self.file, 0):
+        for dataset, _ in growing_datasets(self.file, 0):  # the rows per frame unused here
             self[dataset.name.lstrip("/")]
         for name, obj in self.resume.items():
             if isinstance(obj, h5py.Dataset) and obj.chunks is not None:
@@ -679,14 +679,6 @@ def count_frame(datasets: FrameDatasets, frame: int, step: int) -> None:
         datasets.marker.id.write(h5s.ALL, h5s.ALL, frames)
     with writing(f"{datasets.steps.name} (its attributes)"):
         steps_attr.write(frames)
-
-
-def _set_attributes(group: h5py.Group, values) -> None:
-    """Rewrite existing attributes of ``group`` in place, of their own type and shape:
-    ``values`` of (name, value)."""
-    with writing(f"{group.name} (its attributes)"):
-        for name, value in values:
-            h5a.open(group.id, name.encode()).write(np.asarray(value))
 
 
 def set_frame_count(file: h5py.File, frames: int) -> None:

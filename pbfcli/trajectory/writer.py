@@ -248,8 +248,6 @@ class TrajectoryWriter:
         if world is None:
             world = (np.asarray(positions, dtype=np.float64) + self.origin).astype(self.dtype)
         try:
-            if self.datasets is None:
-                self.datasets = layout.FrameDatasets(self.file, self.fields)
             layout.append_frame(self.datasets, k, self.n, world,
                                 {"velocity": velocities, "density": density}, metrics)
             layout.write_resume_state(self.datasets, k, positions, velocities,
